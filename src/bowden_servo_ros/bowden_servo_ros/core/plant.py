@@ -1,0 +1,382 @@
+"""The Bowden-tube NiTi servo as a lumped LPV plant (the paper's eqs. 1-6).
+
+Conventions, used everywhere in the stack:
+
+* temperature in degC (as ``sensor_msgs/Temperature``), time in s, SI otherwise;
+* ``xi`` is the martensite phase fraction, 1 = cold and long, 0 = hot and short;
+* ``x`` is the contraction of the wire's free end in m, 0 with the wire fully martensite and
+  unloaded; the rocker turns by ``x / rocker_arm_radius`` from ``angle_at_rest`` (rad), so
+  heating turns it towards +45 deg and the antagonist pulls it back towards -45 deg.
+
+The model:
+
+* phase kinetics (eqs. 2-3): logistic in temperature, one curve per direction of the
+  temperature change, with the scaling terms re-initialised at each reversal so that xi is
+  continuous and minor loops form;
+* thermal (eq. 6): ``c_eff dT/dt = P - h A_s (T - T_inf)`` with
+  ``c_eff = m_tube c_tube + m_wire (c_wire + dH |dxi/dT|)``. The paper writes ``+dH dxi/dT``;
+  both transformations cost the thermal mass latent heat (endothermic on heating, exothermic on
+  cooling), so the magnitude is used;
+* heating (``P = d V^2 / R(xi)``), with the resistance mixed between its martensite and
+  austenite values by phase;
+* mechanics (eq. 5) at the wire's end: ``M x'' + B x' = K_sma(xi) (eps_L l (1 - xi) - x)
+  - F_antagonist(x) - tau_load / r``, where ``K_sma = A E(xi) / l`` mixes the two moduli.
+
+`plant_derivatives` is the continuous-time model, used for the LPV analysis and the tests;
+`SmaServoPlant.step` integrates the same equations with a fixed step: the thermal equation
+exactly over the step (exponential, c_eff held), the phase algebraically, the stiff mechanical
+mode by backward Euler (L-stable, so a 1 ms step is stable at any stiffness).
+"""
+
+from dataclasses import dataclass, field, fields, replace
+import math
+import random
+
+from bowden_servo_ros.core.errors import ParameterError
+
+HEATING = 1
+COOLING = -1
+
+
+@dataclass(frozen=True)
+class PlantParameters:
+    """Every physical parameter of the device; defaults from sma-device-facts.md."""
+
+    # NiTi wire [paper], [datasheet]
+    wire_diameter: float = 0.25e-3           # m
+    wire_length: float = 0.200               # m, active length inside the tube
+    wire_density: float = 6450.0             # kg/m^3
+    wire_specific_heat: float = 837.0        # J/(kg K)
+    latent_heat: float = 24.2e3              # J/kg (24.2 J/g, Dynalloy)
+    resistivity_martensite: float = 80e-8    # ohm m
+    resistivity_austenite: float = 100e-8    # ohm m
+    youngs_modulus_martensite: float = 28e9  # Pa, low end of 28-40 GPa
+    youngs_modulus_austenite: float = 75e9   # Pa, low end of 75-83 GPa
+    recoverable_strain: float = 0.04         # eps_L, the paper's reliable strain
+    # Phase kinetics (eqs. 2-3): "70 degC" alloy, As/Af/Ms/Mf = 68/78/52/42 degC [lit]
+    austenite_centre_temperature: float = 73.0    # C_A, degC, (As + Af) / 2
+    martensite_centre_temperature: float = 47.0   # C_M, degC, (Ms + Mf) / 2
+    transformation_steepness: float = 0.589       # k, 1/K: 5%-95% over the 10 K As-Af span
+    # PTFE tube [paper], [datasheet]
+    has_tube: bool = True                    # False: the bare wire in still air
+    tube_outer_diameter: float = 1.5875e-3   # m, 1/16 in
+    tube_inner_diameter: float = 0.794e-3    # m, 1/32 in
+    tube_density: float = 2180.0             # kg/m^3
+    tube_specific_heat: float = 1000.0       # J/(kg K)
+    heat_transfer_coefficient: float = 121.0  # W/(m^2 K) on the tube's outer surface [paper]
+    bare_wire_heat_transfer_coefficient: float = 47.0  # W/(m^2 K), see config/simulator.yaml
+    ambient_temperature: float = 22.0        # degC
+    # Electrical
+    supply_voltage: float = 10.0             # V across wire + MOSFET
+    # Mechanics at the wire's free end
+    effective_mass: float = 5e-3             # kg, rocker + horn inertia over r^2
+    damping: float = 20.0                    # N s/m, potentiometer wiper + band hysteresis
+    antagonist_preload: float = 2.0          # N, elastic band at x = 0
+    antagonist_stiffness: float = -20.0      # N/m, slightly negative rate [paper]
+    load_torque: float = 0.0                 # N m, external, positive resists heating
+    angle_at_rest: float = -math.pi / 4      # rad, rocker angle at x = 0
+    stroke_angle: float = math.pi / 2        # rad, rocker swing for the full eps_L l stroke
+
+    def __post_init__(self):
+        positive = ('wire_diameter', 'wire_length', 'wire_density', 'wire_specific_heat',
+                    'resistivity_martensite', 'resistivity_austenite',
+                    'youngs_modulus_martensite', 'youngs_modulus_austenite',
+                    'recoverable_strain', 'transformation_steepness', 'tube_density',
+                    'tube_specific_heat', 'heat_transfer_coefficient',
+                    'bare_wire_heat_transfer_coefficient', 'effective_mass', 'damping',
+                    'stroke_angle')
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ParameterError(name, value, 'must be finite and > 0')
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ParameterError(f.name, value, 'must be finite')
+        if self.latent_heat < 0.0:
+            raise ParameterError('latent_heat', self.latent_heat, 'must be >= 0')
+        if self.supply_voltage < 0.0:
+            raise ParameterError('supply_voltage', self.supply_voltage, 'must be >= 0')
+        if self.has_tube and not self.tube_outer_diameter > self.tube_inner_diameter > \
+                self.wire_diameter:
+            raise ParameterError('tube_inner_diameter', self.tube_inner_diameter,
+                                 'need tube_outer_diameter > tube_inner_diameter > '
+                                 'wire_diameter')
+        if self.austenite_centre_temperature <= self.martensite_centre_temperature:
+            raise ParameterError('austenite_centre_temperature',
+                                 self.austenite_centre_temperature,
+                                 'must be above martensite_centre_temperature (hysteresis)')
+        stiffness_austenite = (self.youngs_modulus_austenite * math.pi / 4
+                               * self.wire_diameter ** 2 / self.wire_length)
+        if self.antagonist_stiffness <= -min(stiffness_austenite, self.youngs_modulus_martensite
+                                             * math.pi / 4 * self.wire_diameter ** 2
+                                             / self.wire_length):
+            raise ParameterError('antagonist_stiffness', self.antagonist_stiffness,
+                                 'so negative that the rocker has no stable position')
+
+    def with_values(self, **changes):
+        """Return a copy with some values changed (validated again)."""
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class DerivedConstants:
+    """Quantities that follow from `PlantParameters`, computed once."""
+
+    wire_area: float              # m^2, cross-section A
+    stroke: float                 # m, eps_L l
+    rocker_arm_radius: float      # m, stroke / stroke_angle
+    heat_capacity_sensible: float  # J/K, tube + wire without latent heat
+    latent_heat_capacity: float   # J, m_wire dH: multiplies |dxi/dT| (1/K)
+    conductance: float            # W/K, h A_s
+    resistance_martensite: float  # ohm
+    resistance_austenite: float   # ohm
+    stiffness_martensite: float   # N/m, K_sma with xi = 1
+    stiffness_austenite: float    # N/m, K_sma with xi = 0
+
+    @classmethod
+    def of(cls, p):
+        wire_area = math.pi / 4 * p.wire_diameter ** 2
+        wire_mass = wire_area * p.wire_length * p.wire_density
+        heat_capacity = wire_mass * p.wire_specific_heat
+        if p.has_tube:
+            tube_mass = (math.pi / 4 * (p.tube_outer_diameter ** 2 - p.tube_inner_diameter ** 2)
+                         * p.wire_length * p.tube_density)
+            heat_capacity += tube_mass * p.tube_specific_heat
+            conductance = (p.heat_transfer_coefficient * math.pi * p.tube_outer_diameter
+                           * p.wire_length)
+        else:
+            conductance = (p.bare_wire_heat_transfer_coefficient * math.pi * p.wire_diameter
+                           * p.wire_length)
+        stroke = p.recoverable_strain * p.wire_length
+        return cls(
+            wire_area=wire_area,
+            stroke=stroke,
+            rocker_arm_radius=stroke / p.stroke_angle,
+            heat_capacity_sensible=heat_capacity,
+            latent_heat_capacity=wire_mass * p.latent_heat,
+            conductance=conductance,
+            resistance_martensite=p.resistivity_martensite * p.wire_length / wire_area,
+            resistance_austenite=p.resistivity_austenite * p.wire_length / wire_area,
+            stiffness_martensite=p.youngs_modulus_martensite * wire_area / p.wire_length,
+            stiffness_austenite=p.youngs_modulus_austenite * wire_area / p.wire_length,
+        )
+
+
+def _logistic(z):
+    """1 / (1 + exp(z)), safe for any z."""
+    if z > 0.0:
+        e = math.exp(-z) if z < 700.0 else 0.0
+        return e / (1.0 + e)
+    return 1.0 / (1.0 + math.exp(z))
+
+
+class PhaseKinetics:
+    """The hysteretic logistic phase model of eqs. 2-3 with its memory.
+
+    On heating ``xi = xi_M / (1 + exp(k (T - C_A)))``; on cooling
+    ``xi = 1 - xi_A / (1 + exp(-k (T - C_M)))``. At each reversal of the sign of dT/dt the active
+    scale (xi_M or xi_A) is re-initialised from the present xi and T.
+    """
+
+    __slots__ = ('k', 'c_a', 'c_m', 'branch', 'scale')
+
+    def __init__(self, params, temperature, xi=None, branch=COOLING):
+        self.k = params.transformation_steepness
+        self.c_a = params.austenite_centre_temperature
+        self.c_m = params.martensite_centre_temperature
+        self.branch = branch
+        if xi is None:
+            self.scale = 1.0
+            xi = self.fraction(temperature)
+        self.reinitialise(temperature, xi, branch)
+
+    def reinitialise(self, temperature, xi, branch):
+        """Make ``branch`` active, with its scale chosen so that xi(T) is unchanged."""
+        self.branch = branch
+        if branch == HEATING:
+            # xi_M = xi (1 + exp(k (T - C_A)))
+            self.scale = xi / _logistic(self.k * (temperature - self.c_a))
+        else:
+            # xi_A = (1 - xi) (1 + exp(-k (T - C_M)))
+            self.scale = (1.0 - xi) / _logistic(-self.k * (temperature - self.c_m))
+
+    def fraction(self, temperature):
+        """Martensite fraction xi at ``temperature`` (degC) on the active branch."""
+        if self.branch == HEATING:
+            return min(1.0, self.scale * _logistic(self.k * (temperature - self.c_a)))
+        return max(0.0, 1.0 - self.scale * _logistic(-self.k * (temperature - self.c_m)))
+
+    def slope(self, temperature):
+        """dxi/dT (1/K, <= 0) at ``temperature`` on the active branch."""
+        if self.branch == HEATING:
+            g = _logistic(self.k * (temperature - self.c_a))
+        else:
+            g = _logistic(-self.k * (temperature - self.c_m))
+        return -self.scale * self.k * g * (1.0 - g)
+
+
+@dataclass
+class PlantState:
+    """The plant's state; `SmaServoPlant` owns one and updates it in place."""
+
+    temperature: float          # degC, lumped wire + tube
+    martensite_fraction: float  # xi, 1
+    contraction: float          # x, m
+    contraction_rate: float     # dx/dt, m/s
+    branch: int = COOLING       # HEATING or COOLING: the active kinetic branch
+    time: float = 0.0           # s since the plant was created
+    heating_power: float = 0.0  # W, during the last step
+    duty: float = 0.0           # heater duty applied during the last step
+    extra: dict = field(default_factory=dict)
+
+
+def wire_resistance(constants, xi):
+    """Wire resistance (ohm) at martensite fraction ``xi``."""
+    return xi * constants.resistance_martensite + (1.0 - xi) * constants.resistance_austenite
+
+
+def wire_stiffness(constants, xi):
+    """K_sma = A E(xi) / l in N/m."""
+    return xi * constants.stiffness_martensite + (1.0 - xi) * constants.stiffness_austenite
+
+
+def plant_derivatives(params, temperature, xi_slope, xi, contraction, contraction_rate, duty,
+                      constants=None):
+    """Continuous-time model: (dT/dt, dxi/dt, dx/dt, dv/dt) for the given state and duty.
+
+    ``xi_slope`` is dxi/dT on the active branch (the LPV scheduling variable with xi).
+    """
+    c = constants or DerivedConstants.of(params)
+    power = duty * params.supply_voltage ** 2 / wire_resistance(c, xi)
+    heat_capacity = c.heat_capacity_sensible + c.latent_heat_capacity * abs(xi_slope)
+    d_temperature = (power - c.conductance * (temperature - params.ambient_temperature)) \
+        / heat_capacity
+    d_xi = xi_slope * d_temperature
+    force = (wire_stiffness(c, xi) * (c.stroke * (1.0 - xi) - contraction)
+             - params.antagonist_preload - params.antagonist_stiffness * contraction
+             - params.load_torque / c.rocker_arm_radius - params.damping * contraction_rate)
+    return d_temperature, d_xi, contraction_rate, force / params.effective_mass
+
+
+class SmaServoPlant:
+    """Fixed-step simulation of one servo: the single plant used by every part of the stack."""
+
+    def __init__(self, params=None, temperature=None):
+        self.params = params or PlantParameters()
+        self.constants = DerivedConstants.of(self.params)
+        t0 = self.params.ambient_temperature if temperature is None else temperature
+        self.kinetics = PhaseKinetics(self.params, t0, xi=1.0 if temperature is None else None)
+        xi = self.kinetics.fraction(t0)
+        x0 = self.equilibrium_contraction(xi)
+        self.state = PlantState(temperature=t0, martensite_fraction=xi, contraction=x0,
+                                contraction_rate=0.0, branch=self.kinetics.branch)
+
+    def equilibrium_contraction(self, xi):
+        """Static contraction (m) at phase fraction ``xi`` with the present loads."""
+        p, c = self.params, self.constants
+        k_wire = wire_stiffness(c, xi)
+        return ((k_wire * c.stroke * (1.0 - xi) - p.antagonist_preload
+                 - p.load_torque / c.rocker_arm_radius) / (k_wire + p.antagonist_stiffness))
+
+    @property
+    def angle(self):
+        """True rocker angle in rad."""
+        return self.params.angle_at_rest + self.state.contraction / self.constants.rocker_arm_radius
+
+    @property
+    def angular_velocity(self):
+        """True rocker angular velocity in rad/s."""
+        return self.state.contraction_rate / self.constants.rocker_arm_radius
+
+    def step(self, duty, dt):
+        """Advance by ``dt`` seconds with the heater at ``duty`` (clamped to [0, 1])."""
+        p, c, s, kin = self.params, self.constants, self.state, self.kinetics
+        duty = 0.0 if not duty > 0.0 else (1.0 if duty > 1.0 else duty)
+        xi = s.martensite_fraction
+        temperature = s.temperature
+        r = xi * c.resistance_martensite + (1.0 - xi) * c.resistance_austenite
+        power = duty * p.supply_voltage * p.supply_voltage / r
+        # Temperature the tube tends to at this power; the branch follows the sign of dT/dt.
+        target = p.ambient_temperature + power / c.conductance
+        if target > temperature and kin.branch != HEATING:
+            kin.reinitialise(temperature, xi, HEATING)
+        elif target < temperature and kin.branch != COOLING:
+            kin.reinitialise(temperature, xi, COOLING)
+        heat_capacity = c.heat_capacity_sensible - c.latent_heat_capacity * kin.slope(temperature)
+        temperature = target + (temperature - target) * math.exp(-c.conductance * dt
+                                                                 / heat_capacity)
+        xi = kin.fraction(temperature)
+        # Backward Euler on M x'' + B x' + K_tot x = f, linear in (x, v) with xi held.
+        k_wire = xi * c.stiffness_martensite + (1.0 - xi) * c.stiffness_austenite
+        k_total = k_wire + p.antagonist_stiffness
+        force = (k_wire * c.stroke * (1.0 - xi) - p.antagonist_preload
+                 - p.load_torque / c.rocker_arm_radius)
+        m = p.effective_mass
+        v = ((s.contraction_rate + dt / m * (force - k_total * s.contraction))
+             / (1.0 + dt * p.damping / m + dt * dt * k_total / m))
+        s.contraction += dt * v
+        s.contraction_rate = v
+        s.temperature = temperature
+        s.martensite_fraction = xi
+        s.branch = kin.branch
+        s.heating_power = power
+        s.duty = duty
+        s.time += dt
+
+    def run(self, duties, dt):
+        """Step through a sequence of duties; return the angle (rad) after each step."""
+        angles = []
+        for duty in duties:
+            self.step(duty, dt)
+            angles.append(self.angle)
+        return angles
+
+
+@dataclass(frozen=True)
+class PotentiometerParameters:
+    """The feedback potentiometer and the ADC that reads it (counts are unsigned)."""
+
+    resolution_bits: int = 12        # 10-bit ADC oversampled 16x on the MCU
+    electrical_travel: float = math.radians(340.0)  # rad over the full ADC range
+    counts_at_zero: float = 2048.0   # counts at joint angle 0 (mounting offset)
+    gain_error: float = 0.0          # relative error of counts per rad, e.g. 0.02
+    noise_counts: float = 0.5        # standard deviation, counts
+    direction: int = 1               # +1 or -1: wiring of the track ends
+
+    def __post_init__(self):
+        if not 4 <= self.resolution_bits <= 24:
+            raise ParameterError('resolution_bits', self.resolution_bits, 'must be in [4, 24]')
+        if not 0.0 < self.electrical_travel <= 2 * math.pi:
+            raise ParameterError('electrical_travel', self.electrical_travel,
+                                 'must be in (0, 2 pi] rad')
+        if self.direction not in (1, -1):
+            raise ParameterError('direction', self.direction, 'must be +1 or -1')
+        if not (math.isfinite(self.noise_counts) and self.noise_counts >= 0.0):
+            raise ParameterError('noise_counts', self.noise_counts, 'must be >= 0')
+
+    @property
+    def full_scale(self):
+        """The largest count the ADC returns."""
+        return (1 << self.resolution_bits) - 1
+
+    @property
+    def nominal_counts_per_radian(self):
+        return self.full_scale / self.electrical_travel
+
+
+class Potentiometer:
+    """Turns the true angle into ADC counts: offset, gain, noise, quantisation, clipping."""
+
+    def __init__(self, params=None, seed=0):
+        self.params = params or PotentiometerParameters()
+        self._random = random.Random(seed)
+
+    def read(self, angle):
+        """ADC counts for a true joint angle in rad."""
+        p = self.params
+        counts = (p.counts_at_zero + p.direction * angle * p.nominal_counts_per_radian
+                  * (1.0 + p.gain_error))
+        if p.noise_counts > 0.0:
+            counts += self._random.gauss(0.0, p.noise_counts)
+        return min(p.full_scale, max(0, int(round(counts))))
