@@ -1,0 +1,63 @@
+# Parameters of the `simulator` node: the simulated Bowden-tube SMA servo.
+#   ros2 run bowden_servo_ros simulator --ros-args --params-file config/simulator.yaml
+# Units are SI, angles in rad, temperatures in degC. Sources: shared/reference
+# sma-device-facts.md ([paper] = the seed paper, [datasheet] = Dynalloy Flexinol, [lit]).
+simulator:
+  ros__parameters:
+    joint_name: servo_joint          # shared by every node of one servo
+    feedback_rate: 200.0             # Hz, joint_states and servo/state (the MCU's rate)
+    physics_rate: 1000.0             # Hz, plant integration step; a multiple of feedback_rate
+    time_scale: 1.0                  # sim s per wall s; != 1 publishes /clock (use_sim_time)
+    publish_clock: false             # also publish /clock at time_scale 1
+    publish_truth: true              # simulator/truth: temperature, phase fraction
+    initial_temperature: .nan        # degC; NaN = ambient, fully martensite
+    seed: 0                          # potentiometer noise seed (runs are repeatable)
+    diagnostics_period: 1.0          # s
+    safety:                          # the firmware's rules (firmware/PROTOCOL.md)
+      command_timeout: 0.1           # s without a fresh heater command -> duty 0
+      duty_max: 1.0                  # cap on the applied duty
+      temperature_limit: 120.0       # degC, heater cut above it: Flexinol is rated for
+                                     # short excursions well below the ~400 C anneal, and
+                                     # the PTFE tube softens far higher; 120 C keeps margin
+      temperature_hysteresis: 10.0   # K of cooling before heating may resume
+    plant:
+      # NiTi wire [paper] 0.25 mm x 200 mm, Flexinol-type [datasheet]
+      wire_diameter: 0.00025         # m
+      wire_length: 0.2               # m
+      wire_density: 6450.0           # kg/m^3 [datasheet]
+      wire_specific_heat: 837.0      # J/(kg K) [datasheet]
+      latent_heat: 24200.0           # J/kg, 24.2 J/g [datasheet]; 12-21 J/g in [lit]
+      resistivity_martensite: 8.0e-07  # ohm m, 80 uohm cm [datasheet] -> 3.26 ohm
+      resistivity_austenite: 1.0e-06   # ohm m, 100 uohm cm [datasheet] -> 4.07 ohm
+      youngs_modulus_martensite: 28.0e+09  # Pa, low end of 28-40 GPa [lit]
+      youngs_modulus_austenite: 75.0e+09   # Pa, low end of 75-83 GPa [lit]
+      recoverable_strain: 0.04       # eps_L: 8 mm stroke over 200 mm [paper]
+      # Logistic phase kinetics (eqs. 2-3), "70 C" alloy As/Af/Ms/Mf = 68/78/52/42 C [lit]
+      austenite_centre_temperature: 73.0   # C_A = (As + Af) / 2, degC
+      martensite_centre_temperature: 47.0  # C_M = (Ms + Mf) / 2, degC
+      transformation_steepness: 0.589      # k = 2 ln(19) / (Af - As): 5%..95% over 10 K
+      # PTFE Bowden tube [paper] 1/16 in OD, 1/32 in ID; PTFE [datasheet]
+      has_tube: true                 # false: the bare wire in still air (Fig. 9 comparison)
+      tube_outer_diameter: 0.0015875  # m
+      tube_inner_diameter: 0.000794   # m
+      tube_density: 2180.0           # kg/m^3, middle of 2130-2230
+      tube_specific_heat: 1000.0     # J/(kg K)
+      heat_transfer_coefficient: 121.0  # W/(m^2 K) on the tube's outer surface [paper]
+      bare_wire_heat_transfer_coefficient: 47.0  # W/(m^2 K), bare wire only (see README)
+      ambient_temperature: 22.0      # degC
+      supply_voltage: 10.0           # V: the paper needed > 9 V to beat the bare wire
+      # Mechanics at the wire's end (eq. 5); the paper gives no values
+      effective_mass: 0.005          # kg: rocker and horn inertia over r^2 (r = 5.09 mm)
+      damping: 20.0                  # N s/m: about critical with K_sma ~ 18 N/mm
+      antagonist_preload: 2.0        # N: elastic band, about 40 MPa on the wire
+      antagonist_stiffness: -20.0    # N/m: "slightly negative spring rate" [paper]
+      load_torque: 0.0               # N m; rated torque is 0.049 N m [paper]
+      angle_at_rest: -0.7853981633974483   # rad, -45 deg: the swing is centred [paper]
+      stroke_angle: 1.5707963267948966     # rad, 90 deg for the 8 mm stroke [paper]
+    potentiometer:
+      resolution_bits: 12            # 10-bit ADC, oversampled 16x by the firmware
+      electrical_travel: 5.934119456780721  # rad, 340 deg: "nearly 360 degree" [paper]
+      counts_at_zero: 2048.0         # counts at joint angle 0 (mid-scale mounting)
+      gain_error: 0.0                # relative error of counts per rad
+      noise_counts: 0.5              # counts, standard deviation
+      direction: 1                   # +1 or -1

@@ -1,0 +1,278 @@
+"""The `simulator` node: the simulated servo, a drop-in for the hardware interface.
+
+Subscribes ``servo/heater_command``; publishes ``joint_states``, ``servo/state``,
+``simulator/truth`` (temperature, phase fraction) and ``/diagnostics``; with ``time_scale``
+other than 1 or ``publish_clock`` it also publishes ``/clock`` so that the other nodes can run
+on sim time.
+"""
+
+from dataclasses import dataclass, fields
+import math
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+
+from bowden_servo_msgs.msg import HeaterCommand, PlantTruth, ServoState
+
+from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
+from bowden_servo_ros.core.plant import (DerivedConstants, PlantParameters, Potentiometer,
+                                         PotentiometerParameters, SmaServoPlant, wire_resistance)
+from bowden_servo_ros.core.safety import HeaterGuard, HeaterSafetyConfig
+from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
+    joint_name_spec
+
+# Unit and meaning of each plant parameter; the defaults are PlantParameters'.
+PLANT_DOCS = {
+    'wire_diameter': ('m', 'NiTi wire diameter'),
+    'wire_length': ('m', 'Active wire length, inside the tube'),
+    'wire_density': ('kg/m^3', 'NiTi density'),
+    'wire_specific_heat': ('J/(kg K)', 'NiTi specific heat'),
+    'latent_heat': ('J/kg', 'Latent heat of the transformation'),
+    'resistivity_martensite': ('ohm m', 'Resistivity, martensite'),
+    'resistivity_austenite': ('ohm m', 'Resistivity, austenite'),
+    'youngs_modulus_martensite': ('Pa', "Young's modulus, martensite"),
+    'youngs_modulus_austenite': ('Pa', "Young's modulus, austenite"),
+    'recoverable_strain': ('1', 'Reliable recoverable strain eps_L'),
+    'austenite_centre_temperature': ('degC', 'C_A: centre of the M->A transformation'),
+    'martensite_centre_temperature': ('degC', 'C_M: centre of the A->M transformation'),
+    'transformation_steepness': ('1/K', 'k: steepness of the logistic phase kinetics'),
+    'has_tube': ('', 'True: wire in the PTFE Bowden tube; false: bare wire in still air'),
+    'tube_outer_diameter': ('m', 'PTFE tube outer diameter'),
+    'tube_inner_diameter': ('m', 'PTFE tube inner diameter'),
+    'tube_density': ('kg/m^3', 'PTFE density'),
+    'tube_specific_heat': ('J/(kg K)', 'PTFE specific heat'),
+    'heat_transfer_coefficient': ('W/(m^2 K)', 'h on the tube outer surface'),
+    'bare_wire_heat_transfer_coefficient': ('W/(m^2 K)', 'h on the bare wire surface'),
+    'ambient_temperature': ('degC', 'Ambient temperature T_inf'),
+    'supply_voltage': ('V', 'Heater supply voltage'),
+    'effective_mass': ('kg', 'Rocker and horn inertia seen at the wire end'),
+    'damping': ('N s/m', 'Viscous damping at the wire end'),
+    'antagonist_preload': ('N', 'Antagonist band force at zero contraction'),
+    'antagonist_stiffness': ('N/m', 'Antagonist band rate (slightly negative)'),
+    'load_torque': ('N m', 'External load torque, positive opposes heating'),
+    'angle_at_rest': ('rad', 'Rocker angle at zero contraction'),
+    'stroke_angle': ('rad', 'Rocker swing for the full stroke'),
+}
+# These can change while running: disturbance experiments.
+PLANT_LIVE = ('ambient_temperature', 'supply_voltage', 'load_torque')
+POTENTIOMETER_DOCS = {
+    'resolution_bits': ('bit', 'ADC resolution after oversampling'),
+    'electrical_travel': ('rad', 'Potentiometer angle over the full ADC range'),
+    'counts_at_zero': ('counts', 'Reading at joint angle 0'),
+    'gain_error': ('1', 'Relative error of the counts per rad'),
+    'noise_counts': ('counts', 'Standard deviation of the reading noise'),
+    'direction': ('', 'Wiring of the track ends: +1 or -1'),
+}
+
+
+def _group_specs(prefix, dataclass_type, docs, live=()):
+    defaults = dataclass_type()
+    return [ParameterSpec(f'{prefix}.{f.name}', getattr(defaults, f.name), docs[f.name][1],
+                          unit=docs[f.name][0], read_only=f.name not in live)
+            for f in fields(dataclass_type)]
+
+
+SPECS = [
+    joint_name_spec(),
+    ParameterSpec('feedback_rate', 200.0, 'Rate of joint_states and servo/state', 'Hz',
+                  1.0, 1000.0, read_only=True),
+    ParameterSpec('physics_rate', 1000.0, 'Integration rate of the plant model', 'Hz',
+                  100.0, 20000.0, read_only=True),
+    ParameterSpec('time_scale', 1.0, 'Sim seconds per wall second; 1 = real time', '1',
+                  0.01, 100.0, read_only=True),
+    ParameterSpec('publish_clock', False, 'Publish /clock from the simulation (implied when '
+                  'time_scale is not 1)', read_only=True),
+    ParameterSpec('publish_truth', True, 'Publish simulator/truth', read_only=True),
+    ParameterSpec('initial_temperature', math.nan, 'Start temperature; NaN = ambient, fully '
+                  'martensite', 'degC', read_only=True),
+    ParameterSpec('seed', 0, 'Seed of the potentiometer noise', '', 0, 2 ** 31 - 1,
+                  read_only=True),
+    ParameterSpec('safety.command_timeout', 0.1, 'Heater command age that turns the heater '
+                  'off', 's', 0.001, 10.0),
+    ParameterSpec('safety.duty_max', 1.0, 'Cap on the applied duty', '1', 0.0, 1.0),
+    ParameterSpec('safety.temperature_limit', 120.0, 'Wire temperature that cuts the heater',
+                  'degC', 0.0, 200.0),
+    ParameterSpec('safety.temperature_hysteresis', 10.0, 'Cooling needed before heating again '
+                  'after an over-temperature', 'K', 0.0, 50.0),
+    ParameterSpec('diagnostics_period', 1.0, 'Period of /diagnostics', 's', 0.1, 60.0,
+                  read_only=True),
+] + _group_specs('plant', PlantParameters, PLANT_DOCS, PLANT_LIVE) \
+  + _group_specs('potentiometer', PotentiometerParameters, POTENTIOMETER_DOCS)
+
+
+@dataclass(frozen=True)
+class SimulatorConfig:
+    """The simulator node's parameters, validated."""
+
+    joint_name: str
+    feedback_rate: float
+    physics_rate: float
+    time_scale: float
+    publish_clock: bool
+    publish_truth: bool
+    initial_temperature: float
+    seed: int
+    diagnostics_period: float
+    safety: HeaterSafetyConfig
+    plant: PlantParameters
+    potentiometer: PotentiometerParameters
+
+    @classmethod
+    def from_values(cls, values):
+        plain = {k: v for k, v in values.items() if '.' not in k}
+        if not plain['joint_name']:
+            raise ParameterError('joint_name', plain['joint_name'], 'must not be empty')
+        steps = plain['physics_rate'] / plain['feedback_rate']
+        if abs(steps - round(steps)) > 1e-9 or steps < 1:
+            raise ParameterError('physics_rate', plain['physics_rate'],
+                                 'must be a whole multiple of feedback_rate')
+        return cls(safety=HeaterSafetyConfig(**grouped(values, 'safety')),
+                   plant=PlantParameters(**grouped(values, 'plant')),
+                   potentiometer=PotentiometerParameters(**grouped(values, 'potentiometer')),
+                   **plain)
+
+
+class SimulatorNode(Node):
+    """A simulated Bowden-tube SMA servo on the topics of the hardware interface."""
+
+    def __init__(self):
+        super().__init__('simulator')
+        self.parameters = ParameterTable(self, SPECS, SimulatorConfig.from_values,
+                                         self._apply_config)
+        cfg = self.parameters.config
+        initial = None if math.isnan(cfg.initial_temperature) else cfg.initial_temperature
+        self.plant = SmaServoPlant(cfg.plant, temperature=initial)
+        self.potentiometer = Potentiometer(cfg.potentiometer, seed=cfg.seed)
+        self.guard = HeaterGuard(cfg.safety)
+        self.steps_per_tick = int(round(cfg.physics_rate / cfg.feedback_rate))
+        self.physics_dt = 1.0 / cfg.physics_rate
+        self.clock_owner = cfg.publish_clock or cfg.time_scale != 1.0
+        self.sim_time_ns = self.get_clock().now().nanoseconds if not self.clock_owner else 0
+        self.applied_duty = 0.0
+        self.commands_received = 0
+        self.commands_refused = 0
+
+        self.joint_pub = self.create_publisher(JointState, 'joint_states',
+                                               qos_profile_sensor_data)
+        self.state_pub = self.create_publisher(ServoState, 'servo/state', 10)
+        self.truth_pub = (self.create_publisher(PlantTruth, 'simulator/truth', 10)
+                          if cfg.publish_truth else None)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.clock_pub = self.create_publisher(ClockMsg, '/clock', 10) \
+            if self.clock_owner else None
+        self.create_subscription(HeaterCommand, 'servo/heater_command', self._on_heater_command,
+                                 10)
+        # The simulation ticks on the steady clock: under use_sim_time it still runs.
+        period = 1.0 / cfg.feedback_rate / cfg.time_scale
+        self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.create_timer(cfg.diagnostics_period / cfg.time_scale, self._publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.get_logger().info(
+            f'simulating joint {cfg.joint_name!r} ({"tube" if cfg.plant.has_tube else "bare"}'
+            f' wire, {cfg.plant.supply_voltage} V) at {cfg.feedback_rate} Hz, '
+            f'time scale {cfg.time_scale}{", publishing /clock" if self.clock_owner else ""}')
+
+    def _apply_config(self, cfg):
+        self.guard.config = cfg.safety
+        self.plant.params = cfg.plant
+        self.plant.constants = DerivedConstants.of(cfg.plant)
+
+    def _on_heater_command(self, msg):
+        try:
+            duty = conversions.heater_duty_from_ros(msg)
+        except BowdenServoError as error:
+            self.commands_refused += 1
+            self.get_logger().warn(f'{error}; heater off', throttle_duration_sec=1.0)
+            duty = 0.0
+        self.commands_received += 1
+        self.guard.command(duty, self.plant.state.time)
+
+    def _tick(self):
+        cfg = self.parameters.config
+        plant = self.plant
+        for _ in range(self.steps_per_tick):
+            self.applied_duty = self.guard.applied_duty(plant.state.time, plant.state.temperature)
+            plant.step(self.applied_duty, self.physics_dt)
+        if self.clock_owner:
+            self.sim_time_ns += int(round(1e9 / cfg.feedback_rate))
+            self.clock_pub.publish(ClockMsg(clock=conversions.time_from_ns(self.sim_time_ns)))
+            stamp_ns = self.sim_time_ns
+        else:
+            stamp_ns = self.get_clock().now().nanoseconds
+        counts = self.potentiometer.read(plant.angle)
+        pot = cfg.potentiometer
+        measured = (counts - pot.counts_at_zero) / (pot.direction * pot.nominal_counts_per_radian)
+        self.joint_pub.publish(conversions.joint_state_to_ros(
+            cfg.joint_name, stamp_ns, measured, plant.angular_velocity))
+        stamp = conversions.time_from_ns(stamp_ns)
+        state = ServoState(joint_name=cfg.joint_name, potentiometer_counts=counts,
+                           potentiometer_full_scale=pot.full_scale, position=measured,
+                           duty_applied=self.applied_duty,
+                           duty_commanded=self.guard.commanded_duty,
+                           supply_voltage=cfg.plant.supply_voltage, heater_enabled=True,
+                           fault_flags=self.guard.fault_flags)
+        state.header.stamp = stamp
+        self.state_pub.publish(state)
+        if self.truth_pub is not None:
+            s = plant.state
+            truth = PlantTruth(joint_name=cfg.joint_name, wire_temperature=s.temperature,
+                               martensite_fraction=s.martensite_fraction, branch=s.branch,
+                               position=plant.angle, velocity=plant.angular_velocity,
+                               heating_power=s.heating_power,
+                               wire_resistance=wire_resistance(plant.constants,
+                                                               s.martensite_fraction),
+                               load_torque=cfg.plant.load_torque)
+            truth.header.stamp = stamp
+            self.truth_pub.publish(truth)
+
+    def _publish_diagnostics(self):
+        cfg = self.parameters.config
+        s = self.plant.state
+        flags = self.guard.fault_flags
+        level = DiagnosticStatus.WARN if flags & ~1 else DiagnosticStatus.OK
+        message = 'over temperature: heater cut' if self.guard.over_temperature else (
+            'no fresh heater command: heater off' if flags & 1 else 'ok')
+        array = DiagnosticArray()
+        array.header.stamp = conversions.time_from_ns(self.sim_time_ns) if self.clock_owner \
+            else self.get_clock().now().to_msg()
+        array.status = [conversions.diagnostic_status(
+            f'{self.get_fully_qualified_name()}: simulated servo', cfg.joint_name, level,
+            message, {
+                'wire temperature (degC)': s.temperature,
+                'martensite fraction': s.martensite_fraction,
+                'duty applied': self.applied_duty,
+                'duty commanded': self.guard.commanded_duty,
+                'fault flags': flags,
+                'heater commands received': self.commands_received,
+                'heater commands refused': self.commands_refused,
+                'sim time (s)': s.time,
+            })]
+        self.diagnostics_pub.publish(array)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SimulatorNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except BowdenServoError as error:
+        rclpy.logging.get_logger('simulator').fatal(str(error))
+        raise SystemExit(1)
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

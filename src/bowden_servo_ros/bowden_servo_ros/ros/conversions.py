@@ -1,0 +1,102 @@
+"""Every conversion between ROS messages and the core's plain values lives here."""
+
+import math
+
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from sensor_msgs.msg import JointState
+
+from bowden_servo_msgs.msg import HeaterCommand
+
+from bowden_servo_ros.core.errors import CommandError
+
+
+def time_to_ns(stamp):
+    """builtin_interfaces/Time -> int nanoseconds."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def time_from_ns(nanoseconds):
+    """int nanoseconds -> builtin_interfaces/Time (negative times clamp to 0)."""
+    nanoseconds = max(0, int(nanoseconds))
+    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def time_to_seconds(stamp):
+    """builtin_interfaces/Time -> float seconds."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def joint_state_to_ros(joint_name, stamp_ns, position, velocity, effort=None):
+    """One joint's angle (rad) and velocity (rad/s) -> sensor_msgs/JointState."""
+    msg = JointState()
+    msg.header.stamp = time_from_ns(stamp_ns)
+    msg.name = [joint_name]
+    msg.position = [float(position)]
+    msg.velocity = [float(velocity)]
+    msg.effort = [] if effort is None else [float(effort)]
+    return msg
+
+
+def joint_position_from_ros(msg, joint_name):
+    """The position (rad) of ``joint_name`` in a JointState; CommandError if it has none.
+
+    The arrays must be as long as ``name`` (position) or empty (velocity, effort), as
+    sensor_msgs/JointState documents.
+    """
+    if joint_name not in msg.name:
+        raise CommandError('joint_command', f'has no entry named {joint_name!r} '
+                           f'(names: {list(msg.name)})')
+    if len(msg.position) != len(msg.name):
+        raise CommandError('joint_command', f'has {len(msg.name)} names but '
+                           f'{len(msg.position)} positions')
+    for field in ('velocity', 'effort'):
+        n = len(getattr(msg, field))
+        if n not in (0, len(msg.name)):
+            raise CommandError('joint_command', f'has {len(msg.name)} names but {n} {field} '
+                               'values')
+    position = float(msg.position[list(msg.name).index(joint_name)])
+    if not math.isfinite(position):
+        raise CommandError('joint_command', f'position {position} is not finite')
+    return position
+
+
+def joint_velocity_from_ros(msg, joint_name):
+    """The velocity (rad/s) of ``joint_name``, or None when the message carries none."""
+    if joint_name not in msg.name or len(msg.velocity) != len(msg.name):
+        return None
+    return float(msg.velocity[list(msg.name).index(joint_name)])
+
+
+def heater_command_to_ros(stamp_ns, duty, source_stamp_ns=0):
+    """A duty in [0, 1] -> bowden_servo_msgs/HeaterCommand."""
+    msg = HeaterCommand()
+    msg.header.stamp = time_from_ns(stamp_ns)
+    msg.duty = float(duty)
+    msg.source_stamp = time_from_ns(source_stamp_ns)
+    return msg
+
+
+def heater_duty_from_ros(msg):
+    """The duty of a HeaterCommand; CommandError unless it is finite and in [0, 1]."""
+    duty = msg.duty
+    if not (math.isfinite(duty) and 0.0 <= duty <= 1.0):
+        raise CommandError('heater command', f'duty {duty} is not in [0, 1]')
+    return duty
+
+
+def diagnostic_status(name, hardware_id, level, message, values):
+    """A DiagnosticStatus with ``values`` ({key: value}) as strings."""
+    status = DiagnosticStatus()
+    status.name = name
+    status.hardware_id = hardware_id
+    status.level = level
+    status.message = message
+    status.values = [KeyValue(key=str(k), value=_format(v)) for k, v in values.items()]
+    return status
+
+
+def _format(value):
+    if isinstance(value, float):
+        return f'{value:.6g}'
+    return str(value)

@@ -1,0 +1,102 @@
+"""The simulator node: heated from another process, its parameters, its safety rules."""
+
+import math
+
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import JointState
+
+from bowden_servo_msgs.msg import HeaterCommand, PlantTruth, ServoState
+
+from conftest import executable, TOP
+
+PARAMS = TOP / 'config/simulator.yaml'
+
+
+class Recorder:
+    """Keeps the latest messages of the simulator's topics."""
+
+    def __init__(self, node, ns=''):
+        self.joint = []
+        self.state = []
+        self.truth = []
+        node.create_subscription(JointState, f'{ns}/joint_states', self.joint.append,
+                                 qos_profile_sensor_data)
+        node.create_subscription(ServoState, f'{ns}/servo/state', self.state.append, 10)
+        node.create_subscription(PlantTruth, f'{ns}/simulator/truth', self.truth.append, 10)
+
+
+def start_simulator(process, *ros_args):
+    return process([executable('simulator'), '--ros-args', '--params-file', PARAMS,
+                    '-r', '__ns:=/sim_test', *ros_args])
+
+
+def test_heating_raises_the_angle_and_the_command_timeout_turns_it_off(ros, process):
+    # Five times real time: the simulator publishes /clock and its timeout is in sim time.
+    sim = start_simulator(process, '-p', 'time_scale:=5.0', '-p',
+                          'safety.command_timeout:=0.5')
+    node = ros.node('heater_driver')
+    seen = Recorder(node, '/sim_test')
+    pub = node.create_publisher(HeaterCommand, '/sim_test/servo/heater_command', 10)
+    assert ros.spin_until(lambda: len(seen.joint) > 5 and pub.get_subscription_count(), 30), \
+        sim.output()
+    start = seen.joint[-1].position[0]
+    assert start < math.radians(-40), 'starts cold at the martensite end of the stroke'
+    heating = {'duty': 0.6}
+
+    def drive():
+        pub.publish(HeaterCommand(duty=heating['duty']))
+        return True
+
+    driver = node.create_timer(0.02, drive)
+    # Heated: the angle rises by more than 30 degrees, the state reports the applied duty.
+    assert ros.spin_until(lambda: seen.joint[-1].position[0] > start + math.radians(30), 60)
+    assert seen.state[-1].duty_applied == 0.6
+    assert seen.truth[-1].branch == PlantTruth.BRANCH_HEATING
+    hot = seen.truth[-1].wire_temperature
+    assert hot > 60.0
+    peak = seen.joint[-1].position[0]
+    # Heater stopped (duty 0 commanded): the wire cools, the angle falls.
+    heating['duty'] = 0.0
+    assert ros.spin_until(lambda: seen.joint[-1].position[0] < peak - math.radians(30), 90)
+    assert seen.truth[-1].wire_temperature < hot
+    assert seen.truth[-1].branch == PlantTruth.BRANCH_COOLING
+    # Commands resume, then stop altogether: the timeout turns the heater off.
+    heating['duty'] = 0.5
+    assert ros.spin_until(lambda: seen.state[-1].duty_applied == 0.5, 20)
+    node.destroy_timer(driver)
+    assert ros.spin_until(
+        lambda: seen.state[-1].duty_applied == 0.0
+        and seen.state[-1].fault_flags & ServoState.FAULT_WATCHDOG_TRIPPED, 20)
+    assert sim.stop() == 0, sim.output()
+
+
+def test_bad_parameter_values_are_refused_with_a_reason(ros, process):
+    sim = start_simulator(process)
+    node = ros.node('param_client')
+    client = node.create_client(SetParameters, '/sim_test/simulator/set_parameters')
+    assert ros.spin_until(client.service_is_ready, 30), sim.output()
+
+    def set_one(name, value):
+        future = client.call_async(SetParameters.Request(
+            parameters=[Parameter(name, value=value).to_parameter_msg()]))
+        assert ros.spin_until(future.done, 10)
+        return future.result().results[0]
+
+    result = set_one('safety.duty_max', 1.5)
+    assert not result.successful and 'range' in result.reason.lower()
+    result = set_one('plant.supply_voltage', -3.0)
+    assert not result.successful and 'supply_voltage' in result.reason
+    result = set_one('plant.wire_length', 0.3)
+    assert not result.successful and 'read-only' in result.reason.lower()
+    result = set_one('safety.temperature_hysteresis', float('nan'))
+    assert not result.successful
+    assert set_one('plant.supply_voltage', 12.0).successful
+    assert set_one('safety.duty_max', 0.5).successful
+
+
+def test_an_inconsistent_configuration_fails_at_start_with_the_reason(process):
+    sim = start_simulator(process, '-p', 'physics_rate:=1100.0')
+    assert sim.popen.wait(30) != 0
+    assert 'physics_rate' in sim.output() and 'multiple of feedback_rate' in sim.output()
