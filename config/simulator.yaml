@@ -16,9 +16,9 @@ simulator:
     safety:                          # the firmware's rules (firmware/PROTOCOL.md)
       command_timeout: 0.1           # s without a fresh heater command -> duty 0
       duty_max: 1.0                  # cap on the applied duty
-      temperature_limit: 120.0       # degC, heater cut above it: Flexinol is rated for
-                                     # short excursions well below the ~400 C anneal, and
-                                     # the PTFE tube softens far higher; 120 C keeps margin
+      temperature_limit: 130.0       # degC, heater cut above it: 32 K above Af of the
+                                     # 90 C alloy, for fast heating, and far below the
+                                     # ~400 C shape-setting anneal that erases the training
       temperature_hysteresis: 10.0   # K of cooling before heating may resume
     plant:
       # NiTi wire [paper] 0.25 mm x 200 mm, Flexinol-type [datasheet]
@@ -32,9 +32,12 @@ simulator:
       youngs_modulus_martensite: 28.0e+09  # Pa, low end of 28-40 GPa [lit]
       youngs_modulus_austenite: 75.0e+09   # Pa, low end of 75-83 GPa [lit]
       recoverable_strain: 0.04       # eps_L: 8 mm stroke over 200 mm [paper]
-      # Logistic phase kinetics (eqs. 2-3), "70 C" alloy As/Af/Ms/Mf = 68/78/52/42 C [lit]
-      austenite_centre_temperature: 73.0   # C_A = (As + Af) / 2, degC
-      martensite_centre_temperature: 47.0  # C_M = (Ms + Mf) / 2, degC
+      # Logistic phase kinetics (eqs. 2-3). CALIBRATED: the "90 C" alloy, As/Af/Ms/Mf =
+      # 88/98/72/62 C [lit]. With the "70 C" alloy the tube's open-loop sine tracking
+      # reaches only 0.057 Hz against the paper's 0.1 Hz (a band nearer ambient cools
+      # over a smaller temperature difference); with the 90 C alloy it is 0.092 Hz.
+      austenite_centre_temperature: 93.0   # C_A = (As + Af) / 2, degC
+      martensite_centre_temperature: 67.0  # C_M = (Ms + Mf) / 2, degC
       transformation_steepness: 0.589      # k = 2 ln(19) / (Af - As): 5%..95% over 10 K
       # PTFE Bowden tube [paper] 1/16 in OD, 1/32 in ID; PTFE [datasheet]
       has_tube: true                 # false: the bare wire in still air (Fig. 9 comparison)
@@ -43,7 +46,11 @@ simulator:
       tube_density: 2180.0           # kg/m^3, middle of 2130-2230
       tube_specific_heat: 1000.0     # J/(kg K)
       heat_transfer_coefficient: 121.0  # W/(m^2 K) on the tube's outer surface [paper]
-      bare_wire_heat_transfer_coefficient: 47.0  # W/(m^2 K), bare wire only (see README)
+      # CALIBRATED, bare wire only: the paper measured h only with the tube. Natural
+      # convection on a 0.25 mm cylinder gives ~47 (Nu ~ 0.45); 75 puts the step-cycle
+      # crossover at 9.0 V (paper: ~9 V) and gives a still-air cooling time of 5.1 s
+      # (Dynalloy: 4.5 s for this wire, 90 C alloy).
+      bare_wire_heat_transfer_coefficient: 75.0  # W/(m^2 K)
       ambient_temperature: 22.0      # degC
       supply_voltage: 10.0           # V: the paper needed > 9 V to beat the bare wire
       # Mechanics at the wire's end (eq. 5); the paper gives no values

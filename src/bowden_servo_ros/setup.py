@@ -30,6 +30,7 @@ setup(
     entry_points={
         'console_scripts': [
             'simulator = bowden_servo_ros.nodes.simulator_node:main',
+            'characterise = bowden_servo_ros.tools.characterise:main',
         ],
     },
 )

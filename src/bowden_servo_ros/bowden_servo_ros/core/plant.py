@@ -23,19 +23,52 @@ The model:
   - F_antagonist(x) - tau_load / r``, where ``K_sma = A E(xi) / l`` mixes the two moduli.
 
 `plant_derivatives` is the continuous-time model, used for the LPV analysis and the tests;
-`SmaServoPlant.step` integrates the same equations with a fixed step: the thermal equation
-exactly over the step (exponential, c_eff held), the phase algebraically, the stiff mechanical
-mode by backward Euler (L-stable, so a 1 ms step is stable at any stiffness).
+`SmaServoPlant.step` integrates the same equations with a fixed step:
+
+* thermal: exponential midpoint. The linear equation is solved exactly over the step with
+  ``P(xi)`` and ``c_eff(T)`` frozen, first at the start of the step (predictor), then again
+  with both taken at the predicted midpoint (corrector). Second order, and the new temperature
+  always lies between the old one and the equilibrium temperature ``T_inf + P / (h A_s)``, so
+  no step size can overshoot the physical bounds;
+* phase: algebraic, ``xi = xi(T)`` on the active branch at the end of the step;
+* mechanics: TR-BDF2 (a trapezoidal stage to 0.586 dt, then BDF2 to dt) with xi linear in
+  time over the step. L-stable, so the stiff mode (about 2000 rad/s, critically damped, far
+  above the thermal one) is stable at a 1 ms step whatever the mass and stiffness, and modes
+  the step cannot resolve are damped at once instead of ringing; second order, so a ramping
+  equilibrium is followed with the right lag ``B v / K``.
+
+Against a 10x finer step the 1 ms step is off by < 1e-4 deg and < 4e-6 K on ordinary runs and
+by 0.02 deg and 0.011 K on the harshest (bare wire, full duty at 10 V, heating at ~460 K/s);
+``test/benchmarks/bench_plant.py`` prints them.
+
+Calibration (`PlantParameters` defaults; `characterisation` runs the experiments): the facts
+leave two things open.
+
+* The alloy: the "90 degC" Flexinol (As/Af/Ms/Mf ~ 88/98/72/62 degC). With the "70 degC" one
+  the tube tracks a sine to 70 % only up to ~0.057 Hz (the paper: 0.1 Hz): a band nearer
+  ambient is cooled by a smaller temperature difference.
+* The bare wire's heat transfer coefficient, which the paper did not measure: 75 W/(m^2 K).
+  It puts Fig. 10's crossover at 9.0 V with the tube ~20 % ahead at 15 V, and the bare wire's
+  Fig. 9 frequency at 0.069 Hz (the paper: 0.08 Hz). Natural convection alone (Nu ~ 0.45)
+  gives ~47; at 60-80 K above ambient convection and radiation give more, and the model's
+  still-air cooling of the bare wire from 90 % to 10 % of the stroke, 5.1 s, is near
+  Dynalloy's 4.5 s for this wire in the 90 degC alloy.
 """
 
 from dataclasses import dataclass, field, fields, replace
 import math
 import random
 
-from bowden_servo_ros.core.errors import ParameterError
+from bowden_servo_ros.core.errors import CommandError, ParameterError
 
 HEATING = 1
 COOLING = -1
+
+# TR-BDF2 with gamma = 2 - sqrt(2): both stages then share the implicit coefficient d / dt.
+_TRBDF2_GAMMA = 2.0 - math.sqrt(2.0)
+_TRBDF2_D = _TRBDF2_GAMMA / 2.0
+_TRBDF2_C1 = 1.0 / (_TRBDF2_GAMMA * (2.0 - _TRBDF2_GAMMA))
+_TRBDF2_C0 = (1.0 - _TRBDF2_GAMMA) ** 2 / (_TRBDF2_GAMMA * (2.0 - _TRBDF2_GAMMA))
 
 
 @dataclass(frozen=True)
@@ -53,9 +86,10 @@ class PlantParameters:
     youngs_modulus_martensite: float = 28e9  # Pa, low end of 28-40 GPa
     youngs_modulus_austenite: float = 75e9   # Pa, low end of 75-83 GPa
     recoverable_strain: float = 0.04         # eps_L, the paper's reliable strain
-    # Phase kinetics (eqs. 2-3): "70 degC" alloy, As/Af/Ms/Mf = 68/78/52/42 degC [lit]
-    austenite_centre_temperature: float = 73.0    # C_A, degC, (As + Af) / 2
-    martensite_centre_temperature: float = 47.0   # C_M, degC, (Ms + Mf) / 2
+    # Phase kinetics (eqs. 2-3): "90 degC" alloy, As/Af/Ms/Mf = 88/98/72/62 degC [lit];
+    # calibrated choice over the "70 degC" one (module docstring)
+    austenite_centre_temperature: float = 93.0    # C_A, degC, (As + Af) / 2
+    martensite_centre_temperature: float = 67.0   # C_M, degC, (Ms + Mf) / 2
     transformation_steepness: float = 0.589       # k, 1/K: 5%-95% over the 10 K As-Af span
     # PTFE tube [paper], [datasheet]
     has_tube: bool = True                    # False: the bare wire in still air
@@ -64,7 +98,7 @@ class PlantParameters:
     tube_density: float = 2180.0             # kg/m^3
     tube_specific_heat: float = 1000.0       # J/(kg K)
     heat_transfer_coefficient: float = 121.0  # W/(m^2 K) on the tube's outer surface [paper]
-    bare_wire_heat_transfer_coefficient: float = 47.0  # W/(m^2 K), see config/simulator.yaml
+    bare_wire_heat_transfer_coefficient: float = 75.0  # W/(m^2 K), calibrated (docstring)
     ambient_temperature: float = 22.0        # degC
     # Electrical
     supply_voltage: float = 10.0             # V across wire + MOSFET
@@ -163,12 +197,18 @@ class DerivedConstants:
         )
 
 
+# Largest |z| the logistic is evaluated at: exp(-700) ~ 1e-304 is still a normal double, so
+# the scales xi / logistic() stay finite however hot the (bare) wire gets.
+_LOGISTIC_ARGUMENT_LIMIT = 700.0
+
+
 def _logistic(z):
-    """1 / (1 + exp(z)), safe for any z."""
+    """1 / (1 + exp(z)), never exactly 0 or 1 for finite z (z clamped to +-700)."""
     if z > 0.0:
-        e = math.exp(-z) if z < 700.0 else 0.0
+        e = math.exp(-z) if z < _LOGISTIC_ARGUMENT_LIMIT else math.exp(-_LOGISTIC_ARGUMENT_LIMIT)
         return e / (1.0 + e)
-    return 1.0 / (1.0 + math.exp(z))
+    return 1.0 / (1.0 + math.exp(z if z > -_LOGISTIC_ARGUMENT_LIMIT
+                                 else -_LOGISTIC_ARGUMENT_LIMIT))
 
 
 class PhaseKinetics:
@@ -210,9 +250,14 @@ class PhaseKinetics:
     def slope(self, temperature):
         """dxi/dT (1/K, <= 0) at ``temperature`` on the active branch."""
         if self.branch == HEATING:
-            g = _logistic(self.k * (temperature - self.c_a))
+            z = self.k * (temperature - self.c_a)
         else:
-            g = _logistic(-self.k * (temperature - self.c_m))
+            z = -self.k * (temperature - self.c_m)
+        if z > _LOGISTIC_ARGUMENT_LIMIT:
+            return 0.0  # the logistic is clamped there: xi is constant
+        g = _logistic(z)
+        if self.scale * g >= 1.0:
+            return 0.0  # xi clamped at 1 (heating) or 0 (cooling)
         return -self.scale * self.k * g * (1.0 - g)
 
 
@@ -272,8 +317,18 @@ class SmaServoPlant:
         self.state = PlantState(temperature=t0, martensite_fraction=xi, contraction=x0,
                                 contraction_rate=0.0, branch=self.kinetics.branch)
 
+    def set_parameters(self, params):
+        """Change the parameters while running, keeping the state (xi stays continuous)."""
+        self.params = params
+        self.constants = DerivedConstants.of(params)
+        kin, s = self.kinetics, self.state
+        kin.k = params.transformation_steepness
+        kin.c_a = params.austenite_centre_temperature
+        kin.c_m = params.martensite_centre_temperature
+        kin.reinitialise(s.temperature, s.martensite_fraction, kin.branch)
+
     def equilibrium_contraction(self, xi):
-        """Static contraction (m) at phase fraction ``xi`` with the present loads."""
+        """Return the static contraction (m) at phase fraction ``xi``, present loads."""
         p, c = self.params, self.constants
         k_wire = wire_stiffness(c, xi)
         return ((k_wire * c.stroke * (1.0 - xi) - p.antagonist_preload
@@ -282,7 +337,8 @@ class SmaServoPlant:
     @property
     def angle(self):
         """True rocker angle in rad."""
-        return self.params.angle_at_rest + self.state.contraction / self.constants.rocker_arm_radius
+        return (self.params.angle_at_rest
+                + self.state.contraction / self.constants.rocker_arm_radius)
 
     @property
     def angular_velocity(self):
@@ -290,32 +346,61 @@ class SmaServoPlant:
         return self.state.contraction_rate / self.constants.rocker_arm_radius
 
     def step(self, duty, dt):
-        """Advance by ``dt`` seconds with the heater at ``duty`` (clamped to [0, 1])."""
+        """Advance by ``dt`` seconds (>= 0) with the heater at ``duty``, clamped to [0, 1].
+
+        Any duty is accepted: NaN and values below 0 heat nothing, values above 1 (and +inf)
+        heat fully, as the firmware does.
+        """
+        if not 0.0 <= dt < math.inf:
+            raise CommandError('time step', f'dt={dt!r} s must be finite and >= 0')
         p, c, s, kin = self.params, self.constants, self.state, self.kinetics
         duty = 0.0 if not duty > 0.0 else (1.0 if duty > 1.0 else duty)
-        xi = s.martensite_fraction
-        temperature = s.temperature
-        r = xi * c.resistance_martensite + (1.0 - xi) * c.resistance_austenite
-        power = duty * p.supply_voltage * p.supply_voltage / r
-        # Temperature the tube tends to at this power; the branch follows the sign of dT/dt.
-        target = p.ambient_temperature + power / c.conductance
-        if target > temperature and kin.branch != HEATING:
-            kin.reinitialise(temperature, xi, HEATING)
-        elif target < temperature and kin.branch != COOLING:
-            kin.reinitialise(temperature, xi, COOLING)
-        heat_capacity = c.heat_capacity_sensible - c.latent_heat_capacity * kin.slope(temperature)
-        temperature = target + (temperature - target) * math.exp(-c.conductance * dt
-                                                                 / heat_capacity)
+        drive = duty * p.supply_voltage * p.supply_voltage  # V^2: P = drive / R(xi)
+        r_m, r_a = c.resistance_martensite, c.resistance_austenite
+        conductance = c.conductance
+        t_inf = p.ambient_temperature
+        xi0 = s.martensite_fraction
+        t0 = s.temperature
+        # Predictor: P and c_eff at the start. The branch follows the sign of dT/dt.
+        target = t_inf + drive / (xi0 * r_m + (1.0 - xi0) * r_a) / conductance
+        if target > t0 and kin.branch != HEATING:
+            kin.reinitialise(t0, xi0, HEATING)
+        elif target < t0 and kin.branch != COOLING:
+            kin.reinitialise(t0, xi0, COOLING)
+        heat_capacity = c.heat_capacity_sensible - c.latent_heat_capacity * kin.slope(t0)
+        t1 = target + (t0 - target) * math.exp(-conductance * dt / heat_capacity)
+        # Corrector: the same exact solution with P and c_eff at the predicted midpoint.
+        t_mid = 0.5 * (t0 + t1)
+        xi_mid = kin.fraction(t_mid)
+        power = drive / (xi_mid * r_m + (1.0 - xi_mid) * r_a)
+        target = t_inf + power / conductance
+        heat_capacity = c.heat_capacity_sensible - c.latent_heat_capacity * kin.slope(t_mid)
+        temperature = target + (t0 - target) * math.exp(-conductance * dt / heat_capacity)
         xi = kin.fraction(temperature)
-        # Backward Euler on M x'' + B x' + K_tot x = f, linear in (x, v) with xi held.
-        k_wire = xi * c.stiffness_martensite + (1.0 - xi) * c.stiffness_austenite
-        k_total = k_wire + p.antagonist_stiffness
-        force = (k_wire * c.stroke * (1.0 - xi) - p.antagonist_preload
-                 - p.load_torque / c.rocker_arm_radius)
-        m = p.effective_mass
-        v = ((s.contraction_rate + dt / m * (force - k_total * s.contraction))
-             / (1.0 + dt * p.damping / m + dt * dt * k_total / m))
-        s.contraction += dt * v
+        # Mechanics, x'' = f(xi) - k(xi) x - b x' (per unit mass), by TR-BDF2: a trapezoidal
+        # stage to gamma dt, then BDF2 to dt. L-stable and second order; xi is linear in time.
+        inv_m = 1.0 / p.effective_mass
+        b = p.damping * inv_m
+        k_m, k_a, k_ant = c.stiffness_martensite, c.stiffness_austenite, p.antagonist_stiffness
+        stroke = c.stroke
+        offset = p.antagonist_preload + p.load_torque / c.rocker_arm_radius
+        x0 = s.contraction
+        v0 = s.contraction_rate
+        d = _TRBDF2_D * dt
+        k_wire = xi0 * k_m + (1.0 - xi0) * k_a
+        a0 = (k_wire * stroke * (1.0 - xi0) - offset - (k_wire + k_ant) * x0) * inv_m - b * v0
+        xi_g = xi0 + _TRBDF2_GAMMA * (xi - xi0)
+        k_wire = xi_g * k_m + (1.0 - xi_g) * k_a
+        k = (k_wire + k_ant) * inv_m
+        f = (k_wire * stroke * (1.0 - xi_g) - offset) * inv_m
+        v_g = (v0 + d * (a0 + f - k * (x0 + d * v0))) / (1.0 + d * b + d * d * k)
+        x_g = x0 + d * (v0 + v_g)
+        k_wire = xi * k_m + (1.0 - xi) * k_a
+        k = (k_wire + k_ant) * inv_m
+        f = (k_wire * stroke * (1.0 - xi) - offset) * inv_m
+        rx = _TRBDF2_C1 * x_g - _TRBDF2_C0 * x0
+        v = (_TRBDF2_C1 * v_g - _TRBDF2_C0 * v0 + d * (f - k * rx)) / (1.0 + d * b + d * d * k)
+        s.contraction = rx + d * v
         s.contraction_rate = v
         s.temperature = temperature
         s.martensite_fraction = xi

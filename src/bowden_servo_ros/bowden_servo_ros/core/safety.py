@@ -27,7 +27,7 @@ class HeaterSafetyConfig:
 
     command_timeout: float = 0.1          # s without a fresh command -> duty 0
     duty_max: float = 1.0                 # cap on the applied duty, in (0, 1]
-    temperature_limit: float = 120.0      # degC: the heater is cut above it
+    temperature_limit: float = 130.0      # degC: the heater is cut above it
     temperature_hysteresis: float = 10.0  # K the wire must cool before heating again
 
     def __post_init__(self):

@@ -21,10 +21,12 @@ from sensor_msgs.msg import JointState
 from bowden_servo_msgs.msg import HeaterCommand, PlantTruth, ServoState
 
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
-from bowden_servo_ros.core.plant import (DerivedConstants, PlantParameters, Potentiometer,
+from bowden_servo_ros.core.plant import (PlantParameters, Potentiometer,
                                          PotentiometerParameters, SmaServoPlant, wire_resistance)
 from bowden_servo_ros.core.safety import HeaterGuard, HeaterSafetyConfig
 from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.endpoints import publisher, subscription
+from bowden_servo_ros.ros.spinning import spin_ticked, TickStatistics
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
     joint_name_spec
 
@@ -97,7 +99,7 @@ SPECS = [
     ParameterSpec('safety.command_timeout', 0.1, 'Heater command age that turns the heater '
                   'off', 's', 0.001, 10.0),
     ParameterSpec('safety.duty_max', 1.0, 'Cap on the applied duty', '1', 0.0, 1.0),
-    ParameterSpec('safety.temperature_limit', 120.0, 'Wire temperature that cuts the heater',
+    ParameterSpec('safety.temperature_limit', 130.0, 'Wire temperature that cuts the heater',
                   'degC', 0.0, 200.0),
     ParameterSpec('safety.temperature_hysteresis', 10.0, 'Cooling needed before heating again '
                   'after an over-temperature', 'K', 0.0, 50.0),
@@ -159,19 +161,18 @@ class SimulatorNode(Node):
         self.commands_received = 0
         self.commands_refused = 0
 
-        self.joint_pub = self.create_publisher(JointState, 'joint_states',
-                                               qos_profile_sensor_data)
-        self.state_pub = self.create_publisher(ServoState, 'servo/state', 10)
-        self.truth_pub = (self.create_publisher(PlantTruth, 'simulator/truth', 10)
+        self.joint_pub = publisher(self, JointState, 'joint_states', qos_profile_sensor_data)
+        self.state_pub = publisher(self, ServoState, 'servo/state', 10)
+        self.truth_pub = (publisher(self, PlantTruth, 'simulator/truth', 10)
                           if cfg.publish_truth else None)
-        self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.clock_pub = self.create_publisher(ClockMsg, '/clock', 10) \
-            if self.clock_owner else None
-        self.create_subscription(HeaterCommand, 'servo/heater_command', self._on_heater_command,
-                                 10)
-        # The simulation ticks on the steady clock: under use_sim_time it still runs.
-        period = 1.0 / cfg.feedback_rate / cfg.time_scale
-        self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.diagnostics_pub = publisher(self, DiagnosticArray, '/diagnostics', 10)
+        self.clock_pub = publisher(self, ClockMsg, '/clock', 10) if self.clock_owner else None
+        self.heater_sub = subscription(self, HeaterCommand, 'servo/heater_command',
+                                       self._on_heater_command, 10)
+        # main() calls tick() at this period of the monotonic clock (spin_ticked), so the
+        # simulation also runs when the node is on use_sim_time.
+        self.tick_period = 1.0 / cfg.feedback_rate / cfg.time_scale
+        self.tick_statistics = TickStatistics()
         self.create_timer(cfg.diagnostics_period / cfg.time_scale, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
@@ -181,8 +182,7 @@ class SimulatorNode(Node):
 
     def _apply_config(self, cfg):
         self.guard.config = cfg.safety
-        self.plant.params = cfg.plant
-        self.plant.constants = DerivedConstants.of(cfg.plant)
+        self.plant.set_parameters(cfg.plant)
 
     def _on_heater_command(self, msg):
         try:
@@ -194,7 +194,8 @@ class SimulatorNode(Node):
         self.commands_received += 1
         self.guard.command(duty, self.plant.state.time)
 
-    def _tick(self):
+    def tick(self):
+        """Advance the plant by one feedback period and publish what it shows."""
         cfg = self.parameters.config
         plant = self.plant
         for _ in range(self.steps_per_tick):
@@ -262,7 +263,8 @@ def main(args=None):
     node = None
     try:
         node = SimulatorNode()
-        rclpy.spin(node)
+        spin_ticked(node, node.tick_period, node.tick, [node.heater_sub],
+                    statistics=node.tick_statistics)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except BowdenServoError as error:

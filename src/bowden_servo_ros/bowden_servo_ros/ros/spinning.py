@@ -1,0 +1,73 @@
+"""Spinning a node with a fixed-rate tick and fast subscriptions, on one thread.
+
+At 200 Hz rclpy's own machinery costs more than the work: an empty 200 Hz timer took 5% of a
+core here, and every message woke an executor that rebuilt its wait set (about 6% for one
+200 Hz subscription); a second thread for the tick fought the executor for the GIL (p99 period
+jitter 9 ms). So `spin_ticked` waits itself, on a small wait set of just the fast
+subscriptions, calls the tick at absolute deadlines, and lets the executor serve everything
+else (parameter services, slow timers) at ``service_period``.
+"""
+
+import time
+
+from rclpy.executors import SingleThreadedExecutor
+# The wait set is rclpy's own (rclpy.wait_for_message uses it the same way).
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.signals import SignalHandlerGuardCondition
+
+
+class TickStatistics:
+    """Counts of a ticked spin, for diagnostics."""
+
+    def __init__(self):
+        self.ticks = 0
+        self.overruns = 0
+
+
+def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.02,
+                statistics=None):
+    """Spin ``node``, calling ``tick()`` every ``period`` s of the monotonic clock.
+
+    Messages of ``fast_subscriptions`` are taken as soon as they arrive and handed to the
+    subscriptions' own callbacks. Deadlines are absolute (start + k * period), so the mean rate
+    is exact; after an overrun of more than a whole period the missed ticks are skipped.
+    """
+    context = node.context
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    statistics = statistics or TickStatistics()
+    wait_set = _rclpy.WaitSet(len(fast_subscriptions), 1, 0, 0, 0, 0, context.handle)
+    interrupt = SignalHandlerGuardCondition(context=context)
+    try:
+        now = time.monotonic()
+        deadline = now
+        next_service = now
+        while context.ok():
+            now = time.monotonic()
+            if now >= deadline:
+                tick()
+                statistics.ticks += 1
+                deadline += period
+                if deadline < now - period:
+                    statistics.overruns += 1
+                    deadline = now
+                continue
+            if now >= next_service:
+                executor.spin_once(timeout_sec=0.0)
+                next_service = now + service_period
+                continue
+            wait_set.clear_entities()
+            for sub in fast_subscriptions:
+                wait_set.add_subscription(sub.handle)
+            wait_set.add_guard_condition(interrupt.handle)
+            wait_set.wait(int(1e9 * (min(deadline, next_service) - now)))
+            ready = wait_set.get_ready_entities('subscription')
+            for sub in fast_subscriptions:
+                if sub.handle.pointer in ready:
+                    with sub.handle:
+                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                    if taken is not None:
+                        sub.callback(taken[0])
+    finally:
+        interrupt.destroy()
+        executor.remove_node(node)

@@ -1,0 +1,98 @@
+"""The paper's open-loop characterisation (Figs. 9 and 10), reproduced by the quick run."""
+
+import math
+
+from bowden_servo_ros.core import characterisation as ch
+from bowden_servo_ros.core.errors import ParameterError
+from bowden_servo_ros.core.plant import PlantParameters
+from bowden_servo_ros.tools import characterise as tool
+import pytest
+
+
+@pytest.fixture(scope='module')
+def quick():
+    calls = []
+    result = ch.characterise(None, ch.QUICK, progress=lambda: calls.append(1))
+    return result, len(calls)
+
+
+def test_tube_tracks_a_sine_faster_than_the_bare_wire(quick):
+    result, _ = quick
+    assert result.tracking['tube'].frequency > result.tracking['bare'].frequency
+    # The paper's ratio is 1.25; the model's ~1.3.
+    assert 1.1 < result.tracking_ratio < 1.5
+
+
+@pytest.mark.parametrize('config', ch.CONFIGURATIONS)
+def test_tracking_frequency_within_25_percent_of_the_paper(quick, config):
+    result, _ = quick
+    paper = ch.PAPER_TRACKING_FREQUENCY[config]
+    assert result.tracking[config].frequency == pytest.approx(paper, rel=0.25)
+
+
+def test_low_frequency_swing_is_the_full_stroke(quick):
+    result, _ = quick
+    rest, full = ch.stroke_angles(PlantParameters())
+    for config in ch.CONFIGURATIONS:
+        assert result.tracking[config].reference.angle_swing == pytest.approx(full - rest,
+                                                                              rel=0.01)
+        assert result.tracking[config].reference.peak_duty <= 1.0
+
+
+def test_cycle_time_crossover_between_7_and_11_volts(quick):
+    cycles = quick[0].cycles
+    assert 7.0 < cycles.crossover_voltage < 11.0
+    below = [(t, b) for t, b in zip(cycles.tube, cycles.bare)
+             if t.voltage < cycles.crossover_voltage]
+    above = [(t, b) for t, b in zip(cycles.tube, cycles.bare)
+             if t.voltage > cycles.crossover_voltage]
+    assert below and above
+    assert all(t.cycle_time > b.cycle_time for t, b in below)
+    assert all(t.cycle_time < b.cycle_time for t, b in above)
+    weakest = cycles.tube[0]
+    assert weakest.voltage == 5.0
+    assert not weakest.completed or weakest.cycle_time > 1.5 * cycles.bare[0].cycle_time
+
+
+def test_tube_about_20_percent_ahead_above_the_crossover(quick):
+    cycles = quick[0].cycles
+    assert 0.1 < cycles.advantage < 0.3
+    assert 0.1 < cycles.advantages()[-1] < 0.3  # at 15 V
+
+
+def test_progress_is_called_once_per_planned_run(quick):
+    assert quick[1] == ch.QUICK.run_count()
+
+
+def test_the_command_prints_the_table_and_writes_the_figures(tmp_path, capsys):
+    assert tool.main(['--quick', '--no-progress', '--output', str(tmp_path / 'out')]) == 0
+    out = capsys.readouterr().out
+    assert 'Bowden tube' in out and 'bare wire' in out and 'crossover' in out
+    for name in (tool.FIGURE_9, tool.FIGURE_10):
+        data = (tmp_path / 'out' / name).read_bytes()
+        assert data.startswith(b'\x89PNG') and len(data) > 10000
+
+
+def test_the_command_refuses_unknown_and_invalid_parameters(capsys):
+    with pytest.raises(SystemExit):
+        tool.main(['--set', 'no_such_parameter=1'])
+    assert tool.main(['--quick', '--no-progress', '--set', 'damping=-1']) == 2
+    assert 'damping' in capsys.readouterr().err
+
+
+def test_sine_drive_needs_enough_supply():
+    with pytest.raises(ParameterError, match='supply_voltage'):
+        ch.sine_centre_power(PlantParameters(supply_voltage=5.0))
+
+
+def test_tracking_bracket_must_contain_the_crossing():
+    params = PlantParameters()
+    with pytest.raises(ParameterError, match='bracket'):
+        ch.tracking_frequency(params, reference_frequency=0.02, bracket=(0.2, 0.3),
+                              iterations=1, settle_time=10.0)
+
+
+def test_a_weak_supply_gives_no_cycle():
+    cycle = ch.step_cycle(PlantParameters(), 5.0, heat_timeout=20.0)
+    assert not cycle.completed and math.isinf(cycle.cycle_time)
+    assert cycle.peak_temperature < PlantParameters().austenite_centre_temperature

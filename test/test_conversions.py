@@ -1,0 +1,64 @@
+"""Conversions between messages and plain values round-trip, and refuse what is malformed."""
+
+import math
+
+from hypothesis import given, settings, strategies as st
+import pytest
+from sensor_msgs.msg import JointState
+
+from bowden_servo_ros.core.errors import CommandError
+from bowden_servo_ros.ros import conversions
+
+
+@settings(derandomize=True, max_examples=200)
+@given(st.integers(min_value=0, max_value=2 ** 62))
+def test_time_round_trips_in_nanoseconds(ns):
+    assert conversions.time_to_ns(conversions.time_from_ns(ns)) == ns
+
+
+def test_time_in_seconds():
+    stamp = conversions.time_from_ns(12_250_000_000)
+    assert (stamp.sec, stamp.nanosec) == (12, 250_000_000)
+    assert conversions.time_to_seconds(stamp) == 12.25
+
+
+@settings(derandomize=True, max_examples=200)
+@given(st.floats(-math.pi, math.pi), st.floats(-100, 100), st.integers(0, 2 ** 40))
+def test_joint_state_round_trips(position, velocity, ns):
+    msg = conversions.joint_state_to_ros('j', ns, position, velocity)
+    assert conversions.joint_position_from_ros(msg, 'j') == position
+    assert conversions.joint_velocity_from_ros(msg, 'j') == velocity
+    assert conversions.time_to_ns(msg.header.stamp) == ns
+
+
+def test_joint_position_is_found_by_name():
+    msg = JointState(name=['a', 'servo_joint', 'b'], position=[1.0, 0.25, 3.0])
+    assert conversions.joint_position_from_ros(msg, 'servo_joint') == 0.25
+    assert conversions.joint_velocity_from_ros(msg, 'servo_joint') is None
+
+
+@pytest.mark.parametrize('msg, match', [
+    (JointState(name=['other'], position=[0.1]), 'no entry named'),
+    (JointState(name=['j', 'k'], position=[0.1]), '2 names but 1 positions'),
+    (JointState(name=['j'], position=[0.1], velocity=[1.0, 2.0]), 'velocity'),
+    (JointState(name=['j'], position=[math.nan]), 'not finite'),
+    (JointState(name=['j'], position=[math.inf]), 'not finite'),
+])
+def test_malformed_joint_commands_are_refused(msg, match):
+    with pytest.raises(CommandError, match=match):
+        conversions.joint_position_from_ros(msg, 'j')
+
+
+@settings(derandomize=True, max_examples=100)
+@given(st.floats(0.0, 1.0), st.integers(0, 2 ** 40), st.integers(0, 2 ** 40))
+def test_heater_command_round_trips(duty, ns, source_ns):
+    msg = conversions.heater_command_to_ros(ns, duty, source_ns)
+    assert conversions.heater_duty_from_ros(msg) == duty
+    assert conversions.time_to_ns(msg.header.stamp) == ns
+    assert conversions.time_to_ns(msg.source_stamp) == source_ns
+
+
+@pytest.mark.parametrize('duty', [-0.01, 1.01, math.nan, math.inf, -math.inf])
+def test_heater_duty_outside_the_unit_interval_is_refused(duty):
+    with pytest.raises(CommandError, match=r'not in \[0, 1\]'):
+        conversions.heater_duty_from_ros(conversions.heater_command_to_ros(0, duty))
