@@ -31,6 +31,7 @@ setup(
         'console_scripts': [
             'simulator = bowden_servo_ros.nodes.simulator_node:main',
             'characterise = bowden_servo_ros.tools.characterise:main',
+            'mcu_emulator = bowden_servo_ros.tools.mcu_emulator:main',
         ],
     },
 )

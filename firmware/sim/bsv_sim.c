@@ -1,0 +1,304 @@
+/*
+ * bsv_sim: run the firmware ELF under simavr in real time, its UART bridged to a pty.
+ *
+ *   bsv_sim FIRMWARE.elf [--link PATH] [--pot-mv MV] [--supply-mv MV]
+ *
+ * Prints the pty's slave path as the first line of stdout (pyserial opens it like the Uno's
+ * /dev/ttyACM0); --link also makes PATH a symlink to it. Reads commands on stdin, one a line:
+ *   pot MV       set the potentiometer wiper voltage (A0), mV
+ *   supply MV    set the supply-divider voltage (A1), mV at the pin
+ *   pwm          answer "pwm duty=D frequency=F connected=C ocr=O top=T": the heater output
+ *                on PB1 (OC1A) as the Timer1 registers define it (see report_pwm)
+ *   quit         exit (so does EOF on stdin, SIGINT or SIGTERM)
+ * The simulation is paced to the wall clock so that the firmware's timeouts mean what they
+ * say to the host. Exit status 0 on quit, 1 on a setup error, 2 if the AVR crashed.
+ */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <fcntl.h>
+#include <poll.h>
+#include <pty.h>
+#include <signal.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <termios.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <sim_avr.h>
+#include <sim_elf.h>
+#include <sim_irq.h>
+#include <avr_adc.h>
+#include <avr_uart.h>
+
+#define INPUT_QUEUE 4096
+
+static volatile sig_atomic_t stop_requested;
+static int master_fd = -1;
+static int uart_xon = 1;
+static uint8_t in_queue[INPUT_QUEUE];
+static size_t in_head, in_len;
+
+static avr_t *avr;
+
+/* ATmega328P data-space addresses of the registers the heater output depends on. */
+#define REG_PORTB 0x25
+#define REG_TCCR1A 0x80
+#define REG_TCCR1B 0x81
+#define REG_ICR1L 0x86
+#define REG_OCR1AL 0x88
+#define BIT_COM1A1 0x80
+#define BIT_PB1 0x02
+
+static void on_signal(int sig)
+{
+    (void)sig;
+    stop_requested = 1;
+}
+
+static void quiet_logger(avr_t *a, const int level, const char *format, va_list ap)
+{
+    (void)a;
+    if (level <= (getenv("BSV_LOG") ? atoi(getenv("BSV_LOG")) : LOG_WARNING)) {
+        vfprintf(stderr, format, ap);
+    }
+}
+
+static void on_uart_output(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)param;
+    uint8_t byte = (uint8_t)value;
+    if (master_fd >= 0) {
+        /* Nobody reading: the pty buffer fills and bytes drop, as on a real USB bridge. */
+        ssize_t n = write(master_fd, &byte, 1);
+        (void)n;
+    }
+}
+
+static void on_uart_xon(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)value;
+    (void)param;
+    uart_xon = 1;
+}
+
+static void on_uart_xoff(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    (void)value;
+    (void)param;
+    uart_xon = 0;
+}
+
+/*
+ * What the datasheet says OC1A (PB1) does with the present register values: simavr 1.6
+ * schedules the compare events but does not drive the pin in fast PWM mode 14, so the duty is
+ * read from the registers: COM1A1 set, clock on -> (OCR1A + 1) / (ICR1 + 1); otherwise the
+ * PORTB1 level.
+ */
+static void report_pwm(void)
+{
+    const uint8_t *d = avr->data;
+    unsigned top = d[REG_ICR1L] | (unsigned)d[REG_ICR1L + 1] << 8;
+    unsigned ocr = d[REG_OCR1AL] | (unsigned)d[REG_OCR1AL + 1] << 8;
+    int connected = (d[REG_TCCR1A] & BIT_COM1A1) && (d[REG_TCCR1B] & 0x07) == 1;
+    double duty;
+    double frequency = 16e6 / (top + 1.0);
+    if (connected) {
+        duty = ocr >= top ? 1.0 : (ocr + 1.0) / (top + 1.0);
+    } else {
+        duty = (d[REG_PORTB] & BIT_PB1) ? 1.0 : 0.0;
+    }
+    printf("pwm duty=%.4f frequency=%.1f connected=%d ocr=%u top=%u\n", duty, frequency,
+           connected, ocr, top);
+    fflush(stdout);
+}
+
+static void set_adc(int channel, uint32_t mv)
+{
+    avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, channel), mv);
+}
+
+static int handle_command(char *line)
+{
+    unsigned long value;
+    if (sscanf(line, "pot %lu", &value) == 1) {
+        set_adc(ADC_IRQ_ADC0, (uint32_t)value);
+    } else if (sscanf(line, "supply %lu", &value) == 1) {
+        set_adc(ADC_IRQ_ADC1, (uint32_t)value);
+    } else if (strncmp(line, "pwm", 3) == 0) {
+        report_pwm();
+    } else if (strncmp(line, "quit", 4) == 0) {
+        return 1;
+    } else if (line[0] != '\0' && line[0] != '\n') {
+        fprintf(stderr, "bsv_sim: unknown command: %s", line);
+    }
+    return 0;
+}
+
+static double wall_seconds(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + ts.tv_nsec * 1e-9;
+}
+
+int main(int argc, char **argv)
+{
+    const char *firmware = NULL;
+    const char *link = NULL;
+    unsigned long pot_mv = 2500;
+    unsigned long supply_mv = 1754;          /* 10 V through the 47k / 10k divider */
+    for (int i = 1; i < argc; i++) {
+        if (!strcmp(argv[i], "--link") && i + 1 < argc) {
+            link = argv[++i];
+        } else if (!strcmp(argv[i], "--pot-mv") && i + 1 < argc) {
+            pot_mv = strtoul(argv[++i], NULL, 10);
+        } else if (!strcmp(argv[i], "--supply-mv") && i + 1 < argc) {
+            supply_mv = strtoul(argv[++i], NULL, 10);
+        } else if (argv[i][0] != '-' && !firmware) {
+            firmware = argv[i];
+        } else {
+            fprintf(stderr, "usage: %s FIRMWARE.elf [--link PATH] [--pot-mv MV] "
+                    "[--supply-mv MV]\n", argv[0]);
+            return 1;
+        }
+    }
+    if (!firmware) {
+        fprintf(stderr, "bsv_sim: no firmware given\n");
+        return 1;
+    }
+    avr_global_logger_set(quiet_logger);
+
+    elf_firmware_t f;
+    memset(&f, 0, sizeof(f));
+    if (elf_read_firmware(firmware, &f) != 0) {
+        fprintf(stderr, "bsv_sim: cannot read %s\n", firmware);
+        return 1;
+    }
+    strcpy(f.mmcu, "atmega328p");
+    f.frequency = 16000000;
+    avr = avr_make_mcu_by_name(f.mmcu);
+    if (!avr) {
+        fprintf(stderr, "bsv_sim: simavr has no atmega328p core\n");
+        return 1;
+    }
+    avr_init(avr);
+    avr_load_firmware(avr, &f);
+    avr->vcc = avr->avcc = avr->aref = 5000;
+
+    int slave_fd;
+    char slave_name[256];
+    if (openpty(&master_fd, &slave_fd, slave_name, NULL, NULL) != 0) {
+        perror("bsv_sim: openpty");
+        return 1;
+    }
+    struct termios tio;
+    tcgetattr(slave_fd, &tio);
+    cfmakeraw(&tio);                      /* no echo, no line editing before pyserial opens */
+    tcsetattr(slave_fd, TCSANOW, &tio);
+    fcntl(master_fd, F_SETFL, fcntl(master_fd, F_GETFL) | O_NONBLOCK);
+    /* slave_fd stays open so that the master never sees EIO between two host sessions */
+    if (link) {
+        unlink(link);
+        if (symlink(slave_name, link) != 0) {
+            perror("bsv_sim: symlink");
+            return 1;
+        }
+    }
+    printf("%s\n", slave_name);
+    fflush(stdout);
+
+    signal(SIGINT, on_signal);
+    signal(SIGTERM, on_signal);
+    signal(SIGPIPE, SIG_IGN);
+
+    uint32_t flags = 0;
+    avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &flags);
+    flags &= ~AVR_UART_FLAG_STDIO;        /* bytes go to the pty, not to simavr's stdout */
+    avr_ioctl(avr, AVR_IOCTL_UART_SET_FLAGS('0'), &flags);
+    avr_irq_t *uart_in = avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT),
+                            on_uart_output, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON),
+                            on_uart_xon, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF),
+                            on_uart_xoff, NULL);
+    set_adc(ADC_IRQ_ADC0, (uint32_t)pot_mv);
+    set_adc(ADC_IRQ_ADC1, (uint32_t)supply_mv);
+
+    char line[256];
+    size_t line_len = 0;
+    int stdin_open = 1;
+    int status = 0;
+    double wall_start = wall_seconds();
+    avr_cycle_count_t cycle_start = avr->cycle;
+    while (!stop_requested) {
+        for (int i = 0; i < 4000; i++) {
+            int state = avr_run(avr);
+            if (state == cpu_Done || state == cpu_Crashed) {
+                fprintf(stderr, "bsv_sim: AVR %s at cycle %llu\n",
+                        state == cpu_Done ? "stopped" : "crashed",
+                        (unsigned long long)avr->cycle);
+                status = 2;
+                stop_requested = 1;
+                break;
+            }
+        }
+        /* Pace to the wall clock: sleep while the simulation is ahead of it. */
+        double sim = (double)(avr->cycle - cycle_start) / avr->frequency;
+        double ahead = sim - (wall_seconds() - wall_start);
+        struct pollfd fds[2] = {{master_fd, POLLIN, 0}, {stdin_open ? 0 : -1, POLLIN, 0}};
+        int wait_ms = ahead > 0.001 ? (int)(ahead * 1000.0) : 0;
+        if (poll(fds, 2, wait_ms) > 0) {
+            if (fds[0].revents & POLLIN) {
+                while (in_len < INPUT_QUEUE) {
+                    uint8_t byte;
+                    if (read(master_fd, &byte, 1) != 1) {
+                        break;
+                    }
+                    in_queue[(in_head + in_len++) % INPUT_QUEUE] = byte;
+                }
+            }
+            if (fds[1].revents & (POLLIN | POLLHUP)) {
+                ssize_t n = read(0, line + line_len, sizeof(line) - 1 - line_len);
+                if (n <= 0) {
+                    stdin_open = 0;
+                    stop_requested = 1;
+                } else {
+                    line_len += (size_t)n;
+                    line[line_len] = '\0';
+                    char *nl;
+                    while ((nl = strchr(line, '\n')) != NULL) {
+                        *nl = '\0';
+                        if (handle_command(line)) {
+                            stop_requested = 1;
+                        }
+                        size_t used = (size_t)(nl - line) + 1;
+                        memmove(line, nl + 1, line_len - used + 1);
+                        line_len -= used;
+                    }
+                    if (line_len >= sizeof(line) - 1) {
+                        line_len = 0;     /* an absurd line: forget it */
+                    }
+                }
+            }
+        }
+        while (in_len && uart_xon) {
+            avr_raise_irq(uart_in, in_queue[in_head]);
+            in_head = (in_head + 1) % INPUT_QUEUE;
+            in_len--;
+        }
+    }
+    if (link) {
+        unlink(link);
+    }
+    close(master_fd);
+    close(slave_fd);
+    avr_terminate(avr);
+    return status;
+}

@@ -1,0 +1,590 @@
+"""A microcontroller emulator that speaks the firmware's protocol on a real pty.
+
+`McuEmulator` plays the ATmega328P of firmware/: it opens a pseudo-terminal (pyserial opens
+the slave path like /dev/ttyACM0), streams FEEDBACK at the configured rate, answers HELLO,
+SET_CONFIG, SET_ENABLE and CLEAR_FAULT, and heats a `SmaServoPlant` whose angle it reads back
+through a `Potentiometer`. Its heater safety is `FirmwareSafety`, a line-by-line mirror of
+firmware/src/safety.c (the tests drive both with the same sequences and compare).
+
+Faults can be injected on a schedule (`EmulatorFaults`) or at run time: garbage bytes, dropped
+or corrupted frames, a frozen MCU, a reset, unplugging and replugging the port, and an open or
+shorted potentiometer. No ROS here: the ``mcu_emulator`` executable wraps this class.
+"""
+
+from dataclasses import dataclass, fields
+import errno
+import math
+import os
+import queue
+import random
+import select
+import termios
+import threading
+import time
+import tty
+
+from bowden_servo_ros.core.errors import LinkError, ParameterError
+from bowden_servo_ros.core.plant import Potentiometer, SmaServoPlant
+from bowden_servo_ros.core.protocol import (
+    Ack, AckResult, ADC_FULL_SCALE, ClearFault, config_problem, DEFAULT_CONFIG, DUTY_FULL_SCALE,
+    FaultFlags, Feedback, FrameDecoder, Hello, HelloAck, HOST_TO_MCU, LATCHED_FAULTS, McuConfig,
+    PROTOCOL_VERSION, ResetCause, SetConfig, SetDuty, SetEnable, StatusFlags,
+    THERMAL_FULL_SCALE,
+)
+
+FIRMWARE_NAME = 'bsv-emu'
+FIRMWARE_VERSION = 0x0100
+PWM_FREQUENCY_HZ = 8000
+# As firmware/src/board.h: 5 V AVCC, 47k / 10k divider, mV at 4095 counts (integer arithmetic).
+SUPPLY_FULL_SCALE_MV = 5000 * 4095 // 4096 * 57 // 10
+ADC_PERIOD_MS = 4          # a new oversampled pot reading every ~3.5 ms on the AVR
+TICK_S = 1e-3              # the firmware's safety tick and the plant's step
+
+_U32 = 0xFFFFFFFF
+_LATCHED = int(LATCHED_FAULTS)
+_DUTY_CAPPED = int(FaultFlags.DUTY_CAPPED)
+
+
+class FirmwareSafety:
+    """Python twin of firmware/src/safety.c: same state, same integer arithmetic, same order.
+
+    Time is the MCU's millisecond counter (wraps at 2^32). Duty is in counts of
+    `DUTY_FULL_SCALE`; the thermal integral ``thermal_acc`` in counts x ms.
+    """
+
+    POT_DEBOUNCE = 3
+
+    def __init__(self, after_reset=True):
+        self.config = DEFAULT_CONFIG
+        self.enabled = False
+        self.faults = int(FaultFlags.RESET_BROWN_OUT) if after_reset else 0
+        self.duty_cmd = 0
+        self.last_cmd_ms = 0
+        self.thermal_acc = 0
+        self.pot_low = 0
+        self.pot_high = 0
+
+    @property
+    def fault_flags(self):
+        return FaultFlags(self.faults)
+
+    def _budget(self):
+        return self.config.thermal_budget_ms * THERMAL_FULL_SCALE
+
+    def _update_capped(self):
+        if self.duty_cmd > self.config.duty_cap_counts:
+            self.faults |= _DUTY_CAPPED
+        else:
+            self.faults &= ~_DUTY_CAPPED & 0xFF
+
+    def _trip(self, fault):
+        self.faults |= int(fault)
+        self.duty_cmd = 0
+        self._update_capped()
+
+    def configure(self, values):
+        """Apply a config (any object with `McuConfig`'s fields) if valid; an `AckResult`."""
+        if config_problem(values) is not None:
+            return AckResult.INVALID_VALUE
+        self.config = McuConfig(**{f.name: getattr(values, f.name) for f in fields(McuConfig)})
+        self._update_capped()
+        return AckResult.OK
+
+    def set_enabled(self, enable, now_ms):
+        self.duty_cmd = 0
+        self._update_capped()
+        if not enable:
+            self.enabled = False
+            return AckResult.OK
+        if self.faults & _LATCHED:
+            self.enabled = False
+            return AckResult.FAULT_ACTIVE
+        self.enabled = True
+        self.last_cmd_ms = now_ms
+        return AckResult.OK
+
+    def command(self, duty_counts, now_ms):
+        """Take a heater command; True if accepted (in range), which feeds the watchdog."""
+        if duty_counts > DUTY_FULL_SCALE:
+            return False
+        self.last_cmd_ms = now_ms
+        if self.enabled and not self.faults & _LATCHED:
+            self.duty_cmd = duty_counts
+        else:
+            self.duty_cmd = 0
+        self._update_capped()
+        return True
+
+    def clear(self, mask, now_ms):
+        """Clear the latched faults in ``mask`` whose cause is gone; an `AckResult`."""
+        keep = 0
+        # A cause still present keeps its fault; the thermal one stays until the integral
+        # has leaked to half the budget, so that clearing it does not chatter at the limit.
+        if self.thermal_acc > self.config.thermal_budget_ms * (THERMAL_FULL_SCALE // 2):
+            keep |= int(FaultFlags.THERMAL_BUDGET_SPENT)
+        if self.pot_low:
+            keep |= int(FaultFlags.POT_OPEN)
+        if self.pot_high:
+            keep |= int(FaultFlags.POT_SHORTED)
+        clear = int(mask) & _LATCHED & ~keep & 0xFF
+        self.faults &= ~clear & 0xFF
+        if clear & FaultFlags.WATCHDOG_TRIPPED:
+            self.last_cmd_ms = now_ms
+        if int(mask) & self.faults & _LATCHED:
+            return AckResult.FAULT_PERSISTS
+        return AckResult.OK
+
+    def pot_sample(self, counts):
+        if counts < self.config.pot_open_below:
+            self.pot_high = 0
+            self.pot_low = min(self.pot_low + 1, self.POT_DEBOUNCE)
+            if self.pot_low >= self.POT_DEBOUNCE:
+                self._trip(FaultFlags.POT_OPEN)
+        elif counts > self.config.pot_shorted_above:
+            self.pot_low = 0
+            self.pot_high = min(self.pot_high + 1, self.POT_DEBOUNCE)
+            if self.pot_high >= self.POT_DEBOUNCE:
+                self._trip(FaultFlags.POT_SHORTED)
+        else:
+            self.pot_low = 0
+            self.pot_high = 0
+
+    def output(self):
+        """Duty to apply now, counts: 0 unless enabled and free of latched faults."""
+        if not self.enabled or self.faults & _LATCHED:
+            return 0
+        return min(self.duty_cmd, self.config.duty_cap_counts)
+
+    def tick(self, now_ms):
+        """Advance one millisecond to ``now_ms``: thermal budget, then link watchdog."""
+        self.thermal_acc -= self.thermal_acc // self.config.thermal_tau_ms
+        self.thermal_acc += self.output()
+        if self.thermal_acc >= self._budget():
+            self._trip(FaultFlags.THERMAL_BUDGET_SPENT)
+        if (self.enabled and not self.faults & _LATCHED
+                and ((now_ms - self.last_cmd_ms) & _U32) > self.config.watchdog_timeout_ms):
+            self._trip(FaultFlags.WATCHDOG_TRIPPED)
+
+    def thermal_load(self):
+        """Thermal integral in counts of `THERMAL_FULL_SCALE` of the budget (saturates)."""
+        return min(THERMAL_FULL_SCALE, self.thermal_acc // self.config.thermal_budget_ms)
+
+
+@dataclass(frozen=True)
+class EmulatorFaults:
+    """Faults to inject. Rates are probabilities per frame; times are s since the start."""
+
+    garbage_rate: float = 0.0      # a burst of 1-16 random bytes before an outgoing frame
+    drop_rate: float = 0.0         # an outgoing frame is not sent (its seq is used up)
+    corrupt_rate: float = 0.0      # one byte of an outgoing frame is replaced
+    rx_drop_rate: float = 0.0      # an incoming frame is ignored, as if lost on the wire
+    freeze_after: float = None     # the MCU stops sending and reading (its safety runs on)
+    freeze_for: float = None       # ... and resumes after this long (None: stays frozen)
+    reset_after: float = None      # the MCU resets (brown-out) and reboots
+    unplug_after: float = None     # the port vanishes and the MCU loses power
+    replug_after: float = None     # s after the unplug: a new port, the MCU boots
+    pot_fault: str = None          # 'open' or 'shorted' ...
+    pot_fault_after: float = 0.0   # ... from this time on
+
+    def __post_init__(self):
+        for name in ('garbage_rate', 'drop_rate', 'corrupt_rate', 'rx_drop_rate'):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+                raise ParameterError(name, value, 'must be a probability in [0, 1]')
+        for name in ('freeze_after', 'freeze_for', 'reset_after', 'unplug_after',
+                     'replug_after', 'pot_fault_after'):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0.0):
+                raise ParameterError(name, value, 'must be a time >= 0 s')
+        if self.pot_fault not in (None, 'open', 'shorted'):
+            raise ParameterError('pot_fault', self.pot_fault, "must be 'open' or 'shorted'")
+        if self.replug_after is not None and self.unplug_after is None:
+            raise ParameterError('replug_after', self.replug_after, 'needs unplug_after')
+
+
+@dataclass
+class EmulatorStats:
+    """What the emulator did, for tests and logs."""
+
+    frames_tx: int = 0
+    frames_rx: int = 0
+    dropped: int = 0
+    corrupted: int = 0
+    garbage_bursts: int = 0
+    rx_dropped: int = 0
+    bytes_lost: int = 0        # the pty was full (nobody reading)
+    boots: int = 0
+    unplugs: int = 0
+
+
+class McuEmulator:
+    """The emulated microcontroller; run it with `start` (a thread) or `run` (blocking)."""
+
+    def __init__(self, plant=None, potentiometer=None, faults=None, link_path=None, seed=0,
+                 supply_noise_counts=1.0, on_port=None, clock=time.monotonic):
+        """Create the emulator (nothing opens until `start` or `run`).
+
+        ``link_path``: also make this path a symlink to the pty (removed on unplug and exit).
+        ``on_port``: called with the slave path at every plug (the executable prints it).
+        """
+        self.plant = plant or SmaServoPlant()
+        self.potentiometer = potentiometer or Potentiometer(seed=seed)
+        self.faults = faults or EmulatorFaults()
+        self.link_path = link_path
+        self.supply_noise_counts = supply_noise_counts
+        self.on_port = on_port
+        self.clock = clock
+        self.stats = EmulatorStats()
+        self._random = random.Random(seed)
+        self._actions = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._thread = None
+        self._plugged = threading.Condition()
+        self._master = self._slave = None
+        self.port = None             # slave path while plugged, else None
+        self.frozen = False
+        self.pot_fault = None
+        self.powered = False
+        self.sim_ms = 0              # ms since the emulator started (plant time)
+        self._boot(ResetCause.POWER_ON)
+
+    # ---- life cycle
+
+    def start(self):
+        """Open the port and run in a background thread; return the slave path."""
+        self._plug()
+        self._thread = threading.Thread(target=self._loop, name='mcu-emulator', daemon=True)
+        self._thread.start()
+        return self.port
+
+    def run(self, stop_event=None):
+        """Open the port and run in this thread until `stop` (or ``stop_event`` is set)."""
+        if stop_event is not None:
+            self._stop = stop_event
+        self._plug()
+        self._loop()
+
+    def stop(self, timeout=2.0):
+        """Stop the loop, close the port and remove the link."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+        self._unplug_port()
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    def wait_plugged(self, timeout):
+        """Block until the port exists; return its path (`LinkError` after ``timeout`` s)."""
+        with self._plugged:
+            if not self._plugged.wait_for(lambda: self.port is not None, timeout):
+                raise LinkError(f'emulator port not plugged in within {timeout} s')
+            return self.port
+
+    def wait_unplugged(self, timeout):
+        """Block until the port is gone (`LinkError` after ``timeout`` s)."""
+        with self._plugged:
+            if not self._plugged.wait_for(lambda: self.port is None, timeout):
+                raise LinkError(f'emulator port still plugged in after {timeout} s')
+
+    # ---- fault injection at run time (thread-safe: the loop executes them)
+
+    def freeze(self, duration=None):
+        """Stop sending and reading for ``duration`` s (None: until `unfreeze`)."""
+        self._actions.put(lambda: self._freeze(duration))
+
+    def unfreeze(self):
+        self._actions.put(lambda: setattr(self, 'frozen', False))
+
+    def reset(self, cause=ResetCause.BROWN_OUT):
+        """Reset the MCU now (MCUSR ``cause``); it reboots at once, heater off."""
+        self._actions.put(lambda: self._boot(cause))
+
+    def unplug(self, replug_after=None):
+        """Make the port vanish (MCU unpowered); replug after ``replug_after`` s if given."""
+        self._actions.put(lambda: self._do_unplug(replug_after))
+
+    def replug(self):
+        """Bring the port back (a new pty; the link path points to it) and boot the MCU."""
+        self._actions.put(self._do_replug)
+
+    def set_pot_fault(self, kind):
+        """'open', 'shorted' or None: what the potentiometer input reads."""
+        if kind not in (None, 'open', 'shorted'):
+            raise ParameterError('pot_fault', kind, "must be 'open', 'shorted' or None")
+        self._actions.put(lambda: setattr(self, 'pot_fault', kind))
+
+    def call(self, function, timeout=1.0):
+        """Run ``function()`` in the emulator's thread and return its result (for tests)."""
+        done = threading.Event()
+        box = []
+        self._actions.put(lambda: (box.append(function()), done.set()))
+        if not done.wait(timeout):
+            raise LinkError(f'emulator did not run a call within {timeout} s')
+        return box[0]
+
+    # ---- port
+
+    def _plug(self):
+        master, slave = os.openpty()
+        # Raw before anyone opens it: with the default echo the pty would send our own
+        # feedback back to us as if the host had written it.
+        tty.setraw(slave, termios.TCSANOW)
+        os.set_blocking(master, False)
+        path = os.ttyname(slave)
+        self._master, self._slave = master, slave
+        if self.link_path:
+            try:
+                os.unlink(self.link_path)
+            except FileNotFoundError:
+                pass
+            os.symlink(path, self.link_path)
+        with self._plugged:
+            self.port = path
+            self._plugged.notify_all()
+        if self.on_port is not None:
+            self.on_port(path)
+        return path
+
+    def _unplug_port(self):
+        if self.link_path and self.port is not None:
+            try:
+                os.unlink(self.link_path)
+            except FileNotFoundError:
+                pass
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                os.close(fd)
+        self._master = self._slave = None
+        with self._plugged:
+            self.port = None
+            self._plugged.notify_all()
+
+    def _do_unplug(self, replug_after=None):
+        if self.port is None:
+            return
+        self._unplug_port()
+        self.powered = False     # USB-powered: the MCU is off, the gate pull-down holds
+        self.stats.unplugs += 1
+        self._replug_at_ms = (None if replug_after is None
+                              else self.sim_ms + int(round(replug_after * 1000.0)))
+
+    def _do_replug(self):
+        self._replug_at_ms = None
+        if self.port is not None:
+            return
+        self._boot(ResetCause.POWER_ON)
+        self._plug()
+
+    # ---- the MCU
+
+    def _boot(self, cause):
+        """Power-on or reset: the firmware's main() from the start."""
+        self.powered = True
+        self.frozen = False
+        self.reset_cause = cause
+        self.safety = FirmwareSafety(after_reset=True)
+        self.decoder = FrameDecoder(HOST_TO_MCU)
+        self.connected = False
+        self.tx_seq = 0
+        self.last_duty_seq = 0
+        self.invalid_commands = 0
+        self.mcu_ms = 0
+        self.feedback_period_us = 1_000_000 // self.safety.config.feedback_rate_hz
+        self.next_feedback_us = self.feedback_period_us
+        self.stats.boots += 1
+
+    def _freeze(self, duration):
+        self.frozen = True
+        self._unfreeze_at_ms = (None if duration is None
+                                else self.sim_ms + int(round(duration * 1000.0)))
+
+    def _loop(self):
+        self._unfreeze_at_ms = None
+        self._replug_at_ms = None
+        scheduled = self._schedule()
+        start = self.clock()
+        try:
+            while not self._stop.is_set():
+                while True:
+                    try:
+                        action = self._actions.get_nowait()
+                    except queue.Empty:
+                        break
+                    action()
+                due_ms = int((self.clock() - start) * 1000.0)
+                if due_ms - self.sim_ms > 500:
+                    # Suspended for a while (debugger, overloaded CI): catch up by jumping
+                    # rather than stepping a second of backlog through at full speed.
+                    start += (due_ms - self.sim_ms - 1) / 1000.0
+                    due_ms = self.sim_ms + 1
+                while self.sim_ms < due_ms:
+                    self.sim_ms += 1
+                    scheduled = self._run_schedule(scheduled)
+                    self._tick()
+                self._receive()
+                wait = start + (self.sim_ms + 1) / 1000.0 - self.clock()
+                if wait > 0.0:
+                    if self._master is not None:
+                        select.select([self._master], [], [], wait)
+                    else:
+                        time.sleep(wait)
+        finally:
+            self._unplug_port()
+
+    def _schedule(self):
+        f = self.faults
+        events = []
+
+        def at(seconds, action):
+            if seconds is not None:
+                events.append((int(round(seconds * 1000.0)), action))
+
+        at(f.freeze_after, lambda: self._freeze(f.freeze_for))
+        at(f.reset_after, lambda: self._boot(ResetCause.BROWN_OUT))
+        at(f.unplug_after, lambda: self._do_unplug(f.replug_after))
+        if f.pot_fault is not None:
+            at(f.pot_fault_after, lambda: setattr(self, 'pot_fault', f.pot_fault))
+        return sorted(events, key=lambda e: e[0])
+
+    def _run_schedule(self, events):
+        while events and events[0][0] <= self.sim_ms:
+            events.pop(0)[1]()
+        if self._unfreeze_at_ms is not None and self.sim_ms >= self._unfreeze_at_ms:
+            self.frozen = False
+            self._unfreeze_at_ms = None
+        if self._replug_at_ms is not None and self.sim_ms >= self._replug_at_ms:
+            self._do_replug()
+        return events
+
+    def _tick(self):
+        """One millisecond of the firmware's main loop and of the plant."""
+        duty = 0
+        if self.powered:
+            self.mcu_ms = (self.mcu_ms + 1) & _U32
+            safety = self.safety
+            if self.mcu_ms % ADC_PERIOD_MS == 0:
+                safety.pot_sample(self._pot_counts())
+            safety.tick(self.mcu_ms)
+            duty = safety.output()
+            mcu_us = (self.mcu_ms * 1000) & _U32
+            if ((mcu_us - self.next_feedback_us) & _U32) < 0x80000000:
+                self.next_feedback_us = (self.next_feedback_us + self.feedback_period_us) & _U32
+                if not self.frozen:
+                    self._send_feedback(mcu_us, duty)
+        self.plant.step(duty / DUTY_FULL_SCALE, TICK_S)
+
+    def _pot_counts(self):
+        if self.pot_fault == 'open':
+            return self._random.randint(0, 3)
+        if self.pot_fault == 'shorted':
+            return ADC_FULL_SCALE - self._random.randint(0, 3)
+        return self.potentiometer.read(self.plant.angle)
+
+    def _supply_counts(self):
+        counts = (self.plant.params.supply_voltage * 1000.0 / SUPPLY_FULL_SCALE_MV
+                  * ADC_FULL_SCALE)
+        if self.supply_noise_counts > 0.0:
+            counts += self._random.gauss(0.0, self.supply_noise_counts)
+        return min(ADC_FULL_SCALE, max(0, int(round(counts))))
+
+    def _send_feedback(self, mcu_us, duty):
+        s = self.safety
+        status = ((StatusFlags.CONNECTED if self.connected else 0)
+                  | (StatusFlags.ENABLED if s.enabled else 0)
+                  | (StatusFlags.HEATER_ON if duty else 0))
+        errors = self.decoder.stats.errors + self.invalid_commands
+        self._send(Feedback, mcu_time_us=mcu_us, pot_counts=self._pot_counts(),
+                   supply_counts=self._supply_counts(), duty_counts=duty, status=int(status),
+                   faults=s.faults, last_duty_seq=self.last_duty_seq,
+                   thermal_load=s.thermal_load(), rx_errors=errors & 0xFF)
+
+    def _send(self, frame_type, **values):
+        frame = frame_type(self.tx_seq, **values)
+        self.tx_seq = (self.tx_seq + 1) & 0xFFFF
+        self.stats.frames_tx += 1
+        f, rng = self.faults, self._random
+        if f.drop_rate and rng.random() < f.drop_rate:
+            self.stats.dropped += 1
+            return
+        data = bytearray(frame.encode())
+        if f.corrupt_rate and rng.random() < f.corrupt_rate:
+            i = rng.randrange(len(data) - 1)     # not the delimiter
+            data[i] = (data[i] + rng.randrange(1, 256)) & 0xFF
+            self.stats.corrupted += 1
+        if f.garbage_rate and rng.random() < f.garbage_rate:
+            data[:0] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
+            self.stats.garbage_bursts += 1
+        self._write(bytes(data))
+
+    def _write(self, data):
+        if self._master is None:
+            return
+        try:
+            written = os.write(self._master, data)
+        except BlockingIOError:
+            written = 0
+        except OSError as exc:
+            if exc.errno != errno.EIO:
+                raise
+            written = 0
+        # A full pty drops the rest, as a USB bridge with nobody reading does.
+        self.stats.bytes_lost += len(data) - written
+
+    def _receive(self):
+        if self._master is None:
+            return
+        try:
+            data = os.read(self._master, 4096)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            if exc.errno == errno.EIO:
+                return
+            raise
+        if not self.powered or self.frozen:
+            return   # a frozen loop never empties the UART
+        for frame in self.decoder.feed(data):
+            self.stats.frames_rx += 1
+            if self.faults.rx_drop_rate and self._random.random() < self.faults.rx_drop_rate:
+                self.stats.rx_dropped += 1
+                continue
+            self._handle(frame)
+
+    def _handle(self, frame):
+        """As handle_frame() in firmware/src/main.c."""
+        s, now = self.safety, self.mcu_ms
+        if isinstance(frame, Hello):
+            self.connected = frame.protocol_version == PROTOCOL_VERSION
+            s.set_enabled(False, now)
+            self._send(HelloAck, protocol_version=PROTOCOL_VERSION,
+                       firmware_version=FIRMWARE_VERSION, firmware_name=FIRMWARE_NAME,
+                       reset_cause=int(self.reset_cause), pwm_frequency_hz=PWM_FREQUENCY_HZ,
+                       supply_full_scale_mv=SUPPLY_FULL_SCALE_MV)
+            return
+        if not self.connected:
+            if not isinstance(frame, SetDuty):
+                self._ack(frame, AckResult.NOT_CONNECTED)
+            return
+        if isinstance(frame, SetDuty):
+            if s.command(frame.duty_counts, now):
+                self.last_duty_seq = frame.seq
+            else:
+                self.invalid_commands += 1
+        elif isinstance(frame, SetConfig):
+            result = s.configure(frame)
+            if result == AckResult.OK:
+                self.feedback_period_us = 1_000_000 // frame.feedback_rate_hz
+            self._ack(frame, result)
+        elif isinstance(frame, SetEnable):
+            self._ack(frame, AckResult.INVALID_VALUE if frame.enable > 1
+                      else s.set_enabled(bool(frame.enable), now))
+        elif isinstance(frame, ClearFault):
+            self._ack(frame, s.clear(frame.mask, now))
+
+    def _ack(self, frame, result):
+        self._send(Ack, acked_opcode=int(frame.OPCODE), acked_seq=frame.seq, result=int(result))

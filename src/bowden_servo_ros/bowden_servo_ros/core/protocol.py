@@ -1,0 +1,1004 @@
+"""The serial protocol between the host and the servo's microcontroller (firmware/PROTOCOL.md).
+
+A ROS-free codec in the style of mcap's records: each frame is a frozen dataclass with symmetric
+`encode` / `decode`, opcodes are an `IntEnum`, and the CRC is computed on encode and checked on
+decode. It works on bytes, so the tests need no port; `McuLink` puts it on a byte stream
+(a pyserial port or anything with ``read``/``write``/``in_waiting``).
+
+On the wire a frame is ``COBS(opcode u8 | seq u16 | body | crc16 u16) 0x00``: all integers are
+little-endian, the CRC is CRC-16/CCITT-FALSE over opcode, seq and body, and COBS guarantees that
+0x00 appears only as the delimiter, so a receiver resynchronises at the next 0x00 after any error.
+Each direction numbers its frames with its own wrapping 16-bit sequence number.
+
+Units on the wire are integers: duty in 1/10000 of full on (`DUTY_FULL_SCALE`), ADC readings in
+12-bit counts (`ADC_FULL_SCALE`), times in ms or us as the field names say.
+"""
+
+from collections import deque
+from dataclasses import astuple, dataclass, field, fields
+import enum
+import math
+import select
+import struct
+import time
+from typing import ClassVar
+
+from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError, ProtocolError
+
+PROTOCOL_VERSION = 1
+BAUD_RATE = 115200                # bit/s, 8N1
+BITS_PER_BYTE = 10                # 8N1: start + 8 data + stop
+FRAME_DELIMITER = 0x00
+DUTY_FULL_SCALE = 10000           # duty counts at 100 % on
+THERMAL_FULL_SCALE = 10000        # thermal_load counts with the budget spent
+ADC_FULL_SCALE = 4095             # 10-bit ADC oversampled 16x, decimated to 12 bits
+DEFAULT_FEEDBACK_RATE_HZ = 200
+FEEDBACK_RATE_MIN_HZ = 10
+FEEDBACK_RATE_MAX_HZ = 250
+MAX_LINK_UTILISATION = 0.6        # of the baud rate, per direction, at the largest rates allowed
+HEADER_SIZE = 3                   # opcode u8 + seq u16
+CRC_SIZE = 2
+MAX_RAW_FRAME = 32                # bytes before COBS; every frame is smaller
+MAX_ENCODED_FRAME = MAX_RAW_FRAME + 1  # COBS adds one byte per 254
+
+
+class Opcode(enum.IntEnum):
+    """Frame types. The high bit is set on frames from the microcontroller to the host."""
+
+    HELLO = 0x01         # host -> MCU: start a session, offer the protocol version
+    SET_DUTY = 0x02      # host -> MCU: heater duty; feeds the link watchdog
+    SET_CONFIG = 0x03    # host -> MCU: safety limits and feedback rate (answered by ACK)
+    SET_ENABLE = 0x04    # host -> MCU: enable or disable the heater (answered by ACK)
+    CLEAR_FAULT = 0x05   # host -> MCU: clear latched faults whose cause is gone (ACK)
+    HELLO_ACK = 0x81     # MCU -> host: protocol version and firmware identity
+    FEEDBACK = 0x82      # MCU -> host: the periodic measurement and status frame
+    ACK = 0x83           # MCU -> host: result of SET_CONFIG, SET_ENABLE or CLEAR_FAULT
+
+
+HOST_TO_MCU = frozenset(op for op in Opcode if not op & 0x80)
+MCU_TO_HOST = frozenset(op for op in Opcode if op & 0x80)
+
+
+class FaultFlags(enum.IntFlag):
+    """Fault bits of `Feedback.faults`. Bits 0-5 come from the MCU; 6-7 are the host's."""
+
+    NONE = 0
+    WATCHDOG_TRIPPED = 1       # no valid SET_DUTY within the watchdog timeout (latched)
+    DUTY_CAPPED = 2            # the commanded duty exceeds the cap (not latched, not a cut)
+    THERMAL_BUDGET_SPENT = 4   # the leaky duty-time integral reached the budget (latched)
+    POT_OPEN = 8               # potentiometer reads near 0 V: open wiper or track (latched)
+    POT_SHORTED = 16           # potentiometer reads near the rail: short (latched)
+    RESET_BROWN_OUT = 32       # the MCU was reset (any cause) since the last clear (latched)
+    OVER_TEMPERATURE = 64      # host / simulator only: modelled wire temperature too high
+    LINK_LOST = 128            # host / simulator only: feedback stopped arriving
+
+
+# Latched faults hold the heater off until CLEAR_FAULT finds their cause gone.
+LATCHED_FAULTS = (FaultFlags.WATCHDOG_TRIPPED | FaultFlags.THERMAL_BUDGET_SPENT
+                  | FaultFlags.POT_OPEN | FaultFlags.POT_SHORTED | FaultFlags.RESET_BROWN_OUT)
+MCU_FAULTS = LATCHED_FAULTS | FaultFlags.DUTY_CAPPED
+HOST_FAULTS = FaultFlags.OVER_TEMPERATURE | FaultFlags.LINK_LOST
+
+
+class StatusFlags(enum.IntFlag):
+    """Status bits of `Feedback.status`."""
+
+    NONE = 0
+    CONNECTED = 1    # a HELLO with this protocol version arrived since the MCU booted
+    ENABLED = 2      # the heater is enabled (SET_ENABLE)
+    HEATER_ON = 4    # the PWM output is switching (applied duty > 0)
+
+
+class ResetCause(enum.IntFlag):
+    """`HelloAck.reset_cause`: the AVR's MCUSR bits at boot (0 if a bootloader cleared them)."""
+
+    UNKNOWN = 0
+    POWER_ON = 0x01
+    EXTERNAL = 0x02      # reset pin: an Arduino's DTR auto-reset when the port opens
+    BROWN_OUT = 0x04
+    WATCHDOG = 0x08      # the AVR hardware watchdog: the main loop hung
+
+
+class AckResult(enum.IntEnum):
+    """`Ack.result`: what the MCU did with a command."""
+
+    OK = 0
+    INVALID_VALUE = 1    # a field is out of range; nothing changed
+    NOT_CONNECTED = 2    # no HELLO with a matching version since boot; nothing changed
+    FAULT_ACTIVE = 3     # SET_ENABLE refused: a latched fault is present
+    FAULT_PERSISTS = 4   # CLEAR_FAULT: some requested faults still have their cause
+
+
+# --------------------------------------------------------------------------------------------
+# Errors (each builds its own message)
+
+
+class FramingError(ProtocolError):
+    """Bytes between two delimiters are not a valid COBS frame of a plausible size."""
+
+    def __init__(self, reason):
+        self.reason = reason
+        super().__init__(f'framing error: {reason}')
+
+
+class CrcError(ProtocolError):
+    """The CRC of a frame does not match its content."""
+
+    def __init__(self, received, computed):
+        self.received = received
+        self.computed = computed
+        super().__init__(f'CRC mismatch: frame says 0x{received:04x}, content gives '
+                         f'0x{computed:04x}')
+
+
+class FrameFormatError(ProtocolError):
+    """A frame has an unknown opcode, the wrong length or a field out of range."""
+
+    def __init__(self, what, reason):
+        self.what = what
+        self.reason = reason
+        super().__init__(f'{what}: {reason}')
+
+
+class VersionMismatchError(ProtocolError):
+    """The microcontroller speaks another protocol version."""
+
+    def __init__(self, ours, theirs, firmware):
+        self.ours = ours
+        self.theirs = theirs
+        super().__init__(f'protocol version mismatch: host speaks {ours}, firmware {firmware!r} '
+                         f'speaks {theirs}')
+
+
+class CommandRefusedError(ProtocolError):
+    """The microcontroller answered a command with a result other than OK."""
+
+    def __init__(self, opcode, result):
+        self.opcode = opcode
+        self.result = result
+        super().__init__(f'MCU refused {Opcode(opcode).name}: {AckResult(result).name}')
+
+
+class LinkDownError(LinkError):
+    """The serial port failed (unplugged, closed, or the device vanished)."""
+
+    def __init__(self, port, reason):
+        self.port = port
+        self.reason = reason
+        super().__init__(f'serial link {port} is down: {reason}')
+
+
+class LinkTimeoutError(LinkError):
+    """The microcontroller did not answer in time."""
+
+    def __init__(self, port, what, timeout):
+        self.port = port
+        self.what = what
+        self.timeout = timeout
+        super().__init__(f'serial link {port}: no {what} within {timeout:.3g} s')
+
+
+# --------------------------------------------------------------------------------------------
+# CRC and COBS
+
+
+def _crc_table():
+    table = []
+    for byte in range(256):
+        crc = byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
+        table.append(crc & 0xFFFF)
+    return tuple(table)
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc16(data, crc=0xFFFF):
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no xor-out)."""
+    for byte in data:
+        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[((crc >> 8) ^ byte) & 0xFF]
+    return crc
+
+
+def cobs_encode(data):
+    """Consistent-overhead byte stuffing: the result has no 0x00 (delimiter not included)."""
+    out = bytearray()
+    block = bytearray()
+    full = False   # the last block closed was a full one (254 bytes, code 255)
+    for byte in data:
+        full = False
+        if byte == 0:
+            out.append(len(block) + 1)
+            out += block
+            block.clear()
+        else:
+            block.append(byte)
+            if len(block) == 254:
+                out.append(255)
+                out += block
+                block.clear()
+                full = True
+    if not full:   # canonical COBS: no empty block after a full one at the end
+        out.append(len(block) + 1)
+        out += block
+    return bytes(out)
+
+
+def cobs_decode(data):
+    """Invert `cobs_encode`; raise `FramingError` on a malformed block."""
+    out = bytearray()
+    i, n = 0, len(data)
+    while i < n:
+        code = data[i]
+        if code == 0:
+            raise FramingError('0x00 inside a frame')
+        end = i + code
+        if end > n:
+            raise FramingError(f'block of {code - 1} bytes runs past the end of the frame')
+        block = data[i + 1:end]
+        if 0 in block:
+            raise FramingError('0x00 inside a frame')
+        out += block
+        i = end
+        # A 255 code is a full block without an implied zero; the last block has none either.
+        if code != 255 and i < n:
+            out.append(0)
+    return bytes(out)
+
+
+# --------------------------------------------------------------------------------------------
+# Frames
+
+
+_FRAME_TYPES = {}
+
+
+@dataclass(frozen=True)
+class Frame:
+    """Base of every frame: ``seq`` is the sender's wrapping 16-bit frame number."""
+
+    OPCODE: ClassVar[Opcode]
+    BODY: ClassVar[struct.Struct]
+
+    seq: int
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        _FRAME_TYPES[cls.OPCODE] = cls
+
+    def __post_init__(self):
+        _check_uint('seq', self.seq, 16)
+
+    def _body_values(self):
+        return astuple(self)[1:]
+
+    @classmethod
+    def _from_body_values(cls, seq, values):
+        return cls(seq, *values)
+
+    def to_payload(self):
+        """Return the frame before COBS: opcode, seq, body and CRC (bytes)."""
+        try:
+            body = self.BODY.pack(*self._body_values())
+        except struct.error as exc:
+            raise FrameFormatError(type(self).__name__, str(exc)) from exc
+        head = struct.pack('<BH', self.OPCODE, self.seq) + body
+        return head + struct.pack('<H', crc16(head))
+
+    def encode(self):
+        """Return the frame as sent on the wire: COBS-encoded payload and the 0x00 delimiter."""
+        return cobs_encode(self.to_payload()) + b'\x00'
+
+    @classmethod
+    def decode(cls, data):
+        """Decode one wire frame (with or without its delimiters) of this class or any."""
+        frame = decode_payload(cobs_decode(bytes(data).strip(b'\x00')))
+        if cls is not Frame and not isinstance(frame, cls):
+            raise FrameFormatError(cls.__name__, f'got a {type(frame).__name__} frame')
+        return frame
+
+    @classmethod
+    def wire_size(cls):
+        """Bytes on the wire: COBS overhead (one byte up to 254) and the delimiter included."""
+        raw = HEADER_SIZE + cls.BODY.size + CRC_SIZE
+        return raw + (raw + 253) // 254 + 1
+
+
+def _check_uint(name, value, bits):
+    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < (1 << bits):
+        raise FrameFormatError(name, f'{value!r} is not an unsigned {bits}-bit integer')
+
+
+def decode_payload(payload):
+    """Decode a frame after COBS: check length and CRC, then the opcode's body."""
+    if len(payload) < HEADER_SIZE + CRC_SIZE:
+        raise FramingError(f'{len(payload)} bytes is shorter than any frame')
+    head, (received,) = payload[:-CRC_SIZE], struct.unpack('<H', payload[-CRC_SIZE:])
+    computed = crc16(head)
+    if received != computed:
+        raise CrcError(received, computed)
+    opcode, seq = struct.unpack_from('<BH', head)
+    cls = _FRAME_TYPES.get(opcode)
+    if cls is None:
+        raise FrameFormatError('opcode', f'0x{opcode:02x} is unknown')
+    body = head[HEADER_SIZE:]
+    if len(body) != cls.BODY.size:
+        raise FrameFormatError(cls.__name__, f'body of {len(body)} bytes, expected '
+                               f'{cls.BODY.size}')
+    return cls._from_body_values(seq, cls.BODY.unpack(body))
+
+
+@dataclass(frozen=True)
+class Hello(Frame):
+    """Host -> MCU: open a session. The MCU disables the heater and answers `HelloAck`."""
+
+    OPCODE: ClassVar[Opcode] = Opcode.HELLO
+    BODY: ClassVar[struct.Struct] = struct.Struct('<B')
+
+    protocol_version: int = PROTOCOL_VERSION
+
+
+@dataclass(frozen=True)
+class HelloAck(Frame):
+    """MCU -> host: the answer to `Hello`."""
+
+    OPCODE: ClassVar[Opcode] = Opcode.HELLO_ACK
+    BODY: ClassVar[struct.Struct] = struct.Struct('<BH8sBHH')
+
+    protocol_version: int = PROTOCOL_VERSION
+    firmware_version: int = 0        # major << 8 | minor
+    firmware_name: str = ''          # up to 8 ASCII characters
+    reset_cause: int = 0             # ResetCause: MCUSR at boot
+    pwm_frequency_hz: int = 0        # heater PWM carrier
+    supply_full_scale_mv: int = 0    # supply voltage (mV) at ADC_FULL_SCALE supply counts
+
+    def __post_init__(self):
+        super().__post_init__()
+        name = self.firmware_name
+        if (not isinstance(name, str) or len(name) > 8 or not name.isascii()
+                or name.endswith('\x00')):
+            raise FrameFormatError('firmware_name', f'{name!r} is not up to 8 ASCII characters')
+
+    def _body_values(self):
+        return (self.protocol_version, self.firmware_version, self.firmware_name.encode('ascii'),
+                self.reset_cause, self.pwm_frequency_hz, self.supply_full_scale_mv)
+
+    @classmethod
+    def _from_body_values(cls, seq, values):
+        version, fw_version, name, cause, pwm, full_scale = values
+        try:
+            text = name.rstrip(b'\x00').decode('ascii')
+        except UnicodeDecodeError as exc:
+            raise FrameFormatError('firmware_name', 'not ASCII') from exc
+        return cls(seq, version, fw_version, text, cause, pwm, full_scale)
+
+    @property
+    def reset_cause_flags(self):
+        return ResetCause(self.reset_cause)
+
+    def supply_volts(self, counts):
+        """Supply voltage in V for ``counts`` of the supply ADC."""
+        return counts * self.supply_full_scale_mv / (1000.0 * ADC_FULL_SCALE)
+
+    @property
+    def firmware(self):
+        """Readable firmware identity, e.g. ``'bsv-fw 1.0'``."""
+        return f'{self.firmware_name} {self.firmware_version >> 8}.{self.firmware_version & 0xFF}'
+
+
+@dataclass(frozen=True)
+class SetDuty(Frame):
+    """Host -> MCU: heater duty. Every valid one restarts the MCU's link watchdog."""
+
+    OPCODE: ClassVar[Opcode] = Opcode.SET_DUTY
+    BODY: ClassVar[struct.Struct] = struct.Struct('<H')
+
+    duty_counts: int = 0   # 1/10000 of full on, 0..DUTY_FULL_SCALE
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not isinstance(self.duty_counts, int) or not 0 <= self.duty_counts <= DUTY_FULL_SCALE:
+            raise FrameFormatError('duty_counts', f'{self.duty_counts!r} outside '
+                                   f'[0, {DUTY_FULL_SCALE}]')
+
+    @classmethod
+    def from_fraction(cls, seq, duty):
+        """Build from a duty fraction in [0, 1]; `CommandError` if not finite or outside."""
+        return cls(seq, duty_to_counts(duty))
+
+    @property
+    def duty(self):
+        """Duty as a fraction of full on."""
+        return self.duty_counts / DUTY_FULL_SCALE
+
+
+@dataclass(frozen=True)
+class SetConfig(Frame):
+    """Host -> MCU: safety limits and feedback rate; the MCU answers with `Ack`."""
+
+    OPCODE: ClassVar[Opcode] = Opcode.SET_CONFIG
+    BODY: ClassVar[struct.Struct] = struct.Struct('<7H')
+
+    watchdog_timeout_ms: int = 100    # longest gap between SET_DUTY frames while enabled
+    duty_cap_counts: int = 5000       # largest duty applied, 1/10000
+    thermal_budget_ms: int = 2000     # trip level of the duty-time integral, full-on ms
+    thermal_tau_ms: int = 6000        # leak time constant of that integral, ms
+    feedback_rate_hz: int = DEFAULT_FEEDBACK_RATE_HZ
+    pot_open_below: int = 16          # pot counts below this read as POT_OPEN
+    pot_shorted_above: int = 4079     # pot counts above this read as POT_SHORTED
+
+    @property
+    def config(self):
+        """The values as a `McuConfig`."""
+        return McuConfig(*astuple(self)[1:])
+
+    @classmethod
+    def from_config(cls, seq, config):
+        """Build from a `McuConfig`."""
+        return cls(seq, *astuple(config))
+
+
+@dataclass(frozen=True)
+class SetEnable(Frame):
+    """Host -> MCU: enable (1) or disable (0) the heater; `Ack` says whether it was done."""
+
+    OPCODE: ClassVar[Opcode] = Opcode.SET_ENABLE
+    BODY: ClassVar[struct.Struct] = struct.Struct('<B')
+
+    enable: int = 0
+
+
+@dataclass(frozen=True)
+class ClearFault(Frame):
+    """Host -> MCU: clear the latched faults in ``mask`` whose cause is gone; `Ack` answers."""
+
+    OPCODE: ClassVar[Opcode] = Opcode.CLEAR_FAULT
+    BODY: ClassVar[struct.Struct] = struct.Struct('<B')
+
+    mask: int = int(LATCHED_FAULTS)
+
+
+@dataclass(frozen=True)
+class Feedback(Frame):
+    """MCU -> host at the feedback rate: measurements, applied duty, status and faults."""
+
+    OPCODE: ClassVar[Opcode] = Opcode.FEEDBACK
+    BODY: ClassVar[struct.Struct] = struct.Struct('<IHHHBBHHB')
+
+    mcu_time_us: int = 0      # MCU clock at the sample, us since boot, wraps at 2^32
+    pot_counts: int = 0       # potentiometer, 12-bit oversampled counts (ratiometric to AVCC)
+    supply_counts: int = 0    # heater supply through the divider, 12-bit counts
+    duty_counts: int = 0      # duty applied to the heater now, 1/10000
+    status: int = 0           # StatusFlags
+    faults: int = 0           # FaultFlags (bits 0-5)
+    last_duty_seq: int = 0    # seq of the last SET_DUTY processed (round-trip latency)
+    thermal_load: int = 0     # duty-time integral, 1/10000 of the budget
+    rx_errors: int = 0        # bad frames the MCU received, wraps at 256
+
+    @property
+    def duty(self):
+        """Applied duty as a fraction of full on."""
+        return self.duty_counts / DUTY_FULL_SCALE
+
+    @property
+    def fault_flags(self):
+        return FaultFlags(self.faults)
+
+    @property
+    def status_flags(self):
+        return StatusFlags(self.status)
+
+    @property
+    def thermal_fraction(self):
+        """Thermal budget used, 1 = spent."""
+        return self.thermal_load / THERMAL_FULL_SCALE
+
+
+@dataclass(frozen=True)
+class Ack(Frame):
+    """MCU -> host: the result of the command with sequence number ``acked_seq``."""
+
+    OPCODE: ClassVar[Opcode] = Opcode.ACK
+    BODY: ClassVar[struct.Struct] = struct.Struct('<BHB')
+
+    acked_opcode: int = 0
+    acked_seq: int = 0
+    result: int = AckResult.OK
+
+    @property
+    def ok(self):
+        return self.result == AckResult.OK
+
+
+def duty_to_counts(duty):
+    """Duty fraction in [0, 1] to wire counts, rounded; `CommandError` if not finite/outside."""
+    if not isinstance(duty, (int, float)) or not math.isfinite(duty):
+        raise CommandError('duty', f'{duty!r} is not a finite number')
+    if not 0.0 <= duty <= 1.0:
+        raise CommandError('duty', f'{duty!r} outside [0, 1]')
+    return int(round(duty * DUTY_FULL_SCALE))
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+
+
+@dataclass(frozen=True)
+class McuConfig:
+    """The MCU's configuration in wire units; the defaults are the firmware's boot values."""
+
+    watchdog_timeout_ms: int = 100
+    duty_cap_counts: int = 5000
+    thermal_budget_ms: int = 2000
+    thermal_tau_ms: int = 6000
+    feedback_rate_hz: int = DEFAULT_FEEDBACK_RATE_HZ
+    pot_open_below: int = 16
+    pot_shorted_above: int = 4079
+
+    def __post_init__(self):
+        for name, value in zip(self._names(), astuple(self)):
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise ParameterError(name, value, 'must be an integer')
+        problem = config_problem(self)
+        if problem is not None:
+            raise ParameterError(*problem)
+
+    @classmethod
+    def _names(cls):
+        return tuple(f.name for f in fields(cls))
+
+    @classmethod
+    def from_si(cls, watchdog_timeout=0.1, duty_cap=0.5, thermal_budget=2.0, thermal_tau=6.0,
+                feedback_rate=DEFAULT_FEEDBACK_RATE_HZ, pot_open_below=16, pot_shorted_above=4079):
+        """Build from seconds, a duty fraction and Hz (rounded to the wire's units).
+
+        ``thermal_budget`` is in seconds at full duty: with leak time constant ``thermal_tau``
+        (s) the heater is cut once the leaky integral of duty reaches it, so a sustained duty
+        above ``thermal_budget / thermal_tau`` trips eventually and full duty trips after
+        about ``-thermal_tau ln(1 - thermal_budget / thermal_tau)`` seconds from cold.
+        """
+        return cls(watchdog_timeout_ms=int(round(watchdog_timeout * 1000.0)),
+                   duty_cap_counts=duty_to_counts(duty_cap),
+                   thermal_budget_ms=int(round(thermal_budget * 1000.0)),
+                   thermal_tau_ms=int(round(thermal_tau * 1000.0)),
+                   feedback_rate_hz=int(round(feedback_rate)),
+                   pot_open_below=int(pot_open_below),
+                   pot_shorted_above=int(pot_shorted_above))
+
+
+# Ranges shared with the firmware (firmware/src/safety.c: safety_config_valid).
+CONFIG_LIMITS = {
+    'watchdog_timeout_ms': (10, 5000),
+    'duty_cap_counts': (0, DUTY_FULL_SCALE),
+    'thermal_budget_ms': (1, 65535),
+    'thermal_tau_ms': (100, 65535),
+    'feedback_rate_hz': (FEEDBACK_RATE_MIN_HZ, FEEDBACK_RATE_MAX_HZ),
+    'pot_open_below': (0, ADC_FULL_SCALE),
+    'pot_shorted_above': (0, ADC_FULL_SCALE),
+}
+
+
+def config_problem(config):
+    """Return ``(name, value, reason)`` for the first invalid field of a config, or None."""
+    for name in McuConfig._names():
+        value = getattr(config, name)
+        low, high = CONFIG_LIMITS[name]
+        if not low <= value <= high:
+            return name, value, f'must be in [{low}, {high}]'
+    if config.pot_open_below >= config.pot_shorted_above:
+        return 'pot_open_below', config.pot_open_below, 'must be below pot_shorted_above'
+    return None
+
+
+DEFAULT_CONFIG = McuConfig()
+
+
+# --------------------------------------------------------------------------------------------
+# Stream decoding
+
+
+@dataclass
+class DecoderStats:
+    """Counters of a `FrameDecoder`."""
+
+    bytes: int = 0
+    frames: int = 0            # valid frames delivered
+    crc_errors: int = 0
+    framing_errors: int = 0    # bad COBS, frame too short or too long
+    format_errors: int = 0     # unknown or unexpected opcode, wrong body length, bad field
+    resyncs: int = 0           # valid frames that followed one or more errors
+
+    @property
+    def errors(self):
+        return self.crc_errors + self.framing_errors + self.format_errors
+
+
+class FrameDecoder:
+    """Turns arbitrary byte chunks into valid frames, resynchronising on 0x00 after errors."""
+
+    def __init__(self, opcodes=None):
+        """Accept only ``opcodes`` (e.g. `MCU_TO_HOST`) if given; others count as errors."""
+        self.opcodes = None if opcodes is None else frozenset(opcodes)
+        self.stats = DecoderStats()
+        self._buffer = bytearray()
+        self._overflow = False
+        self._in_error = False
+        self.last_error = None
+
+    def feed(self, chunk):
+        """Consume ``chunk`` (bytes); return the list of valid frames completed by it."""
+        frames = []
+        self.stats.bytes += len(chunk)
+        start = 0
+        while True:
+            end = chunk.find(b'\x00', start)
+            if end < 0:
+                self._append(chunk[start:])
+                return frames
+            self._append(chunk[start:end])
+            frame = self._finish()
+            if frame is not None:
+                frames.append(frame)
+            start = end + 1
+
+    def _append(self, data):
+        if self._overflow:
+            return
+        if len(self._buffer) + len(data) > MAX_ENCODED_FRAME:
+            self._overflow = True
+            self._buffer.clear()
+        else:
+            self._buffer += data
+
+    def _finish(self):
+        try:
+            if self._overflow:
+                raise FramingError(f'more than {MAX_ENCODED_FRAME} bytes without a delimiter')
+            if not self._buffer:
+                return None   # idle delimiter
+            frame = decode_payload(cobs_decode(bytes(self._buffer)))
+            if self.opcodes is not None and frame.OPCODE not in self.opcodes:
+                raise FrameFormatError('opcode', f'{frame.OPCODE.name} not expected here')
+        except ProtocolError as exc:
+            self._count(exc)
+            self.last_error = exc
+            self._in_error = True
+            return None
+        finally:
+            self._buffer.clear()
+            self._overflow = False
+        self.stats.frames += 1
+        if self._in_error:
+            self.stats.resyncs += 1
+            self._in_error = False
+        return frame
+
+    def _count(self, exc):
+        if isinstance(exc, CrcError):
+            self.stats.crc_errors += 1
+        elif isinstance(exc, FramingError):
+            self.stats.framing_errors += 1
+        else:
+            self.stats.format_errors += 1
+
+
+def iter_frames(chunks, opcodes=None):
+    """Yield the valid frames in an iterable of byte chunks."""
+    decoder = FrameDecoder(opcodes)
+    for chunk in chunks:
+        yield from decoder.feed(chunk)
+
+
+# --------------------------------------------------------------------------------------------
+# Link budget
+
+
+@dataclass(frozen=True)
+class LinkBudget:
+    """Bit rates each direction needs, as fractions of the baud rate."""
+
+    mcu_to_host_bps: float
+    host_to_mcu_bps: float
+    baud_rate: int
+
+    @property
+    def mcu_to_host_utilisation(self):
+        return self.mcu_to_host_bps / self.baud_rate
+
+    @property
+    def host_to_mcu_utilisation(self):
+        return self.host_to_mcu_bps / self.baud_rate
+
+    @property
+    def worst_utilisation(self):
+        return max(self.mcu_to_host_utilisation, self.host_to_mcu_utilisation)
+
+
+def link_budget(feedback_rate_hz=DEFAULT_FEEDBACK_RATE_HZ, command_rate_hz=None,
+                baud_rate=BAUD_RATE, other_rate_hz=10.0):
+    """Bits per second each way at the given frame rates (8N1, COBS and delimiter included).
+
+    ``command_rate_hz`` (SET_DUTY, default: the feedback rate) and ``other_rate_hz`` (an
+    allowance for SET_CONFIG / SET_ENABLE / CLEAR_FAULT and their ACKs, counted at the size of
+    the largest such frame).
+    """
+    if command_rate_hz is None:
+        command_rate_hz = feedback_rate_hz
+    up = (feedback_rate_hz * Feedback.wire_size()
+          + other_rate_hz * max(Ack.wire_size(), HelloAck.wire_size())) * BITS_PER_BYTE
+    down = (command_rate_hz * SetDuty.wire_size()
+            + other_rate_hz * max(SetConfig.wire_size(), SetEnable.wire_size(),
+                                  ClearFault.wire_size(), Hello.wire_size())) * BITS_PER_BYTE
+    return LinkBudget(float(up), float(down), baud_rate)
+
+
+# --------------------------------------------------------------------------------------------
+# Host side of the link
+
+
+@dataclass
+class LinkStats:
+    """Counters of a `McuLink`; ``decoder`` holds the framing and CRC counters."""
+
+    decoder: DecoderStats = field(default_factory=DecoderStats)
+    frames_tx: int = 0
+    bytes_tx: int = 0
+    feedback_frames: int = 0
+    lost_frames: int = 0           # gaps in the MCU's sequence numbers
+    mcu_resets: int = 0            # MCU clock or RESET_BROWN_OUT showed a reboot
+    latency_last: float = math.nan  # s, SET_DUTY sent -> first FEEDBACK echoing its seq
+    latency_max: float = 0.0       # s
+    latency_sum: float = 0.0       # s
+    latency_samples: int = 0
+
+    @property
+    def latency_mean(self):
+        """Mean round-trip latency in s (NaN before the first sample)."""
+        return self.latency_sum / self.latency_samples if self.latency_samples else math.nan
+
+
+def _clock_wrapped(before_us, after_us):
+    """Tell whether the MCU's 32-bit us clock wrapped between two frames (< 60 s apart)."""
+    return after_us < before_us and (after_us + (1 << 32) - before_us) < 60_000_000
+
+
+class McuLink:
+    """The host's end of the link: handshake, commands, feedback and statistics.
+
+    ``stream`` needs ``write(bytes)``, ``read(n)`` and ``in_waiting`` (a ``serial.Serial``);
+    with a ``fileno()`` the link waits with select(). Every method that touches the stream
+    raises `LinkDownError` if the port fails; the link is then dead and must be reopened.
+    """
+
+    def __init__(self, stream, port='stream', clock=time.monotonic):
+        self.stream = stream
+        self.port = port
+        self.clock = clock
+        self.decoder = FrameDecoder(MCU_TO_HOST)
+        self.stats = LinkStats(decoder=self.decoder.stats)
+        self.hello = None             # HelloAck of the last handshake
+        self.latest_feedback = None   # last Feedback frame received
+        self.feedback_time = math.nan  # host clock (s) when it arrived
+        self._seq = 0
+        self._inbox = deque()
+        self._rx_seq = None
+        self._duty_sent = {}          # seq -> host clock at send, for the latency
+        self._last_echo = None
+        self._mcu_time_last = None
+        self._mcu_time_base = 0       # us added to unwrap the MCU's 32-bit clock
+        self.mcu_time = math.nan      # s since the MCU booted, of the latest feedback
+        try:
+            self._fd = stream.fileno()
+        except (AttributeError, OSError, ValueError):
+            self._fd = None
+
+    @classmethod
+    def open(cls, port, baudrate=BAUD_RATE, read_timeout=0.01, clock=time.monotonic):
+        """Open a serial port (pyserial), flush stale input and return the link."""
+        import serial   # only the real link needs pyserial
+
+        try:
+            stream = serial.Serial(port, baudrate=baudrate, timeout=read_timeout,
+                                   write_timeout=0.5)
+            stream.reset_input_buffer()
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkDownError(port, str(exc)) from exc
+        return cls(stream, port=port, clock=clock)
+
+    def close(self):
+        """Close the stream (errors ignored: the port may already be gone)."""
+        try:
+            self.stream.close()
+        except OSError:
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # Sending
+
+    def _next_seq(self):
+        seq = self._seq
+        self._seq = (self._seq + 1) & 0xFFFF
+        return seq
+
+    def send(self, frame_type, **values):
+        """Send a host frame of ``frame_type`` with the next sequence number; return it."""
+        frame = frame_type(self._next_seq(), **values)
+        data = frame.encode()
+        try:
+            self.stream.write(data)
+        except OSError as exc:   # serial.SerialException is an OSError
+            raise LinkDownError(self.port, str(exc)) from exc
+        self.stats.frames_tx += 1
+        self.stats.bytes_tx += len(data)
+        return frame
+
+    def send_duty(self, duty):
+        """Send heater duty (fraction in [0, 1]); return its sequence number."""
+        counts = duty_to_counts(duty)
+        frame = self.send(SetDuty, duty_counts=counts)
+        self._duty_sent[frame.seq] = self.clock()
+        if len(self._duty_sent) > 256:
+            for seq in list(self._duty_sent)[:128]:
+                del self._duty_sent[seq]
+        return frame.seq
+
+    def handshake(self, timeout=2.0, retry_interval=0.1):
+        """Send HELLO until a HELLO_ACK comes; check the version; return the `HelloAck`.
+
+        A session starts with the heater disabled. An Arduino resets when its port opens, so
+        allow for its bootloader (about 1-2 s) in ``timeout``.
+        """
+        deadline = self.clock() + timeout
+        # An answer to an earlier HELLO may predate a reset of the MCU: only fresh ones count.
+        self._inbox = deque(f for f in self._inbox if not isinstance(f, HelloAck))
+        while True:
+            sent = self.send(Hello, protocol_version=PROTOCOL_VERSION)
+            ack = self._take(lambda f: isinstance(f, HelloAck),
+                             min(deadline, self.clock() + retry_interval))
+            if ack is not None:
+                break
+            if self.clock() >= deadline:
+                raise LinkTimeoutError(self.port, f'HELLO_ACK to HELLO seq {sent.seq}', timeout)
+        if ack.protocol_version != PROTOCOL_VERSION:
+            raise VersionMismatchError(PROTOCOL_VERSION, ack.protocol_version, ack.firmware)
+        self.hello = ack
+        return ack
+
+    def request(self, frame_type, timeout=0.25, retries=2, check=True, **values):
+        """Send a frame that the MCU answers with ACK; retry on silence; return the `Ack`.
+
+        Raises `CommandRefusedError` if ``check`` and the result is not OK, and
+        `LinkTimeoutError` if no ACK came after ``retries`` repetitions.
+        """
+        for _ in range(retries + 1):
+            sent = self.send(frame_type, **values)
+            ack = self._take(lambda f, s=sent.seq: isinstance(f, Ack) and f.acked_seq == s,
+                             self.clock() + timeout)
+            if ack is not None:
+                if check and not ack.ok:
+                    raise CommandRefusedError(ack.acked_opcode, ack.result)
+                return ack
+        raise LinkTimeoutError(self.port, f'ACK to {frame_type.OPCODE.name}',
+                               timeout * (retries + 1))
+
+    def configure(self, config, timeout=0.25, retries=2, check=True):
+        """Send a `McuConfig`; return the `Ack` (`CommandRefusedError` if refused)."""
+        values = {f.name: getattr(config, f.name) for f in fields(McuConfig)}
+        return self.request(SetConfig, timeout, retries, check, **values)
+
+    def set_enabled(self, enabled, timeout=0.25, retries=2, check=True):
+        """Enable or disable the heater; return the `Ack`."""
+        return self.request(SetEnable, timeout, retries, check, enable=1 if enabled else 0)
+
+    def clear_fault(self, mask=LATCHED_FAULTS, timeout=0.25, retries=2, check=True):
+        """Clear latched faults whose cause is gone; return the `Ack`."""
+        return self.request(ClearFault, timeout, retries, check, mask=int(mask) & 0xFF)
+
+    # Receiving
+
+    def poll(self, timeout=0.0):
+        """Return the frames received so far, waiting up to ``timeout`` s for at least one."""
+        deadline = self.clock() + timeout
+        while not self._inbox:
+            self._receive(deadline)
+            if self.clock() >= deadline:
+                break
+        frames = list(self._inbox)
+        self._inbox.clear()
+        return frames
+
+    def read_feedback(self, timeout=0.1):
+        """Return the next `Feedback` within ``timeout`` s, or None; other frames are dropped."""
+        return self._take(lambda f: isinstance(f, Feedback), self.clock() + timeout)
+
+    def _take(self, match, deadline):
+        """Remove and return the first frame that matches, waiting until ``deadline``."""
+        while True:
+            for frame in self._inbox:
+                if match(frame):
+                    self._inbox.remove(frame)
+                    return frame
+            if self.clock() >= deadline:
+                return None
+            self._receive(deadline)
+
+    def _receive(self, deadline):
+        """Read what the stream has (waiting until ``deadline`` if nothing) and decode it."""
+        try:
+            waiting = self.stream.in_waiting
+            if not waiting:
+                remaining = deadline - self.clock()
+                if remaining <= 0.0:
+                    return
+                if self._fd is not None:
+                    ready, _, _ = select.select([self._fd], [], [], remaining)
+                    if not ready:
+                        return
+                    waiting = max(1, self.stream.in_waiting)
+                else:
+                    waiting = 1   # blocks for the stream's own timeout
+            data = self.stream.read(waiting)
+        except OSError as exc:   # includes serial.SerialException and EIO on a vanished pty
+            raise LinkDownError(self.port, str(exc)) from exc
+        except (TypeError, ValueError) as exc:  # pyserial on a port closed under it
+            raise LinkDownError(self.port, str(exc)) from exc
+        if data:
+            now = self.clock()
+            for frame in self.decoder.feed(data):
+                self._account(frame, now)
+                self._inbox.append(frame)
+            # Bound the inbox: a caller that never polls must not grow memory without limit.
+            while len(self._inbox) > 1024:
+                self._inbox.popleft()
+
+    def _account(self, frame, now):
+        if self._rx_seq is not None and frame.seq != (self._rx_seq + 1) & 0xFFFF:
+            gap = (frame.seq - self._rx_seq - 1) & 0xFFFF
+            if gap < 0x8000:
+                self.stats.lost_frames += gap
+        self._rx_seq = frame.seq
+        if not isinstance(frame, Feedback):
+            return
+        self.stats.feedback_frames += 1
+        prev = self.latest_feedback
+        rebooted = prev is not None and (
+            (frame.faults & FaultFlags.RESET_BROWN_OUT
+             and not prev.faults & FaultFlags.RESET_BROWN_OUT)
+            or (frame.mcu_time_us < prev.mcu_time_us
+                and not _clock_wrapped(prev.mcu_time_us, frame.mcu_time_us)))
+        if rebooted:
+            self.stats.mcu_resets += 1
+            self._mcu_time_base = 0
+            self._mcu_time_last = None
+        self._unwrap(frame.mcu_time_us)
+        if frame.last_duty_seq != self._last_echo:
+            self._last_echo = frame.last_duty_seq
+            sent = self._duty_sent.pop(frame.last_duty_seq, None)
+            if sent is not None:
+                latency = now - sent
+                self.stats.latency_last = latency
+                self.stats.latency_max = max(self.stats.latency_max, latency)
+                self.stats.latency_sum += latency
+                self.stats.latency_samples += 1
+        self.latest_feedback = frame
+        self.feedback_time = now
+
+    def _unwrap(self, mcu_time_us):
+        if self._mcu_time_last is not None and _clock_wrapped(self._mcu_time_last, mcu_time_us):
+            self._mcu_time_base += 1 << 32
+        self._mcu_time_last = mcu_time_us
+        self.mcu_time = (self._mcu_time_base + mcu_time_us) * 1e-6
+
+    def supply_volts(self, feedback=None):
+        """Heater supply voltage (V) of a feedback frame (default the latest); needs hello."""
+        feedback = feedback or self.latest_feedback
+        if feedback is None or self.hello is None:
+            return math.nan
+        return self.hello.supply_volts(feedback.supply_counts)

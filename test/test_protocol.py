@@ -1,0 +1,390 @@
+"""Tests of the serial codec (core/protocol.py): no port needed."""
+
+import json
+import math
+from pathlib import Path
+import re
+import struct
+import subprocess
+import sys
+
+from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError, ProtocolError
+from bowden_servo_ros.core.protocol import (
+    Ack, AckResult, BAUD_RATE, ClearFault, cobs_decode, cobs_encode, CommandRefusedError,
+    CONFIG_LIMITS, crc16, CrcError, decode_payload, DEFAULT_CONFIG, DUTY_FULL_SCALE, FaultFlags,
+    Feedback, FEEDBACK_RATE_MAX_HZ, Frame, FrameDecoder, FrameFormatError, FramingError, Hello,
+    HelloAck, HOST_TO_MCU, iter_frames, LATCHED_FAULTS, link_budget, LinkDownError,
+    LinkTimeoutError, MAX_ENCODED_FRAME, MAX_LINK_UTILISATION, MCU_TO_HOST, McuConfig, McuLink,
+    Opcode, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable, VersionMismatchError,
+)
+from hypothesis import given, settings, strategies as st
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+VECTORS = json.loads((REPO / 'firmware' / 'test' / 'vectors.json').read_text())
+FRAME_TYPES = {cls.__name__: cls for cls in (Hello, SetDuty, SetConfig, SetEnable, ClearFault,
+                                             HelloAck, Feedback, Ack)}
+
+u8 = st.integers(0, 0xFF)
+u16 = st.integers(0, 0xFFFF)
+u32 = st.integers(0, 0xFFFFFFFF)
+names = st.text(st.characters(min_codepoint=1, max_codepoint=127), max_size=8)
+
+
+def frames():
+    """Every frame type with any field values the wire can carry."""
+    return st.one_of(
+        st.builds(Hello, u16, u8),
+        st.builds(SetDuty, u16, st.integers(0, DUTY_FULL_SCALE)),
+        st.builds(SetConfig, u16, u16, u16, u16, u16, u16, u16, u16),
+        st.builds(SetEnable, u16, u8),
+        st.builds(ClearFault, u16, u8),
+        st.builds(HelloAck, u16, u8, u16, names, u8, u16, u16),
+        st.builds(Feedback, u16, u32, u16, u16, u16, u8, u8, u16, u16, u8),
+        st.builds(Ack, u16, u8, u16, u8),
+    )
+
+
+# ---- CRC, COBS and the shared vectors
+
+
+def test_crc16_check_value():
+    assert crc16(b'123456789') == 0x29B1   # CRC-16/CCITT-FALSE catalogue check value
+    assert crc16(b'') == 0xFFFF
+
+
+def test_shared_vectors_match_python():
+    assert VECTORS['protocol_version'] == PROTOCOL_VERSION
+    for case in VECTORS['crc16']:
+        assert crc16(bytes.fromhex(case['data'])) == case['crc']
+    for case in VECTORS['cobs']:
+        data = bytes.fromhex(case['data'])
+        assert cobs_encode(data).hex() == case['encoded']
+        assert cobs_decode(bytes.fromhex(case['encoded'])) == data
+    for case in VECTORS['frames']:
+        frame = FRAME_TYPES[case['type']](**case['fields'])
+        assert frame.encode().hex() == case['wire']
+        assert int(frame.OPCODE) == case['opcode']
+        assert Frame.decode(bytes.fromhex(case['wire'])) == frame
+
+
+@settings(derandomize=True, max_examples=300)
+@given(st.binary(max_size=600))
+def test_cobs_round_trip_and_no_zero(data):
+    encoded = cobs_encode(data)
+    assert 0 not in encoded
+    assert cobs_decode(encoded) == data
+    assert len(encoded) <= len(data) + 1 + len(data) // 254
+
+
+@pytest.mark.parametrize('bad', [b'\x00', b'\x05\x01\x02', b'\x02\x00', b'\x03\x01\x00'])
+def test_cobs_rejects_malformed(bad):
+    with pytest.raises(FramingError):
+        cobs_decode(bad)
+
+
+# ---- frames
+
+
+@settings(derandomize=True, max_examples=400)
+@given(frames())
+def test_round_trip(frame):
+    wire = frame.encode()
+    assert wire.endswith(b'\x00') and 0 not in wire[:-1]
+    assert len(wire) == type(frame).wire_size()
+    assert Frame.decode(wire) == frame
+    assert type(frame).decode(wire) == frame
+    assert decode_payload(frame.to_payload()) == frame
+
+
+def _corruptions(wire):
+    """Every single-byte substitution of a wire frame (delimiter included)."""
+    for i in range(len(wire)):
+        for value in range(256):
+            if value != wire[i]:
+                yield wire[:i] + bytes([value]) + wire[i + 1:]
+
+
+@settings(derandomize=True, max_examples=300)
+@given(frames(), st.data())
+def test_any_single_byte_corruption_is_rejected(frame, data):
+    wire = frame.encode()
+    i = data.draw(st.integers(0, len(wire) - 1), label='position')
+    value = data.draw(st.integers(0, 255).filter(lambda v: v != wire[i]), label='value')
+    corrupted = wire[:i] + bytes([value]) + wire[i + 1:]
+    decoder = FrameDecoder()
+    # A corrupted delimiter merges the frame with whatever follows: flush with a 0x00.
+    assert decoder.feed(corrupted + b'\x00') == []
+    assert decoder.stats.errors >= 1
+
+
+@pytest.mark.parametrize('frame', [
+    Feedback(7, 123456, 2048, 1437, 3000, 7, 0, 42, 1234, 0),
+    SetDuty(0, 0), Ack(0, 0, 0, 0), HelloAck(1, 1, 0x0100, 'bsv-fw', 1, 8000, 28488),
+    SetConfig(3),
+])
+def test_every_single_byte_corruption_is_rejected_exhaustively(frame):
+    for corrupted in _corruptions(frame.encode()):
+        decoder = FrameDecoder()
+        assert decoder.feed(corrupted + b'\x00') == [], corrupted.hex()
+
+
+def test_decode_errors_are_typed():
+    good = Feedback(1).to_payload()
+    with pytest.raises(CrcError):
+        decode_payload(good[:-1] + bytes([good[-1] ^ 1]))
+    with pytest.raises(FramingError):
+        decode_payload(b'\x82\x00')
+    unknown = b'\x42\x00\x00'
+    with pytest.raises(FrameFormatError, match='unknown'):
+        decode_payload(unknown + struct.pack('<H', crc16(unknown)))
+    short = b'\x82\x00\x00\x01\x02'
+    with pytest.raises(FrameFormatError, match='body of 2 bytes'):
+        decode_payload(short + struct.pack('<H', crc16(short)))
+    with pytest.raises(FrameFormatError, match='got a Feedback'):
+        Ack.decode(Feedback(1).encode())
+    # All of them are ProtocolErrors, so a caller can catch one type.
+    assert issubclass(CrcError, ProtocolError) and issubclass(FramingError, ProtocolError)
+
+
+def test_field_validation():
+    with pytest.raises(FrameFormatError):
+        SetDuty(0, DUTY_FULL_SCALE + 1)
+    with pytest.raises(FrameFormatError):
+        Feedback(0x10000)
+    with pytest.raises(FrameFormatError):
+        HelloAck(0, firmware_name='too-long-name')
+    with pytest.raises(FrameFormatError):
+        Ack(0, 256).encode()
+    assert SetDuty.from_fraction(3, 0.25).duty_counts == 2500
+    for bad in (math.nan, math.inf, -0.01, 1.01, '0.5'):
+        with pytest.raises(CommandError):
+            SetDuty.from_fraction(0, bad)
+
+
+def test_fault_flag_values():
+    assert FaultFlags.WATCHDOG_TRIPPED == 1
+    assert FaultFlags.DUTY_CAPPED == 2
+    assert FaultFlags.THERMAL_BUDGET_SPENT == 4
+    assert FaultFlags.POT_OPEN == 8
+    assert FaultFlags.POT_SHORTED == 16
+    assert FaultFlags.RESET_BROWN_OUT == 32
+    assert FaultFlags.OVER_TEMPERATURE == 64
+    assert FaultFlags.LINK_LOST == 128
+    assert LATCHED_FAULTS == 0x3D
+    assert all(not op & 0x80 for op in HOST_TO_MCU) and all(op & 0x80 for op in MCU_TO_HOST)
+
+
+def test_config_validation_and_si():
+    assert DEFAULT_CONFIG == SetConfig(0).config
+    config = McuConfig.from_si(watchdog_timeout=0.05, duty_cap=0.6, thermal_budget=1.5,
+                               thermal_tau=5.0, feedback_rate=100)
+    assert config == McuConfig(50, 6000, 1500, 5000, 100, 16, 4079)
+    assert SetConfig.from_config(4, config).config == config
+    for name, (low, high) in CONFIG_LIMITS.items():
+        with pytest.raises(ParameterError, match=name):
+            McuConfig(**{name: high + 1})
+        if low > 0:
+            with pytest.raises(ParameterError, match=name):
+                McuConfig(**{name: low - 1})
+    with pytest.raises(ParameterError, match='pot_open_below'):
+        McuConfig(pot_open_below=2000, pot_shorted_above=2000)
+    with pytest.raises(ParameterError):
+        McuConfig(watchdog_timeout_ms=100.0)
+
+
+# ---- the stream decoder
+
+
+@settings(derandomize=True, max_examples=200)
+@given(st.lists(frames(), min_size=1, max_size=8), st.binary(max_size=64), st.data())
+def test_resynchronises_after_garbage(frame_list, garbage, data):
+    stream = garbage + b''.join(f.encode() for f in frame_list)
+    # Chop the stream into random chunks: the result must not depend on the chunking.
+    cuts = sorted(data.draw(st.lists(st.integers(0, len(stream)), max_size=10), label='cuts'))
+    chunks = [stream[a:b] for a, b in zip([0] + cuts, cuts + [len(stream)])]
+    decoder = FrameDecoder()
+    got = [f for chunk in chunks for f in decoder.feed(chunk)]
+    if not garbage or garbage.endswith(b'\x00'):
+        # Garbage that ends on a delimiter cannot touch the frames (it may itself, with odds
+        # of 2^-16, contain a valid frame: only a suffix is asserted).
+        assert got[len(got) - len(frame_list):] == frame_list
+    else:
+        # The first frame may merge with the garbage; every later one comes through.
+        assert got[len(got) - len(frame_list) + 1:] == frame_list[1:]
+    if decoder.stats.errors and got:
+        assert decoder.stats.resyncs >= 1
+    assert decoder.stats.bytes == len(stream)
+
+
+def test_decoder_counts_each_error_kind():
+    decoder = FrameDecoder(MCU_TO_HOST)
+    good = Feedback(1).encode()
+    payload = Feedback(1).to_payload()
+    bad_crc = cobs_encode(payload[:-1] + bytes([payload[-1] ^ 0x40])) + b'\x00'
+    stream = (b'\x00\x00' + bad_crc + b'\x05\x01\x00' + b'\x01' * (MAX_ENCODED_FRAME + 5)
+              + b'\x00' + SetDuty(1).encode() + good)
+    assert decoder.feed(stream) == [Feedback(1)]
+    s = decoder.stats
+    assert (s.crc_errors, s.framing_errors, s.format_errors) == (1, 2, 1)
+    assert s.frames == 1 and s.resyncs == 1
+    assert list(iter_frames([good[:3], good[3:], good])) == [Feedback(1), Feedback(1)]
+
+
+# ---- the link budget and PROTOCOL.md
+
+
+def test_baud_budget():
+    budget = link_budget()   # 200 Hz each way, 10/s of other frames
+    assert budget.mcu_to_host_bps == (200 * 24 + 10 * 23) * 10
+    assert budget.host_to_mcu_bps == (200 * 9 + 10 * 21) * 10
+    assert budget.worst_utilisation < 0.5
+    assert link_budget(FEEDBACK_RATE_MAX_HZ).worst_utilisation < MAX_LINK_UTILISATION
+    # One more hertz of allowed rate would still fit; the limit is a choice with margin.
+    assert link_budget(FEEDBACK_RATE_MAX_HZ, baud_rate=BAUD_RATE).baud_rate == 115200
+    # At the default rate a FEEDBACK frame fits its period with room for an ACK.
+    assert Feedback.wire_size() * 10 / BAUD_RATE < 0.5 * (1 / 200)
+
+
+def test_protocol_md_size_table():
+    text = (REPO / 'firmware' / 'PROTOCOL.md').read_text()
+    rows = re.findall(r'^\| ([A-Z_]+) \| 0x([0-9A-F]{2}) \| [^|]+ \| (\d+) \| (\d+) \| (\d+) \|$',
+                      text, re.MULTILINE)
+    assert len(rows) == len(Opcode)
+    by_opcode = {cls.OPCODE: cls for cls in FRAME_TYPES.values()}
+    for name, opcode, body, raw, wire in rows:
+        cls = by_opcode[Opcode[name]]
+        assert int(opcode, 16) == cls.OPCODE
+        assert (int(body), int(raw), int(wire)) == (cls.BODY.size, cls.BODY.size + 5,
+                                                    cls.wire_size())
+    budget = link_budget()
+    assert f'{budget.mcu_to_host_bps:,.0f}'.replace(',', ' ') in text
+    assert f'{100 * budget.mcu_to_host_utilisation:.1f} %' in text
+    assert f'{100 * budget.host_to_mcu_utilisation:.1f} %' in text
+    assert f'{100 * link_budget(FEEDBACK_RATE_MAX_HZ).mcu_to_host_utilisation:.1f} %' in text
+
+
+# ---- McuLink on an in-memory stream
+
+
+class FakeMcu:
+    """A stream that answers like the firmware, scripted by the test."""
+
+    def __init__(self, version=PROTOCOL_VERSION, answer=True):
+        self.version = version
+        self.answer = answer
+        self.decoder = FrameDecoder(HOST_TO_MCU)
+        self.out = bytearray()
+        self.seq = 0
+        self.received = []
+        self.closed = False
+
+    def emit(self, frame_type, **values):
+        self.out += frame_type(self.seq, **values).encode()
+        self.seq = (self.seq + 1) & 0xFFFF
+
+    def write(self, data):
+        if self.closed:
+            raise OSError(5, 'Input/output error')
+        for frame in self.decoder.feed(data):
+            self.received.append(frame)
+            if not self.answer:
+                continue
+            if isinstance(frame, Hello):
+                self.emit(HelloAck, protocol_version=self.version, firmware_name='fake')
+            elif not isinstance(frame, SetDuty):
+                result = AckResult.INVALID_VALUE if isinstance(frame, SetEnable) else 0
+                self.emit(Ack, acked_opcode=frame.OPCODE, acked_seq=frame.seq, result=result)
+        return len(data)
+
+    @property
+    def in_waiting(self):
+        if self.closed:
+            raise OSError(5, 'Input/output error')
+        return len(self.out)
+
+    def read(self, n):
+        data, self.out = bytes(self.out[:n]), self.out[n:]
+        return data
+
+    def close(self):
+        self.closed = True
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        self.t += 0.001   # every look at the clock costs a millisecond
+        return self.t
+
+
+def test_link_handshake_commands_and_stats():
+    mcu = FakeMcu()
+    link = McuLink(mcu, port='fake', clock=FakeClock())
+    hello = link.handshake(timeout=1.0)
+    assert hello.firmware_name == 'fake' and link.hello is hello
+    assert link.configure(DEFAULT_CONFIG).ok
+    with pytest.raises(CommandRefusedError, match='SET_ENABLE: INVALID_VALUE'):
+        link.set_enabled(True)
+    assert link.set_enabled(True, check=False).result == AckResult.INVALID_VALUE
+    seq = link.send_duty(0.5)
+    assert mcu.received[-1] == SetDuty(seq, 5000)
+    mcu.emit(Feedback, mcu_time_us=1000, last_duty_seq=seq, duty_counts=5000)
+    mcu.seq += 3   # three frames lost on the way
+    mcu.emit(Feedback, mcu_time_us=6000, last_duty_seq=seq, duty_counts=5000)
+    first = link.read_feedback(timeout=0.1)
+    assert first.duty == 0.5
+    assert link.read_feedback(timeout=0.1).mcu_time_us == 6000
+    assert link.stats.lost_frames == 3
+    assert link.stats.latency_samples == 1 and link.stats.latency_last > 0.0
+    assert link.mcu_time == pytest.approx(0.006)
+    # A reboot: the clock restarts and RESET_BROWN_OUT appears.
+    mcu.emit(Feedback, mcu_time_us=500, faults=int(FaultFlags.RESET_BROWN_OUT))
+    assert link.poll(timeout=0.1)[0].mcu_time_us == 500
+    assert link.stats.mcu_resets == 1
+    assert link.read_feedback(timeout=0.01) is None
+
+
+def test_link_unwraps_the_mcu_clock():
+    mcu = FakeMcu()
+    link = McuLink(mcu, clock=FakeClock())
+    mcu.emit(Feedback, mcu_time_us=0xFFFFFFFF - 2000)
+    mcu.emit(Feedback, mcu_time_us=3000)
+    link.poll(timeout=0.1)
+    assert link.mcu_time == pytest.approx((2 ** 32 + 3000) * 1e-6)
+    assert link.stats.mcu_resets == 0
+
+
+def test_link_version_mismatch_and_timeouts():
+    link = McuLink(FakeMcu(version=2), clock=FakeClock())
+    with pytest.raises(VersionMismatchError, match='host speaks 1'):
+        link.handshake(timeout=1.0)
+    silent = McuLink(FakeMcu(answer=False), clock=FakeClock())
+    with pytest.raises(LinkTimeoutError, match='HELLO_ACK'):
+        silent.handshake(timeout=0.3)
+    with pytest.raises(LinkTimeoutError, match='ACK to SET_CONFIG'):
+        silent.configure(DEFAULT_CONFIG, timeout=0.05, retries=1)
+    # Two retries: three SET_CONFIG frames went out.
+    assert len(silent.stream.received) >= 2
+
+
+def test_link_down_is_a_link_error():
+    mcu = FakeMcu()
+    link = McuLink(mcu, port='fake', clock=FakeClock())
+    mcu.close()
+    with pytest.raises(LinkDownError, match='fake'):
+        link.send_duty(0.1)
+    with pytest.raises(LinkError):
+        link.poll(timeout=0.01)
+    with pytest.raises(LinkDownError):
+        McuLink.open('/nonexistent/tty-bowden')
+
+
+def test_core_imports_without_rclpy():
+    code = ('import sys; sys.modules["rclpy"] = None; '
+            'import bowden_servo_ros.core.protocol, bowden_servo_ros.core.mcu_emulator, '
+            'bowden_servo_ros.tools.mcu_emulator')
+    subprocess.run([sys.executable, '-c', code], check=True, cwd=REPO,
+                   env={'PYTHONPATH': str(REPO / 'src' / 'bowden_servo_ros')})
