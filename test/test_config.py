@@ -9,6 +9,7 @@ from conftest import TOP
 
 NODES = {
     'simulator': 'bowden_servo_ros.nodes.simulator_node',
+    'controller': 'bowden_servo_ros.nodes.controller_node',
 }
 
 

@@ -9,7 +9,7 @@ from ament_index_python.packages import get_package_share_directory
 
 from conftest import executable, TOP
 
-NODES = ['simulator']
+NODES = ['simulator', 'controller']
 
 
 def console_scripts():

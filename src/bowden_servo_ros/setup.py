@@ -30,7 +30,9 @@ setup(
     entry_points={
         'console_scripts': [
             'simulator = bowden_servo_ros.nodes.simulator_node:main',
+            'controller = bowden_servo_ros.nodes.controller_node:main',
             'characterise = bowden_servo_ros.tools.characterise:main',
+            'lpv_table = bowden_servo_ros.tools.lpv_table:main',
             'mcu_emulator = bowden_servo_ros.tools.mcu_emulator:main',
         ],
     },

@@ -449,6 +449,10 @@ class PotentiometerParameters:
     def nominal_counts_per_radian(self):
         return self.full_scale / self.electrical_travel
 
+    def angle_of(self, counts):
+        """Joint angle (rad) from ADC counts with the nominal calibration (no gain error)."""
+        return (counts - self.counts_at_zero) / (self.direction * self.nominal_counts_per_radian)
+
 
 class Potentiometer:
     """Turns the true angle into ADC counts: offset, gain, noise, quantisation, clipping."""

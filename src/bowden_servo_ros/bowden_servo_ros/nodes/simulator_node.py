@@ -6,7 +6,7 @@ other than 1 or ``publish_clock`` it also publishes ``/clock`` so that the other
 on sim time.
 """
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 import math
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -29,57 +29,10 @@ from bowden_servo_ros.ros.endpoints import publisher, subscription
 from bowden_servo_ros.ros.spinning import spin_ticked, TickStatistics
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
     joint_name_spec
+from bowden_servo_ros.ros.plant_parameters import plant_specs, potentiometer_specs
 
-# Unit and meaning of each plant parameter; the defaults are PlantParameters'.
-PLANT_DOCS = {
-    'wire_diameter': ('m', 'NiTi wire diameter'),
-    'wire_length': ('m', 'Active wire length, inside the tube'),
-    'wire_density': ('kg/m^3', 'NiTi density'),
-    'wire_specific_heat': ('J/(kg K)', 'NiTi specific heat'),
-    'latent_heat': ('J/kg', 'Latent heat of the transformation'),
-    'resistivity_martensite': ('ohm m', 'Resistivity, martensite'),
-    'resistivity_austenite': ('ohm m', 'Resistivity, austenite'),
-    'youngs_modulus_martensite': ('Pa', "Young's modulus, martensite"),
-    'youngs_modulus_austenite': ('Pa', "Young's modulus, austenite"),
-    'recoverable_strain': ('1', 'Reliable recoverable strain eps_L'),
-    'austenite_centre_temperature': ('degC', 'C_A: centre of the M->A transformation'),
-    'martensite_centre_temperature': ('degC', 'C_M: centre of the A->M transformation'),
-    'transformation_steepness': ('1/K', 'k: steepness of the logistic phase kinetics'),
-    'has_tube': ('', 'True: wire in the PTFE Bowden tube; false: bare wire in still air'),
-    'tube_outer_diameter': ('m', 'PTFE tube outer diameter'),
-    'tube_inner_diameter': ('m', 'PTFE tube inner diameter'),
-    'tube_density': ('kg/m^3', 'PTFE density'),
-    'tube_specific_heat': ('J/(kg K)', 'PTFE specific heat'),
-    'heat_transfer_coefficient': ('W/(m^2 K)', 'h on the tube outer surface'),
-    'bare_wire_heat_transfer_coefficient': ('W/(m^2 K)', 'h on the bare wire surface'),
-    'ambient_temperature': ('degC', 'Ambient temperature T_inf'),
-    'supply_voltage': ('V', 'Heater supply voltage'),
-    'effective_mass': ('kg', 'Rocker and horn inertia seen at the wire end'),
-    'damping': ('N s/m', 'Viscous damping at the wire end'),
-    'antagonist_preload': ('N', 'Antagonist band force at zero contraction'),
-    'antagonist_stiffness': ('N/m', 'Antagonist band rate (slightly negative)'),
-    'load_torque': ('N m', 'External load torque, positive opposes heating'),
-    'angle_at_rest': ('rad', 'Rocker angle at zero contraction'),
-    'stroke_angle': ('rad', 'Rocker swing for the full stroke'),
-}
 # These can change while running: disturbance experiments.
 PLANT_LIVE = ('ambient_temperature', 'supply_voltage', 'load_torque')
-POTENTIOMETER_DOCS = {
-    'resolution_bits': ('bit', 'ADC resolution after oversampling'),
-    'electrical_travel': ('rad', 'Potentiometer angle over the full ADC range'),
-    'counts_at_zero': ('counts', 'Reading at joint angle 0'),
-    'gain_error': ('1', 'Relative error of the counts per rad'),
-    'noise_counts': ('counts', 'Standard deviation of the reading noise'),
-    'direction': ('', 'Wiring of the track ends: +1 or -1'),
-}
-
-
-def _group_specs(prefix, dataclass_type, docs, live=()):
-    defaults = dataclass_type()
-    return [ParameterSpec(f'{prefix}.{f.name}', getattr(defaults, f.name), docs[f.name][1],
-                          unit=docs[f.name][0], read_only=f.name not in live)
-            for f in fields(dataclass_type)]
-
 
 SPECS = [
     joint_name_spec(),
@@ -105,8 +58,7 @@ SPECS = [
                   'after an over-temperature', 'K', 0.0, 50.0),
     ParameterSpec('diagnostics_period', 1.0, 'Period of /diagnostics', 's', 0.1, 60.0,
                   read_only=True),
-] + _group_specs('plant', PlantParameters, PLANT_DOCS, PLANT_LIVE) \
-  + _group_specs('potentiometer', PotentiometerParameters, POTENTIOMETER_DOCS)
+] + plant_specs('plant', live=PLANT_LIVE) + potentiometer_specs('potentiometer')
 
 
 @dataclass(frozen=True)
@@ -209,7 +161,7 @@ class SimulatorNode(Node):
             stamp_ns = self.get_clock().now().nanoseconds
         counts = self.potentiometer.read(plant.angle)
         pot = cfg.potentiometer
-        measured = (counts - pot.counts_at_zero) / (pot.direction * pot.nominal_counts_per_radian)
+        measured = pot.angle_of(counts)
         self.joint_pub.publish(conversions.joint_state_to_ros(
             cfg.joint_name, stamp_ns, measured, plant.angular_velocity))
         stamp = conversions.time_from_ns(stamp_ns)

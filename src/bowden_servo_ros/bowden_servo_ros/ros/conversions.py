@@ -6,7 +6,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 
-from bowden_servo_msgs.msg import HeaterCommand
+from bowden_servo_msgs.msg import ControllerState, HeaterCommand
 
 from bowden_servo_ros.core.errors import CommandError
 
@@ -83,6 +83,32 @@ def heater_duty_from_ros(msg):
     if not (math.isfinite(duty) and 0.0 <= duty <= 1.0):
         raise CommandError('heater command', f'duty {duty} is not in [0, 1]')
     return duty
+
+
+def controller_state_to_ros(joint_name, algorithm, stamp_ns, mode, position, output,
+                            reference):
+    """A controller step -> bowden_servo_msgs/ControllerState.
+
+    ``output`` is the core's ControlOutput, or None when the law did not run (duty 0); then
+    the error terms are NaN and ``reference`` may be NaN too.
+    """
+    msg = ControllerState(joint_name=joint_name, algorithm=algorithm, mode=mode,
+                          position=float(position))
+    msg.header.stamp = time_from_ns(stamp_ns)
+    if output is None:
+        msg.reference = float(reference)
+        msg.error = msg.error_rate = msg.error_acceleration = math.nan
+        msg.sliding_variable = math.nan
+        msg.duty, msg.saturated = 0.0, False
+    else:
+        msg.reference = output.reference
+        msg.error = output.error
+        msg.error_rate = output.error_rate
+        msg.error_acceleration = output.error_acceleration
+        msg.sliding_variable = output.sliding_variable
+        msg.duty = output.duty
+        msg.saturated = output.saturated
+    return msg
 
 
 def diagnostic_status(name, hardware_id, level, message, values):

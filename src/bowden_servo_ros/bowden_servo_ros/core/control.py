@@ -1,0 +1,387 @@
+"""Position controllers for the servo: second-order sliding mode (the paper's) and a PID baseline.
+
+Both sit behind one interface, free of ROS (times are float seconds)::
+
+    cfg = ControllerConfig()                  # validated, frozen
+    ctl = make_controller('smc', cfg)         # or 'pid'
+    ctl.reset(position_rad, time_s)           # bumpless start from the measured position
+    out = ctl.update(time_s, position_rad, reference_rad, supply_voltage_v)  # ControlOutput
+
+Sign convention: ``error = reference - position`` (rad); heating turns the rocker towards +45
+deg, so a positive error asks for heat. The laws compute a heating power P (W) and turn it into
+duty through the measured supply voltage and the wire resistance the model gives at the
+measured angle (``duty = P R / V^2``), clipped to ``[0, duty_max]``: heating only, cooling is
+passive (duty 0).
+
+Sliding mode (`SlidingModeController`). The LPV analysis (`lpv.py`) gives relative degree 3
+from duty to angle, so the sliding surface is second order in the error::
+
+    s = e'' + (alpha + gamma) e' + alpha gamma e = (d/dt + gamma)(d/dt + alpha) e
+
+with ``alpha`` the sliding bandwidth (the closed loop's dominant pole) and ``gamma`` a fast
+root; ``gamma = alpha`` is the paper's ``e'' + 2 alpha e' + alpha^2 e``. It is used in its
+integral form, which needs only e' (a second derivative of a 12-bit potentiometer is noise)::
+
+    sigma_1 = e' + alpha e,     P = v + K sat(sigma_1 / Phi),     v' = gamma K sat(sigma_1 / Phi)
+
+so that ``dP/dt = (K / Phi) s`` inside the boundary layer ``Phi``: the power's rate follows the
+second-order surface, and ``v`` (W) is the running estimate of the equivalent control (the hold
+power), started from the model's hold power (bumpless) and clamped to ``[0, P_max]``
+(anti-windup). Chattering is limited by the boundary layer: the law is continuous in it.
+``K / Phi = Gamma / b_max`` comes from the LPV peak gain, so the loop is stable on the stiffest
+snapshot; on softer ones the fast root slows and ``alpha`` stays.
+
+Hysteresis-aware integration: the equivalent control is frozen inside a dead zone of about one
+ADC count, and after a stop just past the reference (an overshoot below the reversal dead zone)
+it is not driven the other way: correcting it would mean crossing the whole hysteresis gap and
+coming back, a limit cycle of the size of the overshoot, for nothing.
+
+Derivative estimates: an alpha-beta (constant-velocity) observer with both poles at the LPV
+observer bandwidth (a quarter of the slowest mechanical pole), re-discretised for each actual
+time step; its noise gains are computed from the potentiometer's count and noise. The reference
+rate is a filtered difference of the reference, zeroed on jumps that no plant could follow (a
+step command has no derivative kick). e'' is reported from a filtered difference of e' only.
+
+PID (`PidController`): ISA form on the same observer, derivative on the measurement, static
+bias (the model's hold power at the start, bumpless), conditional integration (frozen while
+the output is saturated in the error's direction) with the same hysteresis-aware dead zones as
+the sliding mode (without them it hunts through the gap by several degrees), integral clamped
+to ``[0, P_max]``; gains by SIMC from the same LPV peak gain and delay.
+"""
+
+from dataclasses import dataclass, field, fields
+import math
+
+from bowden_servo_ros.core.errors import ParameterError
+from bowden_servo_ros.core.lpv import HoldCurve, design_controller, observer_noise
+from bowden_servo_ros.core.plant import PlantParameters, PotentiometerParameters
+
+ALGORITHMS = ('smc', 'pid')
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Everything a controller needs; zero (or negative) design values mean 'from the LPV model'.
+
+    Fields and units:
+
+    * ``plant``: the model the LPV design linearises (`PlantParameters`);
+    * ``potentiometer``: the feedback sensor, for its count size and noise;
+    * ``control_rate_hz``: nominal update rate, Hz (the design's sample period);
+    * ``duty_max``: heater duty ceiling, 0..1;
+    * ``rate_loop_gain``: Gamma, loop gain of the rate feedback on the LPV peak snapshot;
+    * ``sliding_bandwidth_rad_s``: alpha, 1/s (0: LPV design);
+    * ``fast_root_rad_s``: gamma, 1/s (0: LPV design);
+    * ``observer_bandwidth_rad_s``: derivative observer's poles, rad/s (0: LPV design);
+    * ``dead_zone_rad``: no integration inside it, rad (< 0: one ADC count or 3 noise sd);
+    * ``reversal_dead_zone_rad``: overshoots below it are accepted, rad (< 0: 3 ADC counts);
+    * ``reference_feedforward``: use the reference rate in e' (SMC);
+    * ``max_update_gap_s``: a longer gap between updates resets the controller, s;
+    * ``min_supply_voltage_v``: below it the heater cannot work: duty 0, integrators held, V;
+    * ``pid_kp_w_per_rad``, ``pid_ti_s``, ``pid_td_s``: PID gains (0: LPV/SIMC design).
+    """
+
+    plant: PlantParameters = field(default_factory=PlantParameters)
+    potentiometer: PotentiometerParameters = field(default_factory=PotentiometerParameters)
+    control_rate_hz: float = 200.0
+    duty_max: float = 1.0
+    rate_loop_gain: float = 1.0
+    sliding_bandwidth_rad_s: float = 0.0
+    fast_root_rad_s: float = 0.0
+    observer_bandwidth_rad_s: float = 0.0
+    dead_zone_rad: float = -1.0
+    reversal_dead_zone_rad: float = -1.0
+    reference_feedforward: bool = True
+    max_update_gap_s: float = 0.5
+    min_supply_voltage_v: float = 1.0
+    pid_kp_w_per_rad: float = 0.0
+    pid_ti_s: float = 0.0
+    pid_td_s: float = 0.0
+
+    def __post_init__(self):
+        if not isinstance(self.plant, PlantParameters):
+            raise ParameterError('plant', self.plant, 'must be a PlantParameters')
+        if not isinstance(self.potentiometer, PotentiometerParameters):
+            raise ParameterError('potentiometer', self.potentiometer,
+                                 'must be a PotentiometerParameters')
+        if not isinstance(self.reference_feedforward, bool):
+            raise ParameterError('reference_feedforward', self.reference_feedforward,
+                                 'must be a bool')
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type in (float, 'float') and not (isinstance(value, (int, float))
+                                                   and not isinstance(value, bool)
+                                                   and math.isfinite(value)):
+                raise ParameterError(f.name, value, 'must be a finite number')
+        if not 1.0 <= self.control_rate_hz <= 10000.0:
+            raise ParameterError('control_rate_hz', self.control_rate_hz,
+                                 'must be in [1, 10000] Hz')
+        if not 0.0 < self.duty_max <= 1.0:
+            raise ParameterError('duty_max', self.duty_max, 'must be in (0, 1]')
+        if not 0.0 < self.rate_loop_gain <= 4.0:
+            raise ParameterError('rate_loop_gain', self.rate_loop_gain,
+                                 'must be in (0, 4]: above it the sampled rate loop oscillates')
+        nonnegative = ('sliding_bandwidth_rad_s', 'fast_root_rad_s', 'observer_bandwidth_rad_s',
+                       'pid_kp_w_per_rad', 'pid_ti_s', 'pid_td_s', 'min_supply_voltage_v')
+        for name in nonnegative:
+            if getattr(self, name) < 0.0:
+                raise ParameterError(name, getattr(self, name), 'must be >= 0 (0: from the model)')
+        nyquist = math.pi * self.control_rate_hz
+        if self.observer_bandwidth_rad_s > nyquist:
+            raise ParameterError('observer_bandwidth_rad_s', self.observer_bandwidth_rad_s,
+                                 f'must not exceed the Nyquist rate {nyquist:.0f} rad/s')
+        if self.sliding_bandwidth_rad_s and self.fast_root_rad_s and \
+                self.fast_root_rad_s < self.sliding_bandwidth_rad_s:
+            raise ParameterError('fast_root_rad_s', self.fast_root_rad_s,
+                                 'must be >= sliding_bandwidth_rad_s')
+        if not 0.0 < self.max_update_gap_s <= 10.0:
+            raise ParameterError('max_update_gap_s', self.max_update_gap_s,
+                                 'must be in (0, 10] s')
+        if 0.0 <= self.reversal_dead_zone_rad < self.dead_zone_rad:
+            raise ParameterError('reversal_dead_zone_rad', self.reversal_dead_zone_rad,
+                                 'must be >= dead_zone_rad')
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """One controller update: angles in rad, rates in rad/s, rad/s^2; duty 0..duty_max."""
+
+    duty: float
+    reference: float
+    position: float            # the estimate the law used (observer output), rad
+    error: float               # reference - position, rad
+    error_rate: float          # rad/s
+    error_acceleration: float  # rad/s^2, reported only
+    sliding_variable: float    # rad/s: e' + alpha e + (v - hold) / k (SMC); PID: e' + e / Ti
+    saturated: bool            # duty at 0 or duty_max while the law wanted more (or no supply)
+
+
+class RateObserver:
+    """Alpha-beta observer of angle and angle rate; both poles at ``bandwidth`` rad/s.
+
+    Discretised anew for each step ``dt`` (``l1 = 1 - p^2``, ``l2 = (1 - p)^2 / dt`` with
+    ``p = exp(-bandwidth dt)``), so jitter in the update times is handled.
+    """
+
+    __slots__ = ('bandwidth', 'angle', 'rate')
+
+    def __init__(self, bandwidth):
+        self.bandwidth = bandwidth
+        self.angle = 0.0
+        self.rate = 0.0
+
+    def reset(self, angle):
+        self.angle = angle
+        self.rate = 0.0
+
+    def update(self, measured, dt):
+        """Fold in one measurement (rad) taken ``dt`` s after the previous one."""
+        p = math.exp(-self.bandwidth * dt)
+        predicted = self.angle + dt * self.rate
+        innovation = measured - predicted
+        self.angle = predicted + (1.0 - p * p) * innovation
+        self.rate += (1.0 - p) ** 2 / dt * innovation
+
+
+class _Controller:
+    """Time handling, estimates and the power-to-duty map shared by both laws."""
+
+    name = ''
+
+    def __init__(self, config):
+        self.config = config
+        self.design = design_controller(config.plant, config.control_rate_hz,
+                                        config.potentiometer, config.rate_loop_gain)
+        d, c = self.design, config
+        self.observer_bandwidth = c.observer_bandwidth_rad_s or d.observer_bandwidth
+        self.dead_zone = c.dead_zone_rad if c.dead_zone_rad >= 0.0 else d.dead_zone
+        self.reversal_dead_zone = (c.reversal_dead_zone_rad if c.reversal_dead_zone_rad >= 0.0
+                                   else max(d.reversal_dead_zone, self.dead_zone))
+        noise_angle, noise_rate = observer_noise(c.potentiometer, self.observer_bandwidth,
+                                                 d.control_period)
+        # Motion is judged on the rate filtered at the sliding bandwidth: 3 sd of its noise.
+        self.motion_bandwidth = c.sliding_bandwidth_rad_s or d.sliding_bandwidth
+        self.moving_rate = 3.0 * noise_rate * math.sqrt(self.motion_bandwidth
+                                                        / self.observer_bandwidth)
+        self.hold = HoldCurve.of(c.plant)
+        # A reference moving faster than the plant can is a jump: no derivative from it.
+        peak = max(d.peak_rate_gain_duty, 1e-9)
+        self.jump_rate = 2.0 * peak
+        self.observer = RateObserver(self.observer_bandwidth)
+        self._time = None
+        self._last = None
+
+    # -- interface ---------------------------------------------------------------------------
+
+    def reset(self, position_rad, time_s):
+        """Start afresh from the measured position: no jump in duty, no derivative kick."""
+        position = float(position_rad)
+        self.observer.reset(position)
+        self._time = float(time_s)
+        self._reference = None
+        self._reference_rate = 0.0
+        self._error_rate = 0.0
+        self._error_acceleration = 0.0
+        self._direction = 0
+        self._slow_rate = 0.0
+        self._last = None
+        self._reset_law(position)
+
+    def update(self, time_s, position_rad, reference_rad, supply_voltage_v):
+        """One control step; returns a `ControlOutput`. A backwards time resets first."""
+        t = float(time_s)
+        position = float(position_rad)
+        reference = float(reference_rad)
+        if not (math.isfinite(position) and math.isfinite(reference) and math.isfinite(t)):
+            return self._off(reference, position)
+        if self._time is None or t < self._time or t - self._time > self.config.max_update_gap_s:
+            self.reset(position, t)
+        dt = t - self._time
+        if dt <= 0.0:
+            if self._last is not None:
+                return self._last
+            dt = 0.0
+        else:
+            self.observer.update(position, dt)
+        self._time = t
+        reference_rate = self._track_reference(reference, dt)
+        angle, rate = self.observer.angle, self.observer.rate
+        if dt > 0.0:
+            self._slow_rate += (1.0 - math.exp(-self.motion_bandwidth * dt)) * (
+                rate - self._slow_rate)
+        if self._slow_rate > self.moving_rate:
+            self._direction = 1
+        elif self._slow_rate < -self.moving_rate:
+            self._direction = -1
+        error = reference - angle
+        error_rate = (reference_rate if self.config.reference_feedforward else 0.0) - rate
+        if dt > 0.0:
+            k = 1.0 - math.exp(-0.5 * self.observer_bandwidth * dt)
+            self._error_acceleration += k * ((error_rate - self._error_rate) / dt
+                                             - self._error_acceleration)
+        self._error_rate = error_rate
+        voltage = float(supply_voltage_v)
+        resistance = self.hold.resistance_at(angle)
+        powered = math.isfinite(voltage) and voltage >= self.config.min_supply_voltage_v
+        p_max = self.config.duty_max * voltage * voltage / resistance if powered else 0.0
+        power, sliding, saturated = self._law(error, error_rate, rate, reference, p_max, dt,
+                                              powered)
+        duty = power * resistance / (voltage * voltage) if powered else 0.0
+        duty = min(self.config.duty_max, max(0.0, duty))
+        self._last = ControlOutput(
+            duty=duty, reference=reference, position=angle, error=error, error_rate=error_rate,
+            error_acceleration=self._error_acceleration, sliding_variable=sliding,
+            saturated=bool(saturated or not powered))
+        return self._last
+
+    # -- shared pieces -----------------------------------------------------------------------
+
+    def _off(self, reference, position):
+        return ControlOutput(duty=0.0, reference=reference, position=position, error=math.nan,
+                             error_rate=math.nan, error_acceleration=math.nan,
+                             sliding_variable=math.nan, saturated=True)
+
+    def _track_reference(self, reference, dt):
+        """Filtered reference rate (rad/s); zero after a jump."""
+        previous = self._reference
+        self._reference = reference
+        if previous is None or dt <= 0.0:
+            return self._reference_rate
+        raw = (reference - previous) / dt
+        if abs(raw) > self.jump_rate:
+            self._reference_rate = 0.0
+        else:
+            k = 1.0 - math.exp(-self.observer_bandwidth * dt)
+            self._reference_rate += k * (raw - self._reference_rate)
+        return self._reference_rate
+
+    def _integrate(self, error, rate):
+        """Whether the equivalent-control estimate may move (dead zones, see module doc)."""
+        if abs(self._slow_rate) >= self.moving_rate:
+            return True   # moving: the estimate must follow (that is what brakes)
+        if abs(error) < self.dead_zone:
+            return False
+        reversing = self._direction != 0 and (error > 0.0) != (self._direction > 0)
+        return not (reversing and abs(error) < self.reversal_dead_zone)
+
+    def _reset_law(self, position):
+        raise NotImplementedError
+
+    def _law(self, error, error_rate, rate, reference, p_max, dt, powered):
+        raise NotImplementedError
+
+
+class SlidingModeController(_Controller):
+    """Second-order sliding surface in integral form, boundary layer, equivalent control."""
+
+    name = 'smc'
+
+    def __init__(self, config):
+        super().__init__(config)
+        d = self.design
+        self.alpha = config.sliding_bandwidth_rad_s or d.sliding_bandwidth
+        self.gamma = max(config.fast_root_rad_s or d.fast_root, self.alpha)
+        self.gain = d.gain   # K / Phi, W per rad/s
+
+    def describe(self):
+        return (f'alpha {self.alpha:.3g} 1/s, gamma {self.gamma:.3g} 1/s, rate gain '
+                f'{self.gain:.3g} W s/rad, observer {self.observer_bandwidth:.3g} rad/s')
+
+    def _reset_law(self, position):
+        self._equivalent = self.hold.hold_power(position)
+
+    def _law(self, error, error_rate, rate, reference, p_max, dt, powered):
+        sigma_1 = error_rate + self.alpha * error
+        # K sat(sigma_1 / Phi) with K = P_max: Phi = P_max / gain
+        switching = max(-p_max, min(p_max, self.gain * sigma_1))
+        raw = self._equivalent + switching
+        power = max(0.0, min(p_max, raw))
+        saturated = raw <= 0.0 or raw >= p_max
+        if powered and dt > 0.0 and self._integrate(error, rate):
+            self._equivalent += self.gamma * switching * dt
+        self._equivalent = max(0.0, min(p_max, self._equivalent)) if powered else \
+            self._equivalent
+        sliding = sigma_1 + (self._equivalent - self.hold.hold_power(reference)) / self.gain
+        return power, sliding, saturated
+
+
+class PidController(_Controller):
+    """ISA PID on the observer: derivative on measurement, clamped integral, static bias."""
+
+    name = 'pid'
+
+    def __init__(self, config):
+        super().__init__(config)
+        d = self.design
+        self.kp = config.pid_kp_w_per_rad or d.pid_kp
+        self.ti = config.pid_ti_s or d.pid_ti
+        self.td = config.pid_td_s or d.pid_td
+
+    def describe(self):
+        return (f'kp {self.kp:.4g} W/rad, ti {self.ti:.3g} s, td {self.td:.3g} s, observer '
+                f'{self.observer_bandwidth:.3g} rad/s')
+
+    def _reset_law(self, position):
+        self._integral = self.hold.hold_power(position)   # W, includes the bias
+
+    def _law(self, error, error_rate, rate, reference, p_max, dt, powered):
+        raw = self._integral + self.kp * (error - self.td * rate)
+        power = max(0.0, min(p_max, raw))
+        saturated = raw <= 0.0 or raw >= p_max
+        # Conditional integration: not while the output is saturated in the error's direction.
+        winding = (raw >= p_max and error > 0.0) or (raw <= 0.0 and error < 0.0)
+        if powered and dt > 0.0 and not winding and self._integrate(error, rate):
+            self._integral += self.kp / self.ti * error * dt
+            self._integral = max(0.0, min(p_max, self._integral))
+        sliding = -rate + error / self.ti
+        return power, sliding, saturated
+
+
+def make_controller(algorithm, config=None):
+    """A controller by name: ``'smc'`` (sliding mode) or ``'pid'``."""
+    config = config or ControllerConfig()
+    if algorithm == 'smc':
+        return SlidingModeController(config)
+    if algorithm == 'pid':
+        return PidController(config)
+    raise ParameterError('algorithm', algorithm, f'must be one of {", ".join(ALGORITHMS)}')

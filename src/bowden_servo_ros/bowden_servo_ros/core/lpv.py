@@ -1,0 +1,367 @@
+"""LPV snapshots of the servo (the paper's Table 1) and the controller design drawn from them.
+
+The plant of `plant.py` is linearised with the phase fraction ``xi`` and its slope ``dxi/dT``
+frozen (the LPV scheduling variables), at the temperature where the major hysteresis loop has
+that ``xi`` on the heating or the cooling branch, with the heater at the duty that holds the
+temperature there. The state is ``(T, x, v)``; ``xi`` follows ``T`` through the frozen slope, so
+``T`` drives the mechanics and ``c_eff`` (eq. 6) holds the latent heat. Every number comes from
+`plant_derivatives`, the one plant function of the stack, so a recalibrated model changes the
+table and the design with it.
+
+What the table shows, and what the design takes from it:
+
+* the thermal pole ``-h A_s / c_eff`` is the dominant (slowest) eigenvalue; latent heat moves it
+  towards zero by ``c_eff / c_sensible`` (a few tens of per cent with the tube, several times for
+  the bare wire);
+* two mechanical poles lie two to four decades above it; duty enters ``dT/dt`` only, so the
+  relative degree from duty to angle is 3 (``C B = C A B = 0``) wherever ``dxi/dT != 0``: the
+  dynamics that matter are 3rd order and the sliding surface is 2nd order in the error;
+* the angle rate per unit duty, ``b = (dangle/dT) V^2 / (R c_eff)``, peaks at mid-transformation
+  and is zero where ``dxi/dT = 0`` (outside the transformation and just after each reversal: the
+  hysteresis gap). Its peak sets the gains: the loop must stay stable on the stiffest snapshot.
+"""
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+from bowden_servo_ros.core.plant import (
+    COOLING, DerivedConstants, HEATING, PhaseKinetics, PlantParameters, PotentiometerParameters,
+    SmaServoPlant, plant_derivatives, wire_resistance)
+
+#: Phase fractions of the default table (both branches of the major loop).
+DEFAULT_FRACTIONS = (0.02, 0.1, 0.25, 0.5, 0.75, 0.9, 0.98)
+#: Fractions of the peak slope ``k/4`` for the rows at xi = 0.5 on minor loops.
+DEFAULT_SLOPE_FRACTIONS = (0.0, 0.25, 0.5, 1.0)
+
+_BRANCH_NAMES = {HEATING: 'heating', COOLING: 'cooling'}
+
+
+@dataclass(frozen=True)
+class LpvSnapshot:
+    """One frozen-parameter linearisation; rates in 1/s, angles in rad."""
+
+    branch: str                  # 'heating', 'cooling' or 'minor' (slope set by hand)
+    martensite_fraction: float   # xi
+    xi_slope: float              # dxi/dT, 1/K (<= 0)
+    temperature: float           # degC
+    hold_duty: float             # duty that keeps T here at the model's supply voltage
+    thermal_pole: float          # 1/s, heat-transfer eigenvalue -h A_s / c_eff (at fixed power)
+    sensible_pole: float         # 1/s, the same without latent heat
+    duty_pole: float             # 1/s, thermal eigenvalue at fixed duty (adds R(xi) feedback)
+    mechanical_poles: tuple      # 1/s, the two mechanical eigenvalues (may be complex)
+    relative_degree: int         # duty -> angle; 0 when the angle does not see the duty
+    dc_gain: float               # rad per unit duty, static
+    rate_gain: float             # rad/s per unit duty, quasi-static (mechanics settled)
+    heating_rate: float          # rad/s at full duty from this hold point
+    cooling_rate: float          # rad/s (negative) at zero duty from this hold point
+    angle: float                 # rad, static angle at this xi
+
+    @property
+    def latent_shift(self):
+        """Factor by which latent heat slows the thermal pole (c_eff / c_sensible)."""
+        return self.sensible_pole / self.thermal_pole
+
+
+def _temperature_on_branch(params, xi, branch):
+    """Temperature (degC) where the major loop's ``branch`` has martensite fraction ``xi``."""
+    lo = params.martensite_centre_temperature - 60.0 / params.transformation_steepness
+    hi = params.austenite_centre_temperature + 60.0 / params.transformation_steepness
+    # the major loop: start fully martensite (heating) or fully austenite (cooling)
+    kinetics = PhaseKinetics(params, lo, branch=branch)
+    if branch == HEATING:
+        kinetics.reinitialise(lo, 1.0, branch)
+    else:
+        kinetics.reinitialise(hi, 0.0, branch)
+    for _ in range(100):  # xi falls with T on both branches
+        mid = 0.5 * (lo + hi)
+        if kinetics.fraction(mid) > xi:
+            lo = mid
+        else:
+            hi = mid
+    temperature = 0.5 * (lo + hi)
+    return temperature, kinetics.slope(temperature)
+
+
+def linearise(params, xi, xi_slope, temperature, duty, constants=None):
+    """Jacobians ``(A, B, C)`` of the model at a frozen ``(xi, dxi/dT)``.
+
+    State ``(T degC, x m, v m/s)``, input duty, output angle rad. ``xi`` moves with ``T``
+    through ``xi_slope`` (so the mechanics feel the temperature), the heat capacity stays
+    frozen. Central differences on `plant_derivatives`.
+    """
+    c = constants or DerivedConstants.of(params)
+    plant = SmaServoPlant(params)
+    x0 = plant.equilibrium_contraction(xi)
+
+    def f(state, u):
+        t, x, v = state
+        xi_t = min(1.0, max(0.0, xi + xi_slope * (t - temperature)))
+        d_t, _, d_x, d_v = plant_derivatives(params, t, xi_slope, xi_t, x, v, u, c)
+        return np.array([d_t, d_x, d_v])
+
+    z0 = np.array([temperature, x0, 0.0])
+    steps = np.array([1e-3, 1e-7, 1e-5])
+    a = np.zeros((3, 3))
+    for j in range(3):
+        dz = np.zeros(3)
+        dz[j] = steps[j]
+        a[:, j] = (f(z0 + dz, duty) - f(z0 - dz, duty)) / (2.0 * steps[j])
+    b = ((f(z0, duty + 1e-4) - f(z0, duty - 1e-4)) / 2e-4).reshape(3, 1)
+    cm = np.array([[0.0, 1.0 / c.rocker_arm_radius, 0.0]])
+    return a, b, cm
+
+
+def relative_degree(a, b, c, tol=1e-13):
+    """Smallest r with ``C A^(r-1) B != 0``; 0 when the output never sees the input.
+
+    A Markov parameter counts as zero below ``tol`` times ``|C| |A^(r-1)| |B|``: the entries
+    that are structurally zero come out exactly zero from the central differences.
+    """
+    n = a.shape[0]
+    power = np.eye(n)
+    for r in range(1, n + 1):
+        markov = float((c @ power @ b)[0, 0])
+        scale = np.linalg.norm(c) * np.linalg.norm(power) * np.linalg.norm(b)
+        if abs(markov) > tol * scale:
+            return r
+        power = power @ a
+    return 0
+
+
+def snapshot(params, xi, branch, xi_slope=None, constants=None):
+    """The `LpvSnapshot` at phase fraction ``xi`` on ``branch`` (HEATING or COOLING).
+
+    ``xi_slope`` overrides the major loop's slope (minor loops, reversals); the temperature
+    stays the branch's one.
+    """
+    c = constants or DerivedConstants.of(params)
+    temperature, slope = _temperature_on_branch(params, xi, branch)
+    name = _BRANCH_NAMES[branch]
+    if xi_slope is not None:
+        slope, name = -abs(xi_slope), 'minor'
+    r = wire_resistance(c, xi)
+    v2 = params.supply_voltage ** 2
+    loss = c.conductance * (temperature - params.ambient_temperature)
+    hold = loss * r / v2 if v2 > 0.0 else math.inf
+    duty = min(1.0, max(0.0, hold))
+    a, b, cm = linearise(params, xi, slope, temperature, duty, c)
+    # At zero duty the power does not depend on R(xi): the pure heat-transfer pole.
+    a0, _, _ = linearise(params, xi, slope, temperature, 0.0, c)
+    heat_capacity = c.heat_capacity_sensible + c.latent_heat_capacity * abs(slope)
+    eig = np.linalg.eigvals(a[1:, 1:])
+    thermal = float(a0[0, 0])
+    # Quasi-static gains: mechanics settled, x follows T through xi.
+    a_m, a_mt = a[1:, 1:], a[1:, :1]
+    dx_dt = float((-np.linalg.solve(a_m, a_mt))[0, 0])
+    dangle_dt = dx_dt / c.rocker_arm_radius   # rad/K
+    rate_gain = dangle_dt * float(b[0, 0])
+    dc_gain = -rate_gain / thermal if thermal < 0.0 else math.inf
+    p_max = v2 / r
+    plant = SmaServoPlant(params)
+    return LpvSnapshot(
+        branch=name, martensite_fraction=xi, xi_slope=slope, temperature=temperature,
+        hold_duty=hold, thermal_pole=thermal,
+        sensible_pole=-c.conductance / c.heat_capacity_sensible, duty_pole=float(a[0, 0]),
+        mechanical_poles=tuple(sorted(eig, key=lambda z: -z.real)),
+        relative_degree=relative_degree(a, b, cm), dc_gain=dc_gain, rate_gain=rate_gain,
+        heating_rate=dangle_dt * (p_max - loss) / heat_capacity,
+        cooling_rate=-dangle_dt * loss / heat_capacity,
+        angle=params.angle_at_rest + plant.equilibrium_contraction(xi) / c.rocker_arm_radius)
+
+
+def lpv_table(params=None, fractions=DEFAULT_FRACTIONS, slope_fractions=DEFAULT_SLOPE_FRACTIONS):
+    """Snapshots on both branches of the major loop, then minor-loop slopes at xi = 0.5."""
+    params = params or PlantParameters()
+    c = DerivedConstants.of(params)
+    rows = [snapshot(params, xi, branch, constants=c)
+            for branch in (HEATING, COOLING) for xi in fractions]
+    peak = params.transformation_steepness / 4.0
+    rows += [snapshot(params, 0.5, HEATING, xi_slope=f * peak, constants=c)
+             for f in slope_fractions]
+    return rows
+
+
+@dataclass(frozen=True)
+class HoldCurve:
+    """Static angle and hold power on the major loop, for the equivalent control.
+
+    ``angles`` rad increasing; ``power_heating`` / ``power_cooling`` W that hold the
+    temperature of the heating / cooling branch at that angle; their mean is the model's best
+    guess of the hold power when the branch is not known (mid-gap).
+    """
+
+    angles: tuple
+    power_heating: tuple
+    power_cooling: tuple
+    resistance: tuple   # ohm at that angle's xi
+
+    @classmethod
+    def of(cls, params, points=81):
+        c = DerivedConstants.of(params)
+        plant = SmaServoPlant(params)
+        xs = np.linspace(0.999, 0.001, points)
+        k = params.transformation_steepness
+        logit = np.log((1.0 - xs) / xs) / k
+        t_h = params.austenite_centre_temperature + logit
+        t_c = params.martensite_centre_temperature + logit
+        angles = [params.angle_at_rest + plant.equilibrium_contraction(x) / c.rocker_arm_radius
+                  for x in xs]
+        gain = c.conductance
+        return cls(angles=tuple(angles),
+                   power_heating=tuple(np.maximum(0.0, gain * (t_h - params.ambient_temperature))),
+                   power_cooling=tuple(np.maximum(0.0, gain * (t_c - params.ambient_temperature))),
+                   resistance=tuple(wire_resistance(c, x) for x in xs))
+
+    def hold_power(self, angle):
+        """Mid-gap hold power (W) at ``angle`` rad."""
+        h = np.interp(angle, self.angles, self.power_heating)
+        c = np.interp(angle, self.angles, self.power_cooling)
+        return 0.5 * float(h + c)
+
+    def resistance_at(self, angle):
+        """Wire resistance (ohm) at the static ``xi`` of ``angle`` rad."""
+        return float(np.interp(angle, self.angles, self.resistance))
+
+
+@dataclass(frozen=True)
+class SlidingDesign:
+    """Controller constants derived from the LPV table; see `design_controller`."""
+
+    control_period: float        # s
+    peak_rate_gain: float        # rad/s per W, the stiffest snapshot (heating branch)
+    peak_rate_gain_duty: float   # rad/s per unit duty at the model's supply voltage
+    slowest_thermal_pole: float  # 1/s
+    fastest_thermal_pole: float  # 1/s
+    slowest_mechanical_pole: float  # 1/s (magnitude)
+    peak_cooling_rate: float     # rad/s, passive, at the best snapshot
+    rate_loop_gain: float        # Gamma, loop gain of the rate feedback on the peak snapshot
+    gain: float                  # k, W per rad/s of sliding variable
+    fast_root: float             # gamma, 1/s
+    sliding_bandwidth: float     # alpha, 1/s
+    observer_bandwidth: float    # rad/s
+    loop_delay: float            # s, ZOH + mechanics + observer
+    dead_zone: float             # rad
+    reversal_dead_zone: float    # rad
+    pid_kp: float                # W/rad
+    pid_ti: float                # s
+    pid_td: float                # s
+    reasons: tuple               # text, one line each
+
+    @property
+    def boundary_layer(self):
+        """Boundary-layer width in rad/s for a switching amplitude of 1 W (Phi = K / k)."""
+        return 1.0 / self.gain
+
+
+def potentiometer_count(pot):
+    """One ADC count in rad."""
+    return 1.0 / pot.nominal_counts_per_radian
+
+
+def observer_noise(pot, bandwidth, period):
+    """Standard deviations (rad, rad/s) of the alpha-beta observer's estimates.
+
+    The measurement noise is the potentiometer's noise plus uniform quantisation (1/12 count^2).
+    """
+    p = math.exp(-bandwidth * period)
+    l1, l2 = 1.0 - p * p, (1.0 - p) ** 2 / period
+    f = np.array([[1.0, period], [0.0, 1.0]])
+    a = (np.eye(2) - np.array([[l1], [l2]]) @ np.array([[1.0, 0.0]])) @ f
+    lv = np.array([[l1], [l2]])
+    eps2 = (pot.noise_counts ** 2 + 1.0 / 12.0) * potentiometer_count(pot) ** 2
+    cov = np.zeros((2, 2))
+    for _ in range(400):
+        cov = a @ cov @ a.T + lv @ lv.T * eps2
+    return math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1])
+
+
+def design_controller(params=None, control_rate_hz=200.0, pot=None, rate_loop_gain=1.0,
+                      table=None):
+    """Derive the sliding-mode and PID constants from the LPV table.
+
+    Steps (the reasons are returned with the numbers):
+
+    1. peak angle rate per watt ``b_max`` over the heating snapshots: the stiffest plant;
+    2. rate-feedback gain ``k = Gamma / b_max`` (W per rad/s): on the peak snapshot the loop
+       through the angle-rate estimate has gain Gamma (1 by default), which with the observer
+       below keeps the sampled loop's pole well inside the unit circle;
+    3. observer bandwidth: a quarter of the slowest mechanical pole (the estimate should see
+       the quasi-static angle, not the rocker's transient) and at most half the sample rate;
+    4. fast root ``gamma`` of the surface: the closed loop's fast pole on the peak snapshot,
+       ``gamma Gamma / (1 + Gamma)``, is a quarter of the sample rate;
+    5. sliding bandwidth ``alpha``: four times slower than that fast pole, so the sliding
+       dynamics ``(d/dt + alpha)`` hold for plant gains down to a few times below the peak, and
+       ``alpha`` times the loop delay stays below 1/4 (a stop, which the hysteresis makes
+       instant, lands within a quarter of the remaining error);
+    6. dead zones: one ADC count (or three noise deviations of the estimate); reversal dead
+       zone three counts plus three noise deviations: an overshoot below it is not worth a trip
+       through the hysteresis gap;
+    7. PID (baseline): SIMC rules for an integrating plant ``b_max / s`` with the loop delay,
+       tight setting (closed-loop time constant = delay; a slower one, e.g. ``1 / alpha``, only
+       lets the integral creep through the hysteresis gap and overshoot more), derivative
+       ``Td`` (half a sample) on the measurement from the same observer.
+    """
+    params = params or PlantParameters()
+    pot = pot or PotentiometerParameters()
+    table = table if table is not None else lpv_table(params)
+    period = 1.0 / control_rate_hz
+    c = DerivedConstants.of(params)
+    v2 = params.supply_voltage ** 2
+    heating = [s for s in table if s.branch in ('heating', 'cooling')]
+    peak = max(heating, key=lambda s: s.rate_gain)
+    # rad/s per W: duty = P R / V^2
+    b_max_power = peak.rate_gain * wire_resistance(c, peak.martensite_fraction) / v2
+    mech = min(abs(p.real) for s in table for p in s.mechanical_poles)
+    thermal = [s.thermal_pole for s in table]
+    cooling = max(abs(s.cooling_rate) for s in heating)
+    gain = rate_loop_gain / b_max_power
+    closed = rate_loop_gain / (1.0 + rate_loop_gain)
+    observer = min(mech / 4.0, 0.5 / period)
+    fast_root = 0.25 / (period * closed)
+    alpha = closed * fast_root / 4.0
+    delay = 0.5 * period + 1.0 / mech + 1.0 / observer
+    if alpha * delay > 0.25:
+        alpha = 0.25 / delay
+    count = potentiometer_count(pot)
+    noise_angle, noise_rate = observer_noise(pot, observer, period)
+    dead_zone = max(count, 3.0 * noise_angle)
+    reversal = 3.0 * count + 3.0 * noise_angle   # what the estimate's noise can fake
+    pid_kp = 1.0 / (b_max_power * 2.0 * delay)
+    pid_ti = 4.0 * 2.0 * delay
+    pid_td = 0.5 * period
+    deg = math.degrees
+    reasons = (
+        f'peak angle rate per watt b_max = {b_max_power:.4g} rad/s/W '
+        f'({deg(peak.rate_gain):.0f} deg/s per unit duty at {params.supply_voltage:g} V, '
+        f'{peak.branch} branch, xi = {peak.martensite_fraction:g})',
+        f'rate-feedback gain k = Gamma/b_max = {gain:.4g} W per rad/s (Gamma = '
+        f'{rate_loop_gain:g}); boundary layer Phi = P_max/k = '
+        f'{deg(v2 / c.resistance_martensite / gain):.0f} deg/s at full power',
+        f'observer bandwidth {observer:.1f} rad/s = min(slowest mechanical pole '
+        f'{mech:.0f} rad/s / 4, sample rate / 2); rate noise {deg(noise_rate):.2f} deg/s, '
+        f'angle noise {deg(noise_angle):.3f} deg',
+        f'fast root gamma = {fast_root:.1f} 1/s: fast closed-loop pole gamma*Gamma/(1+Gamma) '
+        f'= {closed * fast_root:.1f} 1/s, a quarter of the sample rate',
+        f'sliding bandwidth alpha = {alpha:.2f} 1/s: fast pole / 4; loop delay '
+        f'{delay * 1e3:.1f} ms gives alpha*delay = {alpha * delay:.2f} <= 0.25',
+        f'alpha is {alpha / abs(max(thermal)):.0f}x the slowest thermal pole '
+        f'{max(thermal):.3f} 1/s: inside the transformation the angle rate is set by the '
+        f'heating power (fast) and hysteresis stops the motion when heating stops; the thermal '
+        f'pole only limits passive cooling: at most {deg(cooling):.0f} deg/s, so errors above '
+        f'{deg(cooling / alpha):.1f} deg close at full cooling (duty 0) before sliding',
+        f'dead zone {deg(dead_zone):.3f} deg (one ADC count or 3 noise sd); reversal dead zone '
+        f'(3 counts + 3 noise sd) '
+        f'{deg(reversal):.3f} deg: smaller overshoots are not chased through the hysteresis gap',
+        f'PID (SIMC, integrating plant b_max/s, delay {delay * 1e3:.1f} ms, tau_c = delay): '
+        f'Kp = {pid_kp:.4g} W/rad, Ti = {pid_ti:.3f} s, Td = {pid_td:.4f} s',
+    )
+    return SlidingDesign(
+        control_period=period, peak_rate_gain=b_max_power, peak_rate_gain_duty=peak.rate_gain,
+        slowest_thermal_pole=max(thermal), fastest_thermal_pole=min(thermal),
+        slowest_mechanical_pole=mech, peak_cooling_rate=cooling,
+        rate_loop_gain=rate_loop_gain, gain=gain, fast_root=fast_root, sliding_bandwidth=alpha,
+        observer_bandwidth=observer, loop_delay=delay, dead_zone=dead_zone,
+        reversal_dead_zone=reversal, pid_kp=pid_kp, pid_ti=pid_ti, pid_td=pid_td,
+        reasons=reasons)

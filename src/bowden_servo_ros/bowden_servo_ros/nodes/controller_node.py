@@ -1,0 +1,266 @@
+"""The `controller` node: second-order sliding-mode (or PID) position control of one servo.
+
+Subscribes ``joint_command`` (sensor_msgs/JointState; the entry named ``joint_name``),
+``joint_states`` and ``servo/state`` (for the measured supply voltage); publishes
+``servo/heater_command``, ``controller/state`` and ``/diagnostics``; serves ``~/enable``
+(std_srvs/SetBool). The law runs once per ``joint_states`` message, so the heater command
+follows the measurement it answers with the least delay.
+"""
+
+from dataclasses import dataclass
+import math
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool
+
+from bowden_servo_msgs.msg import ControllerState, HeaterCommand, ServoState
+
+from bowden_servo_ros.core.control import ALGORITHMS, ControllerConfig, make_controller
+from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
+from bowden_servo_ros.core.plant import PlantParameters, PotentiometerParameters
+from bowden_servo_ros.core.supervisor import Mode, Supervisor, SupervisorConfig, \
+    TIMEOUT_ACTIONS
+from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.endpoints import publisher, subscription
+from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
+    joint_name_spec
+from bowden_servo_ros.ros.plant_parameters import plant_specs, potentiometer_specs
+from bowden_servo_ros.ros.spinning import spin_ticked
+
+SPECS = [
+    joint_name_spec(),
+    ParameterSpec('algorithm', 'smc', 'Control law', choices=ALGORITHMS),
+    ParameterSpec('control_rate', 200.0, 'Nominal rate of joint_states the design assumes',
+                  'Hz', 1.0, 1000.0, read_only=True),
+    ParameterSpec('duty_max', 1.0, 'Ceiling of the heater duty the law may ask for', '1',
+                  0.01, 1.0),
+    ParameterSpec('limits.position_min', -math.pi / 4, 'Lowest accepted reference', 'rad',
+                  -math.pi, math.pi),
+    ParameterSpec('limits.position_max', math.pi / 4, 'Highest accepted reference', 'rad',
+                  -math.pi, math.pi),
+    ParameterSpec('command_timeout', 1.0, 'Age of the last joint_command after which the '
+                  'timeout action applies; 0 = never', 's', 0.0, 3600.0),
+    ParameterSpec('command_timeout_action', 'relax', 'On command timeout: relax = duty 0, '
+                  'hold = keep the last reference', choices=TIMEOUT_ACTIONS),
+    ParameterSpec('feedback_timeout', 0.1, 'Age of the last joint_states after which the '
+                  'heater is turned off', 's', 0.001, 10.0),
+    ParameterSpec('start_enabled', True, 'Enabled at start (else wait for ~/enable)',
+                  read_only=True),
+    ParameterSpec('gains.rate_loop_gain', 1.0, 'Gamma: loop gain of the rate feedback on the '
+                  'LPV peak-gain snapshot', '1', 0.01, 4.0),
+    ParameterSpec('gains.sliding_bandwidth', 0.0, 'alpha, sliding bandwidth; 0 = from the LPV '
+                  'design (lpv_table)', '1/s', 0.0, 100.0),
+    ParameterSpec('gains.fast_root', 0.0, 'gamma, fast root of the sliding surface; 0 = from '
+                  'the LPV design', '1/s', 0.0, 1000.0),
+    ParameterSpec('gains.observer_bandwidth', 0.0, 'Poles of the rate observer; 0 = from the '
+                  'LPV design', 'rad/s', 0.0, 3000.0),
+    ParameterSpec('gains.dead_zone', -1.0, 'No integration inside it; < 0 = one ADC count '
+                  'or 3 noise sd', 'rad', -1.0, 0.2),
+    ParameterSpec('gains.reversal_dead_zone', -1.0, 'Overshoots below it are accepted; '
+                  '< 0 = 3 ADC counts', 'rad', -1.0, 0.2),
+    ParameterSpec('gains.reference_feedforward', True, 'Use the reference rate in the error '
+                  'rate'),
+    ParameterSpec('gains.pid_kp', 0.0, 'PID proportional gain; 0 = SIMC design', 'W/rad',
+                  0.0, 1e4),
+    ParameterSpec('gains.pid_ti', 0.0, 'PID integral time; 0 = SIMC design', 's', 0.0, 1e3),
+    ParameterSpec('gains.pid_td', 0.0, 'PID derivative time; 0 = SIMC design', 's', 0.0, 1e2),
+    ParameterSpec('max_update_gap', 0.5, 'A longer gap between measurements restarts the law '
+                  'bumplessly', 's', 0.001, 10.0),
+    ParameterSpec('min_supply_voltage', 1.0, 'Below it the heater cannot work: duty 0', 'V',
+                  0.0, 60.0),
+    ParameterSpec('diagnostics_period', 1.0, 'Period of /diagnostics', 's', 0.1, 60.0,
+                  read_only=True),
+] + plant_specs('model') + potentiometer_specs('potentiometer')
+
+
+@dataclass(frozen=True)
+class ControllerNodeConfig:
+    """The controller node's parameters, validated."""
+
+    joint_name: str
+    algorithm: str
+    diagnostics_period: float
+    control: ControllerConfig
+    supervisor: SupervisorConfig
+
+    @classmethod
+    def from_values(cls, v):
+        if not v['joint_name']:
+            raise ParameterError('joint_name', v['joint_name'], 'must not be empty')
+        gains = grouped(v, 'gains')
+        control = ControllerConfig(
+            plant=PlantParameters(**grouped(v, 'model')),
+            potentiometer=PotentiometerParameters(**grouped(v, 'potentiometer')),
+            control_rate_hz=v['control_rate'], duty_max=v['duty_max'],
+            rate_loop_gain=gains['rate_loop_gain'],
+            sliding_bandwidth_rad_s=gains['sliding_bandwidth'],
+            fast_root_rad_s=gains['fast_root'],
+            observer_bandwidth_rad_s=gains['observer_bandwidth'],
+            dead_zone_rad=gains['dead_zone'], reversal_dead_zone_rad=gains['reversal_dead_zone'],
+            reference_feedforward=gains['reference_feedforward'],
+            max_update_gap_s=v['max_update_gap'], min_supply_voltage_v=v['min_supply_voltage'],
+            pid_kp_w_per_rad=gains['pid_kp'], pid_ti_s=gains['pid_ti'], pid_td_s=gains['pid_td'])
+        supervisor = SupervisorConfig(
+            position_min_rad=v['limits.position_min'], position_max_rad=v['limits.position_max'],
+            command_timeout_s=v['command_timeout'],
+            command_timeout_action=v['command_timeout_action'],
+            feedback_timeout_s=v['feedback_timeout'], start_enabled=v['start_enabled'])
+        return cls(joint_name=v['joint_name'], algorithm=v['algorithm'],
+                   diagnostics_period=v['diagnostics_period'], control=control,
+                   supervisor=supervisor)
+
+
+class ControllerNode(Node):
+    """Position control of one servo, on the topics of the contract."""
+
+    # Period (s) of the check that turns the heater off when joint_states stop.
+    WATCHDOG_PERIOD = 0.02
+
+    def __init__(self):
+        super().__init__('controller')
+        self.parameters = ParameterTable(self, SPECS, ControllerNodeConfig.from_values,
+                                         self._apply_config)
+        cfg = self.parameters.config
+        self.supervisor = Supervisor(cfg.supervisor)
+        self.controller = make_controller(cfg.algorithm, cfg.control)
+        self.supply_voltage = cfg.control.plant.supply_voltage  # until servo/state tells
+        self.position = math.nan
+        self.refused = 0
+        self.last_state = None
+
+        self.heater_pub = publisher(self, HeaterCommand, 'servo/heater_command', 10)
+        self.state_pub = publisher(self, ControllerState, 'controller/state', 10)
+        self.diagnostics_pub = publisher(self, DiagnosticArray, '/diagnostics', 10)
+        self.fast_subscriptions = [
+            subscription(self, JointState, 'joint_states', self._on_joint_states,
+                         qos_profile_sensor_data),
+            subscription(self, JointState, 'joint_command', self._on_joint_command, 10),
+            subscription(self, ServoState, 'servo/state', self._on_servo_state, 10),
+        ]
+        self.create_service(SetBool, '~/enable', self._on_enable)
+        self.create_timer(cfg.diagnostics_period, self._publish_diagnostics)
+        self.get_logger().info(f'{cfg.algorithm} control of joint {cfg.joint_name!r}: '
+                               f'{self.controller.describe()}')
+
+    def _now(self):
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _apply_config(self, cfg):
+        self.supervisor.config = cfg.supervisor
+        self.controller = make_controller(cfg.algorithm, cfg.control)
+        if math.isfinite(self.position):
+            self.controller.reset(self.position, self._now())
+        self.get_logger().info(f'parameters changed: {cfg.algorithm}, '
+                               f'{self.controller.describe()}')
+
+    def _on_joint_command(self, msg):
+        cfg = self.parameters.config
+        try:
+            position = conversions.joint_position_from_ros(msg, cfg.joint_name)
+            self.supervisor.command(position, self._now())
+        except BowdenServoError as error:
+            self.refused += 1
+            self.get_logger().warn(f'{error}; keeping the previous command',
+                                   throttle_duration_sec=1.0)
+
+    def _on_servo_state(self, msg):
+        self.supply_voltage = msg.supply_voltage
+
+    def _on_joint_states(self, msg):
+        cfg = self.parameters.config
+        try:
+            position = conversions.joint_position_from_ros(msg, cfg.joint_name)
+        except BowdenServoError as error:
+            self.get_logger().warn(f'joint_states: {error}', throttle_duration_sec=1.0)
+            return
+        now = self._now()
+        self.position = position
+        self.supervisor.feedback(now)
+        self._control(now, position, conversions.time_to_ns(msg.header.stamp))
+
+    def _control(self, now, position, source_ns):
+        """One step: the supervisor decides, the law runs or duty 0 goes out."""
+        decision = self.supervisor.step(now)
+        out = None
+        if decision.run_controller:
+            if decision.reset_controller:
+                self.controller.reset(position, source_ns * 1e-9)
+            out = self.controller.update(source_ns * 1e-9, position, decision.reference,
+                                         self.supply_voltage)
+        duty = out.duty if out is not None else 0.0
+        stamp_ns = self.get_clock().now().nanoseconds
+        self.heater_pub.publish(conversions.heater_command_to_ros(stamp_ns, duty, source_ns))
+        self.last_state = conversions.controller_state_to_ros(
+            self.parameters.config.joint_name, self.parameters.config.algorithm, stamp_ns,
+            decision.mode.value, position, out, decision.reference)
+        self.state_pub.publish(self.last_state)
+
+    def watchdog(self):
+        """Turn the heater off when joint_states have stopped (no message drives _control)."""
+        now = self._now()
+        if self.supervisor.step(now).mode == Mode.FAULT and math.isfinite(self.position):
+            self._control(now, self.position, 0)
+
+    def _on_enable(self, request, response):
+        now = self._now()
+        if request.data:
+            self.supervisor.enable(now)
+        else:
+            self.supervisor.disable(now)
+        response.success = True
+        response.message = 'enabled' if request.data else 'disabled: heater off'
+        self.get_logger().info(response.message)
+        if not request.data and math.isfinite(self.position):
+            self._control(now, self.position, 0)
+        return response
+
+    def _publish_diagnostics(self):
+        cfg = self.parameters.config
+        mode = self.supervisor.mode
+        level = DiagnosticStatus.ERROR if mode == Mode.FAULT else DiagnosticStatus.OK
+        s = self.last_state
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [conversions.diagnostic_status(
+            f'{self.get_fully_qualified_name()}: position control', cfg.joint_name, level,
+            mode.name.lower(), {
+                'algorithm': cfg.algorithm,
+                'reference (rad)': s.reference if s else math.nan,
+                'position (rad)': self.position,
+                'error (rad)': s.error if s else math.nan,
+                'duty': s.duty if s else 0.0,
+                'saturated': s.saturated if s else False,
+                'supply voltage (V)': self.supply_voltage,
+                'commands refused': self.refused,
+            })]
+        self.diagnostics_pub.publish(array)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = ControllerNode()
+        spin_ticked(node, node.WATCHDOG_PERIOD, node.watchdog, node.fast_subscriptions)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except BowdenServoError as error:
+        rclpy.logging.get_logger('controller').fatal(str(error))
+        raise SystemExit(1)
+    finally:
+        if node is not None:
+            if rclpy.ok():
+                # The safe state on the way out: heater off.
+                node.heater_pub.publish(conversions.heater_command_to_ros(
+                    node.get_clock().now().nanoseconds, 0.0))
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

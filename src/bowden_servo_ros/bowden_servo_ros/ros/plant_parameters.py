@@ -1,0 +1,68 @@
+"""Parameter specs of the plant model and the potentiometer, shared by the nodes that hold them.
+
+The simulator declares them as ``plant.*`` (the device it simulates), the controller as
+``model.*`` (the device its design assumes); the defaults are the core dataclasses' own.
+"""
+
+from dataclasses import fields
+
+from bowden_servo_ros.core.plant import PlantParameters, PotentiometerParameters
+from bowden_servo_ros.ros.parameters import ParameterSpec
+
+# Unit and meaning of each plant parameter; the defaults are PlantParameters'.
+PLANT_DOCS = {
+    'wire_diameter': ('m', 'NiTi wire diameter'),
+    'wire_length': ('m', 'Active wire length, inside the tube'),
+    'wire_density': ('kg/m^3', 'NiTi density'),
+    'wire_specific_heat': ('J/(kg K)', 'NiTi specific heat'),
+    'latent_heat': ('J/kg', 'Latent heat of the transformation'),
+    'resistivity_martensite': ('ohm m', 'Resistivity, martensite'),
+    'resistivity_austenite': ('ohm m', 'Resistivity, austenite'),
+    'youngs_modulus_martensite': ('Pa', "Young's modulus, martensite"),
+    'youngs_modulus_austenite': ('Pa', "Young's modulus, austenite"),
+    'recoverable_strain': ('1', 'Reliable recoverable strain eps_L'),
+    'austenite_centre_temperature': ('degC', 'C_A: centre of the M->A transformation'),
+    'martensite_centre_temperature': ('degC', 'C_M: centre of the A->M transformation'),
+    'transformation_steepness': ('1/K', 'k: steepness of the logistic phase kinetics'),
+    'has_tube': ('', 'True: wire in the PTFE Bowden tube; false: bare wire in still air'),
+    'tube_outer_diameter': ('m', 'PTFE tube outer diameter'),
+    'tube_inner_diameter': ('m', 'PTFE tube inner diameter'),
+    'tube_density': ('kg/m^3', 'PTFE density'),
+    'tube_specific_heat': ('J/(kg K)', 'PTFE specific heat'),
+    'heat_transfer_coefficient': ('W/(m^2 K)', 'h on the tube outer surface'),
+    'bare_wire_heat_transfer_coefficient': ('W/(m^2 K)', 'h on the bare wire surface'),
+    'ambient_temperature': ('degC', 'Ambient temperature T_inf'),
+    'supply_voltage': ('V', 'Heater supply voltage'),
+    'effective_mass': ('kg', 'Rocker and horn inertia seen at the wire end'),
+    'damping': ('N s/m', 'Viscous damping at the wire end'),
+    'antagonist_preload': ('N', 'Antagonist band force at zero contraction'),
+    'antagonist_stiffness': ('N/m', 'Antagonist band rate (slightly negative)'),
+    'load_torque': ('N m', 'External load torque, positive opposes heating'),
+    'angle_at_rest': ('rad', 'Rocker angle at zero contraction'),
+    'stroke_angle': ('rad', 'Rocker swing for the full stroke'),
+}
+POTENTIOMETER_DOCS = {
+    'resolution_bits': ('bit', 'ADC resolution after oversampling'),
+    'electrical_travel': ('rad', 'Potentiometer angle over the full ADC range'),
+    'counts_at_zero': ('counts', 'Reading at joint angle 0'),
+    'gain_error': ('1', 'Relative error of the counts per rad'),
+    'noise_counts': ('counts', 'Standard deviation of the reading noise'),
+    'direction': ('', 'Wiring of the track ends: +1 or -1'),
+}
+
+
+def _group_specs(prefix, dataclass_type, docs, live):
+    defaults = dataclass_type()
+    return [ParameterSpec(f'{prefix}.{f.name}', getattr(defaults, f.name), docs[f.name][1],
+                          unit=docs[f.name][0], read_only=f.name not in live)
+            for f in fields(dataclass_type)]
+
+
+def plant_specs(prefix, live=()):
+    """Specs of every `PlantParameters` field as ``<prefix>.<field>``; ``live`` ones writable."""
+    return _group_specs(prefix, PlantParameters, PLANT_DOCS, live)
+
+
+def potentiometer_specs(prefix):
+    """Specs of every `PotentiometerParameters` field as ``<prefix>.<field>``, read-only."""
+    return _group_specs(prefix, PotentiometerParameters, POTENTIOMETER_DOCS, ())

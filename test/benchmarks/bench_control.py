@@ -1,0 +1,271 @@
+"""Benchmark (prints numbers, not a test): SMC vs PID vs the bang-bang limit on the paper's device.
+
+The controller reads the simulated potentiometer (12 bit over 340 deg, 0.5 count noise) at
+200 Hz; the plant runs at 1 kHz. Figures per move: 2 % settling time up and down (and its ratio
+to the bang-bang limit from the same plant state), overshoot, steady-state error of the true
+angle, RMS and max tracking error, duty total variation per second, heating energy. Then the
+closed-loop bandwidth (the paper's 70 % swing measure) and robustness on perturbed plants.
+
+Usage: ``bench_control.py [--quick] [--plants N] [--seed S]``.
+"""
+
+import argparse
+import math
+import pathlib
+import random
+import sys
+import time
+
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1] / 'src/bowden_servo_ros'))
+
+from bowden_servo_ros.core import metrics  # noqa: E402
+from bowden_servo_ros.core.closed_loop import simulate, step_metrics  # noqa: E402
+from bowden_servo_ros.core.control import ControllerConfig, make_controller  # noqa: E402
+from bowden_servo_ros.core.moves import Move, sine_move, standard_moves  # noqa: E402
+from bowden_servo_ros.core.plant import PlantParameters  # noqa: E402
+
+RATED_TORQUE = 49e-3          # N m, the paper's output torque with no antagonist
+OPEN_LOOP_PAPER = 0.10        # Hz, the paper's open-loop 70 % figure for the tube
+DEG = math.degrees
+
+
+def _fmt(value, digits=2):
+    return 'nan' if not math.isfinite(value) else f'{value:.{digits}f}'
+
+
+def move_figures(move, trace):
+    """Scored figures of one run (deg, s, J)."""
+    m = trace.window(move.lead_in, move.duration)
+    t, r, a = trace.times[m], trace.reference[m], trace.angle[m]
+    fig = {
+        'rms': DEG(metrics.rms_error(r, a)),
+        'max': DEG(metrics.max_error(r, a)),
+        'tv': metrics.duty_variation_rate(t, trace.duty[m]),
+        'energy': metrics.heating_energy(t, trace.power[m]),
+        'rows': [],
+    }
+    if not move.is_sine:
+        fig['rows'] = step_metrics(move, trace)
+    return fig
+
+
+def summarise_steps(rows):
+    """Worst figures per direction: settling (s), ratio to the limit, overshoot, error (deg)."""
+    out = {}
+    for direction in ('up', 'down'):
+        sel = [r for r in rows if r['direction'] == direction]
+        if not sel:
+            continue
+        settle = [r['settling'] for r in sel]
+        ratios = [r['settling'] / r['limit'] if r['limit'] and math.isfinite(r['limit'])
+                  else math.nan for r in sel]
+        out[direction] = {
+            'settle': max(settle) if all(map(math.isfinite, settle)) else math.nan,
+            'ratio': max(ratios) if all(map(math.isfinite, ratios)) else math.nan,
+            'limit': max(r['limit'] for r in sel),
+            'unsettled': sum(not math.isfinite(s) for s in settle),
+        }
+    out['overshoot'] = DEG(max(r['overshoot'] for r in rows))
+    out['steady'] = DEG(max(abs(r['steady_state']) for r in rows))
+    return out
+
+
+def bench_moves(cfg, seed):
+    print('== moves on the nominal device (tube, 10 V, 22 degC) ==')
+    print('settle = worst 2 % settling time s (x = worst ratio to the bang-bang limit from the '
+          'same state, ! = n segments never settled); ov, ss = worst overshoot and |steady-state '
+          'error| deg; rms, max deg; tv = duty variation 1/s; E = heating energy J')
+    results = {}
+    for move in standard_moves():
+        names = ('smc', 'pid') if move.is_sine else ('smc', 'pid', 'bangbang')
+        for name in names:
+            ctl = 'bangbang' if name == 'bangbang' else make_controller(name, cfg)
+            trace = simulate(move, ctl, seed=seed, limits=(name != 'bangbang'
+                                                           and not move.is_sine))
+            fig = move_figures(move, trace)
+            results[(move.name, name)] = fig
+            line = f'{move.name:24} {name:8} rms {fig["rms"]:5.2f} max {fig["max"]:5.2f} ' \
+                   f'tv {fig["tv"]:5.2f} E {fig["energy"]:5.0f}'
+            if fig['rows']:
+                s = summarise_steps(fig['rows'])
+                fig['summary'] = s
+                for direction in ('up', 'down'):
+                    if direction in s:
+                        d = s[direction]
+                        bang = ' ' * 7 if name == 'bangbang' else f' x{_fmt(d["ratio"], 1):>5}'
+                        flag = f'!{d["unsettled"]}' if d['unsettled'] else '  '
+                        line += f' | {direction:4} {_fmt(d["settle"]):>5}{bang}{flag}'
+                line += f' | ov {s["overshoot"]:4.2f} ss {s["steady"]:4.2f}'
+            print(line, flush=True)
+    return results
+
+
+def check_goals(results):
+    print('\n== goals ==')
+    steps = [k for k in results if 'summary' in results[k] and k[1] != 'bangbang']
+    for name in ('smc', 'pid'):
+        mine = [results[k]['summary'] for k in steps if k[1] == name]
+        ov = max(s['overshoot'] for s in mine)
+        ss = max(s['steady'] for s in mine)
+        ratios = [s[d]['ratio'] for s in mine for d in ('up', 'down') if d in s]
+        worst = max(ratios) if all(map(math.isfinite, ratios)) else math.nan
+        ok = sum(1 for r in ratios if math.isfinite(r) and r <= 1.3)
+        print(f'{name}: overshoot < 1 deg: {ov:.2f} -> {"met" if ov < 1.0 else "NOT met"}; '
+              f'steady-state < 0.5 deg: {ss:.2f} -> {"met" if ss < 0.5 else "NOT met"}; '
+              f'settling <= 1.3x limit: {ok}/{len(ratios)} directions, worst x{_fmt(worst, 1)} '
+              f'-> {"met" if ok == len(ratios) else "NOT met"}')
+    for move in standard_moves():
+        if move.is_sine:
+            smc = results[(move.name, 'smc')]['rms']
+            pid = results[(move.name, 'pid')]['rms']
+            gain = 1.0 - smc / pid
+            print(f'{move.name}: RMS smc {smc:.2f} vs pid {pid:.2f} deg: {100 * gain:.0f} % '
+                  f'lower -> {"met" if gain >= 0.25 else "NOT met"} (goal 25 %)')
+
+
+def swing_ratio(cfg, name, frequency, seed):
+    move = sine_move(frequency, cycles=4.0)
+    trace = simulate(move, make_controller(name, cfg), seed=seed)
+    t0 = move.duration - 2.0 / frequency
+    m = trace.window(t0, move.duration)
+    return metrics.swing_ratio(trace.angle[m], trace.reference[m])
+
+
+def bandwidth(cfg, name, seed, iterations):
+    """Frequency (Hz) where the tracked swing of a +/-20 deg sine falls to 70 %."""
+    low, high = 0.03, 1.0
+    r_low, r_high = swing_ratio(cfg, name, low, seed), swing_ratio(cfg, name, high, seed)
+    if r_low < 0.7 or r_high >= 0.7:
+        return math.nan
+    for _ in range(iterations):
+        mid = math.sqrt(low * high)
+        r = swing_ratio(cfg, name, mid, seed)
+        if r >= 0.7:
+            low, r_low = mid, r
+        else:
+            high, r_high = mid, r
+    return low * (high / low) ** ((r_low - 0.7) / (r_low - r_high))
+
+
+def open_loop_figure():
+    """The model's own open-loop 70 % frequency (characterisation module), else the paper's."""
+    try:
+        from bowden_servo_ros.core.characterisation import tracking_frequency
+        return tracking_frequency(PlantParameters(), iterations=4).frequency, 'model'
+    except Exception as error:  # another engineer's module: do not let it stop the bench
+        return OPEN_LOOP_PAPER, f'paper ({type(error).__name__})'
+
+
+def bench_bandwidth(cfg, seed, quick):
+    print('\n== closed-loop bandwidth (70 % of a +/-20 deg swing) ==')
+    iterations = 4 if quick else 6
+    open_loop, source = open_loop_figure()
+    print(f'open loop: {open_loop:.3f} Hz ({source}); goal >= 2x = {2 * open_loop:.3f} Hz')
+    for name in ('smc', 'pid'):
+        f = bandwidth(cfg, name, seed, iterations)
+        verdict = 'met' if math.isfinite(f) and f >= 2 * open_loop else 'NOT met'
+        print(f'{name}: {_fmt(f, 3)} Hz ({_fmt(f / open_loop, 1)}x open loop) -> {verdict}')
+    print('limit: every reversal of the sine needs the temperature to cross the hysteresis gap '
+          '(C_A - C_M) before the angle moves back; at the top the gap is crossed by passive '
+          'cooling, so the swing is cut as soon as a half period is comparable with that time')
+
+
+def perturbed(rng, base):
+    """One plant with the parameters drawn as issue 3 asks."""
+    def scale():
+        return rng.uniform(0.7, 1.3)
+    r = scale()
+    return base.with_values(
+        heat_transfer_coefficient=base.heat_transfer_coefficient * scale(),
+        latent_heat=base.latent_heat * scale(),
+        wire_density=base.wire_density * scale(),
+        tube_density=base.tube_density * scale(),
+        effective_mass=base.effective_mass * scale(),
+        resistivity_martensite=base.resistivity_martensite * r,
+        resistivity_austenite=base.resistivity_austenite * r,
+        ambient_temperature=rng.uniform(10.0, 40.0),
+        supply_voltage=rng.uniform(8.0, 12.0),
+        load_torque=rng.uniform(0.0, 0.2 * RATED_TORQUE))
+
+
+ROBUST_STEPS = Move('robustness steps', 0.0, tuple(
+    (7.0, math.radians(a)) for a in (15.0, -15.0, 5.0, 0.0)), lead_in=10.0)
+ROBUST_SINE = sine_move(0.1, cycles=2.0)
+
+
+def robust_run(cfg, name, params, seed):
+    """RMS (deg) over steps + sine, worst hold peak-to-peak and steady error (deg)."""
+    steps = simulate(ROBUST_STEPS, make_controller(name, cfg), params=params, seed=seed)
+    sine = simulate(ROBUST_SINE, make_controller(name, cfg), params=params, seed=seed)
+    sq, n = 0.0, 0
+    for move, trace in ((ROBUST_STEPS, steps), (ROBUST_SINE, sine)):
+        m = trace.window(move.lead_in, move.duration)
+        sq += float(((trace.angle[m] - trace.reference[m]) ** 2).sum())
+        n += int(m.sum())
+    cycle, steady = 0.0, 0.0
+    for t0, t1, _, target in ROBUST_STEPS.segment_bounds():
+        m = steps.window(t0, t1)
+        tail = steps.window(t1 - 3.0, t1)
+        around = steps.angle[tail].min() < target < steps.angle[tail].max()
+        if around:   # a slow one-sided approach is not a limit cycle
+            cycle = max(cycle, DEG(metrics.limit_cycle_amplitude(steps.times[m],
+                                                                 steps.angle[m])))
+        steady = max(steady, abs(DEG(metrics.steady_state_error(steps.times[m], steps.angle[m],
+                                                                target))))
+    return DEG(math.sqrt(sq / n)), cycle, steady
+
+
+def bench_robustness(cfg, plants, seed):
+    print(f'\n== robustness: {plants} perturbed plants (h, latent heat, masses, resistance '
+          f'+/-30 %; ambient 10-40 degC; supply 8-12 V; load 0-20 % of 49 N mm), controllers '
+          'tuned for the nominal plant ==')
+    rng = random.Random(seed)
+    base = PlantParameters()
+    nominal = {name: robust_run(cfg, name, base, seed)[0] for name in ('smc', 'pid')}
+    draws = [perturbed(rng, base) for _ in range(plants)]
+    for name in ('smc', 'pid'):
+        stable, ratios, worst = 0, [], None
+        for i, params in enumerate(draws):
+            rms, cycle, steady = robust_run(cfg, name, params, seed + i)
+            ok = math.isfinite(rms) and cycle <= 1.0 and steady <= 1.0
+            stable += ok
+            ratios.append(rms / nominal[name])
+            if worst is None or rms > worst[0]:
+                worst = (rms, cycle, steady, params)
+        ratios.sort()
+        median = ratios[len(ratios) // 2]
+        print(f'{name}: stable, no limit cycle above 1 deg about the target, steady error '
+              f'<= 1 deg 7 s after each step: '
+              f'{stable}/{plants}; RMS vs nominal ({nominal[name]:.2f} deg): median '
+              f'x{median:.2f}, worst x{ratios[-1]:.2f}')
+        rms, cycle, steady, p = worst
+        print(f'   worst plant: rms {rms:.2f} deg, hold p-p {cycle:.2f} deg, steady {steady:.2f} '
+              f'deg (h {p.heat_transfer_coefficient:.0f} W/m2K, ambient '
+              f'{p.ambient_temperature:.1f} degC, {p.supply_voltage:.1f} V, load '
+              f'{1e3 * p.load_torque:.1f} N mm)')
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--quick', action='store_true', help='fewer plants and bisections')
+    parser.add_argument('--plants', type=int, default=None, help='robustness plants (30)')
+    parser.add_argument('--seed', type=int, default=1)
+    args = parser.parse_args(argv)
+    plants = args.plants or (8 if args.quick else 30)
+    start = time.monotonic()
+    cfg = ControllerConfig()
+    smc = make_controller('smc', cfg)
+    print(f'SMC: alpha {smc.alpha:.2f} 1/s, gamma {smc.gamma:.1f} 1/s, k {smc.gain:.3f} W/(rad/s),'
+          f' observer {smc.observer_bandwidth:.1f} rad/s; PID: Kp {smc.design.pid_kp:.1f} W/rad, '
+          f'Ti {smc.design.pid_ti:.3f} s, Td {smc.design.pid_td:.4f} s\n')
+    results = bench_moves(cfg, args.seed)
+    check_goals(results)
+    bench_bandwidth(cfg, args.seed, args.quick)
+    bench_robustness(cfg, plants, args.seed)
+    print(f'\n({time.monotonic() - start:.0f} s)')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

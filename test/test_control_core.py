@@ -1,0 +1,228 @@
+"""The ROS-free controllers: interface, signs, saturation, anti-windup, resets, closed loop."""
+
+import math
+import random
+
+import pytest
+
+from bowden_servo_ros.core import metrics
+from bowden_servo_ros.core.bangbang import plan_move
+from bowden_servo_ros.core.closed_loop import simulate, step_metrics
+from bowden_servo_ros.core.control import (
+    ControllerConfig, ControlOutput, PidController, SlidingModeController, make_controller)
+from bowden_servo_ros.core.errors import ParameterError
+from bowden_servo_ros.core.lpv import HoldCurve
+from bowden_servo_ros.core.moves import Move
+from bowden_servo_ros.core.plant import PlantParameters, SmaServoPlant
+
+ALGORITHMS = ('smc', 'pid')
+DT = 0.005
+V = 10.0
+
+
+def run(ctl, n, position, reference, t0=0.0, voltage=V):
+    out = None
+    for k in range(1, n + 1):
+        out = ctl.update(t0 + k * DT, position, reference, voltage)
+    return out
+
+
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+def test_make_controller_and_output_shape(algorithm):
+    ctl = make_controller(algorithm, ControllerConfig())
+    assert isinstance(ctl, SlidingModeController if algorithm == 'smc' else PidController)
+    ctl.reset(0.0, 0.0)
+    out = ctl.update(DT, 0.0, 0.0, V)
+    assert isinstance(out, ControlOutput)
+    for name in ('duty', 'reference', 'position', 'error', 'error_rate', 'error_acceleration',
+                 'sliding_variable'):
+        assert math.isfinite(getattr(out, name))
+    assert isinstance(out.saturated, bool)
+
+
+def test_unknown_algorithm_is_refused():
+    with pytest.raises(ParameterError) as info:
+        make_controller('lqr')
+    assert info.value.name == 'algorithm'
+
+
+@pytest.mark.parametrize('changes', [
+    {'control_rate_hz': 0.0}, {'duty_max': 0.0}, {'duty_max': 1.5}, {'rate_loop_gain': 10.0},
+    {'sliding_bandwidth_rad_s': -1.0}, {'observer_bandwidth_rad_s': 1e5},
+    {'sliding_bandwidth_rad_s': 20.0, 'fast_root_rad_s': 5.0}, {'max_update_gap_s': 0.0},
+    {'duty_max': math.nan}, {'plant': 'tube'}, {'reference_feedforward': 1},
+    {'dead_zone_rad': 0.01, 'reversal_dead_zone_rad': 0.001},
+])
+def test_bad_configuration_is_refused(changes):
+    with pytest.raises(ParameterError):
+        ControllerConfig(**changes)
+
+
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+def test_sign_positive_error_heats_more(algorithm):
+    """Error = reference - position; a reference above the position asks for more heat."""
+    duties = {}
+    for sign in (1, -1):
+        ctl = make_controller(algorithm)
+        ctl.reset(0.0, 0.0)
+        out = run(ctl, 3, 0.0, sign * math.radians(2.0))
+        assert math.copysign(1.0, out.error) == sign
+        duties[sign] = out.duty
+    assert duties[1] > duties[-1]
+
+
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+def test_bumpless_start_from_the_measured_position(algorithm):
+    """Reset at a position and hold it: the duty starts at the model's hold duty, no kick."""
+    cfg = ControllerConfig()
+    curve = HoldCurve.of(cfg.plant)
+    position = math.radians(12.0)
+    ctl = make_controller(algorithm, cfg)
+    ctl.reset(position, 3.0)
+    out = ctl.update(3.0 + DT, position, position, V)
+    expected = curve.hold_power(position) * curve.resistance_at(position) / V ** 2
+    assert out.duty == pytest.approx(expected, rel=1e-6)
+    assert out.error == pytest.approx(0.0, abs=1e-12)
+    assert out.error_rate == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+def test_saturation_and_duty_limits(algorithm):
+    cfg = ControllerConfig(duty_max=0.6)
+    ctl = make_controller(algorithm, cfg)
+    ctl.reset(0.0, 0.0)
+    out = run(ctl, 20, 0.0, math.radians(40.0))
+    assert out.duty == pytest.approx(0.6) and out.saturated
+    out = run(ctl, 20, math.radians(40.0), 0.0, t0=20 * DT)
+    assert out.duty == 0.0 and out.saturated
+
+
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+def test_no_windup_after_long_saturation(algorithm):
+    """Minutes of full heat against an unreachable reference, then the angle is past it:
+    the heater goes off at once instead of unwinding an integral."""
+    ctl = make_controller(algorithm)
+    ctl.reset(0.0, 0.0)
+    run(ctl, 24000, 0.0, math.radians(45.0))            # 120 s saturated
+    out = run(ctl, 4, math.radians(30.0), math.radians(10.0), t0=24000 * DT)
+    assert out.duty == 0.0
+
+
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+def test_duty_always_within_limits(algorithm):
+    rng = random.Random(7)
+    ctl = make_controller(algorithm, ControllerConfig(duty_max=0.8))
+    ctl.reset(0.0, 0.0)
+    t = 0.0
+    for _ in range(3000):
+        t += rng.choice((DT, DT, DT, 0.0, 0.02, -0.5)) if rng.random() < 0.05 else DT
+        out = ctl.update(t, rng.uniform(-1.0, 1.0), rng.uniform(-0.8, 0.8),
+                         rng.choice((V, 8.0, 12.0, 0.0, math.nan)))
+        assert 0.0 <= out.duty <= 0.8
+
+
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+def test_duty_scales_with_supply_voltage_and_stops_without_it(algorithm):
+    duties = {}
+    for voltage in (8.0, 12.0):
+        ctl = make_controller(algorithm)
+        ctl.reset(0.1, 0.0)
+        duties[voltage] = run(ctl, 2, 0.1, 0.1, voltage=voltage).duty
+    assert duties[8.0] / duties[12.0] == pytest.approx((12.0 / 8.0) ** 2, rel=1e-6)
+    ctl = make_controller(algorithm)
+    ctl.reset(0.0, 0.0)
+    for voltage in (0.0, math.nan):
+        out = run(ctl, 2, 0.0, 0.3, voltage=voltage)
+        assert out.duty == 0.0 and out.saturated
+
+
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+def test_backwards_time_resets(algorithm):
+    """A bag replayed in a loop: the first update after the jump equals a fresh start."""
+    ctl = make_controller(algorithm)
+    ctl.reset(0.0, 100.0)
+    run(ctl, 400, 0.05, 0.3, t0=100.0)
+    jumped = ctl.update(1.0, 0.2, 0.2, V)
+    fresh = make_controller(algorithm)
+    fresh.reset(0.2, 1.0)
+    assert jumped == fresh.update(1.0, 0.2, 0.2, V)
+    assert run(ctl, 3, 0.2, 0.2, t0=1.0) == run(fresh, 3, 0.2, 0.2, t0=1.0)
+
+
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+def test_first_update_without_reset_and_repeated_time(algorithm):
+    ctl = make_controller(algorithm)
+    first = ctl.update(5.0, 0.1, 0.1, V)
+    assert first.error == pytest.approx(0.0) and first.error_rate == 0.0
+    assert ctl.update(5.0, 0.3, 0.4, V) is first    # no time passed: nothing new
+    assert ctl.update(5.0 + 0.6, 0.1, 0.1, V).error_rate == 0.0   # stale gap: reset
+
+
+def test_step_reference_has_no_derivative_kick():
+    ctl = make_controller('smc')
+    ctl.reset(0.0, 0.0)
+    run(ctl, 10, 0.0, 0.0)
+    out = ctl.update(11 * DT, 0.0, math.radians(10.0), V)
+    assert out.error_rate == pytest.approx(0.0, abs=1e-6)
+
+
+def test_ramp_reference_is_fed_forward():
+    ctl = make_controller('smc')
+    ctl.reset(0.0, 0.0)
+    rate = math.radians(20.0)
+    out = None
+    for k in range(1, 200):
+        out = ctl.update(k * DT, 0.0, rate * k * DT, V)
+    assert out.error_rate == pytest.approx(rate, rel=0.02)
+
+
+@pytest.mark.parametrize('seed', [1, 2])
+def test_closed_loop_reaches_a_10_deg_step(seed):
+    """SMC on the plant through the potentiometer: within 0.5 deg, no overshoot above 1 deg."""
+    move = Move('10 deg', 0.0, ((5.0, math.radians(10.0)),), lead_in=6.0)
+    trace = simulate(move, make_controller('smc'), seed=seed)
+    row = step_metrics(move, trace)[0]
+    assert abs(row['steady_state']) < math.radians(0.5)
+    assert row['overshoot'] < math.radians(1.0)
+    m = trace.window(move.duration - 1.0, move.duration)
+    assert metrics.max_error(trace.reference[m], trace.angle[m]) < math.radians(0.5)
+
+
+def test_closed_loop_pid_stays_bounded():
+    move = Move('10 deg', 0.0, ((5.0, math.radians(10.0)),), lead_in=6.0)
+    trace = simulate(move, make_controller('pid'), seed=3)
+    m = trace.window(move.lead_in + 2.0, move.duration)
+    assert metrics.max_error(trace.reference[m], trace.angle[m]) < math.radians(6.0)
+
+
+def test_bang_bang_limit_is_faster_than_any_controller():
+    plant = SmaServoPlant(PlantParameters())
+    target = math.radians(-20.0)
+    plan = plan_move(plant, target)
+    assert plan.reachable and plan.actuation == 1.0
+    move = Move('-20 deg', target, ((4.0, target),), lead_in=0.0)
+    limit = simulate(move, 'bangbang')
+    smc = simulate(move, make_controller('smc'), seed=4)
+    t_limit = metrics.settling_time(limit.times, limit.angle, target, target - plant.angle)
+    t_smc = metrics.settling_time(smc.times, smc.angle, target, target - plant.angle)
+    assert abs(limit.angle[-1] - target) < math.radians(0.3)
+    assert t_limit <= t_smc
+
+
+def test_unreachable_target_has_no_plan():
+    plant = SmaServoPlant(PlantParameters())
+    assert not plan_move(plant, math.radians(80.0), horizon=2.0).reachable
+
+
+def test_metrics_on_a_synthetic_trace():
+    times = [0.01 * k for k in range(301)]
+    angle = [1.0 - math.exp(-t / 0.2) * math.cos(20.0 * t) for t in times]
+    ts = metrics.settling_time(times, angle, 1.0, 1.0)
+    assert 0.5 < ts < 1.0
+    assert metrics.overshoot(angle, 1.0, 0.0) > 0.0
+    assert metrics.overshoot([0.0, 0.5, 0.9], 1.0, 0.0) == 0.0
+    assert metrics.settling_time(times, [0.0] * 301, 1.0, 1.0) != metrics.settling_time(
+        times, [1.0] * 301, 1.0, 1.0)
+    assert metrics.heating_energy([0.0, 1.0, 2.0], [3.0, 3.0, 0.0]) == pytest.approx(6.0)
+    assert metrics.duty_variation_rate([0.0, 1.0, 2.0], [0.0, 1.0, 0.0]) == pytest.approx(1.0)
+    assert metrics.swing_ratio([-0.5, 0.5], [-1.0, 1.0]) == pytest.approx(0.5)

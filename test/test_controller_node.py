@@ -1,0 +1,152 @@
+"""The controller node across processes: it moves the simulated servo, times out, disables."""
+
+import math
+
+from diagnostic_msgs.msg import DiagnosticArray
+
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool
+
+from bowden_servo_msgs.msg import ControllerState, HeaterCommand
+
+from conftest import executable, TOP
+
+NS = '/ctl_test'
+TIME_SCALE = 4.0   # the simulator publishes /clock; the controller runs on sim time
+# Sim seconds the benchmark measured for the move from rest (-48 deg) to 0 deg: 2.4 s.
+MOVE_TIME = 2.4
+
+
+def start_pair(process, *controller_args):
+    sim = process([executable('simulator'), '--ros-args', '--params-file',
+                   TOP / 'config/simulator.yaml', '-r', f'__ns:={NS}', '-p',
+                   f'time_scale:={TIME_SCALE}'])
+    ctl = process([executable('controller'), '--ros-args', '--params-file',
+                   TOP / 'config/controller.yaml', '-r', f'__ns:={NS}', '-p',
+                   'use_sim_time:=true', *controller_args])
+    return sim, ctl
+
+
+class Loop:
+    """The test's side of the graph: commands out, states in, sim time from /clock."""
+
+    def __init__(self, ros):
+        self.ros = ros
+        self.node = ros.node('controller_test', parameter_overrides=[
+            Parameter('use_sim_time', value=True)])
+        self.joint, self.state, self.heater = [], [], []
+        self.node.create_subscription(JointState, f'{NS}/joint_states', self.joint.append,
+                                      qos_profile_sensor_data)
+        self.node.create_subscription(ControllerState, f'{NS}/controller/state',
+                                      self.state.append, 10)
+        self.node.create_subscription(HeaterCommand, f'{NS}/servo/heater_command',
+                                      self.heater.append, 10)
+        self.pub = self.node.create_publisher(JointState, f'{NS}/joint_command', 10)
+        self.target = None
+        self.timer = self.node.create_timer(0.05, self._send)
+        assert ros.spin_until(lambda: self.state and self.heater and self.joint
+                              and self.pub.get_subscription_count(), 30)
+
+    def _send(self):
+        if self.target is not None:
+            self.pub.publish(JointState(name=['servo_joint'], position=[self.target]))
+
+    def sim_time(self):
+        return self.node.get_clock().now().nanoseconds * 1e-9
+
+    def angle(self):
+        return self.joint[-1].position[0]
+
+
+def test_a_joint_command_moves_the_servo_to_the_target(ros, process):
+    sim, ctl = start_pair(process, '-p', 'command_timeout:=1.0')
+    loop = Loop(ros)
+    assert loop.state[-1].mode == ControllerState.MODE_IDLE
+    assert loop.heater[-1].duty == 0.0, 'no command yet: heater off'
+    start = loop.sim_time()
+    loop.target = 0.0
+    assert ros.spin_until(lambda: abs(loop.angle()) < math.radians(0.5), 60)
+    elapsed = loop.sim_time() - start
+    assert elapsed < 1.5 * MOVE_TIME, f'{elapsed:.2f} s of sim time'
+    assert loop.state[-1].mode == ControllerState.MODE_TRACKING
+    # It stays there: no limit cycle beyond 0.5 deg over the next 2 s.
+    hold_start = loop.sim_time()
+    ros.spin_until(lambda: loop.sim_time() > hold_start + 2.0, 30)
+    recent = [m.position[0] for m in loop.joint[-int(200 * 1.5):]]
+    assert max(abs(p) for p in recent) < math.radians(0.5)
+
+    # Commands stop: after command_timeout the controller relaxes, heater off, it falls.
+    loop.target = None
+    assert ros.spin_until(lambda: loop.state[-1].mode == ControllerState.MODE_RELAXED, 30)
+    assert ros.spin_until(lambda: loop.heater[-1].duty == 0.0, 5)
+    assert ros.spin_until(lambda: loop.angle() < math.radians(-10), 60)
+    assert ctl.stop() == 0 and sim.stop() == 0
+
+
+def test_bad_commands_are_refused_and_change_nothing(ros, process):
+    sim, ctl = start_pair(process, '-p', 'command_timeout:=0.0')
+    loop = Loop(ros)
+    loop.target = math.radians(10)
+    assert ros.spin_until(lambda: loop.state[-1].mode == ControllerState.MODE_TRACKING, 30)
+    loop.target = None
+    bad = [JointState(name=['servo_joint'], position=[math.nan]),
+           JointState(name=['servo_joint'], position=[math.inf]),
+           JointState(name=['servo_joint'], position=[math.radians(60)]),
+           JointState(name=['other_joint'], position=[0.2]),
+           JointState(name=['servo_joint', 'b'], position=[0.2])]
+    diagnostics = []
+    loop.node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
+    for msg in bad:
+        loop.pub.publish(msg)
+
+    def refused():
+        for array in diagnostics:
+            for status in array.status:
+                values = {kv.key: kv.value for kv in status.values}
+                if values.get('commands refused') == str(len(bad)):
+                    return True
+        return False
+
+    assert ros.spin_until(refused, 20), 'every bad command counted as refused'
+    # The warning is throttled: the first one is logged with its reason.
+    assert ctl.wait_for_line(lambda line: 'WARN' in line and 'not finite' in line, 5)
+    assert math.isclose(loop.state[-1].reference, math.radians(10))
+    assert loop.state[-1].mode == ControllerState.MODE_TRACKING
+
+
+def test_disable_sends_duty_zero_and_gains_are_validated(ros, process):
+    sim, ctl = start_pair(process)
+    loop = Loop(ros)
+    loop.target = math.radians(20)
+    assert ros.spin_until(lambda: loop.heater and loop.heater[-1].duty > 0.0, 30)
+    enable = loop.node.create_client(SetBool, f'{NS}/controller/enable')
+    assert ros.spin_until(enable.service_is_ready, 10)
+    future = enable.call_async(SetBool.Request(data=False))
+    assert ros.spin_until(future.done, 10) and future.result().success
+    assert ros.spin_until(lambda: loop.state[-1].mode == ControllerState.MODE_DISABLED, 10)
+    n = len(loop.heater)
+    ros.spin_until(lambda: len(loop.heater) > n + 50, 10)
+    assert all(m.duty == 0.0 for m in loop.heater[n + 2:]), 'disabled means duty 0'
+
+    params = loop.node.create_client(SetParameters, f'{NS}/controller/set_parameters')
+    assert ros.spin_until(params.service_is_ready, 10)
+
+    def set_values(**values):
+        future = params.call_async(SetParameters.Request(parameters=[
+            Parameter(k.replace('__', '.'), value=v).to_parameter_msg()
+            for k, v in values.items()]))
+        assert ros.spin_until(future.done, 10)
+        return future.result().results[0]
+
+    refused = set_values(gains__rate_loop_gain=5.0)
+    assert not refused.successful and 'range' in refused.reason.lower()
+    assert set_values(gains__sliding_bandwidth=50.0).successful
+    refused = set_values(gains__fast_root=20.0)
+    assert not refused.successful and 'fast_root' in refused.reason
+    refused = set_values(algorithm='bang')
+    assert not refused.successful and 'smc' in refused.reason
+    assert set_values(gains__sliding_bandwidth=8.0).successful
+    assert ctl.wait_for_line(lambda line: 'alpha 8 1/s' in line, 10), ctl.output()

@@ -1,0 +1,158 @@
+"""LPV snapshots and the design drawn from them: signs, orders, and consistency with the plant."""
+
+import math
+
+import numpy as np
+import pytest
+
+from bowden_servo_ros.core.lpv import (
+    HoldCurve, design_controller, linearise, lpv_table, relative_degree, snapshot)
+from bowden_servo_ros.core.plant import (
+    COOLING, DerivedConstants, HEATING, PlantParameters, SmaServoPlant)
+from bowden_servo_ros.tools import lpv_table as lpv_tool
+
+TUBE = PlantParameters()
+BARE = PlantParameters(has_tube=False)
+
+
+@pytest.fixture(scope='module', params=[TUBE, BARE], ids=['tube', 'bare'])
+def table(request):
+    return request.param, lpv_table(request.param)
+
+
+def test_thermal_pole_is_dominant_and_stable(table):
+    params, rows = table
+    for s in rows:
+        assert s.thermal_pole < 0.0
+        for p in s.mechanical_poles:
+            assert p.real < 0.0
+            assert abs(p.real) > 100.0 * abs(s.thermal_pole)
+
+
+def test_latent_heat_slows_the_thermal_pole_by_c_eff(table):
+    params, rows = table
+    c = DerivedConstants.of(params)
+    for s in rows:
+        c_eff = c.heat_capacity_sensible + c.latent_heat_capacity * abs(s.xi_slope)
+        assert s.thermal_pole == pytest.approx(-c.conductance / c_eff, rel=1e-4)
+        assert s.latent_shift >= 1.0 - 1e-9
+    peak = max(rows, key=lambda s: abs(s.xi_slope))
+    assert peak.latent_shift > 1.1
+
+
+def test_bare_wire_feels_latent_heat_more_than_the_tube():
+    tube = max(s.latent_shift for s in lpv_table(TUBE))
+    bare = max(s.latent_shift for s in lpv_table(BARE))
+    assert bare > 2.0 * tube
+
+
+def test_relative_degree_is_three_inside_the_transformation(table):
+    params, rows = table
+    for s in rows:
+        assert s.relative_degree == (3 if s.xi_slope != 0.0 else 0)
+
+
+def test_heating_raises_the_angle(table):
+    params, rows = table
+    for s in rows:
+        if s.xi_slope != 0.0:
+            assert s.dc_gain > 0.0 and s.rate_gain > 0.0
+            assert s.heating_rate > 0.0 > s.cooling_rate
+
+
+def test_rate_gain_peaks_mid_transformation(table):
+    params, rows = table
+    heating = [s for s in rows if s.branch == 'heating']
+    gains = [s.rate_gain for s in heating]
+    best = heating[int(np.argmax(gains))].martensite_fraction
+    assert 0.25 <= best <= 0.75
+    assert gains[0] < 0.5 * max(gains) and gains[-1] < 0.5 * max(gains)
+
+
+def test_branches_are_separated_by_the_hysteresis_gap():
+    for xi in (0.1, 0.5, 0.9):
+        up = snapshot(TUBE, xi, HEATING)
+        down = snapshot(TUBE, xi, COOLING)
+        gap = TUBE.austenite_centre_temperature - TUBE.martensite_centre_temperature
+        assert up.temperature - down.temperature == pytest.approx(gap, abs=1e-6)
+        assert up.angle == pytest.approx(down.angle)
+
+
+def test_relative_degree_of_a_known_chain():
+    a = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [2.0, -3.0, -4.0]])
+    b = np.array([[1.0], [0.0], [0.0]])
+    c = np.array([[0.0, 1.0, 0.0]])
+    assert relative_degree(a, b, c) == 3
+    assert relative_degree(a, b, np.array([[1.0, 0.0, 0.0]])) == 1
+    assert relative_degree(a, np.zeros((3, 1)), c) == 0
+
+
+def test_quasi_static_rate_gain_matches_the_simulated_plant():
+    """Hold on the heating branch at mid-transformation, add 2 % duty: the angle rate agrees."""
+    s = snapshot(TUBE, 0.5, HEATING)
+    plant = SmaServoPlant(TUBE)
+    while plant.state.martensite_fraction > 0.5:
+        plant.step(1.0, 1e-4)
+    hold = (plant.constants.conductance
+            * (plant.state.temperature - TUBE.ambient_temperature)
+            * (0.5 * (plant.constants.resistance_martensite
+                      + plant.constants.resistance_austenite)) / TUBE.supply_voltage ** 2)
+    for _ in range(50):   # let the mechanics settle at a held temperature
+        plant.step(hold, 1e-3)
+    a0 = plant.angle
+    extra = 0.02
+    for _ in range(20):
+        plant.step(hold + extra, 1e-3)
+    rate = (plant.angle - a0) / 0.02
+    assert rate == pytest.approx(s.rate_gain * extra, rel=0.35)
+
+
+def test_linearisation_at_zero_duty_has_no_electrical_feedback():
+    s = snapshot(TUBE, 0.5, HEATING)
+    a, b, c = linearise(TUBE, 0.5, s.xi_slope, s.temperature, 0.0)
+    assert a[0, 0] == pytest.approx(s.thermal_pole)
+    assert b[0, 0] > 0.0 and b[1, 0] == 0.0 and b[2, 0] == 0.0
+
+
+@pytest.mark.parametrize('params', [TUBE, BARE], ids=['tube', 'bare'])
+def test_design_is_consistent(params):
+    d = design_controller(params, 200.0)
+    assert d.fast_root >= d.sliding_bandwidth > 0.0
+    assert d.sliding_bandwidth * d.loop_delay <= 0.25 + 1e-12
+    assert d.observer_bandwidth <= 0.5 / d.control_period
+    assert d.observer_bandwidth < d.slowest_mechanical_pole
+    assert d.sliding_bandwidth > 10.0 * abs(d.slowest_thermal_pole)
+    assert d.reversal_dead_zone > d.dead_zone > 0.0
+    assert d.gain * d.peak_rate_gain == pytest.approx(d.rate_loop_gain)
+    assert len(d.reasons) >= 6
+
+
+def test_design_follows_the_model():
+    """A stiffer plant (higher supply, so more angle rate per duty) gets a smaller power gain
+    in duty terms; the design is recomputed, not stored."""
+    low = design_controller(PlantParameters(supply_voltage=8.0))
+    high = design_controller(PlantParameters(supply_voltage=12.0))
+    assert high.peak_rate_gain_duty > low.peak_rate_gain_duty
+    assert high.peak_rate_gain == pytest.approx(low.peak_rate_gain, rel=1e-6)
+
+
+def test_hold_curve_brackets_the_two_branches():
+    curve = HoldCurve.of(TUBE)
+    assert list(curve.angles) == sorted(curve.angles)
+    for a in np.linspace(-0.6, 0.6, 7):
+        h = np.interp(a, curve.angles, curve.power_heating)
+        c = np.interp(a, curve.angles, curve.power_cooling)
+        assert h > curve.hold_power(a) > c >= 0.0
+
+
+def test_lpv_table_command_prints_both_plants(capsys):
+    assert lpv_tool.main([]) == 0
+    out = capsys.readouterr().out
+    assert 'Bowden tube' in out and 'bare wire' in out
+    assert 'sliding bandwidth alpha' in out and 'relative degree' in out
+
+
+def test_lpv_table_command_refuses_bad_values(capsys):
+    assert lpv_tool.main(['--supply-voltage', '-3', '--tube-only']) == 2
+    assert 'supply_voltage' in capsys.readouterr().err
+    assert math.isfinite(design_controller().sliding_bandwidth)
