@@ -42,7 +42,7 @@ def test_every_node_starts_and_stops_on_sigint(process):
 
 
 def test_every_command_answers_help():
-    for name in set(console_scripts()) - set(NODES):
+    for name in sorted(set(console_scripts()) - set(NODES)):
         result = subprocess.run([executable(name), '--help'], capture_output=True, text=True,
                                 timeout=60)
         assert result.returncode == 0, result.stderr

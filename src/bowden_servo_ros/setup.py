@@ -33,6 +33,7 @@ setup(
             'controller = bowden_servo_ros.nodes.controller_node:main',
             'characterise = bowden_servo_ros.tools.characterise:main',
             'lpv_table = bowden_servo_ros.tools.lpv_table:main',
+            'servo_demo = bowden_servo_ros.tools.servo_demo:main',
             'mcu_emulator = bowden_servo_ros.tools.mcu_emulator:main',
         ],
     },

@@ -8,8 +8,10 @@ subscriptions, calls the tick at absolute deadlines, and lets the executor serve
 else (parameter services, slow timers) at ``service_period``.
 """
 
+from contextlib import ExitStack
 import time
 
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import SingleThreadedExecutor
 # The wait set is rclpy's own (rclpy.wait_for_message uses it the same way).
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -24,7 +26,7 @@ class TickStatistics:
         self.overruns = 0
 
 
-def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.02,
+def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
                 statistics=None):
     """Spin ``node``, calling ``tick()`` every ``period`` s of the monotonic clock.
 
@@ -36,7 +38,7 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.02,
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     statistics = statistics or TickStatistics()
-    wait_set = _rclpy.WaitSet(len(fast_subscriptions), 1, 0, 0, 0, 0, context.handle)
+    wait_set = _rclpy.WaitSet(len(fast_subscriptions) + 1, 1, 0, 0, 0, 0, context.handle)
     interrupt = SignalHandlerGuardCondition(context=context)
     try:
         now = time.monotonic()
@@ -56,18 +58,33 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.02,
                 executor.spin_once(timeout_sec=0.0)
                 next_service = now + service_period
                 continue
-            wait_set.clear_entities()
-            for sub in fast_subscriptions:
-                wait_set.add_subscription(sub.handle)
-            wait_set.add_guard_condition(interrupt.handle)
-            wait_set.wait(int(1e9 * (min(deadline, next_service) - now)))
-            ready = wait_set.get_ready_entities('subscription')
-            for sub in fast_subscriptions:
+            # Under use_sim_time the node's /clock subscription must keep up too, or every
+            # stamp the node takes lags the simulation.
+            clock_sub = getattr(node._time_source, '_clock_sub', None)
+            fast = list(fast_subscriptions) + ([clock_sub] if clock_sub is not None else [])
+            # Hold the handles (as rclpy's executor does) so that a shutdown from the signal
+            # handler cannot free them while the wait uses them.
+            with ExitStack() as held:
+                try:
+                    held.enter_context(context.handle)
+                except InvalidHandle:
+                    break   # shut down between the check and here
+                held.enter_context(interrupt.handle)
+                for sub in fast:
+                    held.enter_context(sub.handle)
+                wait_set.clear_entities()
+                for sub in fast:
+                    wait_set.add_subscription(sub.handle)
+                wait_set.add_guard_condition(interrupt.handle)
+                wait_set.wait(int(1e9 * (min(deadline, next_service) - now)))
+                ready = wait_set.get_ready_entities('subscription')
+            for sub in fast:
                 if sub.handle.pointer in ready:
                     with sub.handle:
                         taken = sub.handle.take_message(sub.msg_type, sub.raw)
                     if taken is not None:
                         sub.callback(taken[0])
     finally:
+        wait_set.destroy_when_not_in_use()
         interrupt.destroy()
         executor.remove_node(node)
