@@ -10,6 +10,9 @@ from conftest import TOP
 NODES = {
     'simulator': 'bowden_servo_ros.nodes.simulator_node',
     'controller': 'bowden_servo_ros.nodes.controller_node',
+    'hardware_interface': 'bowden_servo_ros.nodes.hardware_interface_node',
+    'bag_recorder': 'bowden_servo_ros.nodes.bag_recorder_node',
+    'bag_player': 'bowden_servo_ros.nodes.bag_player_node',
 }
 
 

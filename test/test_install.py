@@ -9,7 +9,10 @@ from ament_index_python.packages import get_package_share_directory
 
 from conftest import executable, TOP
 
-NODES = ['simulator', 'controller']
+NODES = ['simulator', 'controller', 'hardware_interface']
+# Nodes that need an argument to start (a bag to play, a directory to record to) are started
+# by their own tests.
+OTHER_NODES = ['bag_recorder', 'bag_player']
 
 
 def console_scripts():
@@ -42,7 +45,7 @@ def test_every_node_starts_and_stops_on_sigint(process):
 
 
 def test_every_command_answers_help():
-    for name in sorted(set(console_scripts()) - set(NODES)):
+    for name in sorted(set(console_scripts()) - set(NODES) - set(OTHER_NODES)):
         result = subprocess.run([executable(name), '--help'], capture_output=True, text=True,
                                 timeout=60)
         assert result.returncode == 0, result.stderr

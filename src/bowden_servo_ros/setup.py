@@ -35,6 +35,9 @@ setup(
             'lpv_table = bowden_servo_ros.tools.lpv_table:main',
             'servo_demo = bowden_servo_ros.tools.servo_demo:main',
             'mcu_emulator = bowden_servo_ros.tools.mcu_emulator:main',
+            'hardware_interface = bowden_servo_ros.nodes.hardware_interface_node:main',
+            'bag_recorder = bowden_servo_ros.nodes.bag_recorder_node:main',
+            'bag_player = bowden_servo_ros.nodes.bag_player_node:main',
         ],
     },
 )

@@ -6,7 +6,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 
-from bowden_servo_msgs.msg import ControllerState, HeaterCommand
+from bowden_servo_msgs.msg import ControllerState, HeaterCommand, ServoState
 
 from bowden_servo_ros.core.errors import CommandError
 
@@ -126,3 +126,58 @@ def _format(value):
     if isinstance(value, float):
         return f'{value:.6g}'
     return str(value)
+
+
+def servo_sample_to_ros(joint_name, stamp_ns, sample):
+    """Convert a `core.hardware_link.ServoSample` to bowden_servo_msgs/ServoState."""
+    msg = ServoState(joint_name=joint_name, potentiometer_counts=int(sample.pot_counts),
+                     potentiometer_full_scale=int(sample.pot_full_scale),
+                     position=float(sample.position), duty_applied=float(sample.duty_applied),
+                     duty_commanded=float(sample.duty_commanded),
+                     supply_voltage=float(sample.supply_voltage),
+                     heater_enabled=bool(sample.heater_enabled),
+                     fault_flags=int(sample.fault_flags))
+    msg.header.stamp = time_from_ns(stamp_ns)
+    return msg
+
+
+def link_health_values(health):
+    """Return a `core.hardware_link.LinkHealth` as DiagnosticStatus values, units in keys."""
+    from bowden_servo_ros.core.hardware_link import fault_names
+    ms = 1e3
+    return {
+        'link state': health.state.value,
+        'port': health.port,
+        'firmware': health.firmware,
+        'feedback rate (Hz)': health.frame_rate,
+        'feedback frames': health.feedback_frames,
+        'lost frames': health.lost_frames,
+        'CRC errors': health.crc_errors,
+        'framing errors': health.framing_errors,
+        'format errors': health.format_errors,
+        'MCU rx errors': health.mcu_rx_errors,
+        'sessions': health.sessions,
+        'reconnects': health.reconnects,
+        'link losses (feedback timeouts)': health.link_losses,
+        'port failures': health.port_failures,
+        'MCU resets': health.mcu_resets,
+        'round-trip latency last (ms)': health.latency_last * ms,
+        'round-trip latency median (ms)': health.latency_median * ms,
+        'round-trip latency p99 (ms)': health.latency_p99 * ms,
+        'round-trip latency max (ms)': health.latency_max * ms,
+        'round-trip latency samples': health.latency_samples,
+        'thermal load (fraction of budget)': health.thermal_load,
+        'fault flags': health.fault_flags,
+        'faults': ' '.join(fault_names(health.fault_flags)) or 'none',
+        'watchdog trips': health.watchdog_trips,
+        'heater commands received': health.commands,
+        'heater command timeouts': health.command_timeouts,
+        'heater command age (s)': health.command_age,
+        'heating allowed': health.heating_allowed,
+        'heater enabled': health.heater_enabled,
+        'duty applied': health.duty_applied,
+        'duty commanded': health.duty_commanded,
+        'supply voltage (V)': health.supply_voltage,
+        'position (rad)': health.position,
+        'last error': health.last_error or 'none',
+    }

@@ -1,0 +1,53 @@
+# Parameters of the `hardware_interface` node: the real servo on its serial link
+# (firmware/PROTOCOL.md), a lifecycle node (configure, then activate).
+#   ros2 run bowden_servo_ros hardware_interface --ros-args \
+#     --params-file config/hardware_interface.yaml -p port:=/dev/serial/by-id/usb-...
+# Units are SI, angles in rad. Every value here is the declared default; "live" ones can be
+# set while the node runs, the others are read-only.
+hardware_interface:
+  ros__parameters:
+    joint_name: servo_joint          # shared by every node of one servo
+    # Your board's stable name: ls /dev/serial/by-id/ (a ttyACM number can change on replug).
+    port: /dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00
+    baud: 115200                     # bit/s, 8N1: what the firmware runs
+    feedback_rate: 200.0             # Hz, asked of the MCU (10-250, whole); joint_states and
+                                     # servo/state follow it; 200 Hz uses 44 % of the line
+    velocity_filter: 0.02            # s, live: low-pass on the differentiated angle; 1 count
+                                     # of pot noise is 0.3 rad/s raw at 200 Hz
+    diagnostics_period: 1.0          # s
+    timeouts:
+      handshake: 3.0                 # s of HELLOs: opening an Uno's port resets it and its
+                                     # bootloader takes 1-2 s before the firmware answers
+      feedback: 0.05                 # s, live: 10 missed frames at 200 Hz = link lost, heater
+                                     # off, new handshake (>= 2 feedback periods)
+      heater_command: 0.1            # s, live: an older servo/heater_command means duty 0;
+                                     # as the simulator's safety.command_timeout
+    reconnect:                       # reopening a failed (unplugged) port
+      backoff_min: 0.05              # s, first wait; it doubles after each failure ...
+      backoff_max: 0.5               # s, ... up to this, so a port that returns is back
+                                     # within ~0.5 s
+    mcu:                             # sent in SET_CONFIG at every handshake, and when changed
+      watchdog_timeout: 0.1          # s, live: the MCU cuts the heater when SET_DUTY stops
+                                     # this long (the host sends one at least every 25 ms)
+      duty_max: 1.0                  # live: duty cap; 1 as the controller and simulator
+                                     # assume, the thermal budget below guards the wire
+      thermal_budget: 2.0            # s at full duty, live: trip level of the MCU's leaky
+                                     # duty-time integral; counts duty, not power, so scale
+                                     # it with the supply (P = d V^2 / R): 2 s/6 s trips full
+                                     # duty after 2.4 s and allows 33 % sustained
+      thermal_tau: 6.0               # s, live: leak time constant, about the tube's thermal
+                                     # time constant (sma-device-facts: ~6 s)
+      pot_open_below: 16             # counts, live: below = POT_OPEN (wiper or track open)
+      pot_shorted_above: 4079        # counts, live: above = POT_SHORTED
+    limits:                          # live
+      position_min: -0.87            # rad (-50 deg): below, diagnostics warn (calibration?)
+      position_max: 0.87             # rad (+50 deg): no heating above; the stroke ends at
+                                     # +45 deg and more heat only strains the wire
+    calibration:                     # angle = direction (counts - zero_counts) / counts_per_radian
+      # These match the MCU emulator's potentiometer (mid-scale, 340 deg track, 12 bits).
+      # A REAL SERVO MUST BE CALIBRATED (procedure: core/hardware_link.py, Calibration).
+      # counts_per_radian 0 = not calibrated: the node configures but refuses to activate.
+      # Live while the node is not active.
+      zero_counts: 2048.0            # counts at joint angle 0 (mid-stroke)
+      counts_per_radian: 690.0771091355061  # counts/rad: 4095 / 340 deg
+      direction: 1                   # +1: counts rise with the angle; -1: they fall

@@ -1,0 +1,260 @@
+"""The `bag_player` node: plays a rosbag2 MCAP bag at its recorded timing, as raw CDR.
+
+Plays any rosbag2 MCAP bag (this stack's, ``ros2 bag``'s, rosbags' or mcap_ros2's): each
+message goes out when its receive (log) time comes, scaled by ``rate``, from a loop of its own
+that sleeps to each deadline (rclpy timers would add milliseconds of jitter). Each topic is
+published with the reliability and durability its publishers offered when it was recorded
+(rosbag2's rule: the recorded policies when all publishers agreed, else reliable and
+volatile), unless ``qos_overrides`` says otherwise. With ``clock`` > 0 it publishes the bag
+time on /clock, so nodes on use_sim_time follow the bag.
+
+With ``loop``, playback starts again from ``start_offset`` after the last message: bag time,
+message stamps and /clock jump back then, and nodes on sim time see time go backwards (rclpy
+clocks accept it; time-keyed buffers such as tf may need a reset). Services ``~/pause`` and
+``~/resume`` (std_srvs/Trigger); ``rate`` and ``loop`` can change while it plays. Without loop
+the node exits (status 0) after the last message.
+"""
+
+from dataclasses import dataclass
+import math
+import time
+
+import rclpy
+from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock as ClockMsg
+from std_srvs.srv import Trigger
+
+from bowden_servo_ros.core import bag
+from bowden_servo_ros.core.errors import BagError, BowdenServoError, ParameterError
+from bowden_servo_ros.nodes.bag_recorder_node import message_class, string_list, \
+    StringArraySpec
+from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
+
+# How often the executor serves services and parameters, s; and the gap before a message
+# deadline within which it does not, so as not to make that message late, s.
+SERVICE_PERIOD = 0.05
+SERVICE_GUARD = 0.002
+SERVICE_MAX_DELAY = 0.25
+# Lateness counted as late in the pass summary, s.
+LATE = 0.001
+
+SPECS = [
+    ParameterSpec('bag', '', 'Bag to play: a rosbag2 directory or one .mcap file',
+                  read_only=True),
+    ParameterSpec('rate', 1.0, 'Playback speed: bag seconds per wall second', '1', 0.1, 10.0),
+    ParameterSpec('loop', False, 'At the end play again from start_offset (bag time and '
+                  '/clock jump back)'),
+    ParameterSpec('start_offset', 0.0, 'Bag time skipped from the first message', 's', 0.0,
+                  1e9, read_only=True),
+    ParameterSpec('duration', 0.0, 'Bag time played from start_offset; 0 = to the end', 's',
+                  0.0, 1e9, read_only=True),
+    ParameterSpec('clock', 0.0, 'Rate of /clock carrying the bag time; 0 = no /clock', 'Hz',
+                  0.0, 1000.0, read_only=True),
+    StringArraySpec('topics', [], 'Topics to play: names or regular expressions on the '
+                    'recorded name; empty = all', read_only=True),
+    StringArraySpec('exclude_topics', [], 'Topics not to play: names or regular expressions',
+                    read_only=True),
+    StringArraySpec('remap', [], "Publish a recorded topic under another name: 'from:=to' "
+                    '(to may be relative to the namespace)', read_only=True),
+    StringArraySpec('qos_overrides', [], "QoS instead of the recorded one: 'TOPIC:reliability="
+                    "reliable|best_effort,durability=volatile|transient_local,depth=N'",
+                    read_only=True),
+    ParameterSpec('start_paused', False, 'Start paused (~/resume starts playing)',
+                  read_only=True),
+    ParameterSpec('delay', 0.0, 'Wait before the first message, for subscribers to connect',
+                  's', 0.0, 3600.0, read_only=True),
+]
+
+
+@dataclass(frozen=True)
+class PlayerConfig:
+    """The player's parameters, validated."""
+
+    bag: str
+    rate: float
+    loop: bool
+    start_offset: float
+    duration: float
+    clock: float
+    topics: tuple
+    exclude_topics: tuple
+    remap: dict
+    qos_overrides: dict
+    start_paused: bool
+    delay: float
+
+    @classmethod
+    def from_values(cls, values):
+        plain = dict(values)
+        for name in ('topics', 'exclude_topics', 'remap', 'qos_overrides'):
+            plain[name] = string_list(name, values[name])
+        if not plain['bag']:
+            raise ParameterError('bag', '', 'give a bag directory or an .mcap file')
+        bag.TopicSelection(plain['topics'], plain['exclude_topics'])
+        plain['remap'] = bag.parse_remaps(plain['remap'])
+        plain['qos_overrides'] = bag.parse_qos_overrides(plain['qos_overrides'])
+        return cls(**plain)
+
+
+def qos_to_rclpy(profile, override=None):
+    """bag.QosProfile (+ override {policy: value}) -> the rclpy profile to publish with."""
+    override = override or {}
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=override.get('depth', profile.depth),
+        reliability=ReliabilityPolicy[override.get('reliability',
+                                                   profile.reliability).upper()],
+        durability=DurabilityPolicy[override.get('durability', profile.durability).upper()])
+
+
+class BagPlayerNode(Node):
+    """Publishes the messages of a bag at their recorded timing."""
+
+    def __init__(self):
+        super().__init__('bag_player')
+        self.parameters = ParameterTable(self, SPECS, PlayerConfig.from_values,
+                                         self._apply_config)
+        cfg = self.parameters.config
+        self.reader = bag.BagReader(cfg.bag)
+        if not self.reader.complete:
+            self.get_logger().warn(f'{cfg.bag} was not closed (a crash?): playing what it '
+                                   'holds up to its last whole chunk')
+        selection = bag.TopicSelection(cfg.topics, cfg.exclude_topics)
+        self.publishers_by_topic = {}
+        for topic in self.reader.topics:
+            if not selection.matches(topic.name):
+                continue
+            try:
+                msg_type = message_class(topic.type)
+            except BagError as error:
+                self.get_logger().warn(f'not playing {topic.name}: {error}')
+                continue
+            name = cfg.remap.get(topic.name, topic.name)
+            override = cfg.qos_overrides.get(topic.name) or cfg.qos_overrides.get(name)
+            qos = qos_to_rclpy(bag.playback_qos(topic.offered_qos_profiles), override)
+            self.publishers_by_topic[topic.name] = self.create_publisher(
+                msg_type, name, qos,
+                event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+            self.get_logger().info(
+                f'playing {topic.name}' + (f' as {name}' if name != topic.name else '')
+                + f' ({topic.type}, {topic.message_count} messages, '
+                f'{qos.reliability.name.lower()}, {qos.durability.name.lower()})')
+        self.clock_pub = self.create_publisher(ClockMsg, '/clock', 10) if cfg.clock else None
+        self.start_ns = self.reader.start_time + int(round(cfg.start_offset * 1e9))
+        self.stop_ns = self.start_ns + int(round(cfg.duration * 1e9)) if cfg.duration \
+            else None
+        self.timeline = bag.PlaybackTimeline(self.start_ns, cfg.rate,
+                                             time.monotonic() + cfg.delay,
+                                             paused=cfg.start_paused)
+        self.create_service(Trigger, '~/pause', self._on_pause)
+        self.create_service(Trigger, '~/resume', self._on_resume)
+        self.played = 0
+        self.get_logger().info(
+            f'playing {cfg.bag}: {len(self.publishers_by_topic)} topic(s) at rate {cfg.rate}'
+            f'{", looping" if cfg.loop else ""}{", paused" if cfg.start_paused else ""}')
+
+    def _apply_config(self, cfg):
+        if cfg.rate != self.timeline.rate:
+            self.timeline.set_rate(cfg.rate, time.monotonic())
+
+    def _on_pause(self, request, response):
+        self.timeline.pause(time.monotonic())
+        response.success = True
+        response.message = 'paused'
+        return response
+
+    def _on_resume(self, request, response):
+        self.timeline.resume(time.monotonic())
+        response.success = True
+        response.message = 'playing'
+        return response
+
+    def play(self):
+        """Play the bag (again while ``loop``) until its end or shutdown."""
+        executor = SingleThreadedExecutor(context=self.context)
+        executor.add_node(self)
+        try:
+            while self.context.ok():
+                if not self._play_once(executor):
+                    self.get_logger().warn('nothing to play: no message of the selected '
+                                           'topics in the time range')
+                    return
+                if not (self.parameters.config.loop and self.context.ok()):
+                    return
+                self.timeline.restart(self.start_ns, time.monotonic())
+        finally:
+            executor.remove_node(self)
+
+    def _play_once(self, executor):
+        """Play from start_offset to the end or duration; False if there was nothing."""
+        context = self.context
+        timeline = self.timeline
+        publishers = self.publishers_by_topic
+        period = 1.0 / self.parameters.config.clock if self.clock_pub else math.inf
+        messages = self.reader.messages(topics=list(publishers), start_ns=self.start_ns,
+                                        stop_ns=self.stop_ns)
+        msg = next(messages, None)
+        if msg is None:
+            return False
+        count = late = 0
+        worst = 0.0
+        started = time.monotonic()
+        next_clock = started if self.clock_pub else math.inf
+        next_service = started
+        while msg is not None and context.ok():
+            now = time.monotonic()
+            due = timeline.due(msg.log_time)
+            if now >= due:
+                publishers[msg.topic].publish(msg.data)
+                lateness = now - due
+                count += 1
+                if lateness > LATE:
+                    late += 1
+                worst = max(worst, lateness)
+                msg = next(messages, None)
+                continue
+            if now >= next_clock:
+                self.clock_pub.publish(ClockMsg(clock=conversions.time_from_ns(
+                    timeline.bag_time(now))))
+                next_clock = max(next_clock + period, now)
+                continue
+            if now >= next_service and (due - now > SERVICE_GUARD
+                                        or now >= next_service + SERVICE_MAX_DELAY):
+                executor.spin_once(timeout_sec=0.0)
+                next_service = time.monotonic() + SERVICE_PERIOD
+                continue
+            wake = min(due, next_clock, next_service if due - now > SERVICE_GUARD else due)
+            time.sleep(max(0.0, min(wake, now + SERVICE_PERIOD) - now))
+        self.played += count
+        rclpy.logging.get_logger(f'{self.get_name()}.bag').info(
+            f'played {count} messages in {time.monotonic() - started:.3f} s; '
+            f'{late} later than {LATE * 1e3:.0f} ms, worst {worst * 1e3:.2f} ms')
+        return True
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    failed = False
+    try:
+        node = BagPlayerNode()
+        node.play()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except BowdenServoError as error:
+        rclpy.logging.get_logger('bag_player').fatal(str(error))
+        failed = True
+    finally:
+        if node is not None:
+            node.reader.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    if failed:
+        raise SystemExit(1)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,413 @@
+"""The `bag_recorder` node: records topics to a rosbag2 MCAP bag, as the raw CDR bytes.
+
+Records the stack's topics (resolved in the node's namespace) or those named or matched by
+``topics``, including topics that appear later (the graph is polled every
+``discovery_period``). Each message is stamped with its receive time from the middleware
+(system clock, ns since the epoch; the publisher's send time is kept as the MCAP publish time),
+as rosbag2 does. Services ``~/pause``, ``~/resume`` and ``~/split`` (std_srvs/Trigger).
+
+SIGINT or SIGTERM finishes the file (summary, indexes) and ``metadata.yaml``. A SIGKILL loses
+at most ``chunk_interval`` of messages: the rest of the file reads as it is. A disk error
+(full disk, file size limit, unwritable directory) is logged as FATAL with the path and the
+reason, recording stops and the node exits with status 1; the data written until then stays
+readable. Other nodes are not affected: they only lose a subscriber.
+"""
+
+from dataclasses import dataclass
+import importlib
+import json
+import math
+import pathlib
+import time
+
+from ament_index_python.packages import get_package_share_directory, PackageNotFoundError
+import rclpy
+from rclpy.callback_groups import CallbackGroup
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+# The wait set is rclpy's own (rclpy.wait_for_message and ros/spinning.py use it too).
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerGuardCondition
+from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
+from std_srvs.srv import Trigger
+
+from bowden_servo_ros.core import bag
+from bowden_servo_ros.core.errors import BagError, BowdenServoError, ParameterError
+from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
+
+# The stack's topics (README, topic contract); relative ones are resolved in the namespace.
+STACK_TOPICS = ('joint_command', 'joint_states', 'servo/heater_command', 'servo/state',
+                'controller/state', 'simulator/truth', '/diagnostics')
+# How often the executor serves services and parameters between messages, s.
+SERVICE_PERIOD = 0.05
+# Shortest time between two takes, s: messages that arrive meanwhile are taken together, so
+# at 5 kHz the loop wakes 200 times a second rather than once or twice per message. The
+# receive times come from the middleware, so the delay does not show in the bag.
+BATCH_PERIOD = 0.005
+
+
+class StringArraySpec(ParameterSpec):
+    """A string-array parameter whose default may be empty.
+
+    rclpy types an empty default as a byte array and would then refuse strings, so the
+    descriptor allows dynamic typing; the config builder checks the type instead.
+    """
+
+    def descriptor(self):
+        d = super().descriptor()
+        d.dynamic_typing = True
+        return d
+
+
+def string_list(name, value):
+    """A parameter value as a tuple of strings; an empty YAML list arrives as None."""
+    if value is None or (isinstance(value, (list, tuple)) and not value):
+        return ()
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+        raise ParameterError(name, value, 'must be a list of strings')
+    return tuple(v for v in value if v)
+
+
+SPECS = [
+    ParameterSpec('output', '', 'Bag directory to create (must not exist or be empty); empty = '
+                  'rosbag2_YYYY_MM_DD-HH_MM_SS in the working directory', read_only=True),
+    StringArraySpec('topics', [], 'Topics to record: names (relative ones in the node '
+                    "namespace) or regular expressions on the full name ('.*' = all); "
+                    'empty = the stack topics', read_only=True),
+    StringArraySpec('exclude_topics', [], 'Topics not to record: names or regular '
+                    'expressions', read_only=True),
+    ParameterSpec('compression', 'zstd', 'Chunk compression inside the MCAP file',
+                  read_only=True, choices=tuple(bag.COMPRESSIONS)),
+    ParameterSpec('chunk_size', 1048576, 'Uncompressed size that closes a chunk', 'bytes',
+                  1024, 2 ** 30, read_only=True),
+    ParameterSpec('chunk_interval', 1.0, 'Longest time a chunk is held in memory: the most a '
+                  'crash (SIGKILL, power loss aside) can lose', 's', 0.01, 3600.0,
+                  read_only=True),
+    ParameterSpec('max_file_size', 0, 'Start a new file past this size; 0 = never', 'bytes',
+                  0, 2 ** 62, read_only=True),
+    ParameterSpec('max_file_duration', 0.0, 'Start a new file past this much recorded time; '
+                  '0 = never', 's', 0.0, 1e9, read_only=True),
+    ParameterSpec('discovery_period', 1.0, 'Period of the search for new topics', 's', 0.05,
+                  60.0, read_only=True),
+    ParameterSpec('queue_depth', 1000, 'Subscription history depth: messages the middleware '
+                  'holds while the recorder is busy', 'messages', 1, 100000, read_only=True),
+    ParameterSpec('start_paused', False, 'Start paused (~/resume starts recording)',
+                  read_only=True),
+]
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """The recorder's parameters, validated."""
+
+    output: str
+    topics: tuple
+    exclude_topics: tuple
+    writer: bag.BagWriterConfig
+    discovery_period: float
+    queue_depth: int
+    start_paused: bool
+
+    @classmethod
+    def from_values(cls, values):
+        topics = string_list('topics', values['topics'])
+        exclude = string_list('exclude_topics', values['exclude_topics'])
+        bag.TopicSelection(topics, exclude)  # checks the regular expressions
+        return cls(output=values['output'], topics=topics, exclude_topics=exclude,
+                   writer=bag.BagWriterConfig(
+                       chunk_size=values['chunk_size'],
+                       chunk_interval=values['chunk_interval'],
+                       compression=values['compression'],
+                       max_file_size=values['max_file_size'],
+                       max_file_duration=values['max_file_duration']),
+                   discovery_period=values['discovery_period'],
+                   queue_depth=values['queue_depth'], start_paused=values['start_paused'])
+
+
+def default_output():
+    """rosbag2's default bag name, from the local time."""
+    return time.strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
+
+
+def message_class(type_name):
+    """The Python class of 'pkg/msg/Type'; BagError if it is not installed."""
+    pkg, kind, name = bag.normalize_type_name(type_name).split('/')
+    try:
+        return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+    except (ImportError, AttributeError) as error:
+        raise BagError(f'message type {type_name} is not installed: {error}') from None
+
+
+def type_hash_from_share(type_name):
+    """The RIHS01 hash of a type from share/<pkg>/msg/<Type>.json ('' if not there)."""
+    pkg, _, name = bag.normalize_type_name(type_name).split('/')
+    try:
+        path = pathlib.Path(get_package_share_directory(pkg)) / 'msg' / f'{name}.json'
+        for entry in json.loads(path.read_text())['type_hashes']:
+            if entry['type_name'] == type_name:
+                return entry['hash_string']
+    except (PackageNotFoundError, OSError, ValueError, KeyError, TypeError):
+        pass
+    return ''
+
+
+def _duration(d):
+    ns = d.nanoseconds
+    return (ns // 1_000_000_000, ns % 1_000_000_000)
+
+
+def qos_from_rclpy(profile):
+    """rclpy QoSProfile (as the graph reports an offer) -> bag.QosProfile."""
+    return bag.QosProfile(
+        history=profile.history.name.lower(), depth=profile.depth,
+        reliability=profile.reliability.name.lower(),
+        durability=profile.durability.name.lower(),
+        deadline=_duration(profile.deadline), lifespan=_duration(profile.lifespan),
+        liveliness=profile.liveliness.name.lower(),
+        liveliness_lease_duration=_duration(profile.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=profile.avoid_ros_namespace_conventions)
+
+
+class OwnLoopGroup(CallbackGroup):
+    """Entities the node's own wait loop takes: the executor must leave them alone."""
+
+    def can_execute(self, entity):
+        return False
+
+    def beginning_execution(self, entity):
+        return False
+
+    def ending_execution(self, entity):
+        pass
+
+
+class BagRecorderNode(Node):
+    """Records selected topics, as they appear, to a rosbag2 MCAP bag."""
+
+    def __init__(self):
+        super().__init__('bag_recorder')
+        self.parameters = ParameterTable(self, SPECS, RecorderConfig.from_values)
+        cfg = self.parameters.config
+        self.selection = bag.TopicSelection(cfg.topics or STACK_TOPICS, cfg.exclude_topics,
+                                            resolve=self.resolve_topic_name)
+        self.read_msg = bag.msg_file_reader(get_package_share_directory)
+        self.output = pathlib.Path(cfg.output or default_output()).absolute()
+        self.writer = bag.BagWriter(self.output, cfg.writer)
+        self.paused = cfg.start_paused
+        self.recorded = {}      # topic -> (subscription, index in the writer)
+        self.refused = set()    # topics that cannot be recorded, warned about once
+        self.dropped_while_paused = 0
+        self.last_time = 0      # log time of the last message written, ns
+        self.own_loop = OwnLoopGroup()
+        self.create_service(Trigger, '~/pause', self._on_pause)
+        self.create_service(Trigger, '~/resume', self._on_resume)
+        self.create_service(Trigger, '~/split', self._on_split)
+        self.get_logger().info(
+            f'recording to {self.output} ({cfg.writer.compression}, chunks of '
+            f'{cfg.writer.chunk_size} bytes or {cfg.writer.chunk_interval} s)'
+            f'{", paused" if self.paused else ""}')
+
+    # -- services ---------------------------------------------------------------------------
+    def _on_pause(self, request, response):
+        self.paused = True
+        response.success = True
+        response.message = 'paused'
+        self.get_logger().info('paused')
+        return response
+
+    def _on_resume(self, request, response):
+        self.paused = False
+        response.success = True
+        response.message = 'recording'
+        self.get_logger().info('recording')
+        return response
+
+    def _on_split(self, request, response):
+        try:
+            self.writer.split()
+        except BagError as error:
+            response.success = False
+            response.message = str(error)
+            return response
+        response.success = True
+        response.message = f'now writing {self.writer.path.name}'
+        self.get_logger().info(response.message)
+        return response
+
+    # -- discovery --------------------------------------------------------------------------
+    def discover(self):
+        """Subscribe to the selected topics that have appeared since the last call."""
+        for name, types in self.get_topic_names_and_types():
+            if name in self.recorded or name in self.refused:
+                continue
+            if topic_or_service_is_hidden(name) or not self.selection.matches(name):
+                continue
+            if len(types) != 1:
+                self.refused.add(name)
+                self.get_logger().warn(f'not recording {name}: it has several types {types}')
+                continue
+            offers = [i for i in self.get_publishers_info_by_topic(name)
+                      if (i.node_name, i.node_namespace)
+                      != (self.get_name(), self.get_namespace())]
+            if not offers:
+                continue  # no publisher yet: its QoS decides ours, so wait for one
+            try:
+                self._record(name, types[0], offers)
+            except BagError as error:
+                if self.writer.closed or self.writer.failed:
+                    raise
+                self.refused.add(name)
+                self.get_logger().warn(f'not recording {name}: {error}')
+
+    def _record(self, name, type_name, offers):
+        msg_type = message_class(type_name)
+        offered = tuple(qos_from_rclpy(i.qos_profile) for i in offers)
+        reliability, durability = bag.recording_qos(offered)
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST,
+                         depth=self.parameters.config.queue_depth,
+                         reliability=ReliabilityPolicy[reliability.upper()],
+                         durability=DurabilityPolicy[durability.upper()])
+        hashes = {str(i.topic_type_hash) for i in offers} - {'INVALID'}
+        type_hash = hashes.pop() if len(hashes) == 1 else type_hash_from_share(type_name)
+        try:
+            definition = bag.message_definition(type_name, self.read_msg)
+        except BagError as error:
+            definition = ''
+            self.get_logger().warn(f'{name}: recorded without a schema text: {error}')
+        # rclpy's default QoS-event handlers would cost time on every message (endpoints.py).
+        sub = self.create_subscription(msg_type, name, _unused, qos, raw=True,
+                                       callback_group=self.own_loop,
+                                       event_callbacks=SubscriptionEventCallbacks(
+                                           use_default_callbacks=False))
+        index = self.writer.add_topic(bag.TopicInfo(name, type_name, offered, type_hash,
+                                                    definition))
+        self.recorded[name] = (sub, index)
+        self.get_logger().info(f'recording {name} ({type_name}, {reliability}, {durability})')
+
+    # -- the loop ---------------------------------------------------------------------------
+    def take(self, sub, index, batch):
+        """Append every message waiting on ``sub`` to ``batch``: (received ns, sent ns, topic
+        index, CDR bytes)."""
+        with sub.handle:
+            while True:
+                taken = sub.handle.take_message(sub.msg_type, True)
+                if taken is None:
+                    return
+                if self.paused:
+                    self.dropped_while_paused += 1
+                    continue
+                data, info = taken
+                received = info.get('received_timestamp') or time.time_ns()
+                batch.append((received, info.get('source_timestamp') or received, index, data))
+
+    def write(self, batch):
+        """Write messages taken together, in receive order.
+
+        The file stays in log-time order, so that even a file cut short by a crash reads
+        without its index (rosbags insists): a message stamped earlier than one already
+        written (a race between two subscriptions, microseconds) gets that later time.
+        """
+        batch.sort(key=lambda m: m[0])
+        writer = self.writer
+        last = self.last_time
+        for received, sent, index, data in batch:
+            if received < last:
+                received = last
+            writer.write(index, received, data, sent)
+            last = received
+        self.last_time = last
+
+    def spin(self):
+        """Record until the context shuts down; BagError on a disk error."""
+        context = self.context
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(self)
+        interrupt = SignalHandlerGuardCondition(context=context)
+        period = self.parameters.config.discovery_period
+        wait_set = None
+        entries = []
+        try:
+            now = time.monotonic()
+            next_service = next_discovery = last_take = now
+            while context.ok():
+                now = time.monotonic()
+                if now >= next_discovery:
+                    self.discover()
+                    next_discovery = now + period
+                if now >= next_service:
+                    executor.spin_once(timeout_sec=0.0)
+                    next_service = now + SERVICE_PERIOD
+                self.writer.poll(now)
+                if len(entries) != len(self.recorded) or wait_set is None:
+                    entries = list(self.recorded.values())
+                    wait_set = _rclpy.WaitSet(len(entries), 1, 0, 0, 0, 0, context.handle)
+                wake = min(next_service, next_discovery,
+                           self.writer.flush_deadline() or math.inf)
+                wait_set.clear_entities()
+                for sub, _ in entries:
+                    wait_set.add_subscription(sub.handle)
+                wait_set.add_guard_condition(interrupt.handle)
+                wait_set.wait(max(0, int(1e9 * (wake - time.monotonic()))))
+                ready = wait_set.get_ready_entities('subscription')
+                if ready:
+                    batch = []
+                    for sub, index in entries:
+                        if sub.handle.pointer in ready:
+                            self.take(sub, index, batch)
+                    self.write(batch)
+                    rest = last_take + BATCH_PERIOD - time.monotonic()
+                    if rest > 0:
+                        time.sleep(rest)
+                    last_take = time.monotonic()
+        finally:
+            interrupt.destroy()
+            executor.remove_node(self)
+
+    def finish(self):
+        """Close the bag (summary, indexes, metadata.yaml); BagError if that fails."""
+        if self.writer.closed:
+            return
+        self.writer.close()
+        counts = ', '.join(f'{name} {self.writer.counts[i]}'
+                           for name, (_, i) in sorted(self.recorded.items()))
+        # Usually after the signal handler shut the context down: log without /rosout.
+        rclpy.logging.get_logger(f'{self.get_name()}.bag').info(f'wrote {self.writer.message_count} messages to '
+                               f'{self.output} ({len(self.writer.files)} file(s)): '
+                               f'{counts or "no topics"}')
+
+
+def _unused(msg):
+    """The subscriptions' callback: never called, the node's own loop takes the messages."""
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    failed = False
+    try:
+        node = BagRecorderNode()
+        node.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except BowdenServoError as error:
+        rclpy.logging.get_logger('bag_recorder').fatal(f'{error}; recording stopped')
+        failed = True
+    finally:
+        if node is not None:
+            try:
+                node.finish()
+            except BagError as error:
+                if not failed:
+                    rclpy.logging.get_logger('bag_recorder.bag').fatal(
+                        f'{error}; the bag may lack its index')
+                failed = True
+            node.destroy_node()
+        rclpy.try_shutdown()
+    if failed:
+        raise SystemExit(1)
+
+
+if __name__ == '__main__':
+    main()

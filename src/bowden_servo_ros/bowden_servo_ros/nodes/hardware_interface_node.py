@@ -1,0 +1,316 @@
+"""The `hardware_interface` node: the real servo on its serial link, as a managed node.
+
+Lifecycle: configure opens ``port`` and shakes hands (a missing port, a silent MCU or another
+protocol version fail it, and the log says which); activate clears the MCU's faults and
+enables the heater, and is refused while the calibration is missing; deactivate, cleanup,
+shutdown, an error and SIGINT/SIGTERM send duty 0 and disable the heater before anything else.
+
+While configured the serial reader thread of `core.hardware_link.HardwareLink` publishes
+``servo/state`` for every FEEDBACK frame (and once with FAULT_LINK_LOST when feedback stops)
+and, once calibrated, ``joint_states``; while active ``servo/heater_command`` reaches the
+heater, and a command older than ``timeouts.heater_command`` turns it off. ``/diagnostics``
+carries the link's health, the thermal budget, the calibration and the faults. The link
+reconnects by itself; the rules are in core/hardware_link.py, with the calibration procedure
+(`Calibration`).
+"""
+
+from dataclasses import dataclass
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import JointState
+
+from bowden_servo_msgs.msg import HeaterCommand, ServoState
+
+from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
+from bowden_servo_ros.core.hardware_link import assess, Calibration, fault_names, \
+    HardwareLink, HardwareLinkConfig
+from bowden_servo_ros.core.plant import PotentiometerParameters
+from bowden_servo_ros.core.protocol import ADC_FULL_SCALE, BAUD_RATE
+from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.endpoints import publisher, subscription
+from bowden_servo_ros.ros.parameters import grouped, joint_name_spec, ParameterSpec, \
+    ParameterTable
+from bowden_servo_ros.ros.spinning import spin_ticked
+
+# The shipped calibration is the emulator's potentiometer; a real servo must be calibrated.
+EMULATOR_CALIBRATION = Calibration.from_potentiometer(PotentiometerParameters())
+LINK = HardwareLinkConfig()
+PORT_EXAMPLE = '/dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00'
+
+SPECS = [
+    joint_name_spec(),
+    ParameterSpec('port', PORT_EXAMPLE, 'Serial port of the servo MCU; a /dev/serial/by-id '
+                  'path names the board and survives replugging', read_only=True),
+    ParameterSpec('baud', BAUD_RATE, 'Serial baud rate, 8N1 (the firmware runs 115200)',
+                  'bit/s', 1200, 2000000, read_only=True),
+    ParameterSpec('feedback_rate', LINK.feedback_rate, 'FEEDBACK rate asked of the MCU, a '
+                  'whole number; joint_states and servo/state follow it', 'Hz', 10.0, 250.0,
+                  read_only=True),
+    ParameterSpec('velocity_filter', LINK.velocity_filter, 'Time constant of the low-pass on '
+                  'the differentiated angle (joint_states velocity); 0 = raw', 's', 0.0, 1.0),
+    ParameterSpec('diagnostics_period', 1.0, 'Period of /diagnostics', 's', 0.1, 60.0,
+                  read_only=True),
+    ParameterSpec('timeouts.handshake', LINK.handshake_timeout, 'HELLO retries before '
+                  'configure fails, or before a reconnect reopens the port', 's', 0.1, 30.0,
+                  read_only=True),
+    ParameterSpec('timeouts.feedback', LINK.feedback_timeout, 'Feedback gap that counts as a '
+                  'lost link: heater off, new handshake', 's', 0.01, 1.0),
+    ParameterSpec('timeouts.heater_command', LINK.command_timeout, 'Age of the last heater '
+                  'command after which the duty is 0 (host side)', 's', 0.001, 10.0),
+    ParameterSpec('reconnect.backoff_min', LINK.backoff_min, 'First wait before reopening a '
+                  'failed port', 's', 0.01, 10.0, read_only=True),
+    ParameterSpec('reconnect.backoff_max', LINK.backoff_max, 'Longest wait between attempts '
+                  '(the wait doubles)', 's', 0.01, 60.0, read_only=True),
+    ParameterSpec('mcu.watchdog_timeout', LINK.watchdog_timeout, 'MCU watchdog: longest gap '
+                  'between SET_DUTY frames before the MCU cuts the heater', 's', 0.01, 5.0),
+    ParameterSpec('mcu.duty_max', LINK.duty_max, 'Largest duty the MCU applies', '1', 0.0, 1.0),
+    ParameterSpec('mcu.thermal_budget', LINK.thermal_budget, 'MCU thermal budget: trip level '
+                  'of the leaky duty-time integral, in seconds at full duty', 's', 0.001,
+                  65.535),
+    ParameterSpec('mcu.thermal_tau', LINK.thermal_tau, 'Leak time constant of that integral',
+                  's', 0.1, 65.535),
+    ParameterSpec('mcu.pot_open_below', LINK.pot_open_below, 'Potentiometer reading below '
+                  'which the MCU latches POT_OPEN', 'counts', 0, ADC_FULL_SCALE),
+    ParameterSpec('mcu.pot_shorted_above', LINK.pot_shorted_above, 'Potentiometer reading '
+                  'above which the MCU latches POT_SHORTED', 'counts', 0, ADC_FULL_SCALE),
+    ParameterSpec('limits.position_min', LINK.position_min, 'Lowest plausible joint angle; '
+                  'below it diagnostics warn (check the calibration)', 'rad', -3.2, 3.2),
+    ParameterSpec('limits.position_max', LINK.position_max, 'Joint angle above which the '
+                  'heater is held off (heating raises the angle)', 'rad', -3.2, 3.2),
+    ParameterSpec('calibration.zero_counts', EMULATOR_CALIBRATION.zero_counts,
+                  'Potentiometer reading at joint angle 0 (mid-stroke)', 'counts', 0.0,
+                  float(ADC_FULL_SCALE)),
+    ParameterSpec('calibration.counts_per_radian', EMULATOR_CALIBRATION.counts_per_radian,
+                  'Potentiometer counts per rad; 0 = not calibrated: the node will not '
+                  'activate', 'counts/rad', 0.0, 1e5),
+    ParameterSpec('calibration.direction', EMULATOR_CALIBRATION.direction, '+1 if the counts '
+                  'rise with the angle, -1 if they fall', choices=(1, -1)),
+]
+
+
+@dataclass(frozen=True)
+class HardwareInterfaceConfig:
+    """The node's parameters, validated."""
+
+    joint_name: str
+    diagnostics_period: float
+    link: HardwareLinkConfig
+
+    @classmethod
+    def from_values(cls, values):
+        if not values['joint_name']:
+            raise ParameterError('joint_name', values['joint_name'], 'must not be empty')
+        timeouts, reconnect = grouped(values, 'timeouts'), grouped(values, 'reconnect')
+        link = HardwareLinkConfig(
+            port=values['port'], baud=values['baud'], feedback_rate=values['feedback_rate'],
+            velocity_filter=values['velocity_filter'],
+            handshake_timeout=timeouts['handshake'], feedback_timeout=timeouts['feedback'],
+            command_timeout=timeouts['heater_command'],
+            backoff_min=reconnect['backoff_min'], backoff_max=reconnect['backoff_max'],
+            calibration=Calibration(**grouped(values, 'calibration')),
+            **grouped(values, 'mcu'), **grouped(values, 'limits'))
+        return cls(values['joint_name'], values['diagnostics_period'], link)
+
+
+class HardwareInterfaceNode(LifecycleNode):
+    """The servo's serial link on the topics of the simulator, managed."""
+
+    def __init__(self):
+        super().__init__('hardware_interface')
+        self.hardware = None
+        self.lifecycle_state = 'unconfigured'
+        self.parameters = ParameterTable(self, SPECS, self._build_config, self._apply_config)
+        cfg = self.parameters.config
+        self.joint_pub = self.state_pub = None
+        self.diagnostics_pub = publisher(self, DiagnosticArray, '/diagnostics', 10)
+        # Created here, not in on_configure, so that spin_ticked can wait on it; commands
+        # reach the heater only while active (HardwareLink.enable).
+        self.heater_sub = subscription(self, HeaterCommand, 'servo/heater_command',
+                                       self._on_heater_command, 10)
+        self.commands_refused = 0
+        self.get_logger().info(f'hardware interface for joint {cfg.joint_name!r} on '
+                               f'{cfg.link.port}: configure to connect')
+
+    def _build_config(self, values):
+        cfg = HardwareInterfaceConfig.from_values(values)
+        hardware = getattr(self, 'hardware', None)
+        if (hardware is not None and hardware.heating_allowed
+                and cfg.link.calibration != hardware.config.calibration):
+            raise ParameterError('calibration', cfg.link.calibration,
+                                 'cannot change while active: deactivate first')
+        return cfg
+
+    def _apply_config(self, cfg):
+        if self.hardware is not None:
+            self.hardware.set_config(cfg.link)
+
+    # ---- lifecycle
+
+    def on_configure(self, state):
+        """Open the port and shake hands: SUCCESS -> inactive, FAILURE -> unconfigured."""
+        cfg = self.parameters.config
+        self.joint_pub = publisher(self, JointState, 'joint_states', qos_profile_sensor_data)
+        self.state_pub = publisher(self, ServoState, 'servo/state', 10)
+        self.hardware = HardwareLink(cfg.link, self._publish_sample, self._on_link_event)
+        try:
+            hello = self.hardware.open()
+        except BowdenServoError as error:
+            self.get_logger().error(f'configure failed: {error}')
+            self._release('configure failed')
+            return TransitionCallbackReturn.FAILURE
+        calibrated = cfg.link.calibration.is_calibrated
+        calibration = 'calibrated' if calibrated else 'NOT calibrated: activate is refused'
+        self.get_logger().info(f'connected to {hello.firmware} on {cfg.link.port} (reset cause '
+                               f'{hello.reset_cause_flags.name}); {calibration}')
+        self.lifecycle_state = 'inactive'
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state):
+        """Enable the heater: SUCCESS -> active, FAILURE (uncalibrated, faults) -> inactive."""
+        try:
+            self.hardware.enable()
+        except BowdenServoError as error:
+            faults = fault_names(self.hardware.health().fault_flags)
+            self.get_logger().error(f'activate refused: {error}'
+                                    + (f' (MCU faults: {", ".join(faults)})' if faults else ''))
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info('active: heater enabled, waiting for fresh feedback')
+        self.lifecycle_state = 'active'
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state):
+        """Heater off, then SUCCESS -> inactive."""
+        self._heater_off('deactivate')
+        self.get_logger().info('inactive: heater off')
+        self.lifecycle_state = 'inactive'
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state):
+        """Heater off, close the port: SUCCESS -> unconfigured."""
+        self._release('cleanup')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state):
+        """Heater off, close the port: SUCCESS -> finalized."""
+        self._release('shutdown')
+        self.lifecycle_state = 'finalized'
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state):
+        """Heater off, close the port: SUCCESS -> unconfigured (configure may be retried)."""
+        self._release('error')
+        return TransitionCallbackReturn.SUCCESS
+
+    def heater_off_and_close(self):
+        """Command the safe state on the way out (main's finally): heater off, then close."""
+        self._release('exit')
+
+    def _heater_off(self, why):
+        if self.hardware is not None and not self.hardware.disable():
+            self.get_logger().warning(f'{why}: the MCU did not confirm heater off; its '
+                                      'watchdog cuts the heater')
+
+    def _release(self, why):
+        hardware, self.hardware = self.hardware, None
+        if hardware is not None:
+            if hardware.close():
+                self.get_logger().info(f'{why}: heater off, port closed')
+            else:
+                self.get_logger().warning(f'{why}: port closed; the MCU did not confirm heater '
+                                          'off, its watchdog cuts the heater')
+        for pub in (self.joint_pub, self.state_pub):
+            if pub is not None:
+                self.destroy_publisher(pub)
+        self.joint_pub = self.state_pub = None
+        self.lifecycle_state = 'unconfigured'
+
+    # ---- data path
+
+    def _on_heater_command(self, msg):
+        hardware = self.hardware
+        if hardware is None:
+            return
+        try:
+            duty = conversions.heater_duty_from_ros(msg)
+        except BowdenServoError as error:
+            self.commands_refused += 1
+            self.get_logger().warn(f'{error}; heater off', throttle_duration_sec=1.0)
+            duty = 0.0
+        hardware.command(duty)
+
+    def _publish_sample(self, sample):
+        """From the serial reader thread, once per FEEDBACK frame."""
+        if not self.context.ok() or self.state_pub is None:
+            return
+        cfg = self.parameters.config
+        stamp_ns = self.get_clock().now().nanoseconds
+        if sample.feedback is not None and sample.position == sample.position:   # not NaN
+            self.joint_pub.publish(conversions.joint_state_to_ros(
+                cfg.joint_name, stamp_ns, sample.position, sample.velocity))
+        self.state_pub.publish(conversions.servo_sample_to_ros(cfg.joint_name, stamp_ns,
+                                                               sample))
+
+    def _on_link_event(self, level, text):
+        # Not throttled: the link reports transitions only, never once per frame. One call
+        # per severity: rclpy refuses a call site whose severity changes.
+        if level == 'info':
+            self.get_logger().info(text)
+        elif level == 'warn':
+            self.get_logger().warning(text)
+        else:
+            self.get_logger().error(text)
+
+    def publish_diagnostics(self):
+        cfg = self.parameters.config
+        hardware = self.hardware
+        values = {'lifecycle state': self.lifecycle_state,
+                  'calibrated': cfg.link.calibration.is_calibrated,
+                  'calibration zero (counts)': cfg.link.calibration.zero_counts,
+                  'calibration gain (counts/rad)': cfg.link.calibration.counts_per_radian,
+                  'calibration direction': cfg.link.calibration.direction,
+                  'thermal budget (s at full duty)': cfg.link.thermal_budget,
+                  'thermal tau (s)': cfg.link.thermal_tau,
+                  'duty max': cfg.link.duty_max,
+                  'heater commands refused': self.commands_refused}
+        level, message = 'ok', 'port closed'
+        if hardware is not None:
+            health = hardware.health()
+            values.update(conversions.link_health_values(health))
+            level, message = assess(health, cfg.link)
+        if level == 'ok' and not cfg.link.calibration.is_calibrated:
+            level, message = 'warn', 'not calibrated'
+        level = {'ok': DiagnosticStatus.OK, 'warn': DiagnosticStatus.WARN}.get(
+            level, DiagnosticStatus.ERROR)
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [conversions.diagnostic_status(
+            f'{self.get_fully_qualified_name()}: hardware interface', cfg.link.port, level,
+            f'{self.lifecycle_state}: {message}', values)]
+        self.diagnostics_pub.publish(array)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = HardwareInterfaceNode()
+        spin_ticked(node, node.parameters.config.diagnostics_period, node.publish_diagnostics,
+                    [node.heater_sub])
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except BowdenServoError as error:
+        rclpy.logging.get_logger('hardware_interface').fatal(str(error))
+        raise SystemExit(1)
+    finally:
+        if node is not None:
+            node.heater_off_and_close()   # first: duty 0 and heater disabled on the link
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,342 @@
+"""Bag recorder, writer and player: load, loss, CPU, throughput and timing.
+
+    .ci/ros python test/benchmarks/bench_bags.py [--seconds 60] [--only writer,recorder,player]
+
+Prints:
+- writer: msgs/s of the core writer against mcap_ros2's and rosbags' writers on the same
+  messages (one run each);
+- recorder: 10 topics at 500 Hz (5 kHz) for --seconds from another process: messages lost
+  (counted against the publishers) and the recorder's CPU share (goal: 0 lost, < 30 %);
+- player: inter-message timing error at rate 1.0 as received in another process, median and
+  p99 (goal p99 < 1 ms), and the rates at which a 5 kHz bag still plays on time.
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import pickle
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+from _common import conftest, cpu_seconds, percentile
+
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+TOPICS = 10
+RATE = 500.0  # Hz per topic
+
+
+def stack_messages(n):
+    """``n`` messages of the stack's types (topic index, message), round robin."""
+    from test_bag_core import sample_messages
+    return [(i % TOPICS, m) for i, (_, _, m) in enumerate(sample_messages(n))]
+
+
+# -- writer throughput ----------------------------------------------------------------------
+
+def bench_writers(n=100_000):
+    from mcap_ros2.writer import Writer as McapRos2Writer
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
+    from rosbags.rosbag2 import Writer as RosbagsWriter
+    from rosbags.typesys import get_types_from_msg, get_typestore, Stores
+    from test_bag_core import _Fields, cdr, READ_MSG, type_name
+    from bowden_servo_ros.core import bag
+
+    messages = stack_messages(n)
+    data = [cdr(m) for _, m in messages]
+    names = [type_name(m) for _, m in messages]
+    t0 = 1_700_000_000_000_000_000
+    times = [t0 + i * 200_000 for i in range(n)]
+    top = pathlib.Path(tempfile.mkdtemp(prefix='bench_writers_'))
+    results = {}
+    try:
+        for compression in ('zstd', 'none'):
+            start = time.perf_counter()
+            writer = bag.BagWriter(top / f'core_{compression}',
+                                   bag.BagWriterConfig(compression=compression))
+            index = {}
+            for (k, msg), raw, name, t in zip(messages, data, names, times):
+                if k not in index:
+                    index[k] = writer.add_topic(bag.TopicInfo(
+                        f'/t{k}', name, (bag.QosProfile(),), '',
+                        bag.message_definition(name, READ_MSG)))
+                writer.write(index[k], t, raw)
+            writer.close()
+            results[f'core writer, {compression}, raw CDR'] = n / (time.perf_counter() - start)
+
+        store = get_typestore(Stores.ROS2_JAZZY)
+        for name in set(names):
+            if name.startswith('bowden_servo_msgs'):
+                store.register(get_types_from_msg(READ_MSG(name), name))
+        start = time.perf_counter()
+        writer = RosbagsWriter(top / 'rosbags', version=9, storage_plugin=StoragePlugin.MCAP)
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        with writer:
+            conns = {}
+            for (k, msg), raw, name, t in zip(messages, data, names, times):
+                if k not in conns:
+                    conns[k] = writer.add_connection(f'/t{k}', name, typestore=store)
+                writer.write(conns[k], t, raw)
+        results['rosbags Writer, zstd, raw CDR'] = n / (time.perf_counter() - start)
+
+        plain = [_Fields(m) for _, m in messages]
+        start = time.perf_counter()
+        with open(top / 'mcap_ros2.mcap', 'wb') as f:
+            writer = McapRos2Writer(f)
+            schemas = {}
+            for (k, _), msg, name, t in zip(messages, plain, names, times):
+                if name not in schemas:
+                    schemas[name] = writer.register_msgdef(
+                        name, bag.message_definition(name, READ_MSG))
+                writer.write_message(f'/t{k}', schemas[name], msg, log_time=t)
+            writer.finish()
+        results['mcap_ros2 Writer, zstd, encodes objects'] = n / (time.perf_counter() - start)
+    finally:
+        shutil.rmtree(top, ignore_errors=True)
+    print(f'writer throughput, {n} stack messages (one run each)')
+    for name, rate in results.items():
+        print(f'  {name:42s} {rate / 1000:8.1f} k msgs/s')
+
+
+# -- recorder under load --------------------------------------------------------------------
+
+def run_publisher(seconds):
+    """Child process: 10 topics at 500 Hz; prints 'start', then the counts as JSON."""
+    import rclpy
+    from rclpy.qos import QoSProfile
+    from sensor_msgs.msg import JointState
+    rclpy.init()
+    node = rclpy.create_node('bench_publisher')
+    pubs = [node.create_publisher(JointState, f'/bench/t{k}', QoSProfile(depth=100))
+            for k in range(TOPICS)]
+    deadline = time.monotonic() + 60
+    while not all(p.get_subscription_count() for p in pubs):
+        if time.monotonic() > deadline:
+            raise SystemExit('no recorder subscribed')
+        time.sleep(0.05)
+    time.sleep(0.5)
+    counts = [0] * TOPICS
+    msg = JointState(name=['servo_joint'], position=[0.0], velocity=[0.0])
+    print('start', flush=True)
+    start = time.monotonic()
+    ticks = int(seconds * RATE)
+    for i in range(ticks):
+        wait = start + i / RATE - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        msg.position[0] = i * 1e-3
+        for k, pub in enumerate(pubs):
+            pub.publish(msg)
+            counts[k] += 1
+    elapsed = time.monotonic() - start
+    print('done ' + json.dumps({'counts': counts, 'seconds': elapsed}), flush=True)
+    time.sleep(1.0)
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+def bench_recorder(seconds):
+    from bowden_servo_ros.core import bag
+    top = pathlib.Path(tempfile.mkdtemp(prefix='bench_recorder_'))
+    try:
+        rec = conftest.Process([conftest.executable('bag_recorder'), '--ros-args',
+                                '--params-file', conftest.TOP / 'config/bag_recorder.yaml',
+                                '-p', f'output:={top / "bag"}', '-p', "topics:=['/bench/.*']"])
+        pub = conftest.Process([sys.executable, __file__, '--publish', str(seconds)])
+        if not pub.wait_for_line(lambda line: line == 'start', 90):
+            raise SystemExit('publisher did not start:\n' + pub.output() + rec.output())
+        cpu0, wall0 = cpu_seconds(rec.popen.pid), time.monotonic()
+        done = pub.wait_for_line(lambda line: line.startswith('done '), seconds + 60)
+        cpu1, wall1 = cpu_seconds(rec.popen.pid), time.monotonic()
+        if not done:
+            raise SystemExit('publisher did not finish:\n' + pub.output())
+        sent = json.loads(done[5:])
+        time.sleep(1.0)
+        rec.stop()
+        pub.stop()
+        with bag.BagReader(top / 'bag') as reader:
+            got = {t.name: t.message_count for t in reader.topics}
+        lost = sum(sent['counts'][k] - got.get(f'/bench/t{k}', 0) for k in range(TOPICS))
+        total = sum(sent['counts'])
+        share = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
+        print(f'recorder, {TOPICS} topics at {RATE:.0f} Hz for {seconds:.0f} s '
+              f'(published {total} at {total / sent["seconds"]:.0f} msgs/s)')
+        print(f'  messages lost: {lost} of {total} (goal 0)')
+        print(f'  CPU: {share:.1f} % of one core (goal < 30 %)')
+        print(f'  bag: {sum(f.stat().st_size for f in (top / "bag").glob("*.mcap")) / 1e6:.1f}'
+              ' MB, zstd')
+    finally:
+        shutil.rmtree(top, ignore_errors=True)
+
+
+# -- player timing --------------------------------------------------------------------------
+
+def run_listener(topics, out, seconds):
+    """Child process: raw subscriptions; writes (topic, received ns, bytes) to ``out``."""
+    import rclpy
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+    from rclpy.qos import QoSProfile
+    from rclpy.signals import SignalHandlerGuardCondition
+    from sensor_msgs.msg import JointState
+    rclpy.init()
+    node = rclpy.create_node('bench_listener')
+    subs = [node.create_subscription(JointState, t, lambda m: None, QoSProfile(depth=1000),
+                                     raw=True) for t in topics]
+    while not all(s.get_publisher_count() for s in subs):
+        time.sleep(0.02)
+    print('matched', flush=True)
+    got = []
+    wait_set = _rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, node.context.handle)
+    guard = SignalHandlerGuardCondition(node.context)
+    end = time.monotonic() + seconds
+    last = None
+    while time.monotonic() < end and node.context.ok():
+        if last is not None and time.monotonic() - last > 2.0:
+            break
+        wait_set.clear_entities()
+        for s in subs:
+            wait_set.add_subscription(s.handle)
+        wait_set.add_guard_condition(guard.handle)
+        wait_set.wait(100_000_000)
+        ready = wait_set.get_ready_entities('subscription')
+        for k, s in enumerate(subs):
+            if s.handle.pointer in ready:
+                while True:
+                    taken = s.handle.take_message(s.msg_type, True)
+                    if taken is None:
+                        break
+                    got.append((k, taken[1]['received_timestamp'], taken[0]))
+                    last = time.monotonic()
+    with open(out, 'wb') as f:
+        pickle.dump(got, f)
+    print('written', flush=True)
+
+
+def make_bag(path, topics, rate, seconds):
+    """A bag of JointState messages: ``topics`` topics at ``rate`` Hz, stamped in order."""
+    from test_bag_core import cdr
+    from sensor_msgs.msg import JointState
+    from bowden_servo_ros.core import bag
+    writer = bag.BagWriter(path)
+    ids = [writer.add_topic(bag.TopicInfo(f'/play/t{k}', 'sensor_msgs/msg/JointState',
+                                          (bag.QosProfile(),)))
+           for k in range(topics)]
+    t0 = 1_700_000_000_000_000_000
+    period = int(1e9 / rate)
+    n = 0
+    for i in range(int(seconds * rate)):
+        for k in range(topics):
+            t = t0 + i * period + k * period // topics  # spread, as independent sources
+            msg = JointState(name=['j'], position=[float(n)])
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t, 1_000_000_000)
+            writer.write(ids[k], t, cdr(msg))
+            n += 1
+    writer.close()
+    return n
+
+
+def play_once(path, topics, rate, expected, seconds):
+    """Play ``path`` at ``rate`` to a listener in another process; (errors ns, stats)."""
+    import rclpy
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+    from std_srvs.srv import Trigger
+    out = path.parent / f'listened_{rate}.pkl'
+    names = [f'/play/t{k}' for k in range(topics)]
+    player = conftest.Process([conftest.executable('bag_player'), '--ros-args', '-p',
+                               f'bag:={path}', '-p', f'rate:={rate}', '-p',
+                               'start_paused:=true'])
+    listener = conftest.Process([sys.executable, __file__, '--listen', str(out),
+                                 str(seconds / rate + 30), *names])
+    if not listener.wait_for_line(lambda line: line == 'matched', 60):
+        raise SystemExit('listener did not match:\n' + listener.output() + player.output())
+    time.sleep(0.5)
+    node = rclpy.create_node('bench_player_client')
+    client = node.create_client(Trigger, '/bag_player/resume')
+    while not client.service_is_ready():
+        rclpy.spin_once(node, timeout_sec=0.05)
+    cpu0 = cpu_seconds(player.popen.pid)
+    future = client.call_async(Trigger.Request())
+    rclpy.spin_until_future_complete(node, future, timeout_sec=10)
+    wall0 = time.monotonic()
+    player.popen.wait(seconds / rate + 60)
+    wall1 = time.monotonic()
+    summary = player.wait_for_line(lambda line: 'played ' in line, 1) or ''
+    listener.wait_for_line(lambda line: line == 'written', 30)
+    node.destroy_node()
+    player.stop()
+    listener.stop()
+    with open(out, 'rb') as f:
+        got = pickle.load(f)
+    got.sort(key=lambda g: g[1])
+    stamps = []
+    for _, received, raw in got:
+        h = deserialize_message(raw, JointState).header.stamp
+        stamps.append((received, h.sec * 1_000_000_000 + h.nanosec))
+    # Inter-message error: received interval minus the recorded interval over the rate.
+    errors = [abs((b[0] - a[0]) - (b[1] - a[1]) / rate) for a, b in zip(stamps, stamps[1:])]
+    return errors, {'received': len(got), 'expected': expected, 'cpu_s': None,
+                    'wall': wall1 - wall0, 'summary': summary.split(']: ')[-1]}
+
+
+def bench_player(seconds):
+    import rclpy
+    top = pathlib.Path(tempfile.mkdtemp(prefix='bench_player_'))
+    rclpy.init()
+    try:
+        # The stack's load: 4 topics at 200 Hz (800 msgs/s).
+        n = make_bag(top / 'stack', 4, 200.0, seconds)
+        errors, info = play_once(top / 'stack', 4, 1.0, n, seconds)
+        print(f'player, {seconds:.0f} s bag of 4 topics at 200 Hz, rate 1.0, received '
+              f'{info["received"]} of {n}')
+        print(f'  inter-message timing error: median {percentile(errors, 50) / 1e3:.0f} us, '
+              f'p99 {percentile(errors, 99) / 1e3:.0f} us, max {max(errors) / 1e6:.2f} ms '
+              '(goal p99 < 1 ms)')
+        print(f'  player: {info["summary"]}')
+        # The recorder benchmark's load: 10 topics at 500 Hz (5 kHz), at rising rates.
+        short = max(5.0, seconds / 6)
+        n = make_bag(top / 'load', TOPICS, RATE, short)
+        print(f'player, {short:.0f} s bag of {TOPICS} topics at {RATE:.0f} Hz '
+              f'({TOPICS * RATE:.0f} msgs/s)')
+        for rate in (1.0, 2.0, 5.0, 10.0):
+            errors, info = play_once(top / 'load', TOPICS, rate, n, short)
+            wanted = short / rate
+            print(f'  rate {rate:4.1f} ({TOPICS * RATE * rate / 1000:4.0f} k msgs/s): received '
+                  f'{info["received"]}/{n}, played in {info["summary"].split(" in ")[-1]}'
+                  f' (bag {wanted:.2f} s), error median '
+                  f'{percentile(errors, 50) / 1e3:.0f} us p99 {percentile(errors, 99) / 1e3:.0f}'
+                  ' us')
+    finally:
+        rclpy.shutdown()
+        shutil.rmtree(top, ignore_errors=True)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--seconds', type=float, default=60.0)
+    parser.add_argument('--only', default='writer,recorder,player')
+    parser.add_argument('--publish', type=float, help=argparse.SUPPRESS)
+    parser.add_argument('--listen', nargs='+', help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.publish:
+        return run_publisher(args.publish)
+    if args.listen:
+        return run_listener(args.listen[2:], args.listen[0], float(args.listen[1]))
+    only = args.only.split(',')
+    print(f'{os.cpu_count()} cores; one run each')
+    if 'writer' in only:
+        bench_writers()
+    if 'recorder' in only:
+        bench_recorder(args.seconds)
+    if 'player' in only:
+        bench_player(min(args.seconds, 30.0))
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,421 @@
+"""The bag recorder and player as processes: round trip, other readers, kills, disk errors."""
+
+import signal
+import statistics
+import time
+
+from mcap.reader import make_reader
+from mcap_ros2.reader import read_ros2_messages
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, qos_profile_sensor_data, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from bowden_servo_msgs.msg import ServoState
+
+from bowden_servo_ros.core import bag
+from conftest import executable, Process, RosHarness, TOP
+from test_bag_core import (cdr, decode, READ_MSG, rosbags_read, sample_messages,
+                           T0, type_name, write_bag, _Fields)
+
+RECORDER_PARAMS = TOP / 'config/bag_recorder.yaml'
+PLAYER_PARAMS = TOP / 'config/bag_player.yaml'
+STACK = ['/rt/joint_command', '/rt/joint_states', '/rt/servo/heater_command', '/rt/servo/state',
+         '/rt/controller/state', '/rt/simulator/truth', '/diagnostics']
+
+
+def recorder(start, output, *args, ns='/rt', prefix=()):
+    return start([*prefix, executable('bag_recorder'), '--ros-args', '--params-file',
+                  RECORDER_PARAMS, '-r', f'__ns:={ns}', '-p', f'output:={output}', *args])
+
+
+def player(start, path, *args):
+    return start([executable('bag_player'), '--ros-args', '--params-file', PLAYER_PARAMS,
+                  '-p', f'bag:={path}', *args])
+
+
+def wait_recording(proc, topics, timeout=30):
+    for topic in topics:
+        assert proc.wait_for_line(lambda line: f'recording {topic} (' in line, timeout), \
+            proc.output()
+
+
+def trigger(ros, node, service):
+    client = node.create_client(Trigger, service)
+    assert ros.spin_until(client.service_is_ready, 20), service
+    future = client.call_async(Trigger.Request())
+    assert ros.spin_until(future.done, 10)
+    node.destroy_client(client)
+    return future.result()
+
+
+def read_all(path):
+    with bag.BagReader(path) as reader:
+        types = {t.name: t.type for t in reader.topics}
+        return reader, [(m.topic, m.log_time, decode(m.data, types[m.topic]))
+                        for m in reader.messages()]
+
+
+def publish_samples(ros, samples, period):
+    """Publish ``samples`` (topic, _, msg) ``period`` s apart once all are subscribed."""
+    node = ros.node('bag_test_publisher')
+    pubs = {}
+    for topic, _, msg in samples:
+        if topic not in pubs:
+            qos = qos_profile_sensor_data if topic.endswith('joint_states') else 10
+            pubs[topic] = node.create_publisher(type(msg), topic, qos)
+    assert ros.spin_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 30)
+    time.sleep(0.3)
+    start = time.monotonic()
+    for i, (topic, _, msg) in enumerate(samples):
+        delay = start + i * period - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        pubs[topic].publish(msg)
+    time.sleep(0.3)
+
+
+@pytest.fixture(scope='module')
+def stack_bag(tmp_path_factory):
+    """A bag the recorder made of the stack's topics (the default set, in namespace /rt)."""
+    path = tmp_path_factory.mktemp('stack') / 'a'
+    samples = []
+    for i, (t, s, m) in enumerate(sample_messages(280, prefix='/rt')):
+        if t.endswith('/diagnostics'):
+            t = '/diagnostics'
+        elif t.endswith('/joint_states') and i % 12 == 6:
+            t = '/rt/joint_command'
+        samples.append((t, s, m))
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    ros = RosHarness(context, SingleThreadedExecutor(context=context))
+    started = []
+    try:
+        proc = recorder(lambda argv: started.append(Process(argv)) or started[-1], path)
+        publish_samples(ros, samples, 0.007)
+        assert proc.stop() == 0, proc.output()
+    finally:
+        for p in started:
+            p.stop()
+        for node in ros.nodes:
+            node.destroy_node()
+        rclpy.shutdown(context=context)
+    return path, samples, proc.output()
+
+
+def test_the_recorder_records_the_stack_topics_in_its_namespace(stack_bag):
+    path, samples, output = stack_bag
+    reader, got = read_all(path)
+    assert reader.complete
+    assert sorted(t.name for t in reader.topics) == sorted(STACK)
+    assert [(t, m) for t, _, m in got] == [(t, m) for t, _, m in samples]
+    qos = {t.name: t.offered_qos_profiles for t in reader.topics}
+    assert qos['/rt/joint_states'][0].reliability == 'best_effort'
+    assert qos['/rt/servo/state'][0].reliability == 'reliable'
+    hashes = {t.name: t.type_hash for t in reader.topics}
+    assert hashes['/rt/servo/state'].startswith('RIHS01_')
+
+
+def test_recorded_bags_decode_in_rosbags_and_mcap_ros2_with_the_msg_files(stack_bag):
+    path, samples, _ = stack_bag
+    by_rosbags = rosbags_read(path)
+    assert [t for t, _, _ in by_rosbags] == [t for t, _, _ in samples]
+    servo = [m for t, _, m in by_rosbags if t == '/rt/servo/state']
+    want = [m for t, _, m in samples if t == '/rt/servo/state']
+    assert [m.potentiometer_counts for m in servo] == [m.potentiometer_counts for m in want]
+    assert servo[0].fault_flags == ServoState.FAULT_DUTY_CAPPED
+    file = next(path.glob('*.mcap'))
+    by_mcap_ros2 = list(read_ros2_messages(str(file)))
+    assert [m.channel.topic for m in by_mcap_ros2] == [t for t, _, _ in samples]
+    truth = [m.ros_msg for m in by_mcap_ros2 if m.channel.topic == '/rt/simulator/truth']
+    assert truth[0].branch == 1 and truth[0].wire_temperature == 26.0
+    with open(file, 'rb') as f:
+        schemas = make_reader(f).get_summary().schemas.values()
+    for schema in schemas:
+        pkg, _, name = schema.name.split('/')
+        own = (TOP / f'src/bowden_servo_msgs/msg/{name}.msg').read_text() \
+            if pkg == 'bowden_servo_msgs' else READ_MSG(schema.name)
+        assert schema.data.decode().split(bag.DEFINITION_SEPARATOR)[0] == own
+        assert schema.data.decode() == bag.message_definition(schema.name, READ_MSG)
+
+
+def test_record_play_record_gives_the_same_messages_at_the_same_times(stack_bag, process,
+                                                                      ros, tmp_path):
+    path, samples, _ = stack_bag
+    second = recorder(process, tmp_path / 'b')
+    play = player(process, path, '-p', 'start_paused:=true')
+    assert play.wait_for_line(lambda line: 'playing ' in line and 'topic(s)' in line, 30), \
+        play.output()
+    wait_recording(second, STACK)
+    node = ros.node('round_trip')
+    time.sleep(1.0)  # the player's publishers match the recorder's new subscriptions
+    assert trigger(ros, node, '/bag_player/resume').success
+    assert play.popen.wait(30) == 0, play.output()
+    time.sleep(0.3)
+    assert second.stop() == 0, second.output()
+
+    _, first = read_all(path)
+    reader, again = read_all(tmp_path / 'b')
+    assert [(t, m) for t, _, m in again] == [(t, m) for t, _, m in first]
+    # The second recording is the first shifted in time: compare each message's shift with
+    # the median shift, ms.
+    shifts = [b[1] - a[1] for a, b in zip(first, again)]
+    shift = statistics.median(shifts)
+    errors = [abs(s - shift) / 1e6 for s in shifts]
+    assert statistics.median(errors) < 1.0 and max(errors) < 5.0, \
+        f'timing error median {statistics.median(errors):.3f} ms, max {max(errors):.3f} ms ' \
+        f'at {errors.index(max(errors))}\n{play.output()}'
+    qos = {t.name: t.offered_qos_profiles[0] for t in reader.topics}
+    assert qos['/rt/joint_states'].reliability == 'best_effort', 'the player kept the QoS'
+    assert qos['/rt/servo/state'].reliability == 'reliable'
+
+
+def start_simulator(process, ns):
+    return process([executable('simulator'), '--ros-args', '--params-file',
+                    TOP / 'config/simulator.yaml', '-r', f'__ns:={ns}'])
+
+
+SIM_TOPICS = ['/k/joint_states', '/k/servo/state', '/k/simulator/truth', '/diagnostics']
+
+
+def check_contiguous(messages, topic, period_ns=5_000_000):
+    times = [t for name, t, _ in messages if name == topic]
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    assert len(times) > 100 and max(gaps) < 10 * period_ns, f'{topic}: gap {max(gaps)} ns'
+    return times
+
+
+def test_sigterm_finishes_an_indexed_bag(process, tmp_path):
+    start_simulator(process, '/k')
+    rec = recorder(process, tmp_path / 'bag', ns='/k')
+    wait_recording(rec, SIM_TOPICS)
+    time.sleep(2.0)
+    stopped = time.time_ns()
+    assert rec.stop(signal.SIGTERM) == 0, rec.output()
+    reader, got = read_all(tmp_path / 'bag')
+    assert reader.complete
+    times = check_contiguous(got, '/k/joint_states')
+    assert times[-1] > stopped - 200_000_000
+    by_rosbags = rosbags_read(tmp_path / 'bag')
+    assert [(t, s) for t, s, _ in by_rosbags] == [(t, s) for t, s, _ in got]
+    assert by_rosbags[-1][2] is not None
+
+
+def test_sigkill_loses_at_most_the_last_second(process, tmp_path):
+    start_simulator(process, '/k')
+    rec = recorder(process, tmp_path / 'bag', ns='/k')
+    wait_recording(rec, SIM_TOPICS)
+    time.sleep(2.5)
+    killed = time.time_ns()
+    assert rec.stop(signal.SIGKILL) == -signal.SIGKILL
+    reader, got = read_all(tmp_path / 'bag')
+    assert not reader.complete
+    times = check_contiguous(got, '/k/joint_states')
+    assert times[-1] > killed - 1_200_000_000, f'lost {(killed - times[-1]) / 1e9:.2f} s'
+    by_rosbags = rosbags_read(tmp_path / 'bag')
+    assert [(t, s) for t, s, _ in by_rosbags] == [(t, s) for t, s, _ in got]
+    truth = [m for t, _, m in by_rosbags if t == '/k/simulator/truth']
+    assert truth and all(20.0 < m.wire_temperature < 30.0 for m in truth)
+    file = next((tmp_path / 'bag').glob('*.mcap'))
+    assert len(list(read_ros2_messages(str(file)))) == len(got)
+
+
+def test_a_full_disk_stops_the_recorder_only(process, ros, tmp_path):
+    start_simulator(process, '/k')
+    # A file size limit makes the kernel refuse writes past 60 kB, as a full disk would.
+    rec = recorder(process, tmp_path / 'bag', '-p', 'chunk_interval:=0.2', ns='/k',
+                   prefix=('prlimit', '--fsize=60000'))
+    assert rec.popen.wait(60) == 1, rec.output()
+    assert 'File too large; recording stopped' in rec.output()
+    node = ros.node('still_running')
+    seen = []
+    node.create_subscription(JointState, '/k/joint_states', seen.append,
+                             qos_profile_sensor_data)
+    assert ros.spin_until(lambda: len(seen) > 20, 20), 'the simulator carries on'
+    reader, got = read_all(tmp_path / 'bag')
+    assert len(got) > 100
+    assert len(rosbags_read(tmp_path / 'bag')) == len(got)
+
+
+def test_an_unwritable_output_is_refused_with_the_reason(process):
+    rec = recorder(process, '/proc/no_bag_here')
+    assert rec.popen.wait(30) == 1
+    assert 'cannot create bag /proc/no_bag_here' in rec.output(), rec.output()
+    rec = recorder(process, '/tmp/x', '-p', 'compression:=gzip')
+    assert rec.popen.wait(30) == 1
+    assert 'compression must be one of' in rec.output(), rec.output()
+
+
+def test_pause_resume_and_split_services(process, ros, tmp_path):
+    start_simulator(process, '/k')
+    rec = recorder(process, tmp_path / 'bag', '-p', "topics:=['joint_states']", ns='/k')
+    wait_recording(rec, ['/k/joint_states'])
+    node = ros.node('bag_client')
+    time.sleep(0.5)
+    assert trigger(ros, node, '/k/bag_recorder/split').message == 'now writing bag_1.mcap'
+    time.sleep(0.5)
+    assert trigger(ros, node, '/k/bag_recorder/pause').success
+    time.sleep(1.0)
+    assert trigger(ros, node, '/k/bag_recorder/resume').success
+    time.sleep(0.5)
+    assert rec.stop() == 0, rec.output()
+    reader, got = read_all(tmp_path / 'bag')
+    assert sorted(p.name for p in (tmp_path / 'bag').glob('*.mcap')) == ['bag_0.mcap',
+                                                                        'bag_1.mcap']
+    assert {t.name for t in reader.topics} == {'/k/joint_states'}
+    times = [t for _, t, _ in got]
+    assert max(b - a for a, b in zip(times, times[1:])) > 800_000_000, 'the pause'
+    assert len(rosbags_read(tmp_path / 'bag')) == len(got)
+
+
+# -- the player -----------------------------------------------------------------------------
+
+def simple_bag(path, topics, n=10, period_ns=50_000_000, qos=None):
+    """``n`` JointState messages on each of ``topics``, ``period_ns`` apart."""
+    samples = []
+    for i in range(n):
+        for k, topic in enumerate(topics):
+            samples.append((topic, T0 + i * period_ns + k, JointState(
+                name=[topic], position=[float(i)])))
+    write_bag(path, samples, qos=qos)
+    return samples
+
+
+class Listener:
+    """Receive times (monotonic s) and messages of some topics, in the test's process."""
+
+    def __init__(self, node, topics, msg_type=JointState, qos=10):
+        self.got = {t: [] for t in topics}
+        self.subs = [node.create_subscription(
+            msg_type, t, lambda m, t=t: self.got[t].append((time.monotonic(), m)), qos)
+            for t in topics]
+
+    def connected(self):
+        return all(s.get_publisher_count() for s in self.subs)
+
+
+def test_the_player_offers_the_recorded_qos_unless_overridden(process, ros, tmp_path):
+    qos = {'/q/best': (bag.QosProfile(reliability='best_effort'),),
+           '/q/latched': (bag.QosProfile(durability='transient_local'),),
+           '/q/plain': (bag.QosProfile(),)}
+    simple_bag(tmp_path / 'bag', list(qos), qos=qos)
+    play = player(process, tmp_path / 'bag', '-p', 'start_paused:=true', '-p',
+                  "qos_overrides:=['/q/plain:reliability=best_effort,durability="
+                  "transient_local']")
+    node = ros.node('qos_check')
+
+    def offered():
+        out = {}
+        for topic in qos:
+            infos = [i for i in node.get_publishers_info_by_topic(topic)
+                     if i.node_name == 'bag_player']
+            if infos:
+                out[topic] = (infos[0].qos_profile.reliability,
+                              infos[0].qos_profile.durability)
+        return out
+
+    assert ros.spin_until(lambda: len(offered()) == 3, 30), play.output()
+    assert offered() == {
+        '/q/best': (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE),
+        '/q/latched': (ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL),
+        '/q/plain': (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.TRANSIENT_LOCAL)}
+    assert play.stop() == 0
+
+
+def test_the_player_selects_excludes_and_remaps_topics(process, ros, tmp_path):
+    simple_bag(tmp_path / 'bag', ['/f/a', '/f/b', '/f/c', '/f/d'])
+    play = player(process, tmp_path / 'bag', '-p', 'start_paused:=true',
+                  '-p', "topics:=['/f/(a|b|c)']", '-p', "exclude_topics:=['/f/b']",
+                  '-p', "remap:=['/f/a:=/f/renamed']")
+    node = ros.node('select_check')
+    listener = Listener(node, ['/f/renamed', '/f/c', '/f/a', '/f/b', '/f/d'])
+    assert ros.spin_until(lambda: all(listener.subs[i].get_publisher_count()
+                                      for i in (0, 1)), 30), play.output()
+    time.sleep(0.3)
+    assert trigger(ros, node, '/bag_player/resume').success
+    assert ros.spin_until(lambda: play.popen.poll() is not None, 20)
+    ros.spin_until(lambda: False, 0.3)
+    assert play.popen.returncode == 0, play.output()
+    assert [len(listener.got[t]) for t in ('/f/renamed', '/f/c', '/f/a', '/f/b', '/f/d')] == \
+        [10, 10, 0, 0, 0]
+    assert listener.got['/f/renamed'][3][1].name == ['/f/a']
+
+
+def test_the_player_keeps_the_timing_at_a_rate_and_pauses(process, ros, tmp_path):
+    simple_bag(tmp_path / 'bag', ['/r/a'], n=21, period_ns=50_000_000)
+    play = player(process, tmp_path / 'bag', '-p', 'start_paused:=true', '-p', 'rate:=2.0')
+    node = ros.node('rate_check')
+    listener = Listener(node, ['/r/a'])
+    assert ros.spin_until(listener.connected, 30), play.output()
+    time.sleep(0.3)
+    ros.spin_until(lambda: False, 0.5)
+    assert listener.got['/r/a'] == [], 'paused'
+    assert trigger(ros, node, '/bag_player/resume').success
+    assert ros.spin_until(lambda: len(listener.got['/r/a']) == 21, 10), play.output()
+    times = [t for t, _ in listener.got['/r/a']]
+    intervals = [b - a for a, b in zip(times, times[1:])]
+    assert abs(statistics.median(intervals) - 0.025) < 0.003
+    assert abs((times[-1] - times[0]) - 0.5) < 0.03
+    assert [m.position[0] for _, m in listener.got['/r/a']] == [float(i) for i in range(21)]
+    assert play.popen.wait(10) == 0
+
+
+def test_the_player_loops_and_its_clock_jumps_back(process, ros, tmp_path):
+    simple_bag(tmp_path / 'bag', ['/l/a'], n=10, period_ns=50_000_000)
+    node = ros.node('loop_check')
+    listener = Listener(node, ['/l/a'])
+    clocks = Listener(node, ['/clock'], Clock)
+    play = player(process, tmp_path / 'bag', '-p', 'loop:=true', '-p', 'clock:=100.0',
+                  '-p', 'delay:=1.0')
+    assert ros.spin_until(lambda: len(listener.got['/l/a']) >= 30, 30), play.output()
+    assert play.stop() == 0, play.output()
+    stamps = [c.clock.sec * 10 ** 9 + c.clock.nanosec for _, c in clocks.got['/clock']]
+    backs = [a - b for a, b in zip(stamps, stamps[1:]) if b < a]
+    assert len(backs) >= 2 and min(backs) > 300_000_000, 'the bag time restarts each pass'
+    assert all(T0 <= s <= T0 + 460_000_000 for s in stamps)
+    positions = [m.position[0] for _, m in listener.got['/l/a']]
+    assert positions[:20] == [float(i % 10) for i in range(20)]
+
+
+def test_the_player_plays_bags_of_other_writers(process, ros, tmp_path):
+    from mcap_ros2.writer import Writer as McapRos2Writer
+    from rosbags.rosbag2 import StoragePlugin, Writer as RosbagsWriter
+    from rosbags.typesys import get_types_from_msg, get_typestore, Stores
+    samples = [(f'/o/t{i % 2}', T0 + i * 20_000_000, ServoState(potentiometer_counts=i))
+               for i in range(20)]
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg(READ_MSG('bowden_servo_msgs/msg/ServoState'),
+                                      'bowden_servo_msgs/msg/ServoState'))
+    with RosbagsWriter(tmp_path / 'rosbags', version=9,
+                       storage_plugin=StoragePlugin.MCAP) as writer:
+        conns = {}
+        for topic, t, msg in samples:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, type_name(msg), typestore=store)
+            writer.write(conns[topic], t, cdr(msg))
+    with open(tmp_path / 'plain.mcap', 'wb') as f:
+        writer = McapRos2Writer(f)
+        schema = writer.register_msgdef('bowden_servo_msgs/msg/ServoState', bag.message_definition(
+            'bowden_servo_msgs/msg/ServoState', READ_MSG))
+        for topic, t, msg in samples:
+            writer.write_message(topic, schema, _Fields(msg), log_time=t)
+        writer.finish()
+    node = ros.node('others_check')
+    listener = Listener(node, ['/o/t0', '/o/t1'], ServoState)
+    for path in (tmp_path / 'rosbags', tmp_path / 'plain.mcap'):
+        for got in listener.got.values():
+            got.clear()
+        play = player(process, path, '-p', 'start_paused:=true')
+        assert ros.spin_until(listener.connected, 30), play.output()
+        time.sleep(0.3)
+        assert trigger(ros, node, '/bag_player/resume').success
+        assert ros.spin_until(lambda: sum(map(len, listener.got.values())) == 20, 10), \
+            play.output()
+        assert [m for _, m in listener.got['/o/t0']] == [m for t, _, m in samples
+                                                        if t == '/o/t0']
+        assert play.popen.wait(10) == 0
+        ros.spin_until(lambda: not any(s.get_publisher_count() for s in listener.subs), 10)
+

@@ -1,0 +1,332 @@
+"""The hardware_interface node against the MCU emulator over a real pty, in separate processes.
+
+The lifecycle is driven through ``hardware_interface/change_state`` as a robot's lifecycle
+manager would. The lifecycle, signal and calibration tests run the ``mcu_emulator``
+executable; the fault tests run the same emulator in this process (`ObservedEmulator`) so
+that they inject each fault at the moment they choose and see the heater at the MCU itself.
+"""
+
+import math
+import signal
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from lifecycle_msgs.msg import State, Transition
+from lifecycle_msgs.srv import ChangeState, GetState
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import JointState
+import pytest
+
+from bowden_servo_msgs.msg import HeaterCommand, ServoState
+from bowden_servo_ros.core.protocol import (FaultFlags, McuLink, PROTOCOL_VERSION,
+                                            StatusFlags)
+
+from conftest import executable, TOP
+from test_hardware_link import ObservedEmulator
+
+NS = '/hw_test'
+PARAMS = TOP / 'config/hardware_interface.yaml'
+DUTY = 0.3
+
+
+class Graph:
+    """The test's side: lifecycle clients, servo/state and joint_states in, commands out."""
+
+    def __init__(self, ros):
+        self.ros = ros
+        self.node = ros.node('hardware_test')
+        self.states, self.joints, self.diagnostics = [], [], []
+        self.node.create_subscription(ServoState, f'{NS}/servo/state',
+                                      lambda m: self.states.append((time.monotonic(), m)), 50)
+        self.node.create_subscription(JointState, f'{NS}/joint_states', self.joints.append,
+                                      qos_profile_sensor_data)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append,
+                                      10)
+        self.change = self.node.create_client(ChangeState,
+                                              f'{NS}/hardware_interface/change_state')
+        self.get = self.node.create_client(GetState, f'{NS}/hardware_interface/get_state')
+        self.params = self.node.create_client(SetParameters,
+                                              f'{NS}/hardware_interface/set_parameters')
+        self.heater = self.node.create_publisher(HeaterCommand, f'{NS}/servo/heater_command', 10)
+        self.duty = None          # published every 10 ms while not None
+        self.last_sent = None
+        self.node.create_timer(0.01, self._drive)
+
+    def _drive(self):
+        if self.duty is not None:
+            self.heater.publish(HeaterCommand(duty=self.duty))
+            self.last_sent = time.monotonic()
+
+    def ready(self, proc, timeout=30):
+        assert self.ros.spin_until(lambda: self.change.service_is_ready()
+                                   and self.get.service_is_ready(), timeout), proc.output()
+
+    def call(self, client, request, timeout=10):
+        future = client.call_async(request)
+        assert self.ros.spin_until(future.done, timeout)
+        return future.result()
+
+    def transition(self, transition_id):
+        """Request a transition; True if it succeeded."""
+        request = ChangeState.Request(transition=Transition(id=transition_id))
+        return self.call(self.change, request).success
+
+    def lifecycle(self):
+        return self.call(self.get, GetState.Request()).current_state.id
+
+    def set_parameter(self, name, value):
+        request = SetParameters.Request(parameters=[Parameter(name, value=value)
+                                                    .to_parameter_msg()])
+        return self.call(self.params, request).results[0]
+
+    def wait_state(self, predicate, timeout=5.0, since=None):
+        """The first servo/state (received after ``since``, default now) that satisfies it."""
+        since = time.monotonic() if since is None else since
+        found = []
+
+        def check():
+            for t, m in self.states:
+                if t >= since and predicate(m):
+                    found.append((t, m))
+                    return True
+            return False
+
+        assert self.ros.spin_until(check, timeout), (
+            f'no matching servo/state within {timeout} s; last: '
+            f'{self.states[-1][1] if self.states else None}')
+        return found[0]
+
+    def spin(self, seconds):
+        self.ros.spin_until(lambda: False, seconds)
+
+    def heat(self, duty=DUTY):
+        self.duty = duty
+        return self.wait_state(lambda m: m.duty_applied == duty and m.heater_enabled)
+
+    def diagnostic(self, predicate, timeout=5.0):
+        since = len(self.diagnostics)
+        found = []
+
+        def check():
+            for array in self.diagnostics[since:]:
+                for status in array.status:
+                    if 'hardware interface' in status.name and predicate(status):
+                        found.append(status)
+                        return True
+            return False
+
+        assert self.ros.spin_until(check, timeout)
+        return found[0], {kv.key: kv.value for kv in found[0].values}
+
+
+def start_node(process, port, *args):
+    return process([executable('hardware_interface'), '--ros-args', '--params-file', PARAMS,
+                    '-r', f'__ns:={NS}', '-p', f'port:={port}', *args])
+
+
+def start_emulator(process, port, *args):
+    emu = process([executable('mcu_emulator'), '--link', port, *args])
+    assert emu.wait_for_line(lambda line: line.startswith('/dev/'), 30), emu.output()
+    return emu
+
+
+def mcu_after_exit(port):
+    """The MCU's state as its feedback shows it, read by this test once the node is gone."""
+    with McuLink.open(port) as link:
+        frame = link.read_feedback(timeout=1.0)
+        frame = link.read_feedback(timeout=1.0)   # a whole frame, after any partial one
+    assert frame is not None
+    return frame
+
+
+def test_lifecycle_heats_only_while_active(ros, process, tmp_path):
+    port = str(tmp_path / 'ttyBSV')
+    node_proc = start_node(process, port)
+    start_emulator(process, port)
+    g = Graph(ros)
+    g.ready(node_proc)
+    assert g.lifecycle() == State.PRIMARY_STATE_UNCONFIGURED
+    assert not g.states, 'nothing published before configure'
+    # configure: port open, handshake done, feedback flowing, heater off.
+    assert g.transition(Transition.TRANSITION_CONFIGURE), node_proc.output()
+    assert g.lifecycle() == State.PRIMARY_STATE_INACTIVE
+    _, state = g.wait_state(lambda m: True)
+    assert not state.heater_enabled and state.duty_applied == 0.0 and state.fault_flags == 0
+    assert state.position == pytest.approx(-0.84, abs=0.05), 'the cold end of the stroke'
+    assert g.ros.spin_until(lambda: len(g.joints) > 5)
+    assert g.joints[-1].name == ['servo_joint'] and abs(g.joints[-1].velocity[0]) < 0.5
+    g.duty = DUTY
+    g.spin(0.3)
+    assert all(m.duty_applied == 0.0 for _, m in g.states[-20:]), 'inactive never heats'
+    # activate: heats; the diagnostics show a healthy link.
+    assert g.transition(Transition.TRANSITION_ACTIVATE), node_proc.output()
+    g.heat()
+    status, values = g.diagnostic(lambda s: values_of(s)['lifecycle state'] == 'active')
+    assert status.level == DiagnosticStatus.OK, status.message
+    assert float(values['feedback rate (Hz)']) == pytest.approx(200, abs=15)
+    assert float(values['round-trip latency median (ms)']) < 10.0
+    assert values['CRC errors'] == '0' and values['calibrated'] == 'True'
+    # The command stream stops: the host's timeout turns the heater off.
+    g.duty = None
+    t, state = g.wait_state(lambda m: m.duty_applied == 0.0, since=g.last_sent)
+    assert t - g.last_sent < 0.3
+    assert state.fault_flags & ServoState.FAULT_WATCHDOG_TRIPPED and state.heater_enabled
+    g.heat()
+    # deactivate: heater off at once; commands no longer heat.
+    assert g.transition(Transition.TRANSITION_DEACTIVATE)
+    _, state = g.wait_state(lambda m: not m.heater_enabled)
+    g.spin(0.1)
+    assert g.states[-1][1].duty_applied == 0.0
+    assert g.transition(Transition.TRANSITION_ACTIVATE)
+    g.heat()
+    assert g.transition(Transition.TRANSITION_DEACTIVATE)
+    # cleanup closes the port: the states stop; configure opens it again.
+    assert g.transition(Transition.TRANSITION_CLEANUP)
+    assert g.lifecycle() == State.PRIMARY_STATE_UNCONFIGURED
+    g.spin(0.1)
+    count = len(g.states)
+    g.spin(0.3)
+    assert len(g.states) == count
+    assert g.transition(Transition.TRANSITION_CONFIGURE)
+    g.wait_state(lambda m: True)
+    assert g.transition(Transition.TRANSITION_INACTIVE_SHUTDOWN)
+    assert g.lifecycle() == State.PRIMARY_STATE_FINALIZED
+    g.duty = None
+    assert node_proc.stop() == 0, node_proc.output()
+    frame = mcu_after_exit(port)
+    assert frame.duty_counts == 0 and not frame.status & StatusFlags.ENABLED
+
+
+def values_of(status):
+    return {kv.key: kv.value for kv in status.values}
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_turns_the_heater_off_first(ros, process, tmp_path, sig):
+    port = str(tmp_path / 'ttyBSV')
+    node_proc = start_node(process, port)
+    start_emulator(process, port)
+    g = Graph(ros)
+    g.ready(node_proc)
+    assert g.transition(Transition.TRANSITION_CONFIGURE), node_proc.output()
+    assert g.transition(Transition.TRANSITION_ACTIVATE), node_proc.output()
+    g.heat()
+    assert node_proc.stop(sig) == 0, node_proc.output()
+    frame = mcu_after_exit(port)
+    # Disabled by the node on its way out, not cut by the MCU's watchdog after it died.
+    assert frame.duty_counts == 0 and not frame.status & StatusFlags.ENABLED
+    assert not frame.faults & FaultFlags.WATCHDOG_TRIPPED
+
+
+def test_an_uncalibrated_node_refuses_to_activate(ros, process, tmp_path):
+    port = str(tmp_path / 'ttyBSV')
+    node_proc = start_node(process, port, '-p', 'calibration.counts_per_radian:=0.0')
+    start_emulator(process, port)
+    g = Graph(ros)
+    g.ready(node_proc)
+    assert g.transition(Transition.TRANSITION_CONFIGURE), node_proc.output()
+    _, state = g.wait_state(lambda m: True)
+    assert math.isnan(state.position) and 0 < state.potentiometer_counts < 4095
+    g.spin(0.2)
+    assert not g.joints, 'no joint_states without a calibration'
+    assert not g.transition(Transition.TRANSITION_ACTIVATE)
+    assert g.lifecycle() == State.PRIMARY_STATE_INACTIVE
+    assert node_proc.wait_for_line(lambda line: 'not calibrated' in line and 'activate' in line)
+    # The calibration procedure, step 5: set it while inactive, then activate.
+    assert not g.set_parameter('port', '/dev/null').successful, 'read-only'
+    assert g.set_parameter('calibration.counts_per_radian', 690.0).successful
+    assert g.transition(Transition.TRANSITION_ACTIVATE), node_proc.output()
+    assert g.ros.spin_until(lambda: len(g.joints) > 5)
+    result = g.set_parameter('calibration.zero_counts', 2000.0)
+    assert not result.successful and 'deactivate first' in result.reason
+
+
+def test_another_protocol_version_fails_configure(ros, process, tmp_path):
+    port = str(tmp_path / 'ttyBSV')
+    emulator = ObservedEmulator(link_path=port, protocol_version=PROTOCOL_VERSION + 1)
+    emulator.start()
+    try:
+        node_proc = start_node(process, port, '-p', 'timeouts.handshake:=1.0')
+        g = Graph(ros)
+        g.ready(node_proc)
+        assert not g.transition(Transition.TRANSITION_CONFIGURE)
+        assert g.lifecycle() == State.PRIMARY_STATE_UNCONFIGURED
+        line = node_proc.wait_for_line(lambda line: 'configure failed' in line)
+        assert 'protocol version mismatch: host speaks 1' in line and 'speaks 2' in line, line
+    finally:
+        emulator.stop()
+
+
+# ---- heater off on each fault, and back without a restart
+
+
+def inject(emulator, fault):
+    """Inject ``fault``; return (host time, bound on the time to heater off at the MCU, s)."""
+    t = time.monotonic()
+    if fault == 'feedback stops':
+        emulator.set_faults(drop_rate=1.0)    # the MCU's frames are lost; it still listens
+        return t, 0.1                         # timeouts.feedback 0.05 s, then SET_ENABLE 0
+    if fault == 'frozen MCU':
+        emulator.freeze(0.4)
+        return t, 0.11                        # the MCU's own watchdog, 0.1 s
+    if fault == 'reset':
+        emulator.reset()
+        return t, 0.01
+    if fault == 'unplug':
+        emulator.unplug()
+        return t, 0.01                        # USB-powered: the MCU is off
+    raise ValueError(fault)
+
+
+def recover(emulator, fault):
+    if fault == 'feedback stops':
+        emulator.set_faults(drop_rate=0.0)
+    elif fault == 'unplug':
+        emulator.wait_unplugged(2.0)
+        time.sleep(0.8)                       # the node's backoff reaches its longest wait
+        emulator.replug()
+    return time.monotonic()
+
+
+@pytest.mark.parametrize('fault', ['command stream stops', 'feedback stops', 'frozen MCU',
+                                   'reset', 'unplug'])
+def test_heater_off_on_each_fault_and_back_without_a_restart(ros, process, tmp_path, fault):
+    port = str(tmp_path / 'ttyBSV')
+    emulator = ObservedEmulator(link_path=port, seed=3)
+    emulator.start()
+    try:
+        node_proc = start_node(process, port)
+        g = Graph(ros)
+        g.ready(node_proc)
+        assert g.transition(Transition.TRANSITION_CONFIGURE), node_proc.output()
+        assert g.transition(Transition.TRANSITION_ACTIVATE), node_proc.output()
+        g.heat()
+        assert emulator.heater_on()
+        if fault == 'command stream stops':
+            g.duty = None
+            g.spin(0.05)
+            t, bound = g.last_sent, 0.15      # timeouts.heater_command 0.1 s, then DDS
+        else:
+            t, bound = inject(emulator, fault)
+        assert g.ros.spin_until(lambda: not emulator.heater_on(), 1.0)
+        off = emulator.first_change_after(t, on=False)
+        assert off - t < bound, f'heater off after {off - t:.3f} s'
+        if fault != 'command stream stops':
+            g.wait_state(lambda m: m.fault_flags & ServoState.FAULT_LINK_LOST
+                         and not m.heater_enabled, since=t)
+        back = recover(emulator, fault)
+        g.duty = DUTY
+        assert g.ros.spin_until(emulator.heater_on, 3.0), node_proc.output()
+        first_heat = emulator.first_change_after(back, on=True)
+        assert first_heat - back < 1.0, 'link back and heating within 1 s'
+        if fault != 'command stream stops':   # else the MCU stayed ready all along
+            fresh = emulator.ready_after(t)
+            assert fresh is not None and first_heat > fresh, (
+                f'no heat before fresh feedback: t={t:.3f}, ready {emulator.ready_log[-5:]}, '
+                f'heater {emulator.heater_log[-5:]}')
+        assert node_proc.popen.poll() is None, 'no restart'
+        assert g.lifecycle() == State.PRIMARY_STATE_ACTIVE
+    finally:
+        emulator.stop()

@@ -1,0 +1,520 @@
+"""The hardware link core over a real pty, against the MCU emulator in this process.
+
+`ObservedEmulator` (also used by test_hardware_interface_node.py and the benchmark) records
+when the emulated MCU's heater output changes, can corrupt bytes in both directions and can
+announce another protocol version.
+"""
+
+import dataclasses
+import math
+import random
+import threading
+import time
+
+from hypothesis import given, settings, strategies as st
+import pytest
+
+from bowden_servo_ros.core.errors import CommandError, ParameterError
+from bowden_servo_ros.core.hardware_link import (
+    Calibration, HardwareLink, HardwareLinkConfig, LinkNotReadyError, LinkState,
+    NotCalibratedError,
+)
+from bowden_servo_ros.core.mcu_emulator import McuEmulator
+from bowden_servo_ros.core.plant import PotentiometerParameters
+from bowden_servo_ros.core.protocol import (
+    FaultFlags, Feedback, Hello, HelloAck, LATCHED_FAULTS, PROTOCOL_VERSION, SetEnable,
+    StatusFlags, VersionMismatchError,
+)
+
+EMULATOR_CALIBRATION = Calibration.from_potentiometer(PotentiometerParameters())
+WAIT = 3.0   # s, the longest any event below may take
+
+
+class ObservedEmulator(McuEmulator):
+    """The emulator with a log of its heater output and optional faults of its own.
+
+    ``heater_log``: (host time, duty counts) at each change of the applied duty.
+    ``ready_log``: host times of each FEEDBACK that first showed the heater ready (ENABLED and
+    no latched fault) after one that did not: "fresh feedback" for the host.
+    ``byte_error_rate``: each byte either way is replaced with this probability.
+    ``protocol_version``: what HELLO_ACK announces (another one: the MCU stays unconnected).
+    """
+
+    def __init__(self, *args, byte_error_rate=0.0, protocol_version=PROTOCOL_VERSION,
+                 record=False, **kwargs):
+        self.heater_log = []
+        self.ready_log = []
+        self.sent = {}                 # seq -> Feedback as sent, with record=True
+        self._ready = False
+        self.byte_error_rate = byte_error_rate
+        self.protocol_version = protocol_version
+        self.record = record
+        self.bytes_corrupted = 0
+        self._output = 0
+        self._corrupter = random.Random(7)
+        super().__init__(*args, **kwargs)
+
+    def heater_on(self):
+        return self._output > 0
+
+    def first_change_after(self, t, on=None):
+        """Host time of the first heater change after ``t`` (to on/off if ``on`` is given)."""
+        for when, duty in list(self.heater_log):
+            if when > t and (on is None or (duty > 0) == on):
+                return when
+        return None
+
+    def ready_after(self, t):
+        """Host time of the first "fresh" FEEDBACK sent after ``t`` (None if none)."""
+        return next((when for when in list(self.ready_log) if when > t), None)
+
+    def _boot(self, cause):
+        super()._boot(cause)
+        feed = self.decoder.feed
+        self.decoder.feed = lambda data: feed(self._corrupt(data))
+
+    def _tick(self):
+        super()._tick()
+        output = self.safety.output() if self.powered else 0
+        if output != self._output:
+            self._output = output
+            self.heater_log.append((self.clock(), output))
+
+    def _send(self, frame_type, **values):
+        if frame_type is Feedback:
+            if self.record:
+                self.sent[self.tx_seq] = Feedback(self.tx_seq, **values)
+            ready = bool(values['status'] & StatusFlags.ENABLED
+                         and not values['faults'] & LATCHED_FAULTS)
+            if ready and not self._ready:
+                self.ready_log.append(self.clock())
+            self._ready = ready
+        super()._send(frame_type, **values)
+
+    def _write(self, data):
+        super()._write(self._corrupt(data))
+
+    def _handle(self, frame):
+        if isinstance(frame, (Hello, SetEnable)):
+            self._ready = False    # a new session or enable: the next ready frame is fresh
+        if isinstance(frame, Hello) and self.protocol_version != PROTOCOL_VERSION:
+            self.connected = False   # as firmware of another version: it never connects
+            self._send(HelloAck, protocol_version=self.protocol_version,
+                       firmware_version=0x0200, firmware_name='bsv-fw',
+                       reset_cause=int(self.reset_cause), pwm_frequency_hz=8000,
+                       supply_full_scale_mv=28488)
+            return
+        super()._handle(frame)
+
+    def _corrupt(self, data):
+        if not self.byte_error_rate:
+            return data
+        out = bytearray(data)
+        for i in range(len(out)):
+            if self._corrupter.random() < self.byte_error_rate:
+                out[i] = (out[i] + self._corrupter.randrange(1, 256)) & 0xFF
+                self.bytes_corrupted += 1
+        return bytes(out)
+
+    def set_faults(self, **changes):
+        """Change the injected `EmulatorFaults` at run time."""
+        self.call(lambda: setattr(self, 'faults', dataclasses.replace(self.faults, **changes)))
+
+
+class Recorder:
+    """Collects what a `HardwareLink` reports."""
+
+    def __init__(self):
+        self.samples = []
+        self.events = []
+        self._cond = threading.Condition()
+
+    def sample(self, s):
+        with self._cond:
+            self.samples.append(s)
+            self._cond.notify_all()
+
+    def event(self, level, text):
+        self.events.append((level, text))
+
+    def wait(self, predicate, timeout=WAIT, since=None):
+        """Wait for a sample that satisfies ``predicate``; return it.
+
+        Only samples from now on count, or from host time ``since`` if given.
+        """
+        deadline = time.monotonic() + timeout
+        seen = len(self.samples)
+        if since is not None:
+            seen = next((i for i, s in enumerate(self.samples) if s.time >= since), seen)
+        with self._cond:
+            while True:
+                for s in self.samples[seen:]:
+                    if predicate(s):
+                        return s
+                seen = len(self.samples)
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    pytest.fail(f'no matching sample within {timeout} s; events: {self.events}')
+                self._cond.wait(left)
+
+
+def wait_until(predicate, timeout=WAIT, poll=0.002):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll)
+    return True
+
+
+class Heater:
+    """Sends heater commands to a link at 200 Hz from a thread, like the controller."""
+
+    def __init__(self, hardware, duty=0.3):
+        self.hardware = hardware
+        self.duty = duty
+        self.running = True
+        self.last_sent = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while self.running:
+            if self.duty is not None:
+                self.hardware.command(self.duty)
+                self.last_sent = time.monotonic()
+            time.sleep(0.005)
+
+    def stop(self):
+        self.running = False
+        self._thread.join()
+
+
+@pytest.fixture
+def rig(tmp_path):
+    """An emulator on a pty link path and a factory of open links to it."""
+    made = []
+
+    class Rig:
+        port = str(tmp_path / 'ttyBSV')
+        emulator = None
+
+        def start(self, faults=None, **emulator_kwargs):
+            self.emulator = ObservedEmulator(faults=faults, link_path=self.port, seed=5,
+                                             **emulator_kwargs)
+            self.emulator.start()
+            return self.emulator
+
+        def link(self, calibration=EMULATOR_CALIBRATION, open_now=True, **config):
+            self.recorder = Recorder()
+            cfg = HardwareLinkConfig(port=self.port, calibration=calibration, **config)
+            hardware = HardwareLink(cfg, self.recorder.sample, self.recorder.event)
+            made.append(hardware)
+            if open_now:
+                hardware.open()
+            return hardware
+
+    rig = Rig()
+    yield rig
+    for hardware in made:
+        hardware.close()
+    if rig.emulator is not None:
+        rig.emulator.stop()
+
+
+def heating(rig, hardware, duty=0.3):
+    """Enable and command ``duty`` until the emulated heater is on; return the `Heater`."""
+    hardware.enable()
+    heater = Heater(hardware, duty)
+    assert wait_until(rig.emulator.heater_on), rig.recorder.events
+    return heater
+
+
+# ---- calibration and configuration
+
+
+@settings(derandomize=True, max_examples=200)
+@given(st.floats(0.0, 4095.0), st.floats(50.0, 5000.0), st.sampled_from([1, -1]),
+       st.floats(-math.pi, math.pi))
+def test_calibration_round_trips(zero, gain, direction, angle):
+    cal = Calibration(zero, gain, direction)
+    assert cal.is_calibrated
+    assert cal.angle(cal.counts(angle)) == pytest.approx(angle, abs=1e-9)
+
+
+def test_calibration_from_the_stops():
+    true = Calibration(zero_counts=2100.0, counts_per_radian=650.0, direction=-1)
+    low, high = true.counts(-math.pi / 4), true.counts(math.pi / 4)
+    cal = Calibration.from_stops(low, high)
+    assert (cal.zero_counts, cal.direction) == (pytest.approx(2100.0), -1)
+    assert cal.counts_per_radian == pytest.approx(650.0)
+    # Stops measured elsewhere than +-45 deg
+    cal = Calibration.from_stops(true.counts(-0.7), true.counts(0.8), -0.7, 0.8)
+    assert cal.angle(true.counts(0.1)) == pytest.approx(0.1)
+    with pytest.raises(ParameterError, match='did the rocker move'):
+        Calibration.from_stops(1500, 1500.5)
+    with pytest.raises(ParameterError, match='angle_high'):
+        Calibration.from_stops(1000, 2000, 0.5, 0.5)
+
+
+def test_the_emulator_calibration_reads_its_potentiometer():
+    pot = PotentiometerParameters(noise_counts=0.0)
+    from bowden_servo_ros.core.plant import Potentiometer
+    counts = Potentiometer(pot).read(0.5)
+    assert EMULATOR_CALIBRATION.angle(counts) == pytest.approx(0.5, abs=1e-3)
+
+
+def test_uncalibrated_reads_nan_and_bad_values_are_refused():
+    cal = Calibration()
+    assert not cal.is_calibrated and math.isnan(cal.angle(2000))
+    with pytest.raises(ParameterError, match='direction'):
+        Calibration(direction=0)
+    with pytest.raises(ParameterError, match='counts_per_radian'):
+        Calibration(counts_per_radian=-1.0)
+
+
+@pytest.mark.parametrize('changes, match', [
+    ({'feedback_rate': 300.0}, 'feedback_rate'),
+    ({'feedback_rate': 200.5}, 'whole number'),
+    ({'feedback_timeout': 0.005}, 'two feedback periods'),
+    ({'backoff_max': 0.01}, 'backoff_max'),
+    ({'position_min': 1.0}, 'position_max'),
+    ({'watchdog_timeout': 6.0}, 'watchdog_timeout_ms'),
+    ({'pot_open_below': 4080}, 'pot_open_below'),
+    ({'command_timeout': 0.0}, 'command_timeout'),
+])
+def test_config_is_validated(changes, match):
+    with pytest.raises(ParameterError, match=match):
+        HardwareLinkConfig(**changes)
+
+
+# ---- the session
+
+
+def test_open_streams_calibrated_samples_at_the_feedback_rate(rig):
+    emu = rig.start()
+    hardware = rig.link()
+    assert hardware.state == LinkState.CONNECTED
+    assert hardware.hello.firmware == 'bsv-emu 1.0'
+    first = rig.recorder.wait(lambda s: True)
+    time.sleep(1.0)
+    health = hardware.health()
+    assert health.frame_rate == pytest.approx(200.0, abs=10.0)
+    assert health.lost_frames == 0 and health.crc_errors == 0
+    s = rig.recorder.samples[-1]
+    true_angle = emu.call(lambda: emu.plant.angle)
+    assert s.position == pytest.approx(true_angle, abs=0.01)
+    assert abs(s.velocity) < 0.5 and s.supply_voltage == pytest.approx(10.0, abs=0.05)
+    assert not s.heater_enabled and s.duty_applied == 0.0
+    assert s.fault_flags == 0, 'the handshake cleared RESET_BROWN_OUT'
+    assert first.time < s.time
+
+
+def test_enable_is_refused_uncalibrated_or_without_a_session(rig):
+    rig.start()
+    hardware = rig.link(calibration=Calibration())
+    with pytest.raises(NotCalibratedError, match='not calibrated'):
+        hardware.enable()
+    assert math.isnan(rig.recorder.wait(lambda s: True).position)
+    closed = rig.link(open_now=False)
+    with pytest.raises(LinkNotReadyError):
+        closed.enable()
+    with pytest.raises(CommandError):
+        hardware.command(1.5)
+
+
+def test_no_heat_before_fresh_feedback_and_a_command_after_it(rig):
+    emu = rig.start()
+    hardware = rig.link()
+    hardware.command(0.4)          # before enable: must never heat
+    hardware.enable()
+    enabled_at = time.monotonic()
+    rig.recorder.wait(lambda s: s.heater_enabled)
+    time.sleep(0.05)
+    assert not emu.heater_log, 'a command older than the fresh feedback heated'
+    hardware.command(0.4)
+    assert wait_until(emu.heater_on)
+    first_on = emu.first_change_after(enabled_at, on=True)
+    assert first_on > emu.ready_after(enabled_at), 'heated before the MCU reported enabled'
+    s = rig.recorder.wait(lambda s: s.duty_applied > 0)
+    assert s.duty_applied == 0.4 and s.heater_enabled
+
+
+def test_stale_commands_turn_the_heater_off_while_keepalive_feeds_the_watchdog(rig):
+    emu = rig.start()
+    hardware = rig.link(command_timeout=0.1)
+    heater = heating(rig, hardware)
+    heater.stop()
+    off = None
+    assert wait_until(lambda: not emu.heater_on())
+    off = emu.first_change_after(heater.last_sent, on=False)
+    assert 0.1 <= off - heater.last_sent < 0.13
+    s = rig.recorder.wait(lambda s: s.duty_applied == 0.0)
+    assert s.fault_flags & FaultFlags.WATCHDOG_TRIPPED, 'the host reports the stale command'
+    time.sleep(0.3)   # three MCU watchdog periods without commands
+    assert not emu.call(lambda: emu.safety.faults) & FaultFlags.WATCHDOG_TRIPPED
+    heater = heating(rig, hardware)   # commands again: heating again
+    heater.stop()
+
+
+def test_disable_sends_duty_zero_then_disables(rig):
+    emu = rig.start()
+    hardware = rig.link()
+    heater = heating(rig, hardware)
+    t = time.monotonic()
+    assert hardware.disable()
+    assert wait_until(lambda: not emu.heater_on(), 0.01)   # the emulator's next 1 ms tick
+    assert emu.first_change_after(t, on=False) - t < 0.01
+    assert not emu.call(lambda: emu.safety.enabled)
+    assert not emu.call(lambda: emu.safety.faults), 'turned off by command, not by watchdog'
+    time.sleep(0.05)
+    assert not emu.heater_on(), 'commands after disable do not heat'
+    heater.stop()
+    assert hardware.state == LinkState.CONNECTED
+
+
+def test_feedback_loss_turns_the_heater_off_from_the_host_then_recovers(rig):
+    emu = rig.start()
+    hardware = rig.link()
+    heater = heating(rig, hardware)
+    t = time.monotonic()
+    emu.set_faults(drop_rate=1.0)   # the MCU's transmissions are lost; it still listens
+    assert wait_until(lambda: not emu.heater_on(), 0.2)
+    assert emu.first_change_after(t, on=False) - t < 0.1
+    assert not emu.call(lambda: emu.safety.enabled), 'the host disabled it (no watchdog trip)'
+    lost = rig.recorder.wait(lambda s: s.fault_flags & FaultFlags.LINK_LOST, since=t)
+    assert not lost.heater_enabled and lost.feedback is None
+    t = time.monotonic()
+    emu.set_faults(drop_rate=0.0)
+    assert wait_until(emu.heater_on), rig.recorder.events
+    assert emu.first_change_after(t, on=True) > emu.ready_after(t)
+    health = hardware.health()
+    assert health.link_losses == 1 and health.reconnects == 1
+    heater.stop()
+
+
+def test_frozen_mcu_is_cut_by_its_watchdog_and_the_link_recovers(rig):
+    emu = rig.start()
+    hardware = rig.link()
+    heater = heating(rig, hardware)
+    t = time.monotonic()
+    emu.freeze(0.5)
+    assert wait_until(lambda: not emu.heater_on(), 0.3)
+    assert emu.first_change_after(t, on=False) - t <= 0.11   # watchdog_timeout 0.1 s
+    rig.recorder.wait(lambda s: s.fault_flags & FaultFlags.LINK_LOST, since=t)
+    assert wait_until(emu.heater_on), rig.recorder.events
+    assert emu.first_change_after(t, on=True) > emu.ready_after(t)
+    assert hardware.health().watchdog_trips == 0, 'the new session cleared the trip first'
+    heater.stop()
+
+
+def test_mcu_reset_restarts_the_session(rig):
+    emu = rig.start()
+    hardware = rig.link()
+    heater = heating(rig, hardware)
+    t = time.monotonic()
+    emu.reset()
+    assert wait_until(lambda: not emu.heater_on(), 0.1)
+    assert wait_until(emu.heater_on), rig.recorder.events
+    assert emu.first_change_after(t, on=True) > emu.ready_after(t)
+    health = hardware.health()
+    assert health.mcu_resets == 1 and health.reconnects == 1
+    assert hardware.hello.reset_cause_flags.name == 'BROWN_OUT'
+    heater.stop()
+
+
+def test_unplug_and_replug_reconnects_within_a_second(rig):
+    emu = rig.start()
+    hardware = rig.link()
+    heater = heating(rig, hardware)
+    t = time.monotonic()
+    emu.unplug()
+    emu.wait_unplugged(WAIT)
+    assert wait_until(lambda: not emu.heater_on(), 0.01)
+    rig.recorder.wait(lambda s: s.fault_flags & FaultFlags.LINK_LOST, since=t)
+    assert wait_until(lambda: hardware.state == LinkState.WAITING_FOR_PORT)
+    time.sleep(1.2)   # the backoff reaches its maximum
+    replugged = time.monotonic()
+    emu.replug()
+    assert wait_until(emu.heater_on, 1.5), rig.recorder.events
+    assert emu.first_change_after(replugged, on=True) - replugged < 1.0
+    assert emu.first_change_after(replugged, on=True) > emu.ready_after(replugged)
+    health = hardware.health()
+    assert health.port_failures == 1 and health.reconnects == 1
+    heater.stop()
+
+
+def test_another_protocol_version_fails_open(rig):
+    rig.start(protocol_version=PROTOCOL_VERSION + 1)
+    hardware = rig.link(open_now=False, handshake_timeout=1.0)
+    with pytest.raises(VersionMismatchError, match='host speaks 1, firmware .* speaks 2'):
+        hardware.open()
+    assert hardware.state == LinkState.CLOSED
+
+
+def test_no_port_fails_open(tmp_path):
+    hardware = HardwareLink(HardwareLinkConfig(port=str(tmp_path / 'none')))
+    with pytest.raises(OSError, match='is down'):
+        hardware.open()
+    hardware.close()
+
+
+def test_corrupted_bytes_never_reach_the_samples(rig):
+    emu = rig.start(byte_error_rate=0.01, record=True)
+    hardware = rig.link()
+    heater = heating(rig, hardware, duty=0.2)
+    time.sleep(2.0)
+    heater.stop()
+    samples = [s for s in rig.recorder.samples if s.feedback is not None]
+    assert emu.bytes_corrupted > 50
+    assert all(emu.sent[s.feedback.seq] == s.feedback for s in samples)
+    health = hardware.health()
+    assert health.crc_errors + health.framing_errors > 0
+    assert health.link_losses == 0 and health.sessions == 1, rig.recorder.events
+    # 24-byte frames, 1 % of bytes hit: about 0.99 ** 24 = 79 % arrive intact.
+    assert len(samples) / len(emu.sent) > 0.7
+
+
+def test_position_limit_and_live_config(rig):
+    emu = rig.start()
+    hardware = rig.link()
+    heater = heating(rig, hardware)
+    angle = rig.recorder.samples[-1].position
+    hardware.set_config(dataclasses.replace(hardware.config, position_min=-1.5,
+                                            position_max=angle - 0.05))
+    assert wait_until(lambda: not emu.heater_on(), 0.1)
+    hardware.set_config(dataclasses.replace(hardware.config, position_max=0.87, duty_max=0.2))
+    s = rig.recorder.wait(lambda s: s.duty_applied > 0)
+    assert s.duty_applied == 0.2 and s.fault_flags & FaultFlags.DUTY_CAPPED
+    assert emu.call(lambda: emu.safety.config.duty_cap_counts) == 2000
+    heater.stop()
+
+
+def test_close_turns_the_heater_off_first(rig):
+    emu = rig.start()
+    hardware = rig.link()
+    heater = heating(rig, hardware)
+    assert hardware.close()
+    assert wait_until(lambda: not emu.heater_on(), 0.01)
+    assert not emu.call(lambda: emu.safety.enabled)
+    assert hardware.state == LinkState.CLOSED
+    heater.stop()
+    health = hardware.health()
+    assert health.latency_samples > 0 and 0.0 < health.latency_median < 0.01
+
+
+def test_diagnostics_assessment(rig):
+    from bowden_servo_ros.core.hardware_link import assess
+    rig.start()
+    hardware = rig.link()
+    rig.recorder.wait(lambda s: True)
+    health = hardware.health()
+    assert assess(health, hardware.config) == ('ok', 'link connected')
+    uncalibrated = dataclasses.replace(hardware.config, calibration=Calibration())
+    assert assess(health, uncalibrated)[0] == 'warn'
+    faulted = dataclasses.replace(health, fault_flags=int(FaultFlags.POT_OPEN))
+    assert assess(faulted, hardware.config) == ('error', 'MCU faults: POT_OPEN: heater off')
+    down = dataclasses.replace(health, state=LinkState.WAITING_FOR_PORT)
+    assert assess(down, hardware.config)[0] == 'error'
+    far = dataclasses.replace(health, position=1.2)
+    assert 'check the calibration' in assess(far, hardware.config)[1]
