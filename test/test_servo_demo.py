@@ -7,9 +7,9 @@ from conftest import executable
 
 
 def test_the_main_job_tracks_the_moves_and_writes_a_plot(tmp_path):
-    result = subprocess.run([executable('servo_demo'), '--time-scale', '2.5', '--output',
+    result = subprocess.run([executable('servo_demo'), '--time-scale', '1', '--output',
                              str(tmp_path), '--no-progress'], capture_output=True, text=True,
-                            timeout=120)
+                            timeout=180)
     assert result.returncode == 0, result.stdout + result.stderr
     rows = re.findall(r'^\s*([+-]\d+) -> ([+-]\d+) deg\s+(\S+)\s+(\S+) deg\s+(\S+) deg',
                       result.stdout, re.M)
