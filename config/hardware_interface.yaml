@@ -7,6 +7,8 @@
 hardware_interface:
   ros__parameters:
     joint_name: servo_joint          # shared by every node of one servo
+    autostart: false                 # true: configure and activate at start (launch files);
+                                     # false: wait for lifecycle transitions
     # Your board's stable name: ls /dev/serial/by-id/ (a ttyACM number can change on replug).
     port: /dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00
     baud: 115200                     # bit/s, 8N1: what the firmware runs

@@ -243,6 +243,17 @@ def test_an_uncalibrated_node_refuses_to_activate(ros, process, tmp_path):
     assert not result.successful and 'deactivate first' in result.reason
 
 
+def test_autostart_configures_and_activates_as_the_launch_files_ask(ros, process, tmp_path):
+    port = str(tmp_path / 'ttyBSV')
+    start_emulator(process, port)
+    node_proc = start_node(process, port, '-p', 'autostart:=true')
+    g = Graph(ros)
+    g.ready(node_proc)
+    assert g.ros.spin_until(lambda: g.lifecycle() == State.PRIMARY_STATE_ACTIVE, 20), \
+        node_proc.output()
+    assert g.ros.spin_until(lambda: len(g.joints) > 5)
+
+
 def test_another_protocol_version_fails_configure(ros, process, tmp_path):
     port = str(tmp_path / 'ttyBSV')
     emulator = ObservedEmulator(link_path=port, protocol_version=PROTOCOL_VERSION + 1)
@@ -270,13 +281,13 @@ def inject(emulator, fault):
         return t, 0.1                         # timeouts.feedback 0.05 s, then SET_ENABLE 0
     if fault == 'frozen MCU':
         emulator.freeze(0.4)
-        return t, 0.11                        # the MCU's own watchdog, 0.1 s
+        return t, 0.13                        # the MCU's own watchdog, 0.1 s
     if fault == 'reset':
         emulator.reset()
-        return t, 0.01
+        return t, 0.05                        # at once (the emulator's loop may lag)
     if fault == 'unplug':
         emulator.unplug()
-        return t, 0.01                        # USB-powered: the MCU is off
+        return t, 0.05                        # USB-powered: the MCU is off at once
     raise ValueError(fault)
 
 

@@ -43,6 +43,8 @@ PORT_EXAMPLE = '/dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00'
 
 SPECS = [
     joint_name_spec(),
+    ParameterSpec('autostart', False, 'Configure and activate at start, as the launch files '
+                  'do; false: wait for lifecycle transitions', read_only=True),
     ParameterSpec('port', PORT_EXAMPLE, 'Serial port of the servo MCU; a /dev/serial/by-id '
                   'path names the board and survives replugging', read_only=True),
     ParameterSpec('baud', BAUD_RATE, 'Serial baud rate, 8N1 (the firmware runs 115200)',
@@ -150,6 +152,12 @@ class HardwareInterfaceNode(LifecycleNode):
 
     # ---- lifecycle
 
+    def autostart(self):
+        """Configure, then activate; a failure is logged and leaves the node where it stopped."""
+        self.trigger_configure()
+        if self.lifecycle_state == 'inactive':
+            self.trigger_activate()
+
     def on_configure(self, state):
         """Open the port and shake hands: SUCCESS -> inactive, FAILURE -> unconfigured."""
         cfg = self.parameters.config
@@ -160,7 +168,7 @@ class HardwareInterfaceNode(LifecycleNode):
             hello = self.hardware.open()
         except BowdenServoError as error:
             self.get_logger().error(f'configure failed: {error}')
-            self._release('configure failed')
+            self._release(None)   # nothing was opened
             return TransitionCallbackReturn.FAILURE
         calibrated = cfg.link.calibration.is_calibrated
         calibration = 'calibrated' if calibrated else 'NOT calibrated: activate is refused'
@@ -217,9 +225,10 @@ class HardwareInterfaceNode(LifecycleNode):
     def _release(self, why):
         hardware, self.hardware = self.hardware, None
         if hardware is not None:
-            if hardware.close():
+            confirmed = hardware.close()
+            if why and confirmed:
                 self.get_logger().info(f'{why}: heater off, port closed')
-            else:
+            elif why:
                 self.get_logger().warning(f'{why}: port closed; the MCU did not confirm heater '
                                           'off, its watchdog cuts the heater')
         for pub in (self.joint_pub, self.state_pub):
@@ -298,6 +307,8 @@ def main(args=None):
     node = None
     try:
         node = HardwareInterfaceNode()
+        if node.get_parameter('autostart').value:
+            node.autostart()
         spin_ticked(node, node.parameters.config.diagnostics_period, node.publish_diagnostics,
                     [node.heater_sub])
     except (KeyboardInterrupt, ExternalShutdownException):

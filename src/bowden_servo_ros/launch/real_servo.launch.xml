@@ -1,0 +1,30 @@
+<launch>
+  <!-- The real servo: hardware_interface (managed; autostart configures and activates it)
+       + controller (+ bag recorder).
+       ros2 launch bowden_servo_ros real_servo.launch.xml port:=/dev/serial/by-id/usb-...
+       With the emulator instead of hardware: run mcu_emulator with its link option set to /tmp/bowden_servo_tty
+       and pass port:=/tmp/bowden_servo_tty. -->
+  <arg name="namespace" default="/" description="Namespace of this servo's topics and nodes"/>
+  <arg name="joint_name" default="servo_joint" description="Joint name in joint_command and joint_states"/>
+  <arg name="port" default="/dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00" description="Serial port of the servo's microcontroller"/>
+  <arg name="record" default="true" description="Record the run with bag_recorder"/>
+  <arg name="hardware_params" default="$(find-pkg-share bowden_servo_ros)/config/hardware_interface.yaml"/>
+  <arg name="controller_params" default="$(find-pkg-share bowden_servo_ros)/config/controller.yaml"/>
+  <arg name="recorder_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_recorder.yaml"/>
+  <group>
+    <push-ros-namespace namespace="$(var namespace)"/>
+    <node pkg="bowden_servo_ros" exec="hardware_interface" name="hardware_interface" output="screen">
+      <param from="$(var hardware_params)"/>
+      <param name="joint_name" value="$(var joint_name)"/>
+      <param name="port" value="$(var port)"/>
+      <param name="autostart" value="true"/>
+    </node>
+    <node pkg="bowden_servo_ros" exec="controller" name="controller" output="screen">
+      <param from="$(var controller_params)"/>
+      <param name="joint_name" value="$(var joint_name)"/>
+    </node>
+    <node pkg="bowden_servo_ros" exec="bag_recorder" name="bag_recorder" output="screen" if="$(var record)">
+      <param from="$(var recorder_params)"/>
+    </node>
+  </group>
+</launch>

@@ -1,0 +1,37 @@
+<launch>
+  <!-- Replay: a recorded joint_command stream drives the simulated servo again, on the bag's
+       clock; the run is recorded anew. Only joint_command is played, so the simulator and the
+       controller produce everything else live.
+       ros2 launch bowden_servo_ros replay.launch.xml bag:=runs/step_test -->
+  <arg name="bag" description="Bag directory or .mcap file to replay"/>
+  <arg name="namespace" default="/" description="Namespace of the servo the bag drives"/>
+  <arg name="joint_name" default="servo_joint" description="Joint name in joint_command and joint_states"/>
+  <arg name="record" default="true" description="Record the replayed run"/>
+  <arg name="rate" default="1.0" description="Playback rate, 0.1 .. 10"/>
+  <arg name="loop" default="false" description="Play the bag again and again"/>
+  <arg name="simulator_params" default="$(find-pkg-share bowden_servo_ros)/config/simulator.yaml"/>
+  <arg name="controller_params" default="$(find-pkg-share bowden_servo_ros)/config/controller.yaml"/>
+  <arg name="player_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_player.yaml"/>
+  <arg name="recorder_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_recorder.yaml"/>
+  <group>
+    <push-ros-namespace namespace="$(var namespace)"/>
+    <node pkg="bowden_servo_ros" exec="bag_player" name="bag_player" output="screen">
+      <param from="$(var player_params)"/>
+      <param name="bag" value="$(var bag)"/>
+      <param name="rate" value="$(var rate)"/>
+      <param name="loop" value="$(var loop)"/>
+      <param name="topics" value="[joint_command]"/>
+    </node>
+    <node pkg="bowden_servo_ros" exec="simulator" name="simulator" output="screen">
+      <param from="$(var simulator_params)"/>
+      <param name="joint_name" value="$(var joint_name)"/>
+    </node>
+    <node pkg="bowden_servo_ros" exec="controller" name="controller" output="screen">
+      <param from="$(var controller_params)"/>
+      <param name="joint_name" value="$(var joint_name)"/>
+    </node>
+    <node pkg="bowden_servo_ros" exec="bag_recorder" name="bag_recorder" output="screen" if="$(var record)">
+      <param from="$(var recorder_params)"/>
+    </node>
+  </group>
+</launch>

@@ -1,0 +1,80 @@
+"""Each launch file agrees with the package: executables, parameter files, parameters, topics.
+
+ros2 launch is not installable here, so this reads the XML the way launch_ros would resolve
+it: $(find-pkg-share ...) and $(var ...) substitutions, nodes, params and remaps.
+"""
+
+import pathlib
+import re
+import xml.etree.ElementTree as ET
+
+from ament_index_python.packages import get_package_share_directory
+import pytest
+
+from conftest import executable
+
+SHARE = pathlib.Path(get_package_share_directory('bowden_servo_ros'))
+LAUNCH_FILES = sorted((SHARE / 'launch').glob('*.launch.xml'))
+NODE_MODULES = {
+    'simulator': 'bowden_servo_ros.nodes.simulator_node',
+    'controller': 'bowden_servo_ros.nodes.controller_node',
+    'hardware_interface': 'bowden_servo_ros.nodes.hardware_interface_node',
+    'bag_recorder': 'bowden_servo_ros.nodes.bag_recorder_node',
+    'bag_player': 'bowden_servo_ros.nodes.bag_player_node',
+}
+# Parameters every rclpy node declares itself.
+STANDARD_PARAMETERS = {'use_sim_time'}
+CONTRACT_TOPICS = {'joint_command', 'joint_states', 'servo/heater_command', 'servo/state',
+                   'controller/state', 'simulator/truth', '/diagnostics', '/clock'}
+
+
+def resolve(text, arguments):
+    """Apply the substitutions these launch files use."""
+    text = re.sub(r'\$\(var ([\w]+)\)', lambda m: arguments[m.group(1)], text)
+    return re.sub(r'\$\(find-pkg-share ([\w]+)\)',
+                  lambda m: get_package_share_directory(m.group(1)), text)
+
+
+def nodes_of(path):
+    root = ET.parse(path).getroot()
+    assert root.tag == 'launch'
+    arguments = {a.get('name'): a.get('default', '<required>') for a in root.iter('arg')}
+    for node in root.iter('node'):
+        yield node, arguments
+
+
+def declared(exe):
+    specs = __import__(NODE_MODULES[exe], fromlist=['SPECS']).SPECS
+    return {s.name for s in specs} | STANDARD_PARAMETERS
+
+
+def test_the_three_setups_are_installed():
+    names = {p.name for p in LAUNCH_FILES}
+    assert names == {'sim_servo.launch.xml', 'real_servo.launch.xml', 'replay.launch.xml'}
+
+
+@pytest.mark.parametrize('path', LAUNCH_FILES, ids=lambda p: p.name)
+def test_launch_file_matches_the_package(path):
+    root = ET.parse(path).getroot()
+    for arg in root.iter('arg'):
+        assert arg.get('name'), 'every argument is named'
+    executables = []
+    for node, arguments in nodes_of(path):
+        assert node.get('pkg') == 'bowden_servo_ros'
+        exe = node.get('exec')
+        executables.append(exe)
+        assert executable(exe).is_file(), f'{exe} is not installed'
+        names = declared(exe)
+        for param in node.iter('param'):
+            if param.get('from') is not None:
+                file = pathlib.Path(resolve(param.get('from'), arguments))
+                assert file.is_file(), f'{path.name}: {file} does not exist'
+                assert file.name == f'{exe}.yaml', 'each node takes its own file'
+            else:
+                assert param.get('name') in names, \
+                    f'{path.name}: {exe} declares no parameter {param.get("name")!r}'
+        for remap in node.iter('remap'):
+            assert resolve(remap.get('to'), arguments) in CONTRACT_TOPICS, remap.attrib
+    assert 'controller' in executables
+    for arg_name in ('namespace', 'joint_name', 'record'):
+        assert root.find(f"arg[@name='{arg_name}']") is not None, f'no {arg_name} argument'
