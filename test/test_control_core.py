@@ -226,3 +226,35 @@ def test_metrics_on_a_synthetic_trace():
     assert metrics.heating_energy([0.0, 1.0, 2.0], [3.0, 3.0, 0.0]) == pytest.approx(6.0)
     assert metrics.duty_variation_rate([0.0, 1.0, 2.0], [0.0, 1.0, 0.0]) == pytest.approx(1.0)
     assert metrics.swing_ratio([-0.5, 0.5], [-1.0, 1.0]) == pytest.approx(0.5)
+
+
+def test_hold_curve_reversal_times_and_gap_margin():
+    """Crossing the gap takes longer passively (top) than at full heat (bottom), from the model."""
+    curve = HoldCurve.of(PlantParameters())
+    from bowden_servo_ros.core.plant import COOLING, HEATING
+    for degrees in (-20.0, 0.0, 20.0):
+        angle = math.radians(degrees)
+        cool, heat = curve.reversal_time(angle, HEATING), curve.reversal_time(angle, COOLING)
+        assert 0.0 < heat < cool < 5.0
+        assert curve.gap_margin(angle) > 0.0
+    assert HoldCurve.of(PlantParameters()) is curve   # cached per parameter set
+
+
+def test_heater_is_cut_ahead_of_the_top_of_a_sine():
+    """Rising reference about to turn: the SMC turns the heater off before the peak."""
+    move = Move('sine', 0.0, amplitude=math.radians(20.0), frequency=0.1, cycles=1.0,
+                lead_in=6.0)
+    trace = simulate(move, make_controller('smc'), seed=5)
+    peak = move.lead_in + 2.5   # a quarter period
+    before = trace.window(peak - 0.3, peak)
+    assert trace.duty[before].max() == 0.0
+    m = trace.window(move.lead_in, move.duration)
+    assert metrics.rms_error(trace.reference[m], trace.angle[m]) < math.radians(2.0)
+
+
+def test_no_creep_past_the_target_after_a_step():
+    """On arrival the hold moves into the gap: the angle stays within the 2 % band."""
+    move = Move('10 deg', 0.0, ((6.0, math.radians(10.0)),), lead_in=8.0)
+    trace = simulate(move, make_controller('smc'), seed=1)
+    m = trace.window(move.lead_in + 1.0, move.duration)
+    assert metrics.max_error(trace.reference[m], trace.angle[m]) < math.radians(0.2)

@@ -36,6 +36,13 @@ ADC count, and after a stop just past the reference (an overshoot below the reve
 it is not driven the other way: correcting it would mean crossing the whole hysteresis gap and
 coming back, a limit cycle of the size of the overshoot, for nothing.
 
+Hysteresis compensation from the model (`HoldCurve`): (1) on passing the target, the
+equivalent control is moved half the model's gap in hold power towards the other branch, so
+the temperature settles inside the gap and the angle stops instead of creeping on; (2) ahead of
+a turn of a moving reference (predicted from its rate and acceleration), the heater is reversed
+(off before a top, full before a bottom) half the model's gap-crossing time early, centring
+the plateau that the gap makes unavoidable on the turn (gated by ``reference_feedforward``).
+
 Derivative estimates: an alpha-beta (constant-velocity) observer with both poles at the LPV
 observer bandwidth (a quarter of the slowest mechanical pole), re-discretised for each actual
 time step; its noise gains are computed from the potentiometer's count and noise. The reference
@@ -54,7 +61,8 @@ import math
 
 from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.lpv import HoldCurve, design_controller, observer_noise
-from bowden_servo_ros.core.plant import PlantParameters, PotentiometerParameters
+from bowden_servo_ros.core.plant import (
+    COOLING, HEATING, PlantParameters, PotentiometerParameters)
 
 ALGORITHMS = ('smc', 'pid')
 
@@ -75,7 +83,7 @@ class ControllerConfig:
     * ``observer_bandwidth_rad_s``: derivative observer's poles, rad/s (0: LPV design);
     * ``dead_zone_rad``: no integration inside it, rad (< 0: one ADC count or 3 noise sd);
     * ``reversal_dead_zone_rad``: overshoots below it are accepted, rad (< 0: 3 ADC counts);
-    * ``reference_feedforward``: use the reference rate in e' (SMC);
+    * ``reference_feedforward``: use the reference rate in e' and anticipate its turns (SMC);
     * ``max_update_gap_s``: a longer gap between updates resets the controller, s;
     * ``min_supply_voltage_v``: below it the heater cannot work: duty 0, integrators held, V;
     * ``pid_kp_w_per_rad``, ``pid_ti_s``, ``pid_td_s``: PID gains (0: LPV/SIMC design).
@@ -220,6 +228,7 @@ class _Controller:
         self._time = float(time_s)
         self._reference = None
         self._reference_rate = 0.0
+        self._reference_acceleration = 0.0
         self._error_rate = 0.0
         self._error_acceleration = 0.0
         self._direction = 0
@@ -290,9 +299,13 @@ class _Controller:
         raw = (reference - previous) / dt
         if abs(raw) > self.jump_rate:
             self._reference_rate = 0.0
+            self._reference_acceleration = 0.0
         else:
             k = 1.0 - math.exp(-self.observer_bandwidth * dt)
-            self._reference_rate += k * (raw - self._reference_rate)
+            rate = self._reference_rate + k * (raw - self._reference_rate)
+            self._reference_acceleration += k * ((rate - self._reference_rate) / dt
+                                                 - self._reference_acceleration)
+            self._reference_rate = rate
         return self._reference_rate
 
     def _integrate(self, error, rate):
@@ -329,11 +342,63 @@ class SlidingModeController(_Controller):
 
     def _reset_law(self, position):
         self._equivalent = self.hold.hold_power(position)
+        self._approach = 0       # sign of the move under way (0: holding, centred)
+        self._reversing = 0      # +1 heating ahead of a bottom, -1 cut ahead of a top
+
+    def _centre(self, error, angle):
+        """Move the equivalent control into the middle of the hysteresis gap on arrival.
+
+        Stopped on a branch, the wire holds only at exactly that branch's hold power: the
+        estimate ``v`` is never exact, so the angle creeps on by tenths of a degree (past the
+        target, the reversal dead zone then accepts it). Half the model's gap in hold power
+        away from the branch the move came on, the temperature settles between the branches
+        and the hysteresis holds the angle with that margin on both sides. Only past the
+        target (by more than the dead zone): short of it the move must go on. The step is taken
+        from the learned ``v``, not from the model's hold power, so an ambient or heat
+        transfer the model does not know shifts both alike.
+        """
+        if abs(error) > self.reversal_dead_zone:
+            self._approach = 1 if error > 0.0 else -1
+        elif self._approach and error * self._approach < -self.dead_zone:
+            self._equivalent -= self._approach * self.hold.gap_margin(angle)
+            self._approach = 0
+
+    def _anticipate(self, error, angle):
+        """Reverse the heater ahead of a turn of the reference (+1 heat, -1 off, 0 no).
+
+        At a turn of a moving reference the wire must cross the hysteresis gap before the
+        angle follows: the model gives that time (`HoldCurve.reversal_time`, passive cooling
+        at a top, full heat at a bottom). The reference's rate and acceleration predict when it
+        turns, ``t = -r' / r''``; reversing half the crossing time before the turn centres the
+        unavoidable plateau on it, which halves the error it costs. The reversal lasts until
+        the reference has come round past the angle or the angle has started to follow.
+        """
+        r1, r2 = self._reference_rate, self._reference_acceleration
+        if self._reversing:
+            if error * self._reversing > 0.0 or \
+                    self._slow_rate * self._reversing > self.moving_rate:
+                self._reversing = 0
+            return self._reversing
+        if abs(r1) <= self.moving_rate or r1 * r2 >= 0.0:
+            return 0
+        branch = HEATING if r1 > 0.0 else COOLING
+        if -r1 / r2 <= 0.5 * self.hold.reversal_time(angle, branch) and \
+                error * r1 < self.reversal_dead_zone * abs(r1):
+            self._reversing = -1 if r1 > 0.0 else 1
+        return self._reversing
 
     def _law(self, error, error_rate, rate, reference, p_max, dt, powered):
+        angle = reference - error
         sigma_1 = error_rate + self.alpha * error
         # K sat(sigma_1 / Phi) with K = P_max: Phi = P_max / gain
         switching = max(-p_max, min(p_max, self.gain * sigma_1))
+        reversing = self._anticipate(error, angle) if self.config.reference_feedforward else 0
+        if reversing:
+            power = p_max if reversing > 0 else 0.0
+            sliding = sigma_1 + (self._equivalent - self.hold.hold_power(reference)) / self.gain
+            return power, sliding, True
+        if powered:
+            self._centre(error, angle)
         raw = self._equivalent + switching
         power = max(0.0, min(p_max, raw))
         saturated = raw <= 0.0 or raw >= p_max

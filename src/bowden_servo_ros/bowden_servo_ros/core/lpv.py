@@ -22,6 +22,7 @@ What the table shows, and what the design takes from it:
 """
 
 from dataclasses import dataclass
+import functools
 import math
 
 import numpy as np
@@ -185,20 +186,31 @@ def lpv_table(params=None, fractions=DEFAULT_FRACTIONS, slope_fractions=DEFAULT_
 
 @dataclass(frozen=True)
 class HoldCurve:
-    """Static angle and hold power on the major loop, for the equivalent control.
+    """Static angle, hold power and reversal times on the major loop, for the equivalent control.
 
     ``angles`` rad increasing; ``power_heating`` / ``power_cooling`` W that hold the
     temperature of the heating / cooling branch at that angle; their mean is the model's best
-    guess of the hold power when the branch is not known (mid-gap).
+    guess of the hold power when the branch is not known (mid-gap), half their difference the
+    margin the hysteresis gives a hold on either side. ``cooling_time`` / ``heating_time`` s:
+    how long the wire, stopped on the heating (cooling) branch at that angle, needs with the
+    heater off (full on, at the model's supply voltage) before the angle has turned back by
+    ``detect`` rad: the time to cross the hysteresis gap at a reversal.
     """
 
     angles: tuple
     power_heating: tuple
     power_cooling: tuple
     resistance: tuple   # ohm at that angle's xi
+    cooling_time: tuple = ()   # s, heater off, from the heating branch
+    heating_time: tuple = ()   # s, full heat, from the cooling branch
 
     @classmethod
-    def of(cls, params, points=81):
+    def of(cls, params, points=81, detect=None):
+        """The curve of ``params`` (cached: the plant parameters are frozen)."""
+        return _hold_curve(cls, params, points, detect)
+
+    @classmethod
+    def _build(cls, params, points, detect):
         c = DerivedConstants.of(params)
         plant = SmaServoPlant(params)
         xs = np.linspace(0.999, 0.001, points)
@@ -209,10 +221,25 @@ class HoldCurve:
         angles = [params.angle_at_rest + plant.equilibrium_contraction(x) / c.rocker_arm_radius
                   for x in xs]
         gain = c.conductance
+        if detect is None:
+            detect = 3.0 * potentiometer_count(PotentiometerParameters())
+        # d angle / d xi of the static angle (negative: xi falls as the wire contracts)
+        slope = np.gradient(np.asarray(angles), xs)
+        # The reversal times vary slowly with xi: every fourth point, interpolated.
+        coarse = range(0, points, 4) if (points - 1) % 4 == 0 else range(points)
+        picks = [xs[i] for i in coarse]
+        cooling = np.interp(xs[::-1], picks[::-1], [
+            _reversal_time(params, c, xs[i], t_h[i], COOLING, detect / abs(slope[i]))
+            for i in coarse][::-1])[::-1]
+        heating = np.interp(xs[::-1], picks[::-1], [
+            _reversal_time(params, c, xs[i], t_c[i], HEATING, detect / abs(slope[i]))
+            for i in coarse][::-1])[::-1]
         return cls(angles=tuple(angles),
                    power_heating=tuple(np.maximum(0.0, gain * (t_h - params.ambient_temperature))),
                    power_cooling=tuple(np.maximum(0.0, gain * (t_c - params.ambient_temperature))),
-                   resistance=tuple(wire_resistance(c, x) for x in xs))
+                   resistance=tuple(wire_resistance(c, x) for x in xs),
+                   cooling_time=tuple(float(v) for v in cooling),
+                   heating_time=tuple(float(v) for v in heating))
 
     def hold_power(self, angle):
         """Mid-gap hold power (W) at ``angle`` rad."""
@@ -220,9 +247,51 @@ class HoldCurve:
         c = np.interp(angle, self.angles, self.power_cooling)
         return 0.5 * float(h + c)
 
+    def gap_margin(self, angle):
+        """Half the hysteresis gap in hold power (W) at ``angle`` rad."""
+        h = np.interp(angle, self.angles, self.power_heating)
+        c = np.interp(angle, self.angles, self.power_cooling)
+        return 0.5 * float(h - c)
+
+    def reversal_time(self, angle, branch):
+        """Seconds to turn the angle back at ``angle`` rad, stopped on ``branch``.
+
+        HEATING: the wire was heating, the heater goes off; COOLING: it was cooling, full heat.
+        """
+        times = self.cooling_time if branch == HEATING else self.heating_time
+        return float(np.interp(angle, self.angles, times)) if times else 0.0
+
     def resistance_at(self, angle):
         """Wire resistance (ohm) at the static ``xi`` of ``angle`` rad."""
         return float(np.interp(angle, self.angles, self.resistance))
+
+
+@functools.lru_cache(maxsize=64)
+def _hold_curve(cls, params, points, detect):
+    return cls._build(params, points, detect)
+
+
+def _reversal_time(params, constants, xi, temperature, branch, d_xi, dt=1e-3, horizon=20.0):
+    """Time (s) for the phase fraction to move ``d_xi`` after a reversal at (T, xi).
+
+    The wire stopped on the other branch at ``temperature``; the heater goes off (``branch``
+    COOLING) or full on (HEATING). The thermal equation of `plant.py` with the latent heat of
+    the new branch, integrated exactly over each step with P and c_eff frozen.
+    """
+    c = constants
+    kinetics = PhaseKinetics(params, temperature, xi=xi, branch=branch)
+    kinetics.reinitialise(temperature, xi, branch)
+    v2 = params.supply_voltage ** 2 if branch == HEATING else 0.0
+    t, x0 = temperature, xi
+    for n in range(int(horizon / dt)):
+        x = kinetics.fraction(t)
+        if abs(x - x0) >= d_xi:
+            return n * dt
+        power = v2 / wire_resistance(c, x)
+        target = params.ambient_temperature + power / c.conductance
+        capacity = c.heat_capacity_sensible - c.latent_heat_capacity * kinetics.slope(t)
+        t = target + (t - target) * math.exp(-c.conductance * dt / capacity)
+    return horizon
 
 
 @dataclass(frozen=True)
