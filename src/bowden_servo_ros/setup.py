@@ -34,6 +34,7 @@ setup(
             'characterise = bowden_servo_ros.tools.characterise:main',
             'lpv_table = bowden_servo_ros.tools.lpv_table:main',
             'servo_demo = bowden_servo_ros.tools.servo_demo:main',
+            'analyse_bag = bowden_servo_ros.tools.analyse_bag:main',
             'mcu_emulator = bowden_servo_ros.tools.mcu_emulator:main',
             'hardware_interface = bowden_servo_ros.nodes.hardware_interface_node:main',
             'bag_recorder = bowden_servo_ros.nodes.bag_recorder_node:main',

@@ -1,17 +1,17 @@
 """``servo_demo``: the main job. Brings up the simulated servo and drives it like Fig. 12.
 
-Starts the `simulator` and `controller` executables as processes (with their YAML files from
-the package's share directory), sends a sequence of moves on ``joint_command`` with a
-progress bar, records what the servo did, and prints the tracking figures and the path of the
-PNG plot::
+Starts the `simulator`, `controller` and `bag_recorder` executables as processes (with their
+YAML files from the package's share directory), sends a sequence of moves on
+``joint_command`` with a progress bar, then reads the bag back and prints the tracking
+figures and the paths of the bag and of the PNG plot::
 
     servo_demo [--time-scale 4] [--output DIR] [--namespace NS]
 """
 
 import argparse
 import math
-import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -25,9 +25,11 @@ from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ControllerState, PlantTruth
 
-from bowden_servo_ros.core import metrics
 from bowden_servo_ros.core.moves import Move
 from bowden_servo_ros.ros.conversions import time_to_seconds
+from bowden_servo_ros.tools.analyse_bag import read_run
+from bowden_servo_ros.tools.analysis import format_figures, run_figures, step_figures, Trace
+from bowden_servo_ros.tools.plots import plot_run
 
 PACKAGE = 'bowden_servo_ros'
 JOINT = 'servo_joint'
@@ -62,42 +64,16 @@ def stop(proc):
 
 
 class Run:
-    """What the demo node records: samples of the servo's topics, in sim seconds."""
+    """What the demo node sees live: enough to know the servo is up and to show progress."""
 
     def __init__(self, node, namespace):
         self.joint, self.control, self.truth = [], [], []
-        node.create_subscription(
-            JointState, f'{namespace}/joint_states',
-            lambda m: self.joint.append((time_to_seconds(m.header.stamp), m.position[0])),
-            qos_profile_sensor_data)
+        node.create_subscription(JointState, f'{namespace}/joint_states', self.joint.append,
+                                 qos_profile_sensor_data)
         node.create_subscription(ControllerState, f'{namespace}/controller/state',
                                  self.control.append, 100)
         node.create_subscription(PlantTruth, f'{namespace}/simulator/truth',
                                  self.truth.append, 100)
-
-
-def figures(move, run, t0):
-    """Tracking figures per step segment of ``move``; times relative to ``t0`` (sim s)."""
-    times = [time_to_seconds(c.header.stamp) - t0 for c in run.control]
-    truth_t = [time_to_seconds(m.header.stamp) - t0 for m in run.truth]
-    rows = []
-    for begin, end, previous, target in move.segment_bounds():
-        seg = [i for i, t in enumerate(truth_t) if begin <= t < end]
-        ctl = [i for i, t in enumerate(times) if begin <= t < end]
-        if len(seg) < 10 or len(ctl) < 10:
-            continue
-        t = [truth_t[i] for i in seg]
-        angle = [run.truth[i].position for i in seg]
-        rows.append({
-            'move': f'{math.degrees(previous):+.0f} -> {math.degrees(target):+.0f} deg',
-            'settling_s': metrics.settling_time(t, angle, target, target - previous),
-            'overshoot_deg': math.degrees(metrics.overshoot(angle, target, previous)),
-            'steady_error_deg': math.degrees(metrics.steady_state_error(t, angle, target)),
-            'duty_tv_per_s': metrics.duty_variation_rate([times[i] for i in ctl],
-                                                         [run.control[i].duty for i in ctl]),
-            'energy_j': metrics.heating_energy(t, [run.truth[i].heating_power for i in seg]),
-        })
-    return rows
 
 
 def main(argv=None):
@@ -110,21 +86,47 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if not 0.1 <= args.time_scale <= 20.0:
         parser.error('--time-scale must be in [0.1, 20]')
+    output = pathlib.Path(args.output).resolve()
+    bag = output / 'bag'
+    if bag.exists():
+        shutil.rmtree(bag)
+    output.mkdir(parents=True, exist_ok=True)
     sim_time = [] if args.time_scale == 1.0 else ['-p', 'use_sim_time:=true']
     procs = [start('simulator', args.namespace, '-p', f'time_scale:={args.time_scale}'),
-             start('controller', args.namespace, '-p', 'command_timeout:=0.0', *sim_time)]
+             start('controller', args.namespace, '-p', 'command_timeout:=0.0', *sim_time),
+             start('bag_recorder', args.namespace, '-p', f'output:={bag}')]
     rclpy.init()
     node = rclpy.create_node('servo_demo', parameter_overrides=[
         Parameter('use_sim_time', value=args.time_scale != 1.0)])
     try:
-        return drive(node, args, fig12_move())
+        status = drive(node, args, fig12_move())
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-        codes = [stop(p) for p in procs]
+        # The recorder first, so that its bag closes with the whole run in it.
+        codes = [stop(p) for p in reversed(procs)]
         if any(codes):
             for p in procs:
                 sys.stderr.write(p.stderr.read())
+    if status:
+        return status
+    if codes[0]:
+        print(f'servo_demo: the bag recorder failed (exit {codes[0]})', file=sys.stderr)
+        return 1
+    # The figures come from the bag, as anyone analysing the run later would get them.
+    control, truth = read_run(bag, args.namespace)
+    trace = Trace.of(control, truth)
+    print('fig. 12 sequence: simulated Bowden-tube servo, '
+          f'{control[-1].algorithm if control else "?"} control (from the bag)')
+    print(format_figures(step_figures(trace), run_figures(trace)))
+    png = plot_run(output / 'run.png', control, truth, trace_start(control))
+    print(f'bag: {bag}')
+    print(f'plot: {png}')
+    return 0
+
+
+def trace_start(control):
+    return time_to_seconds(control[0].header.stamp) if control else 0.0
 
 
 def drive(node, args, move):
@@ -154,19 +156,6 @@ def drive(node, args, move):
         elapsed = now
     if progress is not None:
         progress.close()
-    rows = figures(move, run, t0)
-    print(f'{move.name}: simulated Bowden-tube servo, second-order sliding-mode control')
-    print(f'{"move":>18} {"settle 2% s":>12} {"overshoot":>10} {"ss error":>9} '
-          f'{"duty TV/s":>10} {"energy J":>9}')
-    for r in rows:
-        print(f'{r["move"]:>18} {r["settling_s"]:>12.2f} {r["overshoot_deg"]:>8.2f} deg '
-              f'{r["steady_error_deg"]:>+6.2f} deg {r["duty_tv_per_s"]:>9.2f} '
-              f'{r["energy_j"]:>9.1f}')
-    output = pathlib.Path(args.output)
-    output.mkdir(parents=True, exist_ok=True)
-    from bowden_servo_ros.tools.plots import plot_run
-    png = plot_run(output / 'run.png', run.control, run.truth, t0)
-    print(f'plot: {os.path.abspath(png)}')
     return 0
 
 

@@ -1,0 +1,74 @@
+"""``analyse_bag``: tracking figures and a Fig. 12-style plot from a recorded bag.
+
+    analyse_bag BAG [--namespace NS] [--output DIR] [--no-progress]
+
+Reads ``<ns>/controller/state`` and, when the bag holds the simulator's ground truth,
+``<ns>/simulator/truth``; prints the figures of each step (settling, overshoot, steady-state
+error, chattering, energy) and of the whole run, and writes ``<bag name>.png``.
+"""
+
+import argparse
+import os
+import pathlib
+import sys
+
+from rclpy.serialization import deserialize_message
+
+from bowden_servo_msgs.msg import ControllerState, PlantTruth
+
+from bowden_servo_ros.core.bag import BagReader
+from bowden_servo_ros.core.errors import BowdenServoError
+from bowden_servo_ros.tools.analysis import format_figures, run_figures, step_figures, Trace
+
+
+def read_run(bag, namespace='', progress=False):
+    """ControllerState and PlantTruth messages of ``namespace`` in the bag, in time order."""
+    ns = namespace.rstrip('/')
+    wanted = {f'{ns}/controller/state': ControllerState, f'{ns}/simulator/truth': PlantTruth}
+    control, truth = [], []
+    with BagReader(bag) as reader:
+        total = sum(t.message_count for t in reader.topics if t.name in wanted)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=total, unit='msg', desc=pathlib.Path(bag).name, file=sys.stderr)
+        for m in reader.messages(topics=list(wanted)):
+            msg = deserialize_message(m.data, wanted[m.topic])
+            (control if wanted[m.topic] is ControllerState else truth).append(msg)
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+    return control, truth
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog='analyse_bag', description=__doc__.splitlines()[0])
+    parser.add_argument('bag', help='a bag directory or an .mcap file')
+    parser.add_argument('--namespace', default='', help="the servo's namespace in the bag")
+    parser.add_argument('--output', default='.', help='directory for the PNG')
+    parser.add_argument('--no-progress', action='store_true')
+    args = parser.parse_args(argv)
+    try:
+        control, truth = read_run(args.bag, args.namespace,
+                                  progress=not args.no_progress and sys.stderr.isatty())
+    except BowdenServoError as error:
+        print(f'analyse_bag: {error}', file=sys.stderr)
+        return 1
+    if len(control) < 10:
+        print(f'analyse_bag: {args.bag} holds {len(control)} controller/state messages under '
+              f'namespace {args.namespace!r}: nothing to analyse', file=sys.stderr)
+        return 1
+    trace = Trace.of(control, truth)
+    print(format_figures(step_figures(trace), run_figures(trace)))
+    from bowden_servo_ros.tools.plots import plot_run
+    output = pathlib.Path(args.output)
+    output.mkdir(parents=True, exist_ok=True)
+    png = plot_run(output / (pathlib.Path(args.bag).stem + '.png'), control, truth,
+                   control[0].header.stamp.sec + control[0].header.stamp.nanosec * 1e-9)
+    print(f'plot: {os.path.abspath(png)}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

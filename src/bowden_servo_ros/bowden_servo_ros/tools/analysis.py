@@ -1,0 +1,119 @@
+"""Tracking figures of a recorded run, from controller/state and simulator/truth messages.
+
+Shared by `servo_demo` (live) and `analyse_bag` (from a bag): the run is cut into the
+stretches where the reference was constant (the steps of the run), and each is scored with
+`core.metrics`, on the true angle when the simulator's ground truth is there and on the
+measured one otherwise.
+"""
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+from bowden_servo_ros.core import metrics
+from bowden_servo_ros.ros.conversions import time_to_seconds
+
+# A stretch shorter than this (s) is a ramp or a sine sample, not a step to score.
+MIN_STEP_S = 1.0
+
+
+@dataclass
+class Trace:
+    """A run as arrays: times in s from the first sample, angles in rad."""
+
+    t: np.ndarray
+    reference: np.ndarray
+    position: np.ndarray      # measured (controller's estimate)
+    duty: np.ndarray
+    truth_t: np.ndarray
+    truth_position: np.ndarray
+    truth_power: np.ndarray   # W
+
+    @classmethod
+    def of(cls, control_states, truths, t0=None):
+        t = np.array([time_to_seconds(c.header.stamp) for c in control_states])
+        tt = np.array([time_to_seconds(m.header.stamp) for m in truths])
+        if t0 is None:
+            t0 = t[0] if t.size else 0.0
+        return cls(t=t - t0, reference=np.array([c.reference for c in control_states]),
+                   position=np.array([c.position for c in control_states]),
+                   duty=np.array([c.duty for c in control_states]),
+                   truth_t=tt - t0, truth_position=np.array([m.position for m in truths]),
+                   truth_power=np.array([m.heating_power for m in truths]))
+
+
+def steps(trace):
+    """``(begin s, end s, previous reference, reference)`` of each constant-reference stretch."""
+    r = trace.reference
+    valid = np.isfinite(r)
+    out = []
+    i = 0
+    while i < r.size:
+        if not valid[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < r.size and valid[j + 1] and r[j + 1] == r[i]:
+            j += 1
+        previous = r[i - 1] if i > 0 and valid[i - 1] else math.nan
+        if trace.t[j] - trace.t[i] >= MIN_STEP_S and math.isfinite(previous):
+            out.append((trace.t[i], trace.t[j], previous, r[i]))
+        i = j + 1
+    return out
+
+
+def step_figures(trace):
+    """One dict of figures per step: settling (s), overshoot and error (deg), TV/s, J."""
+    rows = []
+    truth = trace.truth_t.size > 0
+    for begin, end, previous, target in steps(trace):
+        c = (trace.t >= begin) & (trace.t <= end)
+        if truth:
+            s = (trace.truth_t >= begin) & (trace.truth_t <= end)
+            t, angle = trace.truth_t[s], trace.truth_position[s]
+        else:
+            t, angle = trace.t[c], trace.position[c]
+        if t.size < 10:
+            continue
+        rows.append({
+            'move': f'{math.degrees(previous):+.0f} -> {math.degrees(target):+.0f} deg',
+            'settling_s': metrics.settling_time(t, angle, target, target - previous),
+            'overshoot_deg': math.degrees(metrics.overshoot(angle, target, previous)),
+            'steady_error_deg': math.degrees(metrics.steady_state_error(t, angle, target)),
+            'duty_tv_per_s': metrics.duty_variation_rate(trace.t[c], trace.duty[c]),
+            'energy_j': (metrics.heating_energy(t, trace.truth_power[s]) if truth
+                         else math.nan),
+        })
+    return rows
+
+
+def run_figures(trace):
+    """Whole-run figures: RMS and max tracking error (deg), duty TV/s, energy (J)."""
+    ok = np.isfinite(trace.reference) & np.isfinite(trace.position)
+    if not ok.any():
+        return {}
+    return {
+        'rms_error_deg': math.degrees(metrics.rms_error(trace.reference[ok],
+                                                        trace.position[ok])),
+        'max_error_deg': math.degrees(metrics.max_error(trace.reference[ok],
+                                                        trace.position[ok])),
+        'duty_tv_per_s': metrics.duty_variation_rate(trace.t, trace.duty),
+        'energy_j': (metrics.heating_energy(trace.truth_t, trace.truth_power)
+                     if trace.truth_t.size else math.nan),
+    }
+
+
+def format_figures(rows, run):
+    """The figures as the text table both commands print."""
+    lines = [f'{"move":>18} {"settle 2% s":>12} {"overshoot":>10} {"ss error":>9} '
+             f'{"duty TV/s":>10} {"energy J":>9}']
+    for r in rows:
+        lines.append(f'{r["move"]:>18} {r["settling_s"]:>12.2f} {r["overshoot_deg"]:>8.2f} deg '
+                     f'{r["steady_error_deg"]:>+6.2f} deg {r["duty_tv_per_s"]:>9.2f} '
+                     f'{r["energy_j"]:>9.1f}')
+    if run:
+        lines.append(f'whole run: RMS error {run["rms_error_deg"]:.2f} deg, max '
+                     f'{run["max_error_deg"]:.2f} deg, duty TV {run["duty_tv_per_s"]:.2f} /s, '
+                     f'heating energy {run["energy_j"]:.1f} J')
+    return '\n'.join(lines)
