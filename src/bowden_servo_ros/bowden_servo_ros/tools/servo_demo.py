@@ -53,6 +53,15 @@ def start(name, namespace, *ros_args):
                             start_new_session=True)
 
 
+def start_emulator(link):
+    """The emulated microcontroller on a pty, reachable at ``link``; waits for its port."""
+    exe = pathlib.Path(get_package_prefix(PACKAGE)) / 'lib' / PACKAGE / 'mcu_emulator'
+    proc = subprocess.Popen([str(exe), '--link', str(link)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc.stdout.readline()   # the port's path: the pty exists from here on
+    return proc
+
+
 def stop(proc):
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
@@ -82,19 +91,30 @@ def main(argv=None):
                         help='sim seconds per wall second (default 1: real time)')
     parser.add_argument('--output', default='servo_run', help='directory for the plot')
     parser.add_argument('--namespace', default='/servo_demo')
+    parser.add_argument('--emulator', action='store_true',
+                        help='the hardware path: mcu_emulator on a pty + hardware_interface '
+                        'instead of the simulator (real time only)')
     parser.add_argument('--no-progress', action='store_true')
     args = parser.parse_args(argv)
     if not 0.1 <= args.time_scale <= 20.0:
         parser.error('--time-scale must be in [0.1, 20]')
+    if args.emulator and args.time_scale != 1.0:
+        parser.error('--emulator runs in real time: drop --time-scale')
     output = pathlib.Path(args.output).resolve()
     bag = output / 'bag'
     if bag.exists():
         shutil.rmtree(bag)
     output.mkdir(parents=True, exist_ok=True)
     sim_time = [] if args.time_scale == 1.0 else ['-p', 'use_sim_time:=true']
-    procs = [start('simulator', args.namespace, '-p', f'time_scale:={args.time_scale}'),
-             start('controller', args.namespace, '-p', 'command_timeout:=0.0', *sim_time),
-             start('bag_recorder', args.namespace, '-p', f'output:={bag}')]
+    if args.emulator:
+        port = output / 'tty'
+        procs = [start_emulator(port),
+                 start('hardware_interface', args.namespace, '-p', f'port:={port}', '-p',
+                       'autostart:=true')]
+    else:
+        procs = [start('simulator', args.namespace, '-p', f'time_scale:={args.time_scale}')]
+    procs += [start('controller', args.namespace, '-p', 'command_timeout:=0.0', *sim_time),
+              start('bag_recorder', args.namespace, '-p', f'output:={bag}')]
     rclpy.init()
     node = rclpy.create_node('servo_demo', parameter_overrides=[
         Parameter('use_sim_time', value=args.time_scale != 1.0)])
@@ -116,7 +136,8 @@ def main(argv=None):
     # The figures come from the bag, as anyone analysing the run later would get them.
     control, truth = read_run(bag, args.namespace)
     trace = Trace.of(control, truth)
-    print('fig. 12 sequence: simulated Bowden-tube servo, '
+    servo = 'emulated hardware' if args.emulator else 'simulated'
+    print(f'fig. 12 sequence: {servo} Bowden-tube servo, '
           f'{control[-1].algorithm if control else "?"} control (from the bag)')
     print(format_figures(step_figures(trace), run_figures(trace)))
     png = plot_run(output / 'run.png', control, truth, trace_start(control))
@@ -133,9 +154,9 @@ def drive(node, args, move):
     run = Run(node, args.namespace)
     pub = node.create_publisher(JointState, f'{args.namespace}/joint_command', 10)
     deadline = time.monotonic() + 30.0
-    while not (run.control and run.truth and pub.get_subscription_count()):
+    while not (run.control and (run.truth or args.emulator) and pub.get_subscription_count()):
         if time.monotonic() > deadline:
-            print('servo_demo: the simulator and controller did not come up', file=sys.stderr)
+            print('servo_demo: the servo and its controller did not come up', file=sys.stderr)
             return 1
         rclpy.spin_once(node, timeout_sec=0.05)
     clock = node.get_clock()
