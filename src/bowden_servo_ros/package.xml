@@ -18,6 +18,10 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-serial</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <!-- The bag writer also needs the mcap package (with zstandard and lz4), which has no
+       rosdep key: pip install mcap (README.md). -->
 
   <test_depend>python3-pytest</test_depend>
 
