@@ -15,6 +15,10 @@
       <transport_descriptor>
         <transport_id>loopback_udp</transport_id>
         <type>UDPv4</type>
+        <!-- Discovery goes by unicast to the initial peer's ports of participant ids
+             0 .. range-1; the default range of 4 left the fifth process of a run unseen by
+             the others (several servos in one graph). -->
+        <maxInitialPeersRange>64</maxInitialPeersRange>
         <interfaceWhiteList>
           <address>127.0.0.1</address>
         </interfaceWhiteList>
