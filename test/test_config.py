@@ -6,14 +6,8 @@ import pytest
 import yaml
 
 from conftest import TOP
+from helpers.parameter_tables import NODES
 
-NODES = {
-    'simulator': 'bowden_servo_ros.nodes.simulator_node',
-    'controller': 'bowden_servo_ros.nodes.controller_node',
-    'hardware_interface': 'bowden_servo_ros.nodes.hardware_interface_node',
-    'bag_recorder': 'bowden_servo_ros.nodes.bag_recorder_node',
-    'bag_player': 'bowden_servo_ros.nodes.bag_player_node',
-}
 
 
 def flatten(tree, prefix=''):

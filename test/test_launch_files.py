@@ -12,16 +12,11 @@ from ament_index_python.packages import get_package_share_directory
 import pytest
 
 from conftest import executable
+from helpers.parameter_tables import NODES
 
 SHARE = pathlib.Path(get_package_share_directory('bowden_servo_ros'))
 LAUNCH_FILES = sorted((SHARE / 'launch').glob('*.launch.xml'))
-NODE_MODULES = {
-    'simulator': 'bowden_servo_ros.nodes.simulator_node',
-    'controller': 'bowden_servo_ros.nodes.controller_node',
-    'hardware_interface': 'bowden_servo_ros.nodes.hardware_interface_node',
-    'bag_recorder': 'bowden_servo_ros.nodes.bag_recorder_node',
-    'bag_player': 'bowden_servo_ros.nodes.bag_player_node',
-}
+NODE_MODULES = NODES
 # Parameters every rclpy node declares itself.
 STANDARD_PARAMETERS = {'use_sim_time'}
 CONTRACT_TOPICS = {'joint_command', 'joint_states', 'servo/heater_command', 'servo/state',

@@ -12,7 +12,6 @@ import math
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
@@ -26,6 +25,7 @@ from bowden_servo_ros.core.plant import PlantParameters, PotentiometerParameters
 from bowden_servo_ros.core.supervisor import Mode, Supervisor, SupervisorConfig, \
     TIMEOUT_ACTIONS
 from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import publisher, subscription
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
     joint_name_spec
@@ -241,25 +241,17 @@ class ControllerNode(Node):
         self.diagnostics_pub.publish(array)
 
 
+def heater_off(node):
+    """The safe state on the way out: one last heater command of duty 0."""
+    if rclpy.ok():
+        node.heater_pub.publish(conversions.heater_command_to_ros(
+            node.get_clock().now().nanoseconds, 0.0))
+
+
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ControllerNode()
-        spin_ticked(node, node.WATCHDOG_PERIOD, node.watchdog, node.fast_subscriptions)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except BowdenServoError as error:
-        rclpy.logging.get_logger('controller').fatal(str(error))
-        raise SystemExit(1)
-    finally:
-        if node is not None:
-            if rclpy.ok():
-                # The safe state on the way out: heater off.
-                node.heater_pub.publish(conversions.heater_command_to_ros(
-                    node.get_clock().now().nanoseconds, 0.0))
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node('controller', ControllerNode,
+             lambda node: spin_ticked(node, node.WATCHDOG_PERIOD, node.watchdog,
+                                      node.fast_subscriptions), heater_off, args=args)
 
 
 if __name__ == '__main__':

@@ -17,8 +17,6 @@ reconnects by itself; the rules are in core/hardware_link.py, with the calibrati
 from dataclasses import dataclass
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
@@ -31,6 +29,7 @@ from bowden_servo_ros.core.hardware_link import assess, Calibration, fault_names
 from bowden_servo_ros.core.plant import PotentiometerParameters
 from bowden_servo_ros.core.protocol import ADC_FULL_SCALE, BAUD_RATE
 from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import publisher, subscription
 from bowden_servo_ros.ros.parameters import grouped, joint_name_spec, ParameterSpec, \
     ParameterTable
@@ -302,25 +301,17 @@ class HardwareInterfaceNode(LifecycleNode):
         self.diagnostics_pub.publish(array)
 
 
+def spin(node):
+    if node.get_parameter('autostart').value:
+        node.autostart()
+    spin_ticked(node, node.parameters.config.diagnostics_period, node.publish_diagnostics,
+                [node.heater_sub])
+
+
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = HardwareInterfaceNode()
-        if node.get_parameter('autostart').value:
-            node.autostart()
-        spin_ticked(node, node.parameters.config.diagnostics_period, node.publish_diagnostics,
-                    [node.heater_sub])
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except BowdenServoError as error:
-        rclpy.logging.get_logger('hardware_interface').fatal(str(error))
-        raise SystemExit(1)
-    finally:
-        if node is not None:
-            node.heater_off_and_close()   # first: duty 0 and heater disabled on the link
-            node.destroy_node()
-        rclpy.try_shutdown()
+    # heater_off_and_close first on the way out: duty 0 and heater disabled on the link.
+    run_node('hardware_interface', HardwareInterfaceNode, spin,
+             lambda node: node.heater_off_and_close(), args=args)
 
 
 if __name__ == '__main__':

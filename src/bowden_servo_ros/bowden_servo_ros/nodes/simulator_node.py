@@ -10,9 +10,7 @@ from dataclasses import dataclass
 import math
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -25,6 +23,7 @@ from bowden_servo_ros.core.plant import (PlantParameters, Potentiometer,
                                          PotentiometerParameters, SmaServoPlant, wire_resistance)
 from bowden_servo_ros.core.safety import HeaterGuard, HeaterSafetyConfig
 from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import publisher, subscription
 from bowden_servo_ros.ros.spinning import spin_ticked, TickStatistics
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
@@ -211,21 +210,9 @@ class SimulatorNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SimulatorNode()
-        spin_ticked(node, node.tick_period, node.tick, [node.heater_sub],
-                    statistics=node.tick_statistics)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except BowdenServoError as error:
-        rclpy.logging.get_logger('simulator').fatal(str(error))
-        raise SystemExit(1)
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node('simulator', SimulatorNode,
+             lambda node: spin_ticked(node, node.tick_period, node.tick, [node.heater_sub],
+                                      statistics=node.tick_statistics), args=args)
 
 
 if __name__ == '__main__':
