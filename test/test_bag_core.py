@@ -16,14 +16,12 @@ from rclpy.serialization import deserialize_message
 from rosbags.interfaces import QosDurability, QosReliability
 from rosbags.rosbag2 import Reader as RosbagsReader
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
+from sensor_msgs.msg import JointState
 import yaml
 
 from bowden_servo_msgs.msg import ControllerState, HeaterCommand, PlantTruth, ServoState
-from sensor_msgs.msg import JointState
-
 from bowden_servo_ros.core import bag
 from bowden_servo_ros.core.errors import BagError, ParameterError
-
 from conftest import TOP
 
 READ_MSG = bag.msg_file_reader(get_package_share_directory)
@@ -346,8 +344,8 @@ def test_a_torn_end_is_read_to_the_last_whole_chunk_and_repaired(tmp_path):
                                                               compression='none'))
     file = path / 'bag_0.mcap'
     data = file.read_bytes()
-    with bag.BagReader(path) as reader:
-        chunks = sorted(c[2] for c in reader._indexes[0].chunks)
+    with open(file, 'rb') as f:
+        chunks = sorted(c.chunk_start_offset for c in make_reader(f).get_summary().chunk_indexes)
     # Cut inside the last chunk but one, then leave junk as a torn pwrite would.
     file.write_bytes(data[:chunks[-2] + 100] + b'\x07junk')
     with bag.BagReader(file) as reader:
@@ -404,6 +402,29 @@ def test_bags_of_other_writers_are_read(tmp_path):
     with bag.BagReader(tmp_path / 'rosbags') as reader:
         profile = reader.topics[0].offered_qos_profiles[0]
     assert (profile.reliability, profile.durability) == ('best_effort', 'transient_local')
+
+
+def test_chunks_without_message_indexes_or_in_disorder_read_in_log_time_order(tmp_path):
+    from mcap.writer import IndexType, Writer
+    import random
+    times = [T0 + i * 1000 for i in range(3000)]
+    random.Random(1).shuffle(times)
+    name = 'sensor_msgs/msg/JointState'
+    for index_types in (IndexType.CHUNK, IndexType.ALL):
+        path = tmp_path / f'{index_types.name}.mcap'
+        with open(path, 'wb') as f:
+            writer = Writer(f, chunk_size=8192, index_types=index_types)
+            writer.start(profile='ros2')
+            schema = writer.register_schema(name, 'ros2msg',
+                                            bag.message_definition(name, READ_MSG).encode())
+            channel = writer.register_channel('/j', 'cdr', schema)
+            for t in times:
+                writer.add_message(channel, t, cdr(JointState(position=[float(t - T0)])), t)
+            writer.finish()
+        with bag.BagReader(path) as reader:
+            got = list(reader.messages())
+        assert [m.log_time for m in got] == sorted(times)
+        assert decode(got[5].data, name).position[0] == 5000.0
 
 
 def test_reading_a_time_range_and_some_topics(tmp_path):

@@ -16,9 +16,8 @@ import json
 import os
 import pathlib
 import pickle
+import re
 import shutil
-import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -149,17 +148,19 @@ def bench_recorder(seconds):
                                 '--params-file', conftest.TOP / 'config/bag_recorder.yaml',
                                 '-p', f'output:={top / "bag"}', '-p', "topics:=['/bench/.*']"])
         pub = conftest.Process([sys.executable, __file__, '--publish', str(seconds)])
-        if not pub.wait_for_line(lambda line: line == 'start', 90):
-            raise SystemExit('publisher did not start:\n' + pub.output() + rec.output())
-        cpu0, wall0 = cpu_seconds(rec.popen.pid), time.monotonic()
-        done = pub.wait_for_line(lambda line: line.startswith('done '), seconds + 60)
-        cpu1, wall1 = cpu_seconds(rec.popen.pid), time.monotonic()
-        if not done:
-            raise SystemExit('publisher did not finish:\n' + pub.output())
-        sent = json.loads(done[5:])
-        time.sleep(1.0)
-        rec.stop()
-        pub.stop()
+        try:
+            if not pub.wait_for_line(lambda line: line == 'start', 90):
+                raise SystemExit('publisher did not start:\n' + pub.output() + rec.output())
+            cpu0, wall0 = cpu_seconds(rec.popen.pid), time.monotonic()
+            done = pub.wait_for_line(lambda line: line.startswith('done '), seconds + 60)
+            cpu1, wall1 = cpu_seconds(rec.popen.pid), time.monotonic()
+            if not done:
+                raise SystemExit('publisher did not finish:\n' + pub.output())
+            sent = json.loads(done[5:])
+            time.sleep(1.0)
+        finally:
+            rec.stop()
+            pub.stop()
         with bag.BagReader(top / 'bag') as reader:
             got = {t.name: t.message_count for t in reader.topics}
         lost = sum(sent['counts'][k] - got.get(f'/bench/t{k}', 0) for k in range(TOPICS))
@@ -188,7 +189,10 @@ def run_listener(topics, out, seconds):
     node = rclpy.create_node('bench_listener')
     subs = [node.create_subscription(JointState, t, lambda m: None, QoSProfile(depth=1000),
                                      raw=True) for t in topics]
+    deadline = time.monotonic() + 60
     while not all(s.get_publisher_count() for s in subs):
+        if time.monotonic() > deadline or not node.context.ok():
+            raise SystemExit('no player')
         time.sleep(0.02)
     print('matched', flush=True)
     got = []
@@ -249,29 +253,32 @@ def play_once(path, topics, rate, expected, seconds):
     from std_srvs.srv import Trigger
     out = path.parent / f'listened_{rate}.pkl'
     names = [f'/play/t{k}' for k in range(topics)]
-    player = conftest.Process([conftest.executable('bag_player'), '--ros-args', '-p',
+    # BENCH_PREFIX: a command to run the player under, e.g. 'chrt -f 20' (real-time).
+    prefix = os.environ.get('BENCH_PREFIX', '').split()
+    player = conftest.Process([*prefix, conftest.executable('bag_player'), '--ros-args', '-p',
                                f'bag:={path}', '-p', f'rate:={rate}', '-p',
                                'start_paused:=true'])
     listener = conftest.Process([sys.executable, __file__, '--listen', str(out),
                                  str(seconds / rate + 30), *names])
-    if not listener.wait_for_line(lambda line: line == 'matched', 60):
-        raise SystemExit('listener did not match:\n' + listener.output() + player.output())
-    time.sleep(0.5)
     node = rclpy.create_node('bench_player_client')
-    client = node.create_client(Trigger, '/bag_player/resume')
-    while not client.service_is_ready():
-        rclpy.spin_once(node, timeout_sec=0.05)
-    cpu0 = cpu_seconds(player.popen.pid)
-    future = client.call_async(Trigger.Request())
-    rclpy.spin_until_future_complete(node, future, timeout_sec=10)
-    wall0 = time.monotonic()
-    player.popen.wait(seconds / rate + 60)
-    wall1 = time.monotonic()
-    summary = player.wait_for_line(lambda line: 'played ' in line, 1) or ''
-    listener.wait_for_line(lambda line: line == 'written', 30)
-    node.destroy_node()
-    player.stop()
-    listener.stop()
+    try:
+        if not listener.wait_for_line(lambda line: line == 'matched', 60):
+            raise SystemExit('listener did not match:\n' + listener.output() + player.output())
+        time.sleep(0.5)
+        client = node.create_client(Trigger, '/bag_player/resume')
+        while not client.service_is_ready():
+            rclpy.spin_once(node, timeout_sec=0.05)
+        future = client.call_async(Trigger.Request())
+        rclpy.spin_until_future_complete(node, future, timeout_sec=10)
+        wall0 = time.monotonic()
+        player.popen.wait(seconds / rate + 60)
+        wall1 = time.monotonic()
+        summary = player.wait_for_line(lambda line: 'played ' in line, 1) or ''
+        listener.wait_for_line(lambda line: line == 'written', 30)
+    finally:
+        node.destroy_node()
+        player.stop()
+        listener.stop()
     with open(out, 'rb') as f:
         got = pickle.load(f)
     got.sort(key=lambda g: g[1])
@@ -281,8 +288,13 @@ def play_once(path, topics, rate, expected, seconds):
         stamps.append((received, h.sec * 1_000_000_000 + h.nanosec))
     # Inter-message error: received interval minus the recorded interval over the rate.
     errors = [abs((b[0] - a[0]) - (b[1] - a[1]) / rate) for a, b in zip(stamps, stamps[1:])]
-    return errors, {'received': len(got), 'expected': expected, 'cpu_s': None,
-                    'wall': wall1 - wall0, 'summary': summary.split(']: ')[-1]}
+    summary = summary.split(']: ')[-1]
+    m = re.search(r'played (\d+) messages in ([\d.]+) s; lateness p50 <= ([\d.]+) ms, '
+                  r'p99 <= ([\d.]+) ms, worst ([\d.]+) ms; CPU ([\d.]+) s', summary)
+    played = dict(zip(('count', 'seconds', 'p50', 'p99', 'worst', 'cpu'),
+                      map(float, m.groups()))) if m else {}
+    return errors, {'received': len(got), 'expected': expected, 'wall': wall1 - wall0,
+                    'summary': summary, 'played': played}
 
 
 def bench_player(seconds):
@@ -298,20 +310,34 @@ def bench_player(seconds):
         print(f'  inter-message timing error: median {percentile(errors, 50) / 1e3:.0f} us, '
               f'p99 {percentile(errors, 99) / 1e3:.0f} us, max {max(errors) / 1e6:.2f} ms '
               '(goal p99 < 1 ms)')
-        print(f'  player: {info["summary"]}')
+        played = info['played']
+        share = 100 * played.get('cpu', 0) / max(played.get('seconds', 1), 1e-9)
+        print(f'  player: lateness p50 <= {played.get("p50", 0):.1f} ms, p99 <= '
+              f'{played.get("p99", 0):.1f} ms, worst {played.get("worst", 0):.2f} ms; CPU '
+              f'{share:.0f} % of a core')
         # The recorder benchmark's load: 10 topics at 500 Hz (5 kHz), at rising rates.
         short = max(5.0, seconds / 6)
         n = make_bag(top / 'load', TOPICS, RATE, short)
         print(f'player, {short:.0f} s bag of {TOPICS} topics at {RATE:.0f} Hz '
               f'({TOPICS * RATE:.0f} msgs/s)')
-        for rate in (1.0, 2.0, 5.0, 10.0):
+        sustained = None
+        for rate in (1.0, 2.0, 3.0, 5.0, 7.0, 10.0):
             errors, info = play_once(top / 'load', TOPICS, rate, n, short)
-            wanted = short / rate
+            played = info['played']
+            ok = (info['received'] == n and played.get('p99', 99) <= 1.0
+                  and played.get('seconds', 99) <= 1.02 * short / rate)
+            if ok:
+                sustained = rate
             print(f'  rate {rate:4.1f} ({TOPICS * RATE * rate / 1000:4.0f} k msgs/s): received '
-                  f'{info["received"]}/{n}, played in {info["summary"].split(" in ")[-1]}'
-                  f' (bag {wanted:.2f} s), error median '
-                  f'{percentile(errors, 50) / 1e3:.0f} us p99 {percentile(errors, 99) / 1e3:.0f}'
-                  ' us')
+                  f'{info["received"]}/{n}; player: {played.get("seconds", 0):.3f} s for '
+                  f'{short / rate:.3f} s of bag, late p99 <= {played.get("p99", 0):.1f} ms, '
+                  f'worst {played.get("worst", 0):.1f} ms, CPU '
+                  f'{100 * played.get("cpu", 0) / max(played.get("seconds", 1), 1e-9):.0f} %; '
+                  'receiver: interval error p99 '
+                  f'{percentile(errors, 99) / 1e3:.0f} us {"(sustained)" if ok else ""}')
+        print(f'  highest rate sustained in this run (all received, player p99 late <= 1 ms, '
+              'on time): '
+              f'{sustained} ({(sustained or 0) * TOPICS * RATE / 1000:.0f} k msgs/s)')
     finally:
         rclpy.shutdown()
         shutil.rmtree(top, ignore_errors=True)

@@ -17,6 +17,7 @@ so rosbags can open the directory of a killed recorder too.
 Times are integer nanoseconds (log time = receive time) unless a name says otherwise.
 """
 
+from dataclasses import dataclass, field, replace
 import heapq
 import math
 import os
@@ -24,17 +25,16 @@ import pathlib
 import re
 import struct
 import time
-import zlib
-from dataclasses import dataclass, field, replace
 from typing import NamedTuple
+import zlib
 
-import yaml
 from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, DataEnd, Footer, Schema
 from mcap.writer import CompressionType, MCAP0_MAGIC, Writer
+import yaml
 
 from bowden_servo_ros.core.errors import BagError, ParameterError
 
@@ -48,6 +48,8 @@ COMPRESSIONS = {'none': CompressionType.NONE, 'zstd': CompressionType.ZSTD,
                 'lz4': CompressionType.LZ4}
 LIBRARY = 'bowden_servo bag writer (mcap-python)'
 NS_PER_S = 1_000_000_000
+# Shortest time between two rewrites of metadata.yaml for new counts, s.
+METADATA_PERIOD = 1.0
 # RMW_DURATION_INFINITE, as the graph reports "no deadline" and rosbag2 writes it: (s, ns).
 DURATION_INFINITE = (9223372036, 854775807)
 # Message record overhead inside a chunk: opcode, length, channel, sequence, two times (bytes).
@@ -333,14 +335,18 @@ class TopicSelection:
                 or any(p.fullmatch(topic) for p in self.include_patterns))
 
 
-def parse_remaps(entries):
-    """``{from: to}`` from 'from:=to' entries; ParameterError for a malformed one."""
+def parse_remaps(entries, resolve=None):
+    """``{from: to}`` from 'from:=to' entries; ParameterError for a malformed one.
+
+    ``resolve`` makes a relative 'from' fully qualified (default: under '/').
+    """
+    resolve = resolve or (lambda n: n if n.startswith('/') else '/' + n)
     out = {}
     for entry in entries or ():
         src, sep, dst = (s.strip() for s in entry.partition(':='))
         if not sep or not src or not dst:
             raise ParameterError('remap', entry, "expected 'from:=to'")
-        out[src if src.startswith('/') else '/' + src] = dst
+        out[resolve(src)] = dst
     return out
 
 
@@ -383,8 +389,11 @@ class BagWriterConfig:
 
 @dataclass(frozen=True)
 class TopicInfo:
-    """A topic to record: fully qualified name, 'pkg/msg/Type', QoS offered by its
-    publishers, RIHS01 type hash ('' if unknown) and ros2msg definition ('' if unknown)."""
+    """A topic to record.
+
+    name: fully qualified; type: 'pkg/msg/Type'; offered_qos_profiles: QosProfile of each
+    publisher; type_hash: RIHS01 ('' if unknown); definition: ros2msg text ('' if unknown).
+    """
 
     name: str
     type: str
@@ -514,12 +523,13 @@ class BagWriter:
         self.directory = pathlib.Path(directory)
         self._clock = clock
         try:
-            if self.directory.exists() and any(self.directory.iterdir()):
-                raise BagError(f'cannot create bag {self.directory}: it exists and is not '
-                               'empty')
-            self.directory.mkdir(parents=True, exist_ok=True)
+            occupied = self.directory.exists() and any(self.directory.iterdir())
+            if not occupied:
+                self.directory.mkdir(parents=True, exist_ok=True)
         except OSError as error:
             raise _os_error('create bag', self.directory, error) from None
+        if occupied:
+            raise BagError(f'cannot create bag {self.directory}: it exists and is not empty')
         self.topics = []
         self.counts = []
         self.files = []
@@ -532,6 +542,7 @@ class BagWriter:
         self._chunk_started = None
         self._split_due = False
         self._metadata_due = False
+        self._metadata_time = -math.inf
         self._open_file()
 
     @property
@@ -600,7 +611,8 @@ class BagWriter:
         now = self._clock() if now is None else now
         if self._chunk_started is not None and now >= self.flush_deadline():
             self._commit_chunk()
-        if self._metadata_due:
+        # Counts only: topics and files reach metadata.yaml as soon as they are added.
+        if self._metadata_due and now - self._metadata_time >= METADATA_PERIOD:
             self._write_metadata()
 
     def flush(self):
@@ -616,8 +628,10 @@ class BagWriter:
         self._open_file()
 
     def close(self):
-        """Finish the file and metadata.yaml; BagError if that fails (the data committed so
-        far stays readable)."""
+        """Finish the file and metadata.yaml.
+
+        Raises BagError if that fails; the data committed so far stays readable.
+        """
         if self._file is None:
             return
         try:
@@ -727,6 +741,7 @@ class BagWriter:
             self._failed = _os_error('write', path, error)
             raise self._failed from None
         self._metadata_due = False
+        self._metadata_time = self._clock()
 
 
 # -- Reading --------------------------------------------------------------------------------
@@ -756,7 +771,8 @@ class _FileIndex:
     path: pathlib.Path
     schemas: dict = field(default_factory=dict)
     channels: dict = field(default_factory=dict)
-    # (start_ns, end_ns, offset of the chunk record) per chunk.
+    # (start_ns, end_ns, offset of the chunk record, offset and length of its message
+    # index records) per chunk.
     chunks: list = field(default_factory=list)
     # Messages outside chunks (unchunked files): (log, publish, channel id, data).
     loose: list = field(default_factory=list)
@@ -864,7 +880,8 @@ def _index_from_summary(path, f):
                            and not summary.chunk_indexes):
         return None  # unchunked: scan it
     index = _FileIndex(path, schemas=dict(summary.schemas), channels=dict(summary.channels))
-    index.chunks = [(c.message_start_time, c.message_end_time, c.chunk_start_offset)
+    index.chunks = [(c.message_start_time, c.message_end_time, c.chunk_start_offset,
+                     c.chunk_start_offset + c.chunk_length, c.message_index_length)
                     for c in summary.chunk_indexes]
     if summary.statistics is not None:
         index.counts = dict(summary.statistics.channel_message_counts)
@@ -872,8 +889,10 @@ def _index_from_summary(path, f):
 
 
 def _index_by_scan(path, f):
-    """Index a file record by record, as a killed recorder leaves it: every whole record up
-    to the first torn one (``good_end`` is where that one starts)."""
+    """Index a file record by record, as a killed recorder leaves it.
+
+    Takes every whole record up to the first torn one (``good_end`` is where that starts).
+    """
     index = _FileIndex(path, complete=False)
     f.seek(0)
     if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
@@ -891,23 +910,33 @@ def _index_by_scan(path, f):
         counts[channel] = counts.get(channel, 0) + 1
 
     pos = len(MCAP0_MAGIC)
+    chunk = None  # the last chunk while its message index records follow it
     while pos + 9 <= size:
         f.seek(pos)
         opcode, length = _RECORD_HEAD.unpack(f.read(9))
         end = pos + 9 + length
         if end > size or opcode in (Opcode.DATA_END, Opcode.FOOTER):
             break
+        if opcode == Opcode.MESSAGE_INDEX and chunk is not None:
+            chunk[4] += end - pos
+            pos = end
+            continue
+        if chunk is not None:
+            index.chunks.append(tuple(chunk))
+            chunk = None
         if opcode == Opcode.CHUNK:
             try:
                 start_ns, end_ns, raw = _read_chunk(f, pos, validate=True)
                 _parse_records(raw, index, count)
             except (BagError, McapError, ValueError, struct.error, EOFError, MemoryError):
                 break  # a torn or corrupt chunk: everything before it counts
-            index.chunks.append((start_ns, end_ns, pos))
+            chunk = [start_ns, end_ns, pos, end, 0]
         elif opcode in (Opcode.MESSAGE, Opcode.SCHEMA, Opcode.CHANNEL):
             f.seek(pos)
             _parse_records(f.read(9 + length), index, loose)
         pos = end
+    if chunk is not None:
+        index.chunks.append(tuple(chunk))
     index.good_end = pos
     return index
 
@@ -967,12 +996,12 @@ class BagReader:
                 f = open(p, 'rb')
                 self._files.append(f)
                 self._indexes.append(_index_from_summary(p, f) or _index_by_scan(p, f))
-        except OSError as error:
-            self.close()
-            raise _os_error('read', self.path, error) from None
         except BagError:
             self.close()
             raise
+        except OSError as error:
+            self.close()
+            raise _os_error('read', self.path, error) from None
         fallback = _metadata_qos(self.path) if self.path.is_dir() else {}
         topics = {}
         for index in self._indexes:
@@ -1010,18 +1039,22 @@ class BagReader:
         self._files = []
 
     def messages(self, topics=None, start_ns=None, stop_ns=None):
-        """Yield BagMessage in log-time order, in [start_ns, stop_ns), of ``topics`` (names;
-        None = all). Messages of equal time keep their file order."""
+        """Yield BagMessage in log-time order.
+
+        Only those in [start_ns, stop_ns) and of ``topics`` (names; None = all). Messages of
+        equal time keep their file order.
+        """
         wanted = None if topics is None else set(topics)
         heap = []
         serial = 0
-        for file_no, (f, index) in enumerate(zip(self._files, self._indexes)):
+        for f, index in zip(self._files, self._indexes):
             names = {cid: c.topic for cid, c in index.channels.items()}
-            for start, end, offset in index.chunks:
+            for chunk in index.chunks:
+                start, end = chunk[:2]
                 if (stop_ns is not None and start >= stop_ns) or \
                         (start_ns is not None and end < start_ns):
                     continue
-                heap.append((start, serial, None, (f, offset, names, index)))
+                heap.append((start, serial, None, (f, chunk, names, index)))
                 serial += 1
             if index.loose:
                 batch = sorted((m for m in index.loose
@@ -1036,12 +1069,12 @@ class BagReader:
         while heap:
             key, order, it, item = heapq.heappop(heap)
             if it is None:
-                batch = self._load(*item, wanted)
-                if batch:
-                    it = iter(batch)
-                    heapq.heappush(heap, (batch[0].log_time, order, it, next(it)))
+                it = self._load(*item, wanted)
+                first = next(it, None)
+                if first is not None:
+                    heapq.heappush(heap, (first.log_time, order, it, first))
                 continue
-            # Yield from this batch while it stays ahead of everything else.
+            # Yield from this chunk while it stays ahead of everything else.
             msg = item
             while True:
                 if (start_ns is None or msg.log_time >= start_ns) and \
@@ -1050,31 +1083,64 @@ class BagReader:
                 nxt = next(it, None)
                 if nxt is None:
                     break
-                if heap and (nxt.log_time, order) > heap[0][:2]:
+                if heap and (nxt.log_time > heap[0][0]
+                             or (nxt.log_time == heap[0][0] and order > heap[0][1])):
                     heapq.heappush(heap, (nxt.log_time, order, it, nxt))
                     break
                 msg = nxt
 
-    def _load(self, f, offset, names, index, wanted):
+    def _load(self, f, chunk, names, index, wanted):
+        """An iterator over a chunk's messages in log-time order.
+
+        With the chunk's message index (written by every common writer) messages are parsed
+        one at a time as they are taken, so that a player does not stall on a big chunk;
+        without one the whole chunk is parsed and sorted at once.
+        """
+        _, _, offset, index_offset, index_length = chunk
         try:
             _, _, raw = _read_chunk(f, offset)
+            block = b''
+            if index_length:
+                f.seek(index_offset)
+                block = f.read(index_length)
         except OSError as error:
             raise _os_error('read', f.name, error) from None
+        for channel in index.channels.values():
+            names.setdefault(channel.id, channel.topic)
+        lists = []
+        for opcode, start, end in _chunk_records(block):
+            if opcode != Opcode.MESSAGE_INDEX:
+                continue
+            channel, size = struct.unpack_from('<HI', block, start)
+            if wanted is not None and names.get(channel) not in wanted:
+                continue
+            entries = list(struct.iter_unpack('<QQ', block[start + 6:start + 6 + size]))
+            entries.sort()  # (log time, offset): the spec wants them sorted; most are
+            lists.append(entries)
+        if block:
+            return self._indexed(raw, lists, names)
         out = []
 
         def take(buf, start, end):
             channel, _, log, publish = _MESSAGE_FIELDS.unpack_from(buf, start)
-            topic = names.get(channel)
-            if topic is None:
-                c = index.channels.get(channel)
-                topic = c.topic if c else ''
-                names[channel] = topic
+            topic = names.get(channel, '')
             if wanted is None or topic in wanted:
                 out.append(BagMessage(topic, log, publish, bytes(buf[start + 22:end])))
 
         _parse_records(raw, index, take)
         out.sort(key=lambda m: m.log_time)
-        return out
+        return iter(out)
+
+    @staticmethod
+    def _indexed(raw, lists, names):
+        head = _RECORD_HEAD.unpack_from
+        fields = _MESSAGE_FIELDS.unpack_from
+        entries = lists[0] if len(lists) == 1 else heapq.merge(*lists)
+        for _, offset in entries:
+            _, length = head(raw, offset)
+            channel, _, log, publish = fields(raw, offset + 9)
+            yield BagMessage(names.get(channel, ''), log, publish,
+                             raw[offset + 31:offset + 9 + length])
 
 
 def repair(path):
@@ -1095,6 +1161,8 @@ def repair(path):
             f.truncate(keep)
             f.seek(keep)
             f.write(_PROVISIONAL_END)
+    except BagError:
+        raise
     except OSError as error:
         raise _os_error('repair', path, error) from None
     return size - keep

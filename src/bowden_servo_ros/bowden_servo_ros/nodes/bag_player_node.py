@@ -8,14 +8,16 @@ published with the reliability and durability its publishers offered when it was
 volatile), unless ``qos_overrides`` says otherwise. With ``clock`` > 0 it publishes the bag
 time on /clock, so nodes on use_sim_time follow the bag.
 
-With ``loop``, playback starts again from ``start_offset`` after the last message: bag time,
-message stamps and /clock jump back then, and nodes on sim time see time go backwards (rclpy
-clocks accept it; time-keyed buffers such as tf may need a reset). Services ``~/pause`` and
-``~/resume`` (std_srvs/Trigger); ``rate`` and ``loop`` can change while it plays. Without loop
-the node exits (status 0) after the last message.
+With ``loop``, playback starts again from ``start_offset`` after the last message: bag time
+and /clock jump back then (the messages' own header stamps repeat), and nodes on sim time see
+time go backwards (rclpy clocks accept it; time-keyed buffers such as tf may need a reset).
+Services ``~/pause`` and ``~/resume`` (std_srvs/Trigger); ``rate`` and ``loop`` can change
+while it plays. Without loop the node exits (status 0) after the last message. Under load,
+running it with real-time priority (``chrt -f 20 bag_player ...``) keeps its wake-ups on time.
 """
 
 from dataclasses import dataclass
+import gc
 import math
 import time
 
@@ -39,8 +41,9 @@ from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
 SERVICE_PERIOD = 0.05
 SERVICE_GUARD = 0.002
 SERVICE_MAX_DELAY = 0.25
-# Lateness counted as late in the pass summary, s.
-LATE = 0.001
+# Lateness histogram of the pass summary: bins of 0.1 ms up to 100 ms.
+LATENESS_BIN = 1e-4
+LATENESS_BINS = 1000
 
 SPECS = [
     ParameterSpec('bag', '', 'Bag to play: a rosbag2 directory or one .mcap file',
@@ -54,12 +57,12 @@ SPECS = [
                   0.0, 1e9, read_only=True),
     ParameterSpec('clock', 0.0, 'Rate of /clock carrying the bag time; 0 = no /clock', 'Hz',
                   0.0, 1000.0, read_only=True),
-    StringArraySpec('topics', [], 'Topics to play: names or regular expressions on the '
-                    'recorded name; empty = all', read_only=True),
+    StringArraySpec('topics', [], 'Topics to play: recorded names (relative ones in the node '
+                    'namespace) or regular expressions on them; empty = all', read_only=True),
     StringArraySpec('exclude_topics', [], 'Topics not to play: names or regular expressions',
                     read_only=True),
     StringArraySpec('remap', [], "Publish a recorded topic under another name: 'from:=to' "
-                    '(to may be relative to the namespace)', read_only=True),
+                    '(relative names in the node namespace)', read_only=True),
     StringArraySpec('qos_overrides', [], "QoS instead of the recorded one: 'TOPIC:reliability="
                     "reliable|best_effort,durability=volatile|transient_local,depth=N'",
                     read_only=True),
@@ -82,7 +85,7 @@ class PlayerConfig:
     clock: float
     topics: tuple
     exclude_topics: tuple
-    remap: dict
+    remap: tuple            # 'from:=to' entries, resolved by the node
     qos_overrides: dict
     start_paused: bool
     delay: float
@@ -95,7 +98,7 @@ class PlayerConfig:
         if not plain['bag']:
             raise ParameterError('bag', '', 'give a bag directory or an .mcap file')
         bag.TopicSelection(plain['topics'], plain['exclude_topics'])
-        plain['remap'] = bag.parse_remaps(plain['remap'])
+        bag.parse_remaps(plain['remap'])
         plain['qos_overrides'] = bag.parse_qos_overrides(plain['qos_overrides'])
         return cls(**plain)
 
@@ -122,7 +125,15 @@ class BagPlayerNode(Node):
         if not self.reader.complete:
             self.get_logger().warn(f'{cfg.bag} was not closed (a crash?): playing what it '
                                    'holds up to its last whole chunk')
-        selection = bag.TopicSelection(cfg.topics, cfg.exclude_topics)
+        # Relative names are those of the node's namespace, as the recorder's are; ROS remap
+        # rules (-r) apply once, when the publishers are created.
+
+        def expand(name):
+            return self.resolve_topic_name(name, only_expand=True)
+
+        selection = bag.TopicSelection(cfg.topics, cfg.exclude_topics, resolve=expand)
+        remaps = bag.parse_remaps(cfg.remap, resolve=expand)
+        overrides = {expand(k): v for k, v in cfg.qos_overrides.items()}
         self.publishers_by_topic = {}
         for topic in self.reader.topics:
             if not selection.matches(topic.name):
@@ -132,12 +143,14 @@ class BagPlayerNode(Node):
             except BagError as error:
                 self.get_logger().warn(f'not playing {topic.name}: {error}')
                 continue
-            name = cfg.remap.get(topic.name, topic.name)
-            override = cfg.qos_overrides.get(topic.name) or cfg.qos_overrides.get(name)
+            name = expand(remaps.get(topic.name, topic.name))
+            override = overrides.get(topic.name) or overrides.get(name)
             qos = qos_to_rclpy(bag.playback_qos(topic.offered_qos_profiles), override)
-            self.publishers_by_topic[topic.name] = self.create_publisher(
+            pub = self.create_publisher(
                 msg_type, name, qos,
                 event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+            self.publishers_by_topic[topic.name] = pub
+            name = pub.topic_name
             self.get_logger().info(
                 f'playing {topic.name}' + (f' as {name}' if name != topic.name else '')
                 + f' ({topic.type}, {topic.message_count} messages, '
@@ -176,6 +189,9 @@ class BagPlayerNode(Node):
         """Play the bag (again while ``loop``) until its end or shutdown."""
         executor = SingleThreadedExecutor(context=self.context)
         executor.add_node(self)
+        # A full garbage collection over everything loaded so far (modules, rclpy, the bag's
+        # index) took 10-25 ms and made messages that late: exempt those objects from it.
+        gc.freeze()
         try:
             while self.context.ok():
                 if not self._play_once(executor):
@@ -199,21 +215,26 @@ class BagPlayerNode(Node):
         msg = next(messages, None)
         if msg is None:
             return False
-        count = late = 0
+        cpu0 = time.process_time()
+        count = 0
         worst = 0.0
-        started = time.monotonic()
-        next_clock = started if self.clock_pub else math.inf
-        next_service = started
+        lateness_bins = [0] * LATENESS_BINS
+        now = time.monotonic()
+        started = None
+        next_clock = now if self.clock_pub else math.inf
+        next_service = now
         while msg is not None and context.ok():
             now = time.monotonic()
             due = timeline.due(msg.log_time)
             if now >= due:
                 publishers[msg.topic].publish(msg.data)
                 lateness = now - due
+                if started is None:
+                    started = now
                 count += 1
-                if lateness > LATE:
-                    late += 1
-                worst = max(worst, lateness)
+                lateness_bins[min(LATENESS_BINS - 1, int(lateness / LATENESS_BIN))] += 1
+                if lateness > worst:
+                    worst = lateness
                 msg = next(messages, None)
                 continue
             if now >= next_clock:
@@ -230,9 +251,31 @@ class BagPlayerNode(Node):
             time.sleep(max(0.0, min(wake, now + SERVICE_PERIOD) - now))
         self.played += count
         rclpy.logging.get_logger(f'{self.get_name()}.bag').info(
-            f'played {count} messages in {time.monotonic() - started:.3f} s; '
-            f'{late} later than {LATE * 1e3:.0f} ms, worst {worst * 1e3:.2f} ms')
+            f'played {count} messages in {time.monotonic() - (started or now):.3f} s; '
+            f'lateness p50 <= {_quantile(lateness_bins, 0.5):.1f} ms, p99 <= '
+            f'{_quantile(lateness_bins, 0.99):.1f} ms, worst {worst * 1e3:.2f} ms; CPU '
+            f'{time.process_time() - cpu0:.2f} s')
         return True
+
+
+def _quantile(bins, q):
+    """The upper edge (ms) of the histogram bin holding quantile ``q``."""
+    total = sum(bins)
+    seen = 0
+    for i, n in enumerate(bins):
+        seen += n
+        if seen >= q * total:
+            return (i + 1) * LATENESS_BIN * 1e3
+    return len(bins) * LATENESS_BIN * 1e3
+
+
+def _reduce_timer_slack():
+    """Ask Linux to wake the thread within 1 us of its sleeps rather than 50 us."""
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, ns
+    except (OSError, AttributeError):
+        pass
 
 
 def main(args=None):
@@ -241,6 +284,7 @@ def main(args=None):
     failed = False
     try:
         node = BagPlayerNode()
+        _reduce_timer_slack()
         node.play()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -4,7 +4,9 @@ Records the stack's topics (resolved in the node's namespace) or those named or 
 ``topics``, including topics that appear later (the graph is polled every
 ``discovery_period``). Each message is stamped with its receive time from the middleware
 (system clock, ns since the epoch; the publisher's send time is kept as the MCAP publish time),
-as rosbag2 does. Services ``~/pause``, ``~/resume`` and ``~/split`` (std_srvs/Trigger).
+as rosbag2 does; with ``use_sim_time`` with the last /clock time received before it, and
+nothing is written until the first /clock (as ``ros2 bag record --use-sim-time``). Services
+``~/pause``, ``~/resume`` and ``~/split`` (std_srvs/Trigger).
 
 SIGINT or SIGTERM finishes the file (summary, indexes) and ``metadata.yaml``. A SIGKILL loses
 at most ``chunk_interval`` of messages: the rest of the file reads as it is. A disk error
@@ -31,10 +33,12 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
+from rosgraph_msgs.msg import Clock as ClockMsg
 from std_srvs.srv import Trigger
 
 from bowden_servo_ros.core import bag
 from bowden_servo_ros.core.errors import BagError, BowdenServoError, ParameterError
+from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
 
 # The stack's topics (README, topic contract); relative ones are resolved in the namespace.
@@ -46,6 +50,10 @@ SERVICE_PERIOD = 0.05
 # at 5 kHz the loop wakes 200 times a second rather than once or twice per message. The
 # receive times come from the middleware, so the delay does not show in the bag.
 BATCH_PERIOD = 0.005
+# Receive times that run back by less than this (a race between two subscriptions) are
+# raised to the last one written, so that the file stays in log-time order, ns. Larger jumps
+# back (a simulation restarted, a bag replayed in a loop) are kept.
+REORDER_TOLERANCE = 10_000_000
 
 
 class StringArraySpec(ParameterSpec):
@@ -159,7 +167,7 @@ def _duration(d):
 
 
 def qos_from_rclpy(profile):
-    """rclpy QoSProfile (as the graph reports an offer) -> bag.QosProfile."""
+    """Convert an rclpy QoSProfile (an offer as the graph reports it) to a bag.QosProfile."""
     return bag.QosProfile(
         history=profile.history.name.lower(), depth=profile.depth,
         reliability=profile.reliability.name.lower(),
@@ -200,7 +208,18 @@ class BagRecorderNode(Node):
         self.refused = set()    # topics that cannot be recorded, warned about once
         self.dropped_while_paused = 0
         self.last_time = 0      # log time of the last message written, ns
+        # On sim time: /clock taken in the loop itself, (received ns, sim ns) not yet applied.
+        self.sim_time = self.get_parameter('use_sim_time').value
+        self.sim_now = None     # the last /clock time, ns
+        self.clock_updates = []
+        self.dropped_before_clock = 0
         self.own_loop = OwnLoopGroup()
+        self.clock_sub = self.create_subscription(
+            ClockMsg, '/clock', _unused,
+            QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT),
+            callback_group=self.own_loop,
+            event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False)) \
+            if self.sim_time else None
         self.create_service(Trigger, '~/pause', self._on_pause)
         self.create_service(Trigger, '~/resume', self._on_resume)
         self.create_service(Trigger, '~/split', self._on_split)
@@ -288,8 +307,10 @@ class BagRecorderNode(Node):
 
     # -- the loop ---------------------------------------------------------------------------
     def take(self, sub, index, batch):
-        """Append every message waiting on ``sub`` to ``batch``: (received ns, sent ns, topic
-        index, CDR bytes)."""
+        """Append every message waiting on ``sub`` to ``batch``.
+
+        Entries are (received ns, sent ns, topic index, CDR bytes).
+        """
         with sub.handle:
             while True:
                 taken = sub.handle.take_message(sub.msg_type, True)
@@ -302,21 +323,46 @@ class BagRecorderNode(Node):
                 received = info.get('received_timestamp') or time.time_ns()
                 batch.append((received, info.get('source_timestamp') or received, index, data))
 
+    def take_clock(self):
+        """Note every /clock message waiting, with its receive time."""
+        sub = self.clock_sub
+        with sub.handle:
+            while True:
+                taken = sub.handle.take_message(sub.msg_type, False)
+                if taken is None:
+                    return
+                msg, info = taken
+                self.clock_updates.append((info.get('received_timestamp') or time.time_ns(),
+                                           conversions.time_to_ns(msg.clock)))
+
     def write(self, batch):
         """Write messages taken together, in receive order.
 
         The file stays in log-time order, so that even a file cut short by a crash reads
-        without its index (rosbags insists): a message stamped earlier than one already
-        written (a race between two subscriptions, microseconds) gets that later time.
+        without its index (rosbags insists): a message stamped a little earlier than one
+        already written (a race between two subscriptions, microseconds) gets that later time.
         """
         batch.sort(key=lambda m: m[0])
         writer = self.writer
         last = self.last_time
+        clock = sorted(self.clock_updates)
+        self.clock_updates = []
+        k = 0
         for received, sent, index, data in batch:
-            if received < last:
+            if self.sim_time:
+                while k < len(clock) and clock[k][0] <= received:
+                    self.sim_now = clock[k][1]
+                    k += 1
+                if self.sim_now is None:
+                    self.dropped_before_clock += 1
+                    continue
+                received = self.sim_now  # the send time stays the middleware's
+            if last - REORDER_TOLERANCE < received < last:
                 received = last
             writer.write(index, received, data, sent)
             last = received
+        for _, sim in clock[k:]:
+            self.sim_now = sim
         self.last_time = last
 
     def spin(self):
@@ -332,6 +378,8 @@ class BagRecorderNode(Node):
             now = time.monotonic()
             next_service = next_discovery = last_take = now
             while context.ok():
+                if self.writer.failed:
+                    raise self.writer.failed  # from a service call (split)
                 now = time.monotonic()
                 if now >= next_discovery:
                     self.discover()
@@ -342,16 +390,20 @@ class BagRecorderNode(Node):
                 self.writer.poll(now)
                 if len(entries) != len(self.recorded) or wait_set is None:
                     entries = list(self.recorded.values())
-                    wait_set = _rclpy.WaitSet(len(entries), 1, 0, 0, 0, 0, context.handle)
+                    wait_set = _rclpy.WaitSet(len(entries) + 1, 1, 0, 0, 0, 0, context.handle)
                 wake = min(next_service, next_discovery,
                            self.writer.flush_deadline() or math.inf)
                 wait_set.clear_entities()
                 for sub, _ in entries:
                     wait_set.add_subscription(sub.handle)
+                if self.clock_sub is not None:
+                    wait_set.add_subscription(self.clock_sub.handle)
                 wait_set.add_guard_condition(interrupt.handle)
                 wait_set.wait(max(0, int(1e9 * (wake - time.monotonic()))))
                 ready = wait_set.get_ready_entities('subscription')
                 if ready:
+                    if self.clock_sub is not None and self.clock_sub.handle.pointer in ready:
+                        self.take_clock()
                     batch = []
                     for sub, index in entries:
                         if sub.handle.pointer in ready:
@@ -373,9 +425,11 @@ class BagRecorderNode(Node):
         counts = ', '.join(f'{name} {self.writer.counts[i]}'
                            for name, (_, i) in sorted(self.recorded.items()))
         # Usually after the signal handler shut the context down: log without /rosout.
-        rclpy.logging.get_logger(f'{self.get_name()}.bag').info(f'wrote {self.writer.message_count} messages to '
-                               f'{self.output} ({len(self.writer.files)} file(s)): '
-                               f'{counts or "no topics"}')
+        skipped = f'; {self.dropped_before_clock} before the first /clock not written' \
+            if self.dropped_before_clock else ''
+        rclpy.logging.get_logger(f'{self.get_name()}.bag').info(
+            f'wrote {self.writer.message_count} messages to {self.output} '
+            f'({len(self.writer.files)} file(s)): {counts or "no topics"}{skipped}')
 
 
 def _unused(msg):
