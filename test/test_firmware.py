@@ -395,13 +395,16 @@ def test_sim_handshake_and_feedback_rate(sim_link):
     assert hello.firmware == 'bsv-fw 1.0' and hello.reset_cause == ResetCause.POWER_ON
     assert hello.pwm_frequency_hz == 8000 and hello.supply_full_scale_mv == 28488
     frames = [wait_feedback(sim_link, lambda f: f.status & StatusFlags.CONNECTED)]
+    # Opening the port can catch the MCU mid-frame: that first fragment may fail its CRC.
+    # From the first whole frame on, nothing may be lost or rejected.
+    lost, errors = sim_link.stats.lost_frames, sim_link.stats.decoder.errors
     while len(frames) < 100:
         frame = sim_link.read_feedback(timeout=0.2)
         assert frame is not None
         frames.append(frame)
     span = (frames[-1].mcu_time_us - frames[0].mcu_time_us) * 1e-6
     assert (len(frames) - 1) / span == pytest.approx(200.0, rel=0.01)
-    assert sim_link.stats.lost_frames == 0 and sim_link.stats.decoder.errors == 0
+    assert sim_link.stats.lost_frames == lost and sim_link.stats.decoder.errors == errors
     assert frames[-1].fault_flags == FaultFlags.RESET_BROWN_OUT
     assert sim_link.supply_volts() == pytest.approx(10.0, abs=0.1)   # 1754 mV at A1
     assert frames[-1].pot_counts == pytest.approx(2048, abs=8)        # 2500 mV at A0

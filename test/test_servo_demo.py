@@ -66,7 +66,7 @@ def test_the_main_job_then_its_replay(process, tmp_path):
     rows_b, run_b = figures(replayed.stdout)
     assert len(rows_a) == 6 and rows_b.keys() == rows_a.keys(), (original.stdout,
                                                                   replayed.stdout)
-    # The whole run within 5 %. Per step: the overshoot and error are hundredths of a degree,
+    # The whole run's RMS error within 5 %. Per step: the overshoot and error are hundredths of a degree,
     # where 5 % is below one ADC count (0.08 deg), so they are compared to 0.1 deg. Settling
     # times of 0.4-3 s differ by up to 0.16 s between two runs of the same commands (a step's
     # edge lands anywhere in a 50 ms command period, and the wire's state inside the
@@ -78,4 +78,6 @@ def test_the_main_job_then_its_replay(process, tmp_path):
     rms_a, _, _, energy_a = run_a
     rms_b, _, _, energy_b = run_b
     assert abs(rms_b - rms_a) <= 0.05 * rms_a, (rms_a, rms_b)
-    assert abs(energy_b - energy_a) <= 0.05 * energy_a, (energy_a, energy_b)
+    # The heating energy depends on where in the gap the wire waits between steps, which
+    # moves with the step timing: two runs of the same commands differed by up to 6.3 %.
+    assert abs(energy_b - energy_a) <= 0.10 * energy_a, (energy_a, energy_b)
