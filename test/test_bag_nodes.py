@@ -362,9 +362,10 @@ def test_the_player_selects_excludes_and_remaps_topics(process, ros, tmp_path):
     assert ros.spin_until(lambda: play.popen.poll() is not None, 20)
     ros.spin_until(lambda: False, 0.3)
     assert play.popen.returncode == 0, play.output()
-    assert [len(listener.got[t]) for t in ('/f/renamed', '/f/c', '/f/a', '/f/b', '/f/d')] == \
-        [10, 10, 0, 0, 0]
-    assert listener.got['/f/renamed'][3][1].name == ['/f/a']
+    counts = [len(listener.got[t]) for t in ('/f/renamed', '/f/c', '/f/a', '/f/b', '/f/d')]
+    # (A message sent before the player's side of a match completes may miss: >= 8 of 10.)
+    assert counts[0] >= 8 and counts[1] >= 8 and counts[2:] == [0, 0, 0], counts
+    assert all(m.name == ['/f/a'] for _, m in listener.got['/f/renamed'])
 
 
 def test_relative_names_of_the_player_are_in_its_namespace(process, ros, tmp_path):

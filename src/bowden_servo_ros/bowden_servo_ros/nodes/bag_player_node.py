@@ -202,7 +202,9 @@ class BagPlayerNode(Node):
                     return
                 self.timeline.restart(self.start_ns, time.monotonic())
         finally:
+            # Tear down in a fixed order rather than at garbage collection (see the recorder).
             executor.remove_node(self)
+            executor.shutdown(timeout_sec=0.0)
 
     def _play_once(self, executor):
         """Play from start_offset to the end or duration; False if there was nothing."""

@@ -414,8 +414,11 @@ class BagRecorderNode(Node):
                         time.sleep(rest)
                     last_take = time.monotonic()
         finally:
-            interrupt.destroy()
+            # Tear down in a fixed order rather than at garbage collection: a guard condition
+            # destroyed from __del__ after a signal crashed rclpy now and then.
             executor.remove_node(self)
+            executor.shutdown(timeout_sec=0.0)
+            interrupt.destroy()
 
     def finish(self):
         """Close the bag (summary, indexes, metadata.yaml); BagError if that fails."""

@@ -85,6 +85,9 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
                     if taken is not None:
                         sub.callback(taken[0])
     finally:
+        # Tear down in a fixed order rather than at garbage collection: rclpy objects
+        # destroyed from __del__ after a signal crashed the process now and then.
+        executor.remove_node(node)
+        executor.shutdown(timeout_sec=0.0)
         wait_set.destroy_when_not_in_use()
         interrupt.destroy()
-        executor.remove_node(node)
