@@ -71,5 +71,5 @@ def test_launch_file_matches_the_package(path):
         for remap in node.iter('remap'):
             assert resolve(remap.get('to'), arguments) in CONTRACT_TOPICS, remap.attrib
     assert 'controller' in executables
-    for arg_name in ('namespace', 'joint_name', 'record'):
+    for arg_name in ('namespace', 'joint_name', 'record', 'use_sim_time'):
         assert root.find(f"arg[@name='{arg_name}']") is not None, f'no {arg_name} argument'

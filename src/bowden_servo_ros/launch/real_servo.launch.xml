@@ -8,6 +8,7 @@
   <arg name="joint_name" default="servo_joint" description="Joint name in joint_command and joint_states"/>
   <arg name="port" default="/dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00" description="Serial port of the servo's microcontroller"/>
   <arg name="record" default="true" description="Record the run with bag_recorder"/>
+  <arg name="use_sim_time" default="false" description="Run the nodes on /clock (only with a bag or simulator publishing it)"/>
   <arg name="hardware_params" default="$(find-pkg-share bowden_servo_ros)/config/hardware_interface.yaml"/>
   <arg name="controller_params" default="$(find-pkg-share bowden_servo_ros)/config/controller.yaml"/>
   <arg name="recorder_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_recorder.yaml"/>
@@ -18,13 +19,16 @@
       <param name="joint_name" value="$(var joint_name)"/>
       <param name="port" value="$(var port)"/>
       <param name="autostart" value="true"/>
+      <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>
     <node pkg="bowden_servo_ros" exec="controller" name="controller" output="screen">
       <param from="$(var controller_params)"/>
       <param name="joint_name" value="$(var joint_name)"/>
+      <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>
     <node pkg="bowden_servo_ros" exec="bag_recorder" name="bag_recorder" output="screen" if="$(var record)">
       <param from="$(var recorder_params)"/>
+      <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>
   </group>
 </launch>

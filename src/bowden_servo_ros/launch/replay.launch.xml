@@ -9,6 +9,8 @@
   <arg name="record" default="true" description="Record the replayed run"/>
   <arg name="rate" default="1.0" description="Playback rate, 0.1 .. 10"/>
   <arg name="loop" default="false" description="Play the bag again and again"/>
+  <arg name="use_sim_time" default="false" description="Publish the bag's time on /clock (100 Hz) and run the controller and recorder on it"/>
+  <arg name="clock" default="0.0" description="Rate of /clock from the bag, Hz; give 100.0 with use_sim_time"/>
   <arg name="simulator_params" default="$(find-pkg-share bowden_servo_ros)/config/simulator.yaml"/>
   <arg name="controller_params" default="$(find-pkg-share bowden_servo_ros)/config/controller.yaml"/>
   <arg name="player_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_player.yaml"/>
@@ -21,6 +23,7 @@
       <param name="rate" value="$(var rate)"/>
       <param name="loop" value="$(var loop)"/>
       <param name="topics" value="[joint_command]"/>
+      <param name="clock" value="$(var clock)"/>
     </node>
     <node pkg="bowden_servo_ros" exec="simulator" name="simulator" output="screen">
       <param from="$(var simulator_params)"/>
@@ -29,9 +32,11 @@
     <node pkg="bowden_servo_ros" exec="controller" name="controller" output="screen">
       <param from="$(var controller_params)"/>
       <param name="joint_name" value="$(var joint_name)"/>
+      <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>
     <node pkg="bowden_servo_ros" exec="bag_recorder" name="bag_recorder" output="screen" if="$(var record)">
       <param from="$(var recorder_params)"/>
+      <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>
   </group>
 </launch>
