@@ -83,7 +83,8 @@ def test_a_joint_command_moves_the_servo_to_the_target(ros, process):
     assert ros.spin_until(lambda: loop.state[-1].mode == ControllerState.MODE_RELAXED, 30)
     assert ros.spin_until(lambda: loop.heater[-1].duty == 0.0, 5)
     assert ros.spin_until(lambda: loop.angle() < math.radians(-10), 60)
-    assert ctl.stop() == 0 and sim.stop() == 0
+    assert ctl.stop() == 0, ctl.output()
+    assert sim.stop() == 0, sim.output()
 
 
 def test_bad_commands_are_refused_and_change_nothing(ros, process):

@@ -63,27 +63,33 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
             clock_sub = getattr(node._time_source, '_clock_sub', None)
             fast = list(fast_subscriptions) + ([clock_sub] if clock_sub is not None else [])
             # Hold the handles (as rclpy's executor does) so that a shutdown from the signal
-            # handler cannot free them while the wait uses them.
-            with ExitStack() as held:
-                try:
+            # handler cannot free them while the wait uses them; a shutdown that lands in
+            # between ends the spin like context.ok() would.
+            try:
+                with ExitStack() as held:
                     held.enter_context(context.handle)
-                except InvalidHandle:
-                    break   # shut down between the check and here
-                held.enter_context(interrupt.handle)
+                    held.enter_context(interrupt.handle)
+                    for sub in fast:
+                        held.enter_context(sub.handle)
+                    wait_set.clear_entities()
+                    for sub in fast:
+                        wait_set.add_subscription(sub.handle)
+                    wait_set.add_guard_condition(interrupt.handle)
+                    wait_set.wait(int(1e9 * (min(deadline, next_service) - now)))
+                    ready = wait_set.get_ready_entities('subscription')
+                taken = []
                 for sub in fast:
-                    held.enter_context(sub.handle)
-                wait_set.clear_entities()
-                for sub in fast:
-                    wait_set.add_subscription(sub.handle)
-                wait_set.add_guard_condition(interrupt.handle)
-                wait_set.wait(int(1e9 * (min(deadline, next_service) - now)))
-                ready = wait_set.get_ready_entities('subscription')
-            for sub in fast:
-                if sub.handle.pointer in ready:
-                    with sub.handle:
-                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                    if taken is not None:
-                        sub.callback(taken[0])
+                    if sub.handle.pointer in ready:
+                        with sub.handle:
+                            message = sub.handle.take_message(sub.msg_type, sub.raw)
+                        if message is not None:
+                            taken.append((sub, message[0]))
+            except (InvalidHandle, _rclpy.RCLError):
+                if context.ok():
+                    raise
+                break
+            for sub, message in taken:
+                sub.callback(message)
     finally:
         # Tear down in a fixed order rather than at garbage collection: rclpy objects
         # destroyed from __del__ after a signal crashed the process now and then.
