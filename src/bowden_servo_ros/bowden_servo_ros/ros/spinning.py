@@ -63,8 +63,9 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
             clock_sub = getattr(node._time_source, '_clock_sub', None)
             fast = list(fast_subscriptions) + ([clock_sub] if clock_sub is not None else [])
             # Hold the handles (as rclpy's executor does) so that a shutdown from the signal
-            # handler cannot free them while the wait uses them; a shutdown that lands in
-            # between ends the spin like context.ok() would.
+            # handler cannot free them while the wait uses them. A shutdown that lands in
+            # between ends the spin like context.ok() would (rclpy then raises any of these:
+            # seen, a RuntimeError from take_message of the /clock subscription).
             try:
                 with ExitStack() as held:
                     held.enter_context(context.handle)
@@ -84,7 +85,7 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
                             message = sub.handle.take_message(sub.msg_type, sub.raw)
                         if message is not None:
                             taken.append((sub, message[0]))
-            except (InvalidHandle, _rclpy.RCLError):
+            except (InvalidHandle, _rclpy.RCLError, RuntimeError):
                 if context.ok():
                     raise
                 break
