@@ -390,12 +390,16 @@ def test_the_player_keeps_the_timing_at_a_rate_and_pauses(process, ros, tmp_path
     ros.spin_until(lambda: False, 0.5)
     assert listener.got['/r/a'] == [], 'paused'
     assert trigger(ros, node, '/bag_player/resume').success
-    assert ros.spin_until(lambda: len(listener.got['/r/a']) == 21, 10), play.output()
-    times = [t for t, _ in listener.got['/r/a']]
+    got = listener.got['/r/a']
+    assert ros.spin_until(lambda: got and got[-1][1].position[0] == 20.0, 10), play.output()
+    # Discovery on this shared machine can still drop the first message or two of a fresh
+    # match (as in the selection test); what arrives must be the bag's tail, on time.
+    positions = [m.position[0] for _, m in got]
+    assert len(got) >= 18 and positions == [float(i) for i in range(21 - len(got), 21)]
+    times = [t for t, _ in got]
     intervals = [b - a for a, b in zip(times, times[1:])]
     assert abs(statistics.median(intervals) - 0.025) < 0.003
-    assert abs((times[-1] - times[0]) - 0.5) < 0.03
-    assert [m.position[0] for _, m in listener.got['/r/a']] == [float(i) for i in range(21)]
+    assert abs((times[-1] - times[0]) - 0.025 * (len(got) - 1)) < 0.03
     assert play.popen.wait(10) == 0
 
 
