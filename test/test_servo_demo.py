@@ -69,11 +69,10 @@ def test_the_main_job_then_its_replay(process, tmp_path):
     # Two real-time runs of the same commands are not the same run: step edges land anywhere
     # in a 50 ms command period, and right after a step the error changes at ~100 deg/s, so
     # the whole-run RMS error differed by up to 7 % and the heating energy by up to 6.3 %
-    # between runs here; both are held to 15 %. Per step: the overshoot and error are hundredths of a degree,
-    # where 5 % is below one ADC count (0.08 deg), so they are compared to 0.1 deg. Settling
-    # times of 0.4-3 s differ by up to 0.16 s between two runs of the same commands (a step's
-    # edge lands anywhere in a 50 ms command period, and the wire's state inside the
-    # hysteresis gap at the step differs with it), so they get 0.25 s.
+    # between runs here; both are held to 15 %. Per step: the overshoot and the error are
+    # hundredths of a degree, where 5 % is below one ADC count (0.08 deg), so they are
+    # compared to 0.1 deg; settling times of 0.4-3 s differed by up to 0.34 s (the wire's
+    # state inside the hysteresis gap at a step moves with the step's timing): 0.5 s.
     for move, (settle_a, over_a, err_a) in rows_a.items():
         settle_b, over_b, err_b = rows_b[move]
         assert abs(settle_b - settle_a) <= max(0.05 * settle_a, 0.5), (move, settle_a, settle_b)
