@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 
+from hypothesis import settings
 import pytest
 
 TOP = pathlib.Path(__file__).resolve().parents[1]
@@ -17,6 +18,9 @@ os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE',
                       os.environ['FASTDDS_DEFAULT_PROFILES_FILE'])
 os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 90))
 os.environ.setdefault('RCUTILS_COLORIZED_OUTPUT', '0')
+# Examples are derandomised per test; no example database is written into the work tree.
+settings.register_profile('bowden_servo', database=None)
+settings.load_profile('bowden_servo')
 
 
 def executable(name):

@@ -242,12 +242,8 @@ class HardwareInterfaceNode(LifecycleNode):
         hardware = self.hardware
         if hardware is None:
             return
-        try:
-            duty = conversions.heater_duty_from_ros(msg)
-        except BowdenServoError as error:
-            self.commands_refused += 1
-            self.get_logger().warn(f'{error}; heater off', throttle_duration_sec=1.0)
-            duty = 0.0
+        duty, refused = conversions.heater_duty_or_off(msg, self.get_logger())
+        self.commands_refused += refused
         hardware.command(duty)
 
     def _publish_sample(self, sample):

@@ -18,7 +18,7 @@ from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import HeaterCommand, PlantTruth, ServoState
 
-from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
+from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.plant import (PlantParameters, Potentiometer,
                                          PotentiometerParameters, SmaServoPlant, wire_resistance)
 from bowden_servo_ros.core.safety import HeaterGuard, HeaterSafetyConfig
@@ -136,12 +136,8 @@ class SimulatorNode(Node):
         self.plant.set_parameters(cfg.plant)
 
     def _on_heater_command(self, msg):
-        try:
-            duty = conversions.heater_duty_from_ros(msg)
-        except BowdenServoError as error:
-            self.commands_refused += 1
-            self.get_logger().warn(f'{error}; heater off', throttle_duration_sec=1.0)
-            duty = 0.0
+        duty, refused = conversions.heater_duty_or_off(msg, self.get_logger())
+        self.commands_refused += refused
         self.commands_received += 1
         self.guard.command(duty, self.plant.state.time)
 

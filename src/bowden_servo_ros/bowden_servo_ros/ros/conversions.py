@@ -111,6 +111,18 @@ def controller_state_to_ros(joint_name, algorithm, stamp_ns, mode, position, out
     return msg
 
 
+def heater_duty_or_off(msg, logger):
+    """The duty of a HeaterCommand, or 0 (heater off) with a throttled warning if it is bad.
+
+    Returns ``(duty, refused)``.
+    """
+    try:
+        return heater_duty_from_ros(msg), False
+    except CommandError as error:
+        logger.warn(f'{error}; heater off', throttle_duration_sec=1.0)
+        return 0.0, True
+
+
 def diagnostic_status(name, hardware_id, level, message, values):
     """A DiagnosticStatus with ``values`` ({key: value}) as strings."""
     status = DiagnosticStatus()
