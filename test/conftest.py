@@ -5,10 +5,12 @@ import pathlib
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
 from hypothesis import settings
+from hypothesis.configuration import set_hypothesis_home_dir
 import pytest
 
 TOP = pathlib.Path(__file__).resolve().parents[1]
@@ -18,7 +20,9 @@ os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE',
                       os.environ['FASTDDS_DEFAULT_PROFILES_FILE'])
 os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 90))
 os.environ.setdefault('RCUTILS_COLORIZED_OUTPUT', '0')
-# Examples are derandomised per test; no example database is written into the work tree.
+# Examples are derandomised per test; hypothesis keeps no database, and its caches go to
+# /tmp rather than into the work tree.
+set_hypothesis_home_dir(os.path.join(tempfile.gettempdir(), 'bowden_servo_hypothesis'))
 settings.register_profile('bowden_servo', database=None)
 settings.load_profile('bowden_servo')
 
