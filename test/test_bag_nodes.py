@@ -252,7 +252,7 @@ def test_a_full_disk_stops_the_recorder_only(process, ros, tmp_path):
     rec = recorder(process, tmp_path / 'bag', '-p', 'chunk_interval:=0.2', ns='/k',
                    prefix=('prlimit', '--fsize=60000'))
     assert rec.popen.wait(60) == 1, rec.output()
-    assert 'File too large; recording stopped' in rec.output()
+    assert 'File too large; bag_recorder stopped' in rec.output()
     node = ros.node('still_running')
     seen = []
     node.create_subscription(JointState, '/k/joint_states', seen.append,

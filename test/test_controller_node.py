@@ -1,8 +1,10 @@
 """The controller node across processes: it moves the simulated servo, times out, disables."""
 
 import math
+import signal
 
 from diagnostic_msgs.msg import DiagnosticArray
+import pytest
 
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
@@ -84,6 +86,18 @@ def test_a_joint_command_moves_the_servo_to_the_target(ros, process):
     assert ros.spin_until(lambda: loop.heater[-1].duty == 0.0, 5)
     assert ros.spin_until(lambda: loop.angle() < math.radians(-10), 60)
     assert ctl.stop() == 0, ctl.output()
+    assert sim.stop() == 0, sim.output()
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_the_controller_with_the_heater_off(ros, process, sig):
+    sim, ctl = start_pair(process)
+    loop = Loop(ros)
+    loop.target = math.radians(20)
+    assert ros.spin_until(lambda: loop.heater[-1].duty > 0.0, 30), ctl.output()
+    assert ctl.stop(sig) == 0, ctl.output()
+    # The last command the controller sent, after the signal: heater off.
+    assert ros.spin_until(lambda: loop.heater[-1].duty == 0.0, 5), loop.heater[-3:]
     assert sim.stop() == 0, sim.output()
 
 

@@ -22,18 +22,20 @@ import math
 import time
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_srvs.srv import Trigger
 
 from bowden_servo_ros.core import bag
-from bowden_servo_ros.core.errors import BagError, BowdenServoError, ParameterError
+from bowden_servo_ros.core.errors import BagError, ParameterError
 from bowden_servo_ros.nodes.bag_recorder_node import message_class, string_list, \
     StringArraySpec
 from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
 
 # How often the executor serves services and parameters, s; and the gap before a message
@@ -44,6 +46,8 @@ SERVICE_MAX_DELAY = 0.25
 # Lateness histogram of the pass summary: bins of 0.1 ms up to 100 ms.
 LATENESS_BIN = 1e-4
 LATENESS_BINS = 1000
+# How long the end of play waits for reliable subscribers to acknowledge the last messages, s.
+DELIVERY_TIMEOUT = 1.0
 
 SPECS = [
     ParameterSpec('bag', '', 'Bag to play: a rosbag2 directory or one .mcap file',
@@ -206,6 +210,14 @@ class BagPlayerNode(Node):
             executor.remove_node(self)
             executor.shutdown(timeout_sec=0.0)
 
+    def await_delivery(self):
+        """Wait for reliable subscribers to acknowledge what was played, as far as they do.
+
+        Exiting right after the last publish lost that message now and then.
+        """
+        for pub in self.publishers_by_topic.values():
+            pub.wait_for_all_acked(Duration(seconds=DELIVERY_TIMEOUT))
+
     def _play_once(self, executor):
         """Play from start_offset to the end or duration; False if there was nothing."""
         context = self.context
@@ -280,26 +292,15 @@ def _reduce_timer_slack():
         pass
 
 
+def _play(node):
+    _reduce_timer_slack()
+    node.play()
+    node.await_delivery()
+
+
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    failed = False
-    try:
-        node = BagPlayerNode()
-        _reduce_timer_slack()
-        node.play()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except BowdenServoError as error:
-        rclpy.logging.get_logger('bag_player').fatal(str(error))
-        failed = True
-    finally:
-        if node is not None:
-            node.reader.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    if failed:
-        raise SystemExit(1)
+    run_node('bag_player', BagPlayerNode, _play, on_exit=lambda node: node.reader.close(),
+             args=args)
 
 
 if __name__ == '__main__':

@@ -26,19 +26,19 @@ from ament_index_python.packages import get_package_share_directory, PackageNotF
 import rclpy
 from rclpy.callback_groups import CallbackGroup
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 # The wait set is rclpy's own (rclpy.wait_for_message and ros/spinning.py use it too).
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_srvs.srv import Trigger
 
 from bowden_servo_ros.core import bag
-from bowden_servo_ros.core.errors import BagError, BowdenServoError, ParameterError
+from bowden_servo_ros.core.errors import BagError, ParameterError
 from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
 
 # The stack's topics (README, topic contract); relative ones are resolved in the namespace.
@@ -370,7 +370,6 @@ class BagRecorderNode(Node):
         context = self.context
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(self)
-        interrupt = SignalHandlerGuardCondition(context=context)
         period = self.parameters.config.discovery_period
         wait_set = None
         entries = []
@@ -390,7 +389,7 @@ class BagRecorderNode(Node):
                 self.writer.poll(now)
                 if len(entries) != len(self.recorded) or wait_set is None:
                     entries = list(self.recorded.values())
-                    wait_set = _rclpy.WaitSet(len(entries) + 1, 1, 0, 0, 0, 0, context.handle)
+                    wait_set = _rclpy.WaitSet(len(entries) + 1, 0, 0, 0, 0, 0, context.handle)
                 wake = min(next_service, next_discovery,
                            self.writer.flush_deadline() or math.inf)
                 wait_set.clear_entities()
@@ -398,7 +397,6 @@ class BagRecorderNode(Node):
                     wait_set.add_subscription(sub.handle)
                 if self.clock_sub is not None:
                     wait_set.add_subscription(self.clock_sub.handle)
-                wait_set.add_guard_condition(interrupt.handle)
                 wait_set.wait(max(0, int(1e9 * (wake - time.monotonic()))))
                 ready = wait_set.get_ready_entities('subscription')
                 if ready:
@@ -418,7 +416,6 @@ class BagRecorderNode(Node):
             # destroyed from __del__ after a signal crashed rclpy now and then.
             executor.remove_node(self)
             executor.shutdown(timeout_sec=0.0)
-            interrupt.destroy()
 
     def finish(self):
         """Close the bag (summary, indexes, metadata.yaml); BagError if that fails."""
@@ -427,7 +424,6 @@ class BagRecorderNode(Node):
         self.writer.close()
         counts = ', '.join(f'{name} {self.writer.counts[i]}'
                            for name, (_, i) in sorted(self.recorded.items()))
-        # Usually after the signal handler shut the context down: log without /rosout.
         skipped = f'; {self.dropped_before_clock} before the first /clock not written' \
             if self.dropped_before_clock else ''
         rclpy.logging.get_logger(f'{self.get_name()}.bag').info(
@@ -440,30 +436,8 @@ def _unused(msg):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    failed = False
-    try:
-        node = BagRecorderNode()
-        node.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except BowdenServoError as error:
-        rclpy.logging.get_logger('bag_recorder').fatal(f'{error}; recording stopped')
-        failed = True
-    finally:
-        if node is not None:
-            try:
-                node.finish()
-            except BagError as error:
-                if not failed:
-                    rclpy.logging.get_logger('bag_recorder.bag').fatal(
-                        f'{error}; the bag may lack its index')
-                failed = True
-            node.destroy_node()
-        rclpy.try_shutdown()
-    if failed:
-        raise SystemExit(1)
+    run_node('bag_recorder', BagRecorderNode, BagRecorderNode.spin,
+             on_exit=BagRecorderNode.finish, args=args)
 
 
 if __name__ == '__main__':

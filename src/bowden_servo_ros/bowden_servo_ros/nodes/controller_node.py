@@ -12,6 +12,7 @@ import math
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import rclpy
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
@@ -31,6 +32,9 @@ from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, group
     joint_name_spec
 from bowden_servo_ros.ros.plant_parameters import plant_specs, potentiometer_specs
 from bowden_servo_ros.ros.spinning import spin_ticked
+
+# How long the last heater command of duty 0 waits for its subscribers' acknowledgement, s.
+HEATER_OFF_ACK_TIMEOUT = 0.5
 
 SPECS = [
     joint_name_spec(),
@@ -242,10 +246,13 @@ class ControllerNode(Node):
 
 
 def heater_off(node):
-    """The safe state on the way out: one last heater command of duty 0."""
+    """The safe state on the way out: one last heater command of duty 0, acknowledged."""
     if rclpy.ok():
         node.heater_pub.publish(conversions.heater_command_to_ros(
             node.get_clock().now().nanoseconds, 0.0))
+        # Destroying the publisher at once could drop it; the hardware interface's own command
+        # timeout is the backstop if no subscriber acknowledges.
+        node.heater_pub.wait_for_all_acked(Duration(seconds=HEATER_OFF_ACK_TIMEOUT))
 
 
 def main(args=None):

@@ -1,9 +1,16 @@
 """The one ``main()`` of the stack's nodes: init, spin, log typed errors, exit safe."""
 
+import signal
+
 import rclpy
 from rclpy.executors import ExternalShutdownException
+from rclpy.signals import SignalHandlerOptions
 
 from bowden_servo_ros.core.errors import BowdenServoError
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def run_node(name, make_node, spin, on_exit=None, args=None):
@@ -12,8 +19,15 @@ def run_node(name, make_node, spin, on_exit=None, args=None):
     ``on_exit`` commands the safe state (heater off) before the node is destroyed. Only the
     shutdown exceptions end the spin quietly; a `BowdenServoError` is logged as fatal and the
     process exits with status 1.
+
+    SIGINT and SIGTERM are handled here, in the main thread, rather than by rclpy: rclpy's own
+    handler shuts the context down from a thread of its own, racing this teardown (seen: a
+    SIGSEGV destroying a publisher, a hang at exit), and it would leave ``on_exit`` a dead
+    context to send the heater-off command on. Every spin of the stack waits in bounded steps,
+    so the KeyboardInterrupt lands within a tick.
     """
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     logger = rclpy.logging.get_logger(name)
     node = None
     failed = False
@@ -23,9 +37,12 @@ def run_node(name, make_node, spin, on_exit=None, args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except BowdenServoError as error:
-        logger.fatal(str(error))
+        logger.fatal(f'{error}; {name} stopped')
         failed = True
     finally:
+        # A second signal must not cut the way to the safe state short.
+        for sig in previous:
+            signal.signal(sig, signal.SIG_IGN)
         if node is not None:
             if on_exit is not None:
                 try:
@@ -35,5 +52,7 @@ def run_node(name, make_node, spin, on_exit=None, args=None):
                     failed = True
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     if failed:
         raise SystemExit(1)

@@ -15,7 +15,6 @@ from rclpy.exceptions import InvalidHandle
 from rclpy.executors import SingleThreadedExecutor
 # The wait set is rclpy's own (rclpy.wait_for_message uses it the same way).
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-from rclpy.signals import SignalHandlerGuardCondition
 
 
 class TickStatistics:
@@ -38,8 +37,9 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     statistics = statistics or TickStatistics()
-    wait_set = _rclpy.WaitSet(len(fast_subscriptions) + 1, 1, 0, 0, 0, 0, context.handle)
-    interrupt = SignalHandlerGuardCondition(context=context)
+    # No SIGINT guard condition: every wait ends within a tick or a service period, and then
+    # the signal handler of run_node raises KeyboardInterrupt.
+    wait_set = _rclpy.WaitSet(len(fast_subscriptions) + 1, 0, 0, 0, 0, 0, context.handle)
     try:
         now = time.monotonic()
         deadline = now
@@ -62,20 +62,18 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
             # stamp the node takes lags the simulation.
             clock_sub = getattr(node._time_source, '_clock_sub', None)
             fast = list(fast_subscriptions) + ([clock_sub] if clock_sub is not None else [])
-            # Hold the handles (as rclpy's executor does) so that a shutdown from the signal
-            # handler cannot free them while the wait uses them. A shutdown that lands in
+            # Hold the handles (as rclpy's executor does) so that a shutdown from another
+            # thread cannot free them while the wait uses them. A shutdown that lands in
             # between ends the spin like context.ok() would (rclpy then raises any of these:
             # seen, a RuntimeError from take_message of the /clock subscription).
             try:
                 with ExitStack() as held:
                     held.enter_context(context.handle)
-                    held.enter_context(interrupt.handle)
                     for sub in fast:
                         held.enter_context(sub.handle)
                     wait_set.clear_entities()
                     for sub in fast:
                         wait_set.add_subscription(sub.handle)
-                    wait_set.add_guard_condition(interrupt.handle)
                     wait_set.wait(int(1e9 * (min(deadline, next_service) - now)))
                     ready = wait_set.get_ready_entities('subscription')
                 taken = []
@@ -97,4 +95,3 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
         executor.remove_node(node)
         executor.shutdown(timeout_sec=0.0)
         wait_set.destroy_when_not_in_use()
-        interrupt.destroy()
