@@ -11,6 +11,7 @@ bag_player:
     start_offset: 0.0          # s of bag time skipped from the first message
     duration: 0.0              # s of bag time played from start_offset; 0 = to the end
     clock: 0.0                 # Hz of /clock carrying the bag time; 0 = no /clock
+    follow_clock: false        # play at the recorded times on the graph's /clock (sim time)
     topics: []                 # recorded names (relative ones in the node namespace) or
                                # regular expressions to play; [] = all
     exclude_topics: []         # recorded names or regular expressions not to play

@@ -9,6 +9,8 @@ simulator:
     physics_rate: 1000.0             # Hz, plant integration step; a multiple of feedback_rate
     time_scale: 1.0                  # sim s per wall s; != 1 publishes /clock (use_sim_time)
     publish_clock: false             # also publish /clock at time_scale 1
+    lockstep: false                  # step only when the controller has answered (sim time)
+    lockstep_timeout: 0.5            # s of wall time without an answer: run free again
     publish_truth: true              # simulator/truth: temperature, phase fraction
     initial_temperature: .nan        # degC; NaN = ambient, fully martensite
     seed: 0                          # potentiometer noise seed (runs are repeatable)

@@ -153,3 +153,14 @@ class RosHarness:
 @pytest.fixture
 def python():
     return sys.executable
+
+
+def trigger(ros, node, service):
+    """Call the std_srvs/Trigger ``service`` from ``node``; its response."""
+    from std_srvs.srv import Trigger
+    client = node.create_client(Trigger, service)
+    assert ros.spin_until(client.service_is_ready, 20), service
+    future = client.call_async(Trigger.Request())
+    assert ros.spin_until(future.done, 10)
+    node.destroy_client(client)
+    return future.result()

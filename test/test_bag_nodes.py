@@ -12,11 +12,10 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, qos_profile_sensor_data, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_srvs.srv import Trigger
 
 from bowden_servo_msgs.msg import ServoState
 from bowden_servo_ros.core import bag
-from conftest import executable, Process, RosHarness, TOP
+from conftest import executable, Process, RosHarness, TOP, trigger
 from test_bag_core import (_Fields, cdr, decode, READ_MSG, rosbags_read, sample_messages, T0,
                            type_name, write_bag)
 
@@ -42,15 +41,6 @@ def wait_recording(proc, topics, timeout=30):
     for topic in topics:
         assert proc.wait_for_line(lambda line: f'recording {topic} (' in line, timeout), \
             proc.output()
-
-
-def trigger(ros, node, service):
-    client = node.create_client(Trigger, service)
-    assert ros.spin_until(client.service_is_ready, 20), service
-    future = client.call_async(Trigger.Request())
-    assert ros.spin_until(future.done, 10)
-    node.destroy_client(client)
-    return future.result()
 
 
 def read_all(path):
@@ -270,6 +260,15 @@ def test_an_unwritable_output_is_refused_with_the_reason(process):
     rec = recorder(process, '/tmp/x', '-p', 'compression:=gzip')
     assert rec.popen.wait(30) == 1
     assert 'compression must be one of' in rec.output(), rec.output()
+
+
+def test_the_player_refuses_a_rate_or_delay_it_cannot_keep_on_the_clock(process, tmp_path):
+    for name, value in (('rate', '2.0'), ('delay', '1.0'), ('clock', '100.0')):
+        play = player(process, tmp_path / 'any_bag', '-p', 'follow_clock:=true', '-p',
+                      f'{name}:={value}')
+        assert play.popen.wait(30) == 1
+        assert f'parameter {name}={value} refused' in play.output(), play.output()
+        assert 'with follow_clock' in play.output(), play.output()
 
 
 def test_pause_resume_and_split_services(process, ros, tmp_path):

@@ -100,3 +100,6 @@ def test_an_inconsistent_configuration_fails_at_start_with_the_reason(process):
     sim = start_simulator(process, '-p', 'physics_rate:=1100.0')
     assert sim.popen.wait(30) != 0
     assert 'physics_rate' in sim.output() and 'multiple of feedback_rate' in sim.output()
+    sim = start_simulator(process, '-p', 'lockstep:=true')
+    assert sim.popen.wait(30) != 0
+    assert 'lockstep' in sim.output() and 'needs sim time' in sim.output(), sim.output()

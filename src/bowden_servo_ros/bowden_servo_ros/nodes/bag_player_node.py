@@ -35,8 +35,10 @@ from bowden_servo_ros.core.errors import BagError, ParameterError
 from bowden_servo_ros.nodes.bag_recorder_node import message_class, string_list, \
     StringArraySpec
 from bowden_servo_ros.ros import conversions
-from bowden_servo_ros.ros.node_main import run_node
+from bowden_servo_ros.ros.endpoints import subscription
+from bowden_servo_ros.ros.node_main import run_node, stop_requested
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
+from bowden_servo_ros.ros.spinning import FastLane
 
 # How often the executor serves services and parameters, s; and the gap before a message
 # deadline within which it does not, so as not to make that message late, s.
@@ -61,6 +63,9 @@ SPECS = [
                   0.0, 1e9, read_only=True),
     ParameterSpec('clock', 0.0, 'Rate of /clock carrying the bag time; 0 = no /clock', 'Hz',
                   0.0, 1000.0, read_only=True),
+    ParameterSpec('follow_clock', False, "Play each message when the graph's /clock (a "
+                  "simulator's) reaches the time it was recorded at: for a bag recorded on sim "
+                  'time, replayed into a fresh simulation (rate 1, no delay)', read_only=True),
     StringArraySpec('topics', [], 'Topics to play: recorded names (relative ones in the node '
                     'namespace) or regular expressions on them; empty = all', read_only=True),
     StringArraySpec('exclude_topics', [], 'Topics not to play: names or regular expressions',
@@ -87,6 +92,7 @@ class PlayerConfig:
     start_offset: float
     duration: float
     clock: float
+    follow_clock: bool
     topics: tuple
     exclude_topics: tuple
     remap: tuple            # 'from:=to' entries, resolved by the node
@@ -101,6 +107,11 @@ class PlayerConfig:
             plain[name] = string_list(name, values[name])
         if not plain['bag']:
             raise ParameterError('bag', '', 'give a bag directory or an .mcap file')
+        if plain['follow_clock']:
+            for name, neutral in (('clock', 0.0), ('rate', 1.0), ('delay', 0.0)):
+                if plain[name] != neutral:
+                    raise ParameterError(name, plain[name], f'must be {neutral} with '
+                                         'follow_clock: the /clock sets the times')
         bag.TopicSelection(plain['topics'], plain['exclude_topics'])
         bag.parse_remaps(plain['remap'])
         plain['qos_overrides'] = bag.parse_qos_overrides(plain['qos_overrides'])
@@ -160,31 +171,56 @@ class BagPlayerNode(Node):
                 + f' ({topic.type}, {topic.message_count} messages, '
                 f'{qos.reliability.name.lower()}, {qos.durability.name.lower()})')
         self.clock_pub = self.create_publisher(ClockMsg, '/clock', 10) if cfg.clock else None
+        self.graph_clock_s = None
+        self.graph_clock_sub = subscription(
+            self, ClockMsg, '/clock', self._on_graph_clock,
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)) \
+            if cfg.follow_clock else None
         self.start_ns = self.reader.start_time + int(round(cfg.start_offset * 1e9))
         self.stop_ns = self.start_ns + int(round(cfg.duration * 1e9)) if cfg.duration \
             else None
-        self.timeline = bag.PlaybackTimeline(self.start_ns, cfg.rate,
-                                             time.monotonic() + cfg.delay,
-                                             paused=cfg.start_paused)
+        # Following /clock, bag time is the graph's time.
+        self.timeline = bag.PlaybackTimeline(
+            self.start_ns, cfg.rate,
+            self.start_ns * 1e-9 if cfg.follow_clock else self._now() + cfg.delay,
+            paused=cfg.start_paused)
         self.create_service(Trigger, '~/pause', self._on_pause)
         self.create_service(Trigger, '~/resume', self._on_resume)
         self.played = 0
         self.get_logger().info(
             f'playing {cfg.bag}: {len(self.publishers_by_topic)} topic(s) at rate {cfg.rate}'
-            f'{", looping" if cfg.loop else ""}{", paused" if cfg.start_paused else ""}')
+            f'{", looping" if cfg.loop else ""}{", paused" if cfg.start_paused else ""}'
+            f'{", on the /clock" if cfg.follow_clock else ""}')
+
+    def _now(self):
+        """The time the timeline runs on, s: monotonic, or the graph's /clock when followed."""
+        if self.graph_clock_sub is None:
+            return time.monotonic()
+        return self.graph_clock_s if self.graph_clock_s is not None else 0.0
+
+    def _on_graph_clock(self, msg):
+        self.graph_clock_s = conversions.time_to_ns(msg.clock) * 1e-9
+
+    def _wait(self, lane, seconds):
+        """Sleep ``seconds``; following /clock, wait for the next /clock instead."""
+        if lane is None:
+            time.sleep(max(0.0, seconds))
+            return
+        for sub, message in lane.take([self.graph_clock_sub], SERVICE_PERIOD) or ():
+            sub.callback(message)
 
     def _apply_config(self, cfg):
         if cfg.rate != self.timeline.rate:
-            self.timeline.set_rate(cfg.rate, time.monotonic())
+            self.timeline.set_rate(cfg.rate, self._now())
 
     def _on_pause(self, request, response):
-        self.timeline.pause(time.monotonic())
+        self.timeline.pause(self._now())
         response.success = True
         response.message = 'paused'
         return response
 
     def _on_resume(self, request, response):
-        self.timeline.resume(time.monotonic())
+        self.timeline.resume(self._now())
         response.success = True
         response.message = 'playing'
         return response
@@ -196,19 +232,28 @@ class BagPlayerNode(Node):
         # A full garbage collection over everything loaded so far (modules, rclpy, the bag's
         # index) took 10-25 ms and made messages that late: exempt those objects from it.
         gc.freeze()
+        lane = FastLane(self.context, 1) if self.graph_clock_sub is not None else None
         try:
-            while self.context.ok():
-                if not self._play_once(executor):
+            while lane is not None and self.graph_clock_s is None and self._playing():
+                executor.spin_once(timeout_sec=0.0)
+                self._wait(lane, SERVICE_PERIOD)
+            while self._playing():
+                if not self._play_once(executor, lane):
                     self.get_logger().warn('nothing to play: no message of the selected '
                                            'topics in the time range')
                     return
-                if not (self.parameters.config.loop and self.context.ok()):
+                if not (self.parameters.config.loop and self._playing()):
                     return
-                self.timeline.restart(self.start_ns, time.monotonic())
+                self.timeline.restart(self.start_ns, self._now())
         finally:
             # Tear down in a fixed order rather than at garbage collection (see the recorder).
             executor.remove_node(self)
             executor.shutdown(timeout_sec=0.0)
+            if lane is not None:
+                lane.destroy()
+
+    def _playing(self):
+        return self.context.ok() and not stop_requested()
 
     def await_delivery(self):
         """Wait for reliable subscribers to acknowledge what was played, as far as they do.
@@ -218,9 +263,8 @@ class BagPlayerNode(Node):
         for pub in self.publishers_by_topic.values():
             pub.wait_for_all_acked(Duration(seconds=DELIVERY_TIMEOUT))
 
-    def _play_once(self, executor):
+    def _play_once(self, executor, lane):
         """Play from start_offset to the end or duration; False if there was nothing."""
-        context = self.context
         timeline = self.timeline
         publishers = self.publishers_by_topic
         period = 1.0 / self.parameters.config.clock if self.clock_pub else math.inf
@@ -233,12 +277,12 @@ class BagPlayerNode(Node):
         count = 0
         worst = 0.0
         lateness_bins = [0] * LATENESS_BINS
-        now = time.monotonic()
+        now = self._now()
         started = None
         next_clock = now if self.clock_pub else math.inf
-        next_service = now
-        while msg is not None and context.ok():
-            now = time.monotonic()
+        next_service = time.monotonic()   # services run on the wall clock, /clock or not
+        while msg is not None and self._playing():
+            now = self._now()
             due = timeline.due(msg.log_time)
             if now >= due:
                 publishers[msg.topic].publish(msg.data)
@@ -256,16 +300,18 @@ class BagPlayerNode(Node):
                     timeline.bag_time(now))))
                 next_clock = max(next_clock + period, now)
                 continue
-            if now >= next_service and (due - now > SERVICE_GUARD
-                                        or now >= next_service + SERVICE_MAX_DELAY):
+            wall = time.monotonic()
+            if wall >= next_service and (due - now > SERVICE_GUARD
+                                         or wall >= next_service + SERVICE_MAX_DELAY):
                 executor.spin_once(timeout_sec=0.0)
                 next_service = time.monotonic() + SERVICE_PERIOD
                 continue
-            wake = min(due, next_clock, next_service if due - now > SERVICE_GUARD else due)
-            time.sleep(max(0.0, min(wake, now + SERVICE_PERIOD) - now))
+            wake = min(due, next_clock,
+                       now + next_service - wall if due - now > SERVICE_GUARD else due)
+            self._wait(lane, min(wake, now + SERVICE_PERIOD) - now)
         self.played += count
         rclpy.logging.get_logger(f'{self.get_name()}.bag').info(
-            f'played {count} messages in {time.monotonic() - (started or now):.3f} s; '
+            f'played {count} messages in {self._now() - (started or now):.3f} s; '
             f'lateness p50 <= {_quantile(lateness_bins, 0.5):.1f} ms, p99 <= '
             f'{_quantile(lateness_bins, 0.99):.1f} ms, worst {worst * 1e3:.2f} ms; CPU '
             f'{time.process_time() - cpu0:.2f} s')
@@ -295,7 +341,8 @@ def _reduce_timer_slack():
 def _play(node):
     _reduce_timer_slack()
     node.play()
-    node.await_delivery()
+    if not stop_requested():
+        node.await_delivery()
 
 
 def main(args=None):

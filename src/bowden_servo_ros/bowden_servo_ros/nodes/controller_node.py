@@ -4,7 +4,8 @@ Subscribes ``joint_command`` (sensor_msgs/JointState; the entry named ``joint_na
 ``joint_states`` and ``servo/state`` (for the measured supply voltage); publishes
 ``servo/heater_command``, ``controller/state`` and ``/diagnostics``; serves ``~/enable``
 (std_srvs/SetBool). The law runs once per ``joint_states`` message, so the heater command
-follows the measurement it answers with the least delay.
+follows the measurement it answers with the least delay. A command stamped ahead of the latest
+joint_states takes effect at its stamp (core.command_schedule).
 """
 
 from dataclasses import dataclass
@@ -20,6 +21,7 @@ from std_srvs.srv import SetBool
 
 from bowden_servo_msgs.msg import ControllerState, HeaterCommand, ServoState
 
+from bowden_servo_ros.core.command_schedule import CommandSchedule
 from bowden_servo_ros.core.control import ALGORITHMS, ControllerConfig, make_controller
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
 from bowden_servo_ros.core.plant import PlantParameters, PotentiometerParameters
@@ -136,6 +138,8 @@ class ControllerNode(Node):
         self.position = math.nan
         self.refused = 0
         self.last_state = None
+        self.schedule = CommandSchedule()
+        self.feedback_ns = None     # stamp of the latest joint_states
 
         self.heater_pub = publisher(self, HeaterCommand, 'servo/heater_command', 10)
         self.state_pub = publisher(self, ControllerState, 'controller/state', 10)
@@ -151,8 +155,17 @@ class ControllerNode(Node):
         self.get_logger().info(f'{cfg.algorithm} control of joint {cfg.joint_name!r}: '
                                f'{self.controller.describe()}')
 
+    def _now_ns(self):
+        clock = self.get_clock()
+        now_ns = clock.now().nanoseconds
+        # On sim time the /clock message of a tick may be taken after that tick's joint_states;
+        # the feedback's stamp is then the newer sim time, and stamps stay the same run to run.
+        if self.feedback_ns is not None and clock.ros_time_is_active:
+            now_ns = max(now_ns, self.feedback_ns)
+        return now_ns
+
     def _now(self):
-        return self.get_clock().now().nanoseconds * 1e-9
+        return self._now_ns() * 1e-9
 
     def _apply_config(self, cfg):
         self.supervisor.config = cfg.supervisor
@@ -165,8 +178,11 @@ class ControllerNode(Node):
     def _on_joint_command(self, msg):
         cfg = self.parameters.config
         try:
-            position = conversions.joint_position_from_ros(msg, cfg.joint_name)
-            self.supervisor.command(position, self._now())
+            position = self.supervisor.validate(
+                conversions.joint_position_from_ros(msg, cfg.joint_name))
+            if not self.schedule.hold(conversions.time_to_ns(msg.header.stamp), position,
+                                      self.feedback_ns):
+                self.supervisor.command(position, self._now())
         except BowdenServoError as error:
             self.refused += 1
             self.get_logger().warn(f'{error}; keeping the previous command',
@@ -182,10 +198,13 @@ class ControllerNode(Node):
         except BowdenServoError as error:
             self.get_logger().warn(f'joint_states: {error}', throttle_duration_sec=1.0)
             return
+        self.feedback_ns = conversions.time_to_ns(msg.header.stamp)
         now = self._now()
         self.position = position
+        for reference in self.schedule.due(self.feedback_ns):
+            self.supervisor.command(reference, now)
         self.supervisor.feedback(now)
-        self._control(now, position, conversions.time_to_ns(msg.header.stamp))
+        self._control(now, position, self.feedback_ns)
 
     def _control(self, now, position, source_ns):
         """One step: the supervisor decides, the law runs or duty 0 goes out."""
@@ -197,7 +216,7 @@ class ControllerNode(Node):
             out = self.controller.update(source_ns * 1e-9, position, decision.reference,
                                          self.supply_voltage)
         duty = out.duty if out is not None else 0.0
-        stamp_ns = self.get_clock().now().nanoseconds
+        stamp_ns = self._now_ns()
         self.heater_pub.publish(conversions.heater_command_to_ros(stamp_ns, duty, source_ns))
         self.last_state = conversions.controller_state_to_ros(
             self.parameters.config.joint_name, self.parameters.config.algorithm, stamp_ns,
@@ -216,6 +235,7 @@ class ControllerNode(Node):
             self.supervisor.enable(now)
         else:
             self.supervisor.disable(now)
+            self.schedule.clear()
         response.success = True
         response.message = 'enabled' if request.data else 'disabled: heater off'
         self.get_logger().info(response.message)

@@ -3,11 +3,13 @@
 Subscribes ``servo/heater_command``; publishes ``joint_states``, ``servo/state``,
 ``simulator/truth`` (temperature, phase fraction) and ``/diagnostics``; with ``time_scale``
 other than 1 or ``publish_clock`` it also publishes ``/clock`` so that the other nodes can run
-on sim time.
+on sim time, and with ``lockstep`` it steps only once the controller has answered the last
+joint_states (core.lockstep): a run that its replay reproduces exactly, on any machine.
 """
 
 from dataclasses import dataclass
 import math
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
@@ -19,6 +21,7 @@ from sensor_msgs.msg import JointState
 from bowden_servo_msgs.msg import HeaterCommand, PlantTruth, ServoState
 
 from bowden_servo_ros.core.errors import ParameterError
+from bowden_servo_ros.core.lockstep import Lockstep
 from bowden_servo_ros.core.plant import (PlantParameters, Potentiometer,
                                          PotentiometerParameters, SmaServoPlant, wire_resistance)
 from bowden_servo_ros.core.safety import HeaterGuard, HeaterSafetyConfig
@@ -43,6 +46,11 @@ SPECS = [
                   0.01, 100.0, read_only=True),
     ParameterSpec('publish_clock', False, 'Publish /clock from the simulation (implied when '
                   'time_scale is not 1)', read_only=True),
+    ParameterSpec('lockstep', False, 'Step only once the heater command answering the last '
+                  'joint_states has come (needs publish_clock or a time_scale other than 1; '
+                  'time_scale is then the top speed)', read_only=True),
+    ParameterSpec('lockstep_timeout', 0.5, 'Wall time without that answer after which the '
+                  'simulation runs free again', 's', 0.001, 60.0, read_only=True),
     ParameterSpec('publish_truth', True, 'Publish simulator/truth', read_only=True),
     ParameterSpec('initial_temperature', math.nan, 'Start temperature; NaN = ambient, fully '
                   'martensite', 'degC', read_only=True),
@@ -69,6 +77,8 @@ class SimulatorConfig:
     physics_rate: float
     time_scale: float
     publish_clock: bool
+    lockstep: bool
+    lockstep_timeout: float
     publish_truth: bool
     initial_temperature: float
     seed: int
@@ -86,6 +96,9 @@ class SimulatorConfig:
         if abs(steps - round(steps)) > 1e-9 or steps < 1:
             raise ParameterError('physics_rate', plain['physics_rate'],
                                  'must be a whole multiple of feedback_rate')
+        if plain['lockstep'] and not (plain['publish_clock'] or plain['time_scale'] != 1.0):
+            raise ParameterError('lockstep', True, 'needs sim time: set publish_clock, or a '
+                                 'time_scale other than 1')
         return cls(safety=HeaterSafetyConfig(**grouped(values, 'safety')),
                    plant=PlantParameters(**grouped(values, 'plant')),
                    potentiometer=PotentiometerParameters(**grouped(values, 'potentiometer')),
@@ -108,6 +121,7 @@ class SimulatorNode(Node):
         self.physics_dt = 1.0 / cfg.physics_rate
         self.clock_owner = cfg.publish_clock or cfg.time_scale != 1.0
         self.sim_time_ns = self.get_clock().now().nanoseconds if not self.clock_owner else 0
+        self.lockstep = Lockstep(cfg.lockstep_timeout) if cfg.lockstep else None
         self.applied_duty = 0.0
         self.commands_received = 0
         self.commands_refused = 0
@@ -129,7 +143,8 @@ class SimulatorNode(Node):
         self.get_logger().info(
             f'simulating joint {cfg.joint_name!r} ({"tube" if cfg.plant.has_tube else "bare"}'
             f' wire, {cfg.plant.supply_voltage} V) at {cfg.feedback_rate} Hz, '
-            f'time scale {cfg.time_scale}{", publishing /clock" if self.clock_owner else ""}')
+            f'time scale {cfg.time_scale}{", publishing /clock" if self.clock_owner else ""}'
+            f'{", in lockstep with its controller" if self.lockstep else ""}')
 
     def _apply_config(self, cfg):
         self.guard.config = cfg.safety
@@ -140,9 +155,22 @@ class SimulatorNode(Node):
         self.commands_refused += refused
         self.commands_received += 1
         self.guard.command(duty, self.plant.state.time)
+        if self.lockstep is not None:
+            self.lockstep.answered(conversions.time_to_ns(msg.source_stamp))
+
+    def _lockstep_may_step(self):
+        # The first step waits for a controller to be there, or sim time would run ahead of
+        # everyone still starting up; later, Lockstep's timeout covers a controller gone.
+        if self.lockstep.published_at is None and not (
+                self.joint_pub.get_subscription_count()
+                and self.heater_sub.get_publisher_count()):
+            return False
+        return self.lockstep.may_step(time.monotonic())
 
     def tick(self):
         """Advance the plant by one feedback period and publish what it shows."""
+        if self.lockstep is not None and not self._lockstep_may_step():
+            return
         cfg = self.parameters.config
         plant = self.plant
         for _ in range(self.steps_per_tick):
@@ -159,6 +187,8 @@ class SimulatorNode(Node):
         measured = pot.angle_of(counts)
         self.joint_pub.publish(conversions.joint_state_to_ros(
             cfg.joint_name, stamp_ns, measured, plant.angular_velocity))
+        if self.lockstep is not None:
+            self.lockstep.published(stamp_ns, time.monotonic())
         stamp = conversions.time_from_ns(stamp_ns)
         state = ServoState(joint_name=cfg.joint_name, potentiometer_counts=counts,
                            potentiometer_full_scale=pot.full_scale, position=measured,
@@ -201,6 +231,7 @@ class SimulatorNode(Node):
                 'heater commands received': self.commands_received,
                 'heater commands refused': self.commands_refused,
                 'sim time (s)': s.time,
+                **({'lockstep timeouts': self.lockstep.timeouts} if self.lockstep else {}),
             })]
         self.diagnostics_pub.publish(array)
 

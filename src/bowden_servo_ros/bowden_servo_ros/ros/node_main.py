@@ -1,6 +1,7 @@
 """The one ``main()`` of the stack's nodes: init, spin, log typed errors, exit safe."""
 
 import signal
+import threading
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -9,8 +10,20 @@ from rclpy.signals import SignalHandlerOptions
 from bowden_servo_ros.core.errors import BowdenServoError
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+_stop = threading.Event()
+
+
+def stop_requested():
+    """True once SIGINT or SIGTERM came: the stack's spins end at their next step."""
+    return _stop.is_set()
+
+
+def _on_signal(signum, frame):
+    # The first signal only asks: an exception raised at an arbitrary bytecode surfaced, for
+    # one, as a RuntimeError out of rclpy's take_message. A second one does not wait.
+    if _stop.is_set():
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+    _stop.set()
 
 
 def run_node(name, make_node, spin, on_exit=None, args=None):
@@ -23,11 +36,11 @@ def run_node(name, make_node, spin, on_exit=None, args=None):
     SIGINT and SIGTERM are handled here, in the main thread, rather than by rclpy: rclpy's own
     handler shuts the context down from a thread of its own, racing this teardown (seen: a
     SIGSEGV destroying a publisher, a hang at exit), and it would leave ``on_exit`` a dead
-    context to send the heater-off command on. Every spin of the stack waits in bounded steps,
-    so the KeyboardInterrupt lands within a tick.
+    context to send the heater-off command on. A signal sets `stop_requested`; every spin of
+    the stack waits in bounded steps and returns at the next one.
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     logger = rclpy.logging.get_logger(name)
     node = None
     failed = False

@@ -16,6 +16,8 @@ from rclpy.executors import SingleThreadedExecutor
 # The wait set is rclpy's own (rclpy.wait_for_message uses it the same way).
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
+from bowden_servo_ros.ros.node_main import stop_requested
+
 
 class TickStatistics:
     """Counts of a ticked spin, for diagnostics."""
@@ -23,6 +25,54 @@ class TickStatistics:
     def __init__(self):
         self.ticks = 0
         self.overruns = 0
+
+
+class FastLane:
+    """A wait set of a few subscriptions whose messages are taken at once, not by an executor.
+
+    No SIGINT guard condition: the callers wait in bounded steps, after which they see
+    `stop_requested` (the signal handler of run_node).
+    """
+
+    def __init__(self, context, capacity):
+        self.context = context
+        self._wait_set = _rclpy.WaitSet(capacity, 0, 0, 0, 0, 0, context.handle)
+
+    def take(self, subscriptions, timeout_s):
+        """Wait up to ``timeout_s`` for messages; [(subscription, message)], None on shutdown.
+
+        The handles are held (as rclpy's executor does) so that a shutdown from another thread
+        cannot free them while the wait uses them. A shutdown that lands in between ends the
+        wait like context.ok() would (rclpy then raises any of these: seen, a RuntimeError from
+        take_message of the /clock subscription).
+        """
+        context = self.context
+        wait_set = self._wait_set
+        try:
+            with ExitStack() as held:
+                held.enter_context(context.handle)
+                for sub in subscriptions:
+                    held.enter_context(sub.handle)
+                wait_set.clear_entities()
+                for sub in subscriptions:
+                    wait_set.add_subscription(sub.handle)
+                wait_set.wait(max(0, int(1e9 * timeout_s)))
+                ready = wait_set.get_ready_entities('subscription')
+            taken = []
+            for sub in subscriptions:
+                if sub.handle.pointer in ready:
+                    with sub.handle:
+                        message = sub.handle.take_message(sub.msg_type, sub.raw)
+                    if message is not None:
+                        taken.append((sub, message[0]))
+            return taken
+        except (InvalidHandle, _rclpy.RCLError, RuntimeError):
+            if context.ok():
+                raise
+            return None
+
+    def destroy(self):
+        self._wait_set.destroy_when_not_in_use()
 
 
 def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
@@ -37,14 +87,12 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     statistics = statistics or TickStatistics()
-    # No SIGINT guard condition: every wait ends within a tick or a service period, and then
-    # the signal handler of run_node raises KeyboardInterrupt.
-    wait_set = _rclpy.WaitSet(len(fast_subscriptions) + 1, 0, 0, 0, 0, 0, context.handle)
+    lane = FastLane(context, len(fast_subscriptions) + 1)
     try:
         now = time.monotonic()
         deadline = now
         next_service = now
-        while context.ok():
+        while context.ok() and not stop_requested():
             now = time.monotonic()
             if now >= deadline:
                 tick()
@@ -62,30 +110,8 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
             # stamp the node takes lags the simulation.
             clock_sub = getattr(node._time_source, '_clock_sub', None)
             fast = list(fast_subscriptions) + ([clock_sub] if clock_sub is not None else [])
-            # Hold the handles (as rclpy's executor does) so that a shutdown from another
-            # thread cannot free them while the wait uses them. A shutdown that lands in
-            # between ends the spin like context.ok() would (rclpy then raises any of these:
-            # seen, a RuntimeError from take_message of the /clock subscription).
-            try:
-                with ExitStack() as held:
-                    held.enter_context(context.handle)
-                    for sub in fast:
-                        held.enter_context(sub.handle)
-                    wait_set.clear_entities()
-                    for sub in fast:
-                        wait_set.add_subscription(sub.handle)
-                    wait_set.wait(int(1e9 * (min(deadline, next_service) - now)))
-                    ready = wait_set.get_ready_entities('subscription')
-                taken = []
-                for sub in fast:
-                    if sub.handle.pointer in ready:
-                        with sub.handle:
-                            message = sub.handle.take_message(sub.msg_type, sub.raw)
-                        if message is not None:
-                            taken.append((sub, message[0]))
-            except (InvalidHandle, _rclpy.RCLError, RuntimeError):
-                if context.ok():
-                    raise
+            taken = lane.take(fast, min(deadline, next_service) - now)
+            if taken is None:
                 break
             for sub, message in taken:
                 sub.callback(message)
@@ -94,4 +120,4 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
         # destroyed from __del__ after a signal crashed the process now and then.
         executor.remove_node(node)
         executor.shutdown(timeout_sec=0.0)
-        wait_set.destroy_when_not_in_use()
+        lane.destroy()

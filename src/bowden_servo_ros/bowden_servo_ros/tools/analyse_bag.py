@@ -3,7 +3,7 @@
     analyse_bag BAG [--namespace NS] [--output DIR] [--no-progress]
 
 Reads ``<ns>/controller/state`` and, when the bag holds the simulator's ground truth,
-``<ns>/simulator/truth``; prints the figures of each step (settling, overshoot, steady-state
+``<ns>/simulator/truth``, over the stretch ``<ns>/joint_command`` was sent; prints the figures of each step (settling, overshoot, steady-state
 error, chattering, energy) and of the whole run, and writes ``<bag name>.png``.
 """
 
@@ -13,32 +13,54 @@ import pathlib
 import sys
 
 from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ControllerState, PlantTruth
 
 from bowden_servo_ros.core.bag import BagReader
 from bowden_servo_ros.core.errors import BowdenServoError
+from bowden_servo_ros.ros.conversions import time_to_ns
 from bowden_servo_ros.tools.analysis import format_figures, run_figures, step_figures, Trace
 
 
 def read_run(bag, namespace='', progress=False):
-    """ControllerState and PlantTruth messages of ``namespace`` in the bag, in time order."""
+    """ControllerState and PlantTruth messages of ``namespace`` in the bag, in time order.
+
+    When the bag holds ``<ns>/joint_command``, only the commanded stretch counts, from the
+    first command to the last (by their stamps, or their times in the bag when unstamped):
+    before it the servo idles, after
+    it the controller holds the last command for as long as the recording went on, and either
+    would make whole-run figures depend on when the recording was started or stopped.
+    """
     ns = namespace.rstrip('/')
+    command_topic = f'{ns}/joint_command'
     wanted = {f'{ns}/controller/state': ControllerState, f'{ns}/simulator/truth': PlantTruth}
     control, truth = [], []
+    first_command = last_command = None
     with BagReader(bag) as reader:
         total = sum(t.message_count for t in reader.topics if t.name in wanted)
         bar = None
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=total, unit='msg', desc=pathlib.Path(bag).name, file=sys.stderr)
-        for m in reader.messages(topics=list(wanted)):
+        for m in reader.messages(topics=[*wanted, command_topic]):
+            if m.topic == command_topic:
+                t = time_to_ns(deserialize_message(m.data, JointState).header.stamp) \
+                    or m.log_time
+                first_command = t if first_command is None else min(first_command, t)
+                last_command = t if last_command is None else max(last_command, t)
+                continue
             msg = deserialize_message(m.data, wanted[m.topic])
             (control if wanted[m.topic] is ControllerState else truth).append(msg)
             if bar is not None:
                 bar.update(1)
         if bar is not None:
             bar.close()
+    if first_command is not None:
+        def commanded(msg):
+            return first_command <= time_to_ns(msg.header.stamp) <= last_command
+        control = [c for c in control if commanded(c)]
+        truth = [t for t in truth if commanded(t)]
     return control, truth
 
 

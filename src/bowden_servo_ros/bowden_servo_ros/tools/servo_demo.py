@@ -5,7 +5,7 @@ YAML files from the package's share directory), sends a sequence of moves on
 ``joint_command`` with a progress bar, then reads the bag back and prints the tracking
 figures and the paths of the bag and of the PNG plot::
 
-    servo_demo [--time-scale 4] [--output DIR] [--namespace NS]
+    servo_demo [--time-scale 4] [--lockstep] [--output DIR] [--namespace NS]
 """
 
 import argparse
@@ -26,13 +26,16 @@ from sensor_msgs.msg import JointState
 from bowden_servo_msgs.msg import ControllerState, PlantTruth
 
 from bowden_servo_ros.core.moves import Move
-from bowden_servo_ros.ros.conversions import time_to_seconds
+from bowden_servo_ros.ros.conversions import time_from_ns, time_to_seconds
 from bowden_servo_ros.tools.analyse_bag import read_run
 from bowden_servo_ros.tools.analysis import format_figures, run_figures, step_figures, Trace
 from bowden_servo_ros.tools.plots import plot_run
 
 PACKAGE = 'bowden_servo_ros'
 JOINT = 'servo_joint'
+COMMAND_PERIOD = 0.05   # s between joint commands, as a robot's 20 Hz motion loop would send
+COMMAND_LEAD = 0.1      # s that each command is sent ahead of its stamp
+START_WAIT = 2.0        # wall s from the servo being up to the first command's stamp
 
 
 def fig12_move():
@@ -73,16 +76,24 @@ def stop(proc):
 
 
 class Run:
-    """What the demo node sees live: enough to know the servo is up and to show progress."""
+    """What the demo node sees live, until the run starts: enough to know the servo is up."""
 
     def __init__(self, node, namespace):
         self.joint, self.control, self.truth = [], [], []
-        node.create_subscription(JointState, f'{namespace}/joint_states', self.joint.append,
-                                 qos_profile_sensor_data)
-        node.create_subscription(ControllerState, f'{namespace}/controller/state',
-                                 self.control.append, 100)
-        node.create_subscription(PlantTruth, f'{namespace}/simulator/truth',
-                                 self.truth.append, 100)
+        self.node = node
+        self.subscriptions = [
+            node.create_subscription(JointState, f'{namespace}/joint_states', self.joint.append,
+                                     qos_profile_sensor_data),
+            node.create_subscription(ControllerState, f'{namespace}/controller/state',
+                                     self.control.append, 100),
+            node.create_subscription(PlantTruth, f'{namespace}/simulator/truth',
+                                     self.truth.append, 100)]
+
+    def close(self):
+        """Stop listening: the bag has the run, and at a high time scale this node would
+        compete with the servo's own for the CPU."""
+        for sub in self.subscriptions:
+            self.node.destroy_subscription(sub)
 
 
 def main(argv=None):
@@ -91,6 +102,10 @@ def main(argv=None):
                         help='sim seconds per wall second (default 1: real time)')
     parser.add_argument('--output', default='servo_run', help='directory for the plot')
     parser.add_argument('--namespace', default='/servo_demo')
+    parser.add_argument('--lockstep', action='store_true',
+                        help='on sim time, the simulator steps only once the controller has '
+                        'answered: a run that a replay of its bag reproduces exactly, on any '
+                        'machine (--time-scale is the top speed)')
     parser.add_argument('--emulator', action='store_true',
                         help='the hardware path: mcu_emulator on a pty + hardware_interface '
                         'instead of the simulator (real time only)')
@@ -98,26 +113,29 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if not 0.1 <= args.time_scale <= 20.0:
         parser.error('--time-scale must be in [0.1, 20]')
-    if args.emulator and args.time_scale != 1.0:
-        parser.error('--emulator runs in real time: drop --time-scale')
+    if args.emulator and (args.time_scale != 1.0 or args.lockstep):
+        parser.error('--emulator runs in real time: drop --time-scale and --lockstep')
+    sim_time = args.time_scale != 1.0 or args.lockstep
     output = pathlib.Path(args.output).resolve()
     bag = output / 'bag'
     if bag.exists():
         shutil.rmtree(bag)
     output.mkdir(parents=True, exist_ok=True)
-    sim_time = [] if args.time_scale == 1.0 else ['-p', 'use_sim_time:=true']
+    on_sim_time = ['-p', 'use_sim_time:=true'] if sim_time else []
     if args.emulator:
         port = output / 'tty'
         procs = [start_emulator(port),
                  start('hardware_interface', args.namespace, '-p', f'port:={port}', '-p',
                        'autostart:=true')]
     else:
-        procs = [start('simulator', args.namespace, '-p', f'time_scale:={args.time_scale}')]
-    procs += [start('controller', args.namespace, '-p', 'command_timeout:=0.0', *sim_time),
-              start('bag_recorder', args.namespace, '-p', f'output:={bag}')]
+        procs = [start('simulator', args.namespace, '-p', f'time_scale:={args.time_scale}',
+                       '-p', f'publish_clock:={str(sim_time).lower()}',
+                       '-p', f'lockstep:={str(args.lockstep).lower()}')]
+    procs += [start('controller', args.namespace, '-p', 'command_timeout:=0.0', *on_sim_time),
+              start('bag_recorder', args.namespace, '-p', f'output:={bag}', *on_sim_time)]
     rclpy.init()
     node = rclpy.create_node('servo_demo', parameter_overrides=[
-        Parameter('use_sim_time', value=args.time_scale != 1.0)])
+        Parameter('use_sim_time', value=sim_time)])
     try:
         status = drive(node, args, fig12_move())
     finally:
@@ -154,27 +172,45 @@ def drive(node, args, move):
     run = Run(node, args.namespace)
     pub = node.create_publisher(JointState, f'{args.namespace}/joint_command', 10)
     deadline = time.monotonic() + 30.0
-    while not (run.control and (run.truth or args.emulator) and pub.get_subscription_count()):
+    while not (run.control and (run.truth or args.emulator)
+               and pub.get_subscription_count() >= 2):
         if time.monotonic() > deadline:
             print('servo_demo: the servo and its controller did not come up', file=sys.stderr)
             return 1
         rclpy.spin_once(node, timeout_sec=0.05)
+    run.close()
     clock = node.get_clock()
-    t0 = clock.now().nanoseconds * 1e-9
+    # Command k is stamped t0 + k * COMMAND_PERIOD and sent COMMAND_LEAD ahead: the controller
+    # applies it at its stamp (core.command_schedule), so on sim time in lockstep the run, and
+    # any replay of its bag, does not depend on how fast the messages travel. Command 0 is
+    # repeated from now until then: the controller (or the recorder) may match a moment after
+    # the publisher has, and whichever copy it gets first holds the lead-in to start at t0.
+    start = clock.now().nanoseconds * 1e-9
+    t0 = start + max(START_WAIT * args.time_scale, COMMAND_LEAD)
+    repeated = 0
     progress = None
     if not args.no_progress and sys.stderr.isatty():
         from tqdm import tqdm
         progress = tqdm(total=round(move.duration), unit='s', desc=move.name, file=sys.stderr)
-    elapsed = 0.0
-    while elapsed < move.duration:
-        pub.publish(JointState(name=[JOINT], position=[move.reference(elapsed)]))
-        end = time.monotonic() + 0.05 / args.time_scale
-        while time.monotonic() < end:
-            rclpy.spin_once(node, timeout_sec=0.005)
-        now = clock.now().nanoseconds * 1e-9 - t0
-        if progress is not None:
-            progress.update(int(now) - int(elapsed))
-        elapsed = now
+    count = int(math.floor(move.duration / COMMAND_PERIOD)) + 1
+    k = 0
+    shown = 0
+    while True:
+        now = clock.now().nanoseconds * 1e-9
+        send = k < count and now >= t0 + k * COMMAND_PERIOD - COMMAND_LEAD
+        if send or (k == 0 and now >= start + repeated * COMMAND_PERIOD):
+            msg = JointState(name=[JOINT], position=[move.reference(k * COMMAND_PERIOD + 1e-9)])
+            msg.header.stamp = time_from_ns(int(round((t0 + k * COMMAND_PERIOD) * 1e9)))
+            pub.publish(msg)
+            k += send
+            repeated += not send
+            continue
+        if k == count and now >= t0 + (count - 1) * COMMAND_PERIOD:
+            break
+        if progress is not None and int(now - t0) > shown:
+            progress.update(int(now - t0) - shown)
+            shown = int(now - t0)
+        rclpy.spin_once(node, timeout_sec=0.005)
     if progress is not None:
         progress.close()
     return 0
