@@ -11,8 +11,8 @@ hardware_interface:
                                      # false: wait for lifecycle transitions
     # Your board's stable name: ls /dev/serial/by-id/ (a ttyACM number can change on replug).
     port: /dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00
-    baud: 115200                     # bit/s, 8N1: what the firmware runs
-    feedback_rate: 200.0             # Hz, asked of the MCU (10-250, whole); joint_states and
+    baud: 250000                     # bit/s, 8N1: what the firmware runs (protocol version 2)
+    feedback_rate: 200.0             # Hz, asked of the MCU (10-200, whole); joint_states and
                                      # servo/state follow it; 200 Hz uses 44 % of the line
     velocity_filter: 0.02            # s, live: low-pass on the differentiated angle; 1 count
                                      # of pot noise is 0.3 rad/s raw at 200 Hz

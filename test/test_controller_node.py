@@ -64,7 +64,9 @@ class Loop:
 
 
 def test_a_joint_command_moves_the_servo_to_the_target(ros, process):
-    sim, ctl = start_pair(process, '-p', 'command_timeout:=1.0')
+    # 3 s of sim time is 0.75 s of wall time between the test's commands: a loaded CI machine
+    # once delayed them past a 1 s timeout, and the servo relaxed mid-hold.
+    sim, ctl = start_pair(process, '-p', 'command_timeout:=3.0')
     loop = Loop(ros)
     assert loop.state[-1].mode == ControllerState.MODE_IDLE
     assert loop.heater[-1].duty == 0.0, 'no command yet: heater off'

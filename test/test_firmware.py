@@ -270,7 +270,7 @@ safety_ops = st.lists(st.one_of(
     st.tuples(st.just('configure'), st.tuples(
         st.sampled_from([5, 10, 50, 100, 5000, 5001]), st.sampled_from([0, 3000, 10000, 10001]),
         st.sampled_from([0, 1, 20, 200, 2000]), st.sampled_from([99, 100, 300, 6000]),
-        st.sampled_from([9, 10, 200, 250, 251]), st.sampled_from([0, 16, 4000]),
+        st.sampled_from([9, 10, 200, 201, 250]), st.sampled_from([0, 16, 4000]),
         st.sampled_from([16, 4079, 4095, 4096]))),
 ), max_size=50)
 
@@ -392,7 +392,7 @@ def session(link, config):
 
 def test_sim_handshake_and_feedback_rate(sim_link):
     hello = sim_link.handshake(timeout=WAIT)
-    assert hello.firmware == 'bsv-fw 1.0' and hello.reset_cause == ResetCause.POWER_ON
+    assert hello.firmware == 'bsv-fw 2.0' and hello.reset_cause == ResetCause.POWER_ON
     assert hello.pwm_frequency_hz == 8000 and hello.supply_full_scale_mv == 28488
     frames = [wait_feedback(sim_link, lambda f: f.status & StatusFlags.CONNECTED)]
     # Opening the port can catch the MCU mid-frame: that first fragment may fail its CRC.

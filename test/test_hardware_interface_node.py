@@ -265,7 +265,8 @@ def test_another_protocol_version_fails_configure(ros, process, tmp_path):
         assert not g.transition(Transition.TRANSITION_CONFIGURE)
         assert g.lifecycle() == State.PRIMARY_STATE_UNCONFIGURED
         line = node_proc.wait_for_line(lambda line: 'configure failed' in line)
-        assert 'protocol version mismatch: host speaks 1' in line and 'speaks 2' in line, line
+        assert (f'protocol version mismatch: host speaks {PROTOCOL_VERSION}' in line
+                and f'speaks {PROTOCOL_VERSION + 1}' in line), line
     finally:
         emulator.stop()
 

@@ -295,7 +295,7 @@ def test_open_streams_calibrated_samples_at_the_feedback_rate(rig):
     emu = rig.start()
     hardware = rig.link()
     assert hardware.state == LinkState.CONNECTED
-    assert hardware.hello.firmware == 'bsv-emu 1.0'
+    assert hardware.hello.firmware == 'bsv-emu 2.0'
     first = rig.recorder.wait(lambda s: True)
     time.sleep(1.0)
     health = hardware.health()
@@ -447,7 +447,8 @@ def test_unplug_and_replug_reconnects_within_a_second(rig):
 def test_another_protocol_version_fails_open(rig):
     rig.start(protocol_version=PROTOCOL_VERSION + 1)
     hardware = rig.link(open_now=False, handshake_timeout=1.0)
-    with pytest.raises(VersionMismatchError, match='host speaks 1, firmware .* speaks 2'):
+    with pytest.raises(VersionMismatchError, match=f'host speaks {PROTOCOL_VERSION}, '
+                       f'firmware .* speaks {PROTOCOL_VERSION + 1}'):
         hardware.open()
     assert hardware.state == LinkState.CLOSED
 
@@ -471,8 +472,9 @@ def test_corrupted_bytes_never_reach_the_samples(rig):
     health = hardware.health()
     assert health.crc_errors + health.framing_errors > 0
     assert health.link_losses == 0 and health.sessions == 1, rig.recorder.events
-    # 24-byte frames, 1 % of bytes hit: about 0.99 ** 24 = 79 % arrive intact.
-    assert len(samples) / len(emu.sent) > 0.7
+    # Three copies of each 24-byte frame, 1 % of bytes hit: 1 - (1 - 0.99 ** 24) ** 3 = 99 %
+    # arrive (one copy: 79 %); the issue's floor is 95 %.
+    assert len(samples) / len(emu.sent) >= 0.95, (len(samples), len(emu.sent))
 
 
 def test_position_limit_and_live_config(rig):

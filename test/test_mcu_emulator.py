@@ -69,7 +69,7 @@ def make(faults=None, **kwargs):
 
 def test_handshake(link):
     hello = link.handshake(timeout=WAIT)
-    assert hello.firmware_name == 'bsv-emu' and hello.firmware == 'bsv-emu 1.0'
+    assert hello.firmware_name == 'bsv-emu' and hello.firmware == 'bsv-emu 2.0'
     assert hello.reset_cause == ResetCause.POWER_ON
     assert hello.supply_full_scale_mv == SUPPLY_FULL_SCALE_MV == 28488
     frame = wait_feedback(link, lambda f: f.status & StatusFlags.CONNECTED)

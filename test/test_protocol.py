@@ -12,8 +12,8 @@ from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError
 from bowden_servo_ros.core.protocol import (
     Ack, AckResult, BAUD_RATE, ClearFault, cobs_decode, cobs_encode, CommandRefusedError,
     CONFIG_LIMITS, crc16, CrcError, decode_payload, DEFAULT_CONFIG, DUTY_FULL_SCALE, FaultFlags,
-    Feedback, FEEDBACK_RATE_MAX_HZ, Frame, FrameDecoder, FrameFormatError, FramingError, Hello,
-    HelloAck, HOST_TO_MCU, iter_frames, LATCHED_FAULTS, link_budget, LinkDownError,
+    Feedback, FEEDBACK_COPIES, FEEDBACK_RATE_MAX_HZ, Frame, FrameDecoder, FrameFormatError,
+    FramingError, Hello, HelloAck, HOST_TO_MCU, iter_frames, LATCHED_FAULTS, link_budget, LinkDownError,
     LinkTimeoutError, MAX_ENCODED_FRAME, MAX_LINK_UTILISATION, MCU_TO_HOST, McuConfig, McuLink,
     Opcode, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable, VersionMismatchError,
 )
@@ -236,14 +236,15 @@ def test_decoder_counts_each_error_kind():
 
 def test_baud_budget():
     budget = link_budget()   # 200 Hz each way, 10/s of other frames
-    assert budget.mcu_to_host_bps == (200 * 24 + 10 * 23) * 10
+    assert budget.baud_rate == BAUD_RATE == 250000
+    assert budget.mcu_to_host_bps == (200 * FEEDBACK_COPIES * 24 + 10 * 23) * 10
     assert budget.host_to_mcu_bps == (200 * 9 + 10 * 21) * 10
-    assert budget.worst_utilisation < 0.5
     assert link_budget(FEEDBACK_RATE_MAX_HZ).worst_utilisation < MAX_LINK_UTILISATION
-    # One more hertz of allowed rate would still fit; the limit is a choice with margin.
-    assert link_budget(FEEDBACK_RATE_MAX_HZ, baud_rate=BAUD_RATE).baud_rate == 115200
-    # At the default rate a FEEDBACK frame fits its period with room for an ACK.
-    assert Feedback.wire_size() * 10 / BAUD_RATE < 0.5 * (1 / 200)
+    # Version 2 does not fit 115200 baud, which is why it runs 250000.
+    assert link_budget(baud_rate=115200).mcu_to_host_utilisation > 1.0
+    # At the default rate the FEEDBACK copies fit their period with room for an ACK.
+    assert (FEEDBACK_COPIES * Feedback.wire_size() + Ack.wire_size()) * 10 / BAUD_RATE \
+        < 0.7 * (1 / 200)
 
 
 def test_protocol_md_size_table():
@@ -347,6 +348,19 @@ def test_link_handshake_commands_and_stats():
     assert link.read_feedback(timeout=0.01) is None
 
 
+def test_the_copies_of_a_feedback_frame_are_taken_once():
+    mcu = FakeMcu()
+    link = McuLink(mcu, port='fake', clock=FakeClock())
+    wire = Feedback(7, mcu_time_us=1000).encode()
+    mcu.out += wire * FEEDBACK_COPIES
+    broken = bytearray(Feedback(8, mcu_time_us=6000).encode())
+    broken[3] ^= 0x40                 # the first copy of the next one arrives corrupted
+    mcu.out += broken + Feedback(8, mcu_time_us=6000).encode() * (FEEDBACK_COPIES - 1)
+    assert [f.mcu_time_us for f in link.poll(timeout=0.1)] == [1000, 6000]
+    assert link.stats.duplicate_frames == 2 * FEEDBACK_COPIES - 3
+    assert link.stats.lost_frames == 0 and link.stats.decoder.errors == 1
+
+
 def test_link_unwraps_the_mcu_clock():
     mcu = FakeMcu()
     link = McuLink(mcu, clock=FakeClock())
@@ -358,8 +372,8 @@ def test_link_unwraps_the_mcu_clock():
 
 
 def test_link_version_mismatch_and_timeouts():
-    link = McuLink(FakeMcu(version=2), clock=FakeClock())
-    with pytest.raises(VersionMismatchError, match='host speaks 1'):
+    link = McuLink(FakeMcu(version=1), clock=FakeClock())
+    with pytest.raises(VersionMismatchError, match='host speaks 2'):
         link.handshake(timeout=1.0)
     silent = McuLink(FakeMcu(answer=False), clock=FakeClock())
     with pytest.raises(LinkTimeoutError, match='HELLO_ACK'):

@@ -11,7 +11,8 @@
 
 #include <stdint.h>
 
-#define BSP_PROTOCOL_VERSION 1
+#define BSP_PROTOCOL_VERSION 2
+#define BSP_FEEDBACK_COPIES 3          /* each FEEDBACK frame goes out this many times */
 #define BSP_HEADER_SIZE 3
 #define BSP_CRC_SIZE 2
 #define BSP_MAX_RAW 32                 /* bytes before COBS; every frame is smaller */

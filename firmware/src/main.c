@@ -141,7 +141,7 @@ ISR(ADC_vect)
     adc_start(adc_channel);
 }
 
-/* ---- UART: 115200 8N1, ring buffers ---------------------------------------------------- */
+/* ---- UART: 250000 8N1, ring buffers ---------------------------------------------------- */
 
 static volatile uint8_t rx_buf[UART_RX_SIZE];
 static volatile uint8_t rx_head, rx_tail;
@@ -227,13 +227,24 @@ static uint8_t connected;
 static uint8_t invalid_commands;
 static uint32_t feedback_period_us;
 
-static void send_frame(uint8_t opcode, const uint8_t *body, uint8_t len)
+/* Queue a frame ``copies`` times under one sequence number; the host keeps the first copy
+   that arrives whole. */
+static void send_frame_copies(uint8_t opcode, const uint8_t *body, uint8_t len, uint8_t copies)
 {
     uint8_t wire[BSP_MAX_ENCODED + 1];
     uint8_t n = bsp_frame_encode(opcode, tx_seq, body, len, wire);
-    if (n && uart_send(wire, n)) {
+    uint8_t sent = 0;
+    for (uint8_t i = 0; n && i < copies; i++) {
+        sent += uart_send(wire, n);
+    }
+    if (sent) {
         tx_seq++;
     }
+}
+
+static void send_frame(uint8_t opcode, const uint8_t *body, uint8_t len)
+{
+    send_frame_copies(opcode, body, len, 1);
 }
 
 static void send_ack(uint8_t result)
@@ -337,7 +348,7 @@ static void send_feedback(uint32_t now_us, uint16_t duty)
     f.thermal_load = safety_thermal_load(&safety);
     f.rx_errors = (uint8_t)(decoder.crc_errors + decoder.framing_errors + decoder.format_errors
                             + invalid_commands + overruns);
-    send_frame(BSP_FEEDBACK, body, bsp_pack_feedback(&f, body));
+    send_frame_copies(BSP_FEEDBACK, body, bsp_pack_feedback(&f, body), BSP_FEEDBACK_COPIES);
 }
 
 int main(void)

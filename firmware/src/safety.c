@@ -18,7 +18,7 @@ uint8_t safety_config_valid(const struct bsp_config *c)
         || c->duty_cap_counts > BSP_DUTY_FULL_SCALE
         || c->thermal_budget_ms < 1
         || c->thermal_tau_ms < 100
-        || c->feedback_rate_hz < 10 || c->feedback_rate_hz > 250
+        || c->feedback_rate_hz < 10 || c->feedback_rate_hz > 200
         || c->pot_open_below > BSP_ADC_FULL_SCALE || c->pot_shorted_above > BSP_ADC_FULL_SCALE
         || c->pot_open_below >= c->pot_shorted_above) {
         return BSP_INVALID_VALUE;

@@ -30,6 +30,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 
 from bowden_servo_ros.core.hardware_link import HardwareLink, HardwareLinkConfig
 from bowden_servo_ros.core.mcu_emulator import EmulatorFaults
+from bowden_servo_ros.core.protocol import FEEDBACK_COPIES
 from test_hardware_link import EMULATOR_CALIBRATION, ObservedEmulator   # noqa: I100
 
 
@@ -310,8 +311,9 @@ def main():
               f'{r["wrong"]}; CRC errors {h.crc_errors}, framing errors {h.framing_errors}; '
               f'link losses {h.link_losses}, reconnects {h.reconnects}, MCU watchdog trips '
               f'{h.watchdog_trips}')
-    print('  (24-byte FEEDBACK frames: with 1 % of bytes hit, 0.99^24 = 78.6 % can arrive '
-          'intact)')
+    print(f'  (24-byte FEEDBACK frames in {FEEDBACK_COPIES} copies: with 1 % of bytes hit, one '
+          f'copy arrives intact with 0.99^24 = 78.6 %, one of {FEEDBACK_COPIES} with '
+          f'{100 * (1 - (1 - 0.99 ** 24) ** FEEDBACK_COPIES):.1f} %)')
 
 
 if __name__ == '__main__':

@@ -27,13 +27,14 @@ from bowden_servo_ros.core.errors import LinkError, ParameterError
 from bowden_servo_ros.core.plant import Potentiometer, SmaServoPlant
 from bowden_servo_ros.core.protocol import (
     Ack, AckResult, ADC_FULL_SCALE, ClearFault, config_problem, DEFAULT_CONFIG, DUTY_FULL_SCALE,
+    FEEDBACK_COPIES,
     FaultFlags, Feedback, FrameDecoder, Hello, HelloAck, HOST_TO_MCU, LATCHED_FAULTS, McuConfig,
     PROTOCOL_VERSION, ResetCause, SetConfig, SetDuty, SetEnable, StatusFlags,
     THERMAL_FULL_SCALE,
 )
 
 FIRMWARE_NAME = 'bsv-emu'
-FIRMWARE_VERSION = 0x0100
+FIRMWARE_VERSION = 0x0200
 PWM_FREQUENCY_HZ = 8000
 # As firmware/src/board.h: 5 V AVCC, 47k / 10k divider, mV at 4095 counts (integer arithmetic).
 SUPPLY_FULL_SCALE_MV = 5000 * 4095 // 4096 * 57 // 10
@@ -511,7 +512,8 @@ class McuEmulator:
         if f.drop_rate and rng.random() < f.drop_rate:
             self.stats.dropped += 1
             return
-        data = bytearray(frame.encode())
+        wire = frame.encode()
+        data = bytearray(wire)
         if f.corrupt_rate and rng.random() < f.corrupt_rate:
             i = rng.randrange(len(data) - 1)     # not the delimiter
             data[i] = (data[i] + rng.randrange(1, 256)) & 0xFF
@@ -519,6 +521,9 @@ class McuEmulator:
         if f.garbage_rate and rng.random() < f.garbage_rate:
             data[:0] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
             self.stats.garbage_bursts += 1
+        if frame_type is Feedback:
+            # Protocol version 2: the copies follow the first one (faults hit the first only).
+            data += wire * (FEEDBACK_COPIES - 1)
         self._write(bytes(data))
 
     def _write(self, data):

@@ -8,7 +8,10 @@ decode. It works on bytes, so the tests need no port; `McuLink` puts it on a byt
 On the wire a frame is ``COBS(opcode u8 | seq u16 | body | crc16 u16) 0x00``: all integers are
 little-endian, the CRC is CRC-16/CCITT-FALSE over opcode, seq and body, and COBS guarantees that
 0x00 appears only as the delimiter, so a receiver resynchronises at the next 0x00 after any error.
-Each direction numbers its frames with its own wrapping 16-bit sequence number.
+Each direction numbers its frames with its own wrapping 16-bit sequence number. Since version 2
+the MCU sends each FEEDBACK frame `FEEDBACK_COPIES` times back to back under one sequence
+number, and the host keeps the first copy that arrives whole: with 1 % of the bytes corrupted
+a 24-byte frame arrives whole 79 % of the time, three copies 99 %.
 
 Units on the wire are integers: duty in 1/10000 of full on (`DUTY_FULL_SCALE`), ADC readings in
 12-bit counts (`ADC_FULL_SCALE`), times in ms or us as the field names say.
@@ -25,8 +28,9 @@ from typing import ClassVar
 
 from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError, ProtocolError
 
-PROTOCOL_VERSION = 1
-BAUD_RATE = 115200                # bit/s, 8N1
+PROTOCOL_VERSION = 2
+BAUD_RATE = 250000                # bit/s, 8N1; exact on a 16 MHz AVR (UBRR 7 with U2X)
+FEEDBACK_COPIES = 3               # each FEEDBACK frame is sent this many times (version 2)
 BITS_PER_BYTE = 10                # 8N1: start + 8 data + stop
 FRAME_DELIMITER = 0x00
 DUTY_FULL_SCALE = 10000           # duty counts at 100 % on
@@ -34,7 +38,7 @@ THERMAL_FULL_SCALE = 10000        # thermal_load counts with the budget spent
 ADC_FULL_SCALE = 4095             # 10-bit ADC oversampled 16x, decimated to 12 bits
 DEFAULT_FEEDBACK_RATE_HZ = 200
 FEEDBACK_RATE_MIN_HZ = 10
-FEEDBACK_RATE_MAX_HZ = 250
+FEEDBACK_RATE_MAX_HZ = 200        # three FEEDBACK copies at 200 Hz: 59 % of 250000 baud
 MAX_LINK_UTILISATION = 0.6        # of the baud rate, per direction, at the largest rates allowed
 HEADER_SIZE = 3                   # opcode u8 + seq u16
 CRC_SIZE = 2
@@ -384,7 +388,7 @@ class HelloAck(Frame):
 
     @property
     def firmware(self):
-        """Readable firmware identity, e.g. ``'bsv-fw 1.0'``."""
+        """Readable firmware identity, e.g. ``'bsv-fw 2.0'``."""
         return f'{self.firmware_name} {self.firmware_version >> 8}.{self.firmware_version & 0xFF}'
 
 
@@ -726,7 +730,7 @@ def link_budget(feedback_rate_hz=DEFAULT_FEEDBACK_RATE_HZ, command_rate_hz=None,
     """
     if command_rate_hz is None:
         command_rate_hz = feedback_rate_hz
-    up = (feedback_rate_hz * Feedback.wire_size()
+    up = (feedback_rate_hz * FEEDBACK_COPIES * Feedback.wire_size()
           + other_rate_hz * max(Ack.wire_size(), HelloAck.wire_size())) * BITS_PER_BYTE
     down = (command_rate_hz * SetDuty.wire_size()
             + other_rate_hz * max(SetConfig.wire_size(), SetEnable.wire_size(),
@@ -747,6 +751,7 @@ class LinkStats:
     bytes_tx: int = 0
     feedback_frames: int = 0
     lost_frames: int = 0           # gaps in the MCU's sequence numbers
+    duplicate_frames: int = 0      # further copies of a FEEDBACK frame, dropped
     mcu_resets: int = 0            # MCU clock or RESET_BROWN_OUT showed a reboot
     latency_last: float = math.nan  # s, SET_DUTY sent -> first FEEDBACK echoing its seq
     latency_max: float = 0.0       # s
@@ -952,20 +957,24 @@ class McuLink:
         if data:
             now = self.clock()
             for frame in self.decoder.feed(data):
-                self._account(frame, now)
-                self._inbox.append(frame)
+                if self._account(frame, now):
+                    self._inbox.append(frame)
             # Bound the inbox: a caller that never polls must not grow memory without limit.
             while len(self._inbox) > 1024:
                 self._inbox.popleft()
 
     def _account(self, frame, now):
+        """Count ``frame``; False for a further copy of the frame received last."""
+        if frame.seq == self._rx_seq and isinstance(frame, Feedback):
+            self.stats.duplicate_frames += 1
+            return False
         if self._rx_seq is not None and frame.seq != (self._rx_seq + 1) & 0xFFFF:
             gap = (frame.seq - self._rx_seq - 1) & 0xFFFF
             if gap < 0x8000:
                 self.stats.lost_frames += gap
         self._rx_seq = frame.seq
         if not isinstance(frame, Feedback):
-            return
+            return True
         self.stats.feedback_frames += 1
         prev = self.latest_feedback
         rebooted = prev is not None and (
@@ -989,6 +998,7 @@ class McuLink:
                 self.stats.latency_samples += 1
         self.latest_feedback = frame
         self.feedback_time = now
+        return True
 
     def _unwrap(self, mcu_time_us):
         if self._mcu_time_last is not None and _clock_wrapped(self._mcu_time_last, mcu_time_us):

@@ -46,10 +46,10 @@ SPECS = [
                   'do; false: wait for lifecycle transitions', read_only=True),
     ParameterSpec('port', PORT_EXAMPLE, 'Serial port of the servo MCU; a /dev/serial/by-id '
                   'path names the board and survives replugging', read_only=True),
-    ParameterSpec('baud', BAUD_RATE, 'Serial baud rate, 8N1 (the firmware runs 115200)',
+    ParameterSpec('baud', BAUD_RATE, 'Serial baud rate, 8N1 (the firmware runs 250000)',
                   'bit/s', 1200, 2000000, read_only=True),
     ParameterSpec('feedback_rate', LINK.feedback_rate, 'FEEDBACK rate asked of the MCU, a '
-                  'whole number; joint_states and servo/state follow it', 'Hz', 10.0, 250.0,
+                  'whole number; joint_states and servo/state follow it', 'Hz', 10.0, 200.0,
                   read_only=True),
     ParameterSpec('velocity_filter', LINK.velocity_filter, 'Time constant of the low-pass on '
                   'the differentiated angle (joint_states velocity); 0 = raw', 's', 0.0, 1.0),
