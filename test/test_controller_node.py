@@ -80,7 +80,10 @@ def test_a_joint_command_moves_the_servo_to_the_target(ros, process):
     hold_start = loop.sim_time()
     ros.spin_until(lambda: loop.sim_time() > hold_start + 2.0, 30)
     recent = [m.position[0] for m in loop.joint[-int(200 * 1.5):]]
-    assert max(abs(p) for p in recent) < math.radians(0.5)
+    modes = sorted({m.mode for m in loop.state[-400:]})
+    assert max(abs(p) for p in recent) < math.radians(0.5), (
+        f'modes {modes}, duty {[round(h.duty, 2) for h in loop.heater[-20:]]}\n'
+        + ctl.output() + sim.output())
 
     # Commands stop: after command_timeout the controller relaxes, heater off, it falls.
     loop.target = None

@@ -237,6 +237,11 @@ class BagPlayerNode(Node):
             while lane is not None and self.graph_clock_s is None and self._playing():
                 executor.spin_once(timeout_sec=0.0)
                 self._wait(lane, SERVICE_PERIOD)
+            if lane is not None and self._now() > self.start_ns * 1e-9:
+                self.get_logger().warn(
+                    f'the /clock was at {self._now():.3f} s when the player joined, past the '
+                    f'bag start ({self.start_ns * 1e-9:.3f} s): start the player before the '
+                    'simulation, or the first messages go out late')
             while self._playing():
                 if not self._play_once(executor, lane):
                     self.get_logger().warn('nothing to play: no message of the selected '
