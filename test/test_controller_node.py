@@ -64,9 +64,7 @@ class Loop:
 
 
 def test_a_joint_command_moves_the_servo_to_the_target(ros, process):
-    # 3 s of sim time is 0.75 s of wall time between the test's commands: a loaded CI machine
-    # once delayed them past a 1 s timeout, and the servo relaxed mid-hold.
-    sim, ctl = start_pair(process, '-p', 'command_timeout:=3.0')
+    sim, ctl = start_pair(process, '-p', 'command_timeout:=1.0')
     loop = Loop(ros)
     assert loop.state[-1].mode == ControllerState.MODE_IDLE
     assert loop.heater[-1].duty == 0.0, 'no command yet: heater off'
@@ -79,11 +77,13 @@ def test_a_joint_command_moves_the_servo_to_the_target(ros, process):
     # It stays there: no limit cycle beyond 0.5 deg over the next 2 s.
     hold_start = loop.sim_time()
     ros.spin_until(lambda: loop.sim_time() > hold_start + 2.0, 30)
-    recent = [m.position[0] for m in loop.joint[-int(200 * 1.5):]]
-    modes = sorted({m.mode for m in loop.state[-400:]})
+    # By stamp: on a loaded machine the test's best-effort subscription drops samples, and the
+    # last N messages received can reach back into the approach.
+    recent = [m.position[0] for m in loop.joint
+              if m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec > hold_start + 0.5]
+    assert len(recent) > 50, len(recent)
     assert max(abs(p) for p in recent) < math.radians(0.5), (
-        f'modes {modes}, duty {[round(h.duty, 2) for h in loop.heater[-20:]]}\n'
-        + ctl.output() + sim.output())
+        f'duty {[round(h.duty, 2) for h in loop.heater[-20:]]}\n' + ctl.output())
 
     # Commands stop: after command_timeout the controller relaxes, heater off, it falls.
     loop.target = None
