@@ -6,7 +6,7 @@ to the bang-bang limit from the same plant state), overshoot, steady-state error
 angle, RMS and max tracking error, duty total variation per second, heating energy. Then the
 closed-loop bandwidth (the paper's 70 % swing measure) and robustness on perturbed plants.
 
-Usage: ``bench_control.py [--quick] [--plants N] [--seed S]``.
+Usage: ``bench_control.py [--quick] [--plants N] [--seed S] [--alpha A] [--observer W]``.
 """
 
 import argparse
@@ -251,10 +251,15 @@ def main(argv=None):
     parser.add_argument('--quick', action='store_true', help='fewer plants and bisections')
     parser.add_argument('--plants', type=int, default=None, help='robustness plants (30)')
     parser.add_argument('--seed', type=int, default=1)
+    parser.add_argument('--alpha', type=float, default=0.0,
+                        help='sliding bandwidth, 1/s (0: the LPV design)')
+    parser.add_argument('--observer', type=float, default=0.0,
+                        help='observer bandwidth, rad/s (0: the LPV design)')
     args = parser.parse_args(argv)
     plants = args.plants or (8 if args.quick else 30)
     start = time.monotonic()
-    cfg = ControllerConfig()
+    cfg = ControllerConfig(sliding_bandwidth_rad_s=args.alpha,
+                           observer_bandwidth_rad_s=args.observer)
     smc = make_controller('smc', cfg)
     print(f'SMC: alpha {smc.alpha:.2f} 1/s, gamma {smc.gamma:.1f} 1/s, k {smc.gain:.3f} W/(rad/s),'
           f' observer {smc.observer_bandwidth:.1f} rad/s; PID: Kp {smc.design.pid_kp:.1f} W/rad, '
