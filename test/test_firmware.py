@@ -22,9 +22,10 @@ import subprocess
 import time
 
 from bowden_servo_ros.core.mcu_emulator import FirmwareSafety
+from bowden_servo_ros.core.mcu_link import McuLink
 from bowden_servo_ros.core.protocol import (
     Ack, ClearFault, cobs_encode, crc16, FaultFlags, Feedback, Frame, FrameDecoder, Hello,
-    HelloAck, McuConfig, McuLink, ResetCause, SetConfig, SetDuty, SetEnable, StatusFlags,
+    HelloAck, McuConfig, ResetCause, SetConfig, SetDuty, SetEnable, StatusFlags,
 )
 from hypothesis import given, settings, strategies as st
 import pytest

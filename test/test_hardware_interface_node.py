@@ -20,8 +20,10 @@ from sensor_msgs.msg import JointState
 import pytest
 
 from bowden_servo_msgs.msg import HeaterCommand, ServoState
-from bowden_servo_ros.core.protocol import (FaultFlags, McuLink, PROTOCOL_VERSION,
-                                            StatusFlags)
+from bowden_servo_ros.core.mcu_link import McuLink
+from bowden_servo_ros.core.protocol import (
+    FaultFlags, PROTOCOL_VERSION, StatusFlags,
+)
 
 from conftest import executable, TOP
 from test_hardware_link import ObservedEmulator

@@ -11,9 +11,10 @@ from bowden_servo_ros.core.errors import LinkError, ParameterError
 from bowden_servo_ros.core.mcu_emulator import (
     EmulatorFaults, FirmwareSafety, McuEmulator, SUPPLY_FULL_SCALE_MV,
 )
+from bowden_servo_ros.core.mcu_link import McuLink
 from bowden_servo_ros.core.protocol import (
     AckResult, ClearFault, CommandRefusedError, DUTY_FULL_SCALE, FaultFlags, LinkDownError,
-    LinkTimeoutError, McuConfig, McuLink, ResetCause, SetConfig, StatusFlags,
+    LinkTimeoutError, McuConfig, ResetCause, SetConfig, StatusFlags,
 )
 from hypothesis import given, settings, strategies as st
 import pytest

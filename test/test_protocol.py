@@ -9,13 +9,14 @@ import subprocess
 import sys
 
 from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError, ProtocolError
+from bowden_servo_ros.core.mcu_link import McuLink
 from bowden_servo_ros.core.protocol import (
     Ack, AckResult, BAUD_RATE, ClearFault, cobs_decode, cobs_encode, CommandRefusedError,
     CONFIG_LIMITS, crc16, CrcError, decode_payload, DEFAULT_CONFIG, DUTY_FULL_SCALE, FaultFlags,
     Feedback, FEEDBACK_COPIES, FEEDBACK_RATE_MAX_HZ, Frame, FrameDecoder, FrameFormatError,
-    FramingError, Hello, HelloAck, HOST_TO_MCU, iter_frames, LATCHED_FAULTS, link_budget, LinkDownError,
-    LinkTimeoutError, MAX_ENCODED_FRAME, MAX_LINK_UTILISATION, MCU_TO_HOST, McuConfig, McuLink,
-    Opcode, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable, VersionMismatchError,
+    FramingError, Hello, HelloAck, HOST_TO_MCU, iter_frames, LATCHED_FAULTS, link_budget,
+    LinkDownError, LinkTimeoutError, MAX_ENCODED_FRAME, MAX_LINK_UTILISATION, MCU_TO_HOST,
+    McuConfig, Opcode, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable, VersionMismatchError,
 )
 from hypothesis import given, settings, strategies as st
 import pytest

@@ -36,10 +36,11 @@ import threading
 import time
 
 from bowden_servo_ros.core.errors import LinkError, ParameterError, ProtocolError
+from bowden_servo_ros.core.mcu_link import McuLink
 from bowden_servo_ros.core.protocol import (
     ADC_FULL_SCALE, AckResult, BAUD_RATE, DEFAULT_FEEDBACK_RATE_HZ, duty_to_counts, FaultFlags,
     Feedback, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ, LATCHED_FAULTS, LinkDownError,
-    LinkTimeoutError, McuConfig, McuLink, SetEnable, StatusFlags,
+    LinkTimeoutError, McuConfig, SetEnable, StatusFlags,
 )
 
 HANDSHAKE_SLICE = 0.3       # s: one reconnect attempt holds the port this long at most

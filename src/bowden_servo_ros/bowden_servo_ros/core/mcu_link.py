@@ -1,0 +1,291 @@
+"""The host's end of the serial link to the servo's microcontroller (firmware/PROTOCOL.md).
+
+`McuLink` puts the codec of `protocol` on a byte stream (a pyserial port or anything with
+``read``/``write``/``in_waiting``): handshake, ACKed requests, the duty stream, and feedback
+with its statistics (lost and duplicate frames, MCU resets, round-trip latency).
+"""
+
+from collections import deque
+from dataclasses import dataclass, field, fields
+import math
+import select
+import time
+
+from bowden_servo_ros.core.protocol import (
+    Ack, BAUD_RATE, ClearFault, CommandRefusedError, DecoderStats, duty_to_counts, FaultFlags,
+    Feedback, FrameDecoder, Hello, HelloAck, LATCHED_FAULTS, LinkDownError, LinkTimeoutError,
+    MCU_TO_HOST, McuConfig, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable,
+    VersionMismatchError,
+)
+
+
+@dataclass
+class LinkStats:
+    """Counters of a `McuLink`; ``decoder`` holds the framing and CRC counters."""
+
+    decoder: DecoderStats = field(default_factory=DecoderStats)
+    frames_tx: int = 0
+    bytes_tx: int = 0
+    feedback_frames: int = 0
+    lost_frames: int = 0           # gaps in the MCU's sequence numbers
+    duplicate_frames: int = 0      # further copies of a FEEDBACK frame, dropped
+    mcu_resets: int = 0            # MCU clock or RESET_BROWN_OUT showed a reboot
+    latency_last: float = math.nan  # s, SET_DUTY sent -> first FEEDBACK echoing its seq
+    latency_max: float = 0.0       # s
+    latency_sum: float = 0.0       # s
+    latency_samples: int = 0
+
+    @property
+    def latency_mean(self):
+        """Mean round-trip latency in s (NaN before the first sample)."""
+        return self.latency_sum / self.latency_samples if self.latency_samples else math.nan
+
+
+def _clock_wrapped(before_us, after_us):
+    """Tell whether the MCU's 32-bit us clock wrapped between two frames (< 60 s apart)."""
+    return after_us < before_us and (after_us + (1 << 32) - before_us) < 60_000_000
+
+
+class McuLink:
+    """The host's end of the link: handshake, commands, feedback and statistics.
+
+    ``stream`` needs ``write(bytes)``, ``read(n)`` and ``in_waiting`` (a ``serial.Serial``);
+    with a ``fileno()`` the link waits with select(). Every method that touches the stream
+    raises `LinkDownError` if the port fails; the link is then dead and must be reopened.
+    """
+
+    def __init__(self, stream, port='stream', clock=time.monotonic):
+        self.stream = stream
+        self.port = port
+        self.clock = clock
+        self.decoder = FrameDecoder(MCU_TO_HOST)
+        self.stats = LinkStats(decoder=self.decoder.stats)
+        self.hello = None             # HelloAck of the last handshake
+        self.latest_feedback = None   # last Feedback frame received
+        self.feedback_time = math.nan  # host clock (s) when it arrived
+        self._seq = 0
+        self._inbox = deque()
+        self._rx_seq = None
+        self._duty_sent = {}          # seq -> host clock at send, for the latency
+        self._last_echo = None
+        self._mcu_time_last = None
+        self._mcu_time_base = 0       # us added to unwrap the MCU's 32-bit clock
+        self.mcu_time = math.nan      # s since the MCU booted, of the latest feedback
+        try:
+            self._fd = stream.fileno()
+        except (AttributeError, OSError, ValueError):
+            self._fd = None
+
+    @classmethod
+    def open(cls, port, baudrate=BAUD_RATE, read_timeout=0.01, clock=time.monotonic):
+        """Open a serial port (pyserial), flush stale input and return the link."""
+        import serial   # only the real link needs pyserial
+
+        try:
+            stream = serial.Serial(port, baudrate=baudrate, timeout=read_timeout,
+                                   write_timeout=0.5)
+            stream.reset_input_buffer()
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkDownError(port, str(exc)) from exc
+        return cls(stream, port=port, clock=clock)
+
+    def close(self):
+        """Close the stream (errors ignored: the port may already be gone)."""
+        try:
+            self.stream.close()
+        except OSError:
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # Sending
+
+    def _next_seq(self):
+        seq = self._seq
+        self._seq = (self._seq + 1) & 0xFFFF
+        return seq
+
+    def send(self, frame_type, **values):
+        """Send a host frame of ``frame_type`` with the next sequence number; return it."""
+        frame = frame_type(self._next_seq(), **values)
+        data = frame.encode()
+        try:
+            self.stream.write(data)
+        except OSError as exc:   # serial.SerialException is an OSError
+            raise LinkDownError(self.port, str(exc)) from exc
+        self.stats.frames_tx += 1
+        self.stats.bytes_tx += len(data)
+        return frame
+
+    def send_duty(self, duty):
+        """Send heater duty (fraction in [0, 1]); return its sequence number."""
+        counts = duty_to_counts(duty)
+        frame = self.send(SetDuty, duty_counts=counts)
+        self._duty_sent[frame.seq] = self.clock()
+        if len(self._duty_sent) > 256:
+            for seq in list(self._duty_sent)[:128]:
+                del self._duty_sent[seq]
+        return frame.seq
+
+    def handshake(self, timeout=2.0, retry_interval=0.1):
+        """Send HELLO until a HELLO_ACK comes; check the version; return the `HelloAck`.
+
+        A session starts with the heater disabled. An Arduino resets when its port opens, so
+        allow for its bootloader (about 1-2 s) in ``timeout``.
+        """
+        deadline = self.clock() + timeout
+        # An answer to an earlier HELLO may predate a reset of the MCU: only fresh ones count.
+        self._inbox = deque(f for f in self._inbox if not isinstance(f, HelloAck))
+        while True:
+            sent = self.send(Hello, protocol_version=PROTOCOL_VERSION)
+            ack = self._take(lambda f: isinstance(f, HelloAck),
+                             min(deadline, self.clock() + retry_interval))
+            if ack is not None:
+                break
+            if self.clock() >= deadline:
+                raise LinkTimeoutError(self.port, f'HELLO_ACK to HELLO seq {sent.seq}', timeout)
+        if ack.protocol_version != PROTOCOL_VERSION:
+            raise VersionMismatchError(PROTOCOL_VERSION, ack.protocol_version, ack.firmware)
+        self.hello = ack
+        return ack
+
+    def request(self, frame_type, timeout=0.25, retries=2, check=True, **values):
+        """Send a frame that the MCU answers with ACK; retry on silence; return the `Ack`.
+
+        Raises `CommandRefusedError` if ``check`` and the result is not OK, and
+        `LinkTimeoutError` if no ACK came after ``retries`` repetitions.
+        """
+        for _ in range(retries + 1):
+            sent = self.send(frame_type, **values)
+            ack = self._take(lambda f, s=sent.seq: isinstance(f, Ack) and f.acked_seq == s,
+                             self.clock() + timeout)
+            if ack is not None:
+                if check and not ack.ok:
+                    raise CommandRefusedError(ack.acked_opcode, ack.result)
+                return ack
+        raise LinkTimeoutError(self.port, f'ACK to {frame_type.OPCODE.name}',
+                               timeout * (retries + 1))
+
+    def configure(self, config, timeout=0.25, retries=2, check=True):
+        """Send a `McuConfig`; return the `Ack` (`CommandRefusedError` if refused)."""
+        values = {f.name: getattr(config, f.name) for f in fields(McuConfig)}
+        return self.request(SetConfig, timeout, retries, check, **values)
+
+    def set_enabled(self, enabled, timeout=0.25, retries=2, check=True):
+        """Enable or disable the heater; return the `Ack`."""
+        return self.request(SetEnable, timeout, retries, check, enable=1 if enabled else 0)
+
+    def clear_fault(self, mask=LATCHED_FAULTS, timeout=0.25, retries=2, check=True):
+        """Clear latched faults whose cause is gone; return the `Ack`."""
+        return self.request(ClearFault, timeout, retries, check, mask=int(mask) & 0xFF)
+
+    # Receiving
+
+    def poll(self, timeout=0.0):
+        """Return the frames received so far, waiting up to ``timeout`` s for at least one."""
+        deadline = self.clock() + timeout
+        while not self._inbox:
+            self._receive(deadline)
+            if self.clock() >= deadline:
+                break
+        frames = list(self._inbox)
+        self._inbox.clear()
+        return frames
+
+    def read_feedback(self, timeout=0.1):
+        """Return the next `Feedback` within ``timeout`` s, or None; other frames are dropped."""
+        return self._take(lambda f: isinstance(f, Feedback), self.clock() + timeout)
+
+    def _take(self, match, deadline):
+        """Remove and return the first frame that matches, waiting until ``deadline``."""
+        while True:
+            for frame in self._inbox:
+                if match(frame):
+                    self._inbox.remove(frame)
+                    return frame
+            if self.clock() >= deadline:
+                return None
+            self._receive(deadline)
+
+    def _receive(self, deadline):
+        """Read what the stream has (waiting until ``deadline`` if nothing) and decode it."""
+        try:
+            waiting = self.stream.in_waiting
+            if not waiting:
+                remaining = deadline - self.clock()
+                if remaining <= 0.0:
+                    return
+                if self._fd is not None:
+                    ready, _, _ = select.select([self._fd], [], [], remaining)
+                    if not ready:
+                        return
+                    waiting = max(1, self.stream.in_waiting)
+                else:
+                    waiting = 1   # blocks for the stream's own timeout
+            data = self.stream.read(waiting)
+        except OSError as exc:   # includes serial.SerialException and EIO on a vanished pty
+            raise LinkDownError(self.port, str(exc)) from exc
+        except (TypeError, ValueError) as exc:  # pyserial on a port closed under it
+            raise LinkDownError(self.port, str(exc)) from exc
+        if data:
+            now = self.clock()
+            for frame in self.decoder.feed(data):
+                if self._account(frame, now):
+                    self._inbox.append(frame)
+            # Bound the inbox: a caller that never polls must not grow memory without limit.
+            while len(self._inbox) > 1024:
+                self._inbox.popleft()
+
+    def _account(self, frame, now):
+        """Count ``frame``; False for a further copy of the frame received last."""
+        if frame.seq == self._rx_seq and isinstance(frame, Feedback):
+            self.stats.duplicate_frames += 1
+            return False
+        if self._rx_seq is not None and frame.seq != (self._rx_seq + 1) & 0xFFFF:
+            gap = (frame.seq - self._rx_seq - 1) & 0xFFFF
+            if gap < 0x8000:
+                self.stats.lost_frames += gap
+        self._rx_seq = frame.seq
+        if not isinstance(frame, Feedback):
+            return True
+        self.stats.feedback_frames += 1
+        prev = self.latest_feedback
+        rebooted = prev is not None and (
+            (frame.faults & FaultFlags.RESET_BROWN_OUT
+             and not prev.faults & FaultFlags.RESET_BROWN_OUT)
+            or (frame.mcu_time_us < prev.mcu_time_us
+                and not _clock_wrapped(prev.mcu_time_us, frame.mcu_time_us)))
+        if rebooted:
+            self.stats.mcu_resets += 1
+            self._mcu_time_base = 0
+            self._mcu_time_last = None
+        self._unwrap(frame.mcu_time_us)
+        if frame.last_duty_seq != self._last_echo:
+            self._last_echo = frame.last_duty_seq
+            sent = self._duty_sent.pop(frame.last_duty_seq, None)
+            if sent is not None:
+                latency = now - sent
+                self.stats.latency_last = latency
+                self.stats.latency_max = max(self.stats.latency_max, latency)
+                self.stats.latency_sum += latency
+                self.stats.latency_samples += 1
+        self.latest_feedback = frame
+        self.feedback_time = now
+        return True
+
+    def _unwrap(self, mcu_time_us):
+        if self._mcu_time_last is not None and _clock_wrapped(self._mcu_time_last, mcu_time_us):
+            self._mcu_time_base += 1 << 32
+        self._mcu_time_last = mcu_time_us
+        self.mcu_time = (self._mcu_time_base + mcu_time_us) * 1e-6
+
+    def supply_volts(self, feedback=None):
+        """Heater supply voltage (V) of a feedback frame (default the latest); needs hello."""
+        feedback = feedback or self.latest_feedback
+        if feedback is None or self.hello is None:
+            return math.nan
+        return self.hello.supply_volts(feedback.supply_counts)
