@@ -1,0 +1,406 @@
+"""The bag writer: rosbag2 MCAP files of raw CDR messages, safe against a crash (`core.bag`).
+
+Crash safety: every chunk is committed to the file in one ``pwrite`` together with a valid
+provisional end (DataEnd, a Footer without summary, the magic), which the next commit
+overwrites. After a SIGKILL the file therefore ends like a complete, unindexed MCAP and any
+reader gets every committed chunk; a chunk is committed when it reaches ``chunk_size`` or
+when its first message is ``chunk_interval`` old, so a crash loses at most that much.
+``metadata.yaml`` is rewritten (atomically) when a topic or a file is added and after commits,
+so rosbags can open the directory of a killed recorder too.
+"""
+
+from dataclasses import dataclass
+import math
+import os
+import pathlib
+import time
+
+from mcap.exceptions import McapError
+from mcap.writer import Writer
+import yaml
+
+from bowden_servo_ros.core.bag_format import (
+    bag_os_error, COMPRESSIONS, LIBRARY, MESSAGE_ENCODING, MESSAGE_OVERHEAD, METADATA_PERIOD,
+    NS_PER_S, PROFILE, PROVISIONAL_END, qos_profiles_to_yaml, ROS_DISTRO, ROSBAG2_VERSION,
+    SCHEMA_ENCODING,
+)
+from bowden_servo_ros.core.errors import BagError, ParameterError
+
+
+@dataclass(frozen=True)
+class BagWriterConfig:
+    """How a bag is written.
+
+    chunk_size: uncompressed bytes that close a chunk; chunk_interval: the longest time (s) a
+    chunk stays in memory, the most a crash can lose; compression: 'none', 'zstd' or 'lz4'
+    (per chunk, inside the MCAP, as rosbag2's storage presets do); max_file_size (bytes) and
+    max_file_duration (s of log time): start a new file past either, 0 = never.
+    """
+
+    chunk_size: int = 1024 * 1024
+    chunk_interval: float = 1.0
+    compression: str = 'zstd'
+    max_file_size: int = 0
+    max_file_duration: float = 0.0
+
+    def __post_init__(self):
+        if self.compression not in COMPRESSIONS:
+            raise ParameterError('compression', self.compression,
+                                 f'must be one of {sorted(COMPRESSIONS)}')
+        if not 1024 <= self.chunk_size <= 2 ** 30:
+            raise ParameterError('chunk_size', self.chunk_size, 'must be in [1 KiB, 1 GiB]')
+        if not (math.isfinite(self.chunk_interval) and 0.01 <= self.chunk_interval <= 3600):
+            raise ParameterError('chunk_interval', self.chunk_interval,
+                                 'must be in [0.01, 3600] s')
+        if self.max_file_size and self.max_file_size < 4096:
+            raise ParameterError('max_file_size', self.max_file_size,
+                                 'must be 0 (no split) or at least 4096 bytes')
+        if self.max_file_size < 0:
+            raise ParameterError('max_file_size', self.max_file_size, 'must not be negative')
+        if not (math.isfinite(self.max_file_duration) and self.max_file_duration >= 0):
+            raise ParameterError('max_file_duration', self.max_file_duration,
+                                 'must be 0 (no split) or positive')
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """A topic to record.
+
+    name: fully qualified; type: 'pkg/msg/Type'; offered_qos_profiles: QosProfile of each
+    publisher; type_hash: RIHS01 ('' if unknown); definition: ros2msg text ('' if unknown).
+    """
+
+    name: str
+    type: str
+    offered_qos_profiles: tuple = ()
+    type_hash: str = ''
+    definition: str = ''
+
+
+class _CommittedFile:
+    """The stream under an mcap Writer: writes gather in memory and reach the file in commits.
+
+    Each commit is one pwrite of the gathered bytes followed by the provisional end, at the
+    offset where the previous provisional end began, so the file on disk always ends like a
+    valid MCAP.
+    """
+
+    def __init__(self, path):
+        self.path = path
+        try:
+            self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except OSError as error:
+            raise bag_os_error('create', path, error) from None
+        self.committed = 0
+        self._buffer = bytearray()
+
+    # The stream interface mcap's Writer uses.
+    def write(self, data):
+        self._buffer += data
+        return len(data)
+
+    def tell(self):
+        return self.committed + len(self._buffer)
+
+    def flush(self):
+        pass
+
+    def commit(self, final=False):
+        """Write what has gathered (and, unless ``final``, the provisional end)."""
+        data = self._buffer + (b'' if final else PROVISIONAL_END)
+        try:
+            view = memoryview(data)
+            offset = self.committed
+            while view:
+                n = os.pwrite(self._fd, view, offset)
+                view = view[n:]
+                offset += n
+            if final:
+                os.ftruncate(self._fd, self.committed + len(self._buffer))
+                os.fsync(self._fd)
+        except OSError as error:
+            self._restore()
+            raise bag_os_error('write', self.path, error) from None
+        self.committed += len(self._buffer)
+        self._buffer = bytearray()
+
+    def _restore(self):
+        # A failed (or partial) write may have torn the end: put back the last good one.
+        try:
+            os.ftruncate(self._fd, self.committed)
+            os.pwrite(self._fd, PROVISIONAL_END, self.committed)
+        except OSError:
+            pass
+
+    def close(self):
+        try:
+            os.close(self._fd)
+        except OSError:
+            pass
+
+
+class _BagFile:
+    """One MCAP file of a bag with its schemas, channels and counts."""
+
+    def __init__(self, path, config):
+        self.path = path
+        self.stream = _CommittedFile(path)
+        # The writer never closes a chunk itself: BagWriter decides, so that every closed
+        # chunk is committed at once.
+        self.writer = Writer(self.stream, chunk_size=2 ** 62,
+                             compression=COMPRESSIONS[config.compression])
+        self.writer.start(profile=PROFILE, library=LIBRARY)
+        self.schemas = {}
+        self.channels = {}
+        self.message_count = 0
+        self.start_ns = None
+        self.end_ns = None
+        self.stream.commit()
+
+    def add_topic(self, index, topic):
+        schema = self.schemas.get(topic.type)
+        if schema is None:
+            encoding = SCHEMA_ENCODING if topic.definition else ''
+            schema = self.writer.register_schema(topic.type, encoding,
+                                                 topic.definition.encode())
+            self.schemas[topic.type] = schema
+        metadata = {'offered_qos_profiles': qos_profiles_to_yaml(topic.offered_qos_profiles)}
+        if topic.type_hash:
+            metadata['topic_type_hash'] = topic.type_hash
+        self.channels[index] = self.writer.register_channel(topic.name, MESSAGE_ENCODING,
+                                                            schema, metadata)
+
+
+class BagWriter:
+    """Writes a rosbag2 bag directory of MCAP files from raw CDR messages.
+
+    ``add_topic`` returns the topic's index for ``write``; call ``poll`` at least every few
+    tens of ms (``flush_deadline`` says by when) so chunks are committed on time; ``close``
+    finishes the file (summary, indexes) and metadata.yaml. Every failure to create or write a
+    file raises BagError with the path and the reason; the writer then refuses more messages.
+    """
+
+    def __init__(self, directory, config=None, clock=time.monotonic):
+        self.config = config or BagWriterConfig()
+        self.directory = pathlib.Path(directory)
+        self._clock = clock
+        try:
+            occupied = self.directory.exists() and any(self.directory.iterdir())
+            if not occupied:
+                self.directory.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise bag_os_error('create bag', self.directory, error) from None
+        if occupied:
+            raise BagError(f'cannot create bag {self.directory}: it exists and is not empty')
+        self.topics = []
+        self.counts = []
+        self.files = []
+        self.message_count = 0
+        self.start_ns = None
+        self.end_ns = None
+        self._file = None
+        self._failed = None
+        self._pending_bytes = 0
+        self._chunk_started = None
+        self._split_due = False
+        self._metadata_due = False
+        self._metadata_time = -math.inf
+        self._open_file()
+
+    @property
+    def path(self):
+        """The file being written."""
+        return self._file.path if self._file else None
+
+    @property
+    def closed(self):
+        return self._file is None
+
+    @property
+    def failed(self):
+        """The BagError that stopped the writer, or None."""
+        return self._failed
+
+    def add_topic(self, topic):
+        """Register a topic (TopicInfo); returns its index for `write`."""
+        self._check()
+        index = len(self.topics)
+        self.topics.append(topic)
+        self.counts.append(0)
+        self._guard(self._file.add_topic, index, topic)
+        self._write_metadata()
+        return index
+
+    def write(self, topic, log_time_ns, data, publish_time_ns=None):
+        """Add one message of topic index ``topic``: CDR bytes received at ``log_time_ns``."""
+        self._check()
+        f = self._file
+        cfg = self.config
+        if self._split_due or (cfg.max_file_duration and f.start_ns is not None
+                               and log_time_ns - f.start_ns
+                               >= cfg.max_file_duration * NS_PER_S):
+            self.split()
+            f = self._file
+        self._guard(f.writer.add_message, f.channels[topic], log_time_ns, data,
+                    log_time_ns if publish_time_ns is None else publish_time_ns)
+        self.counts[topic] += 1
+        self.message_count += 1
+        f.message_count += 1
+        if f.start_ns is None or log_time_ns < f.start_ns:
+            f.start_ns = log_time_ns
+        if f.end_ns is None or log_time_ns > f.end_ns:
+            f.end_ns = log_time_ns
+        if self.start_ns is None or log_time_ns < self.start_ns:
+            self.start_ns = log_time_ns
+        if self.end_ns is None or log_time_ns > self.end_ns:
+            self.end_ns = log_time_ns
+        self._pending_bytes += len(data) + MESSAGE_OVERHEAD
+        if self._chunk_started is None:
+            self._chunk_started = self._clock()
+        if self._pending_bytes >= cfg.chunk_size:
+            self._commit_chunk()
+
+    def flush_deadline(self):
+        """Clock time by which `poll` must run to keep the chunk_interval promise, or None."""
+        if self._chunk_started is None:
+            return None
+        return self._chunk_started + self.config.chunk_interval
+
+    def poll(self, now=None):
+        """Commit the open chunk if it is chunk_interval old; refresh metadata.yaml."""
+        if self._file is None or self._failed:
+            return
+        now = self._clock() if now is None else now
+        if self._chunk_started is not None and now >= self.flush_deadline():
+            self._commit_chunk()
+        # Counts only: topics and files reach metadata.yaml as soon as they are added.
+        if self._metadata_due and now - self._metadata_time >= METADATA_PERIOD:
+            self._write_metadata()
+
+    def flush(self):
+        """Commit the open chunk now."""
+        self._check()
+        if self._chunk_started is not None:
+            self._commit_chunk()
+
+    def split(self):
+        """Finish the current file and continue in a new one."""
+        self._check()
+        self._finish_file()
+        self._open_file()
+
+    def close(self):
+        """Finish the file and metadata.yaml.
+
+        Raises BagError if that fails; the data committed so far stays readable.
+        """
+        if self._file is None:
+            return
+        try:
+            if self._failed:
+                raise self._failed
+            self._finish_file()
+        finally:
+            if self._file is not None:
+                self._file.stream.close()
+                self._file = None
+
+    def _check(self):
+        if self._failed:
+            raise self._failed
+        if self._file is None:
+            raise BagError(f'bag {self.directory} is closed')
+
+    def _guard(self, fn, *args):
+        try:
+            return fn(*args)
+        except BagError as error:
+            self._failed = error
+            raise
+        except (OSError, McapError) as error:
+            self._failed = bag_os_error('write', self.path, error)
+            raise self._failed from None
+
+    def _commit_chunk(self):
+        f = self._file
+        self._guard(f.writer.flush)
+        self._guard(f.stream.commit)
+        self._pending_bytes = 0
+        self._chunk_started = None
+        self._metadata_due = True
+        if self.config.max_file_size and f.stream.committed >= self.config.max_file_size:
+            self._split_due = True
+
+    def _open_file(self):
+        name = f'{self.directory.name}_{len(self.files)}.mcap'
+        try:
+            f = _BagFile(self.directory / name, self.config)
+        except BagError as error:
+            self._failed = error
+            raise
+        except (OSError, McapError) as error:
+            self._failed = bag_os_error('write', self.directory / name, error)
+            raise self._failed from None
+        self._file = f
+        self.files.append(f)
+        self._split_due = False
+        for index, topic in enumerate(self.topics):
+            self._guard(f.add_topic, index, topic)
+        self._write_metadata()
+
+    def _finish_file(self):
+        f = self._file
+        self._guard(f.writer.add_metadata, 'rosbag2',
+                    {'serialized_metadata': yaml.safe_dump(
+                        self._metadata()['rosbag2_bagfile_information'], sort_keys=False)})
+        self._guard(f.writer.finish)
+        self._guard(f.stream.commit, True)
+        f.stream.close()
+        self._file = None
+        self._pending_bytes = 0
+        self._chunk_started = None
+        self._write_metadata()
+
+    def _metadata(self):
+        def span(start, end):
+            if start is None:
+                return {'nanoseconds_since_epoch': 0}, {'nanoseconds': 0}
+            return {'nanoseconds_since_epoch': start}, {'nanoseconds': end - start}
+
+        start, duration = span(self.start_ns, self.end_ns)
+        files = []
+        for f in self.files:
+            f_start, f_duration = span(f.start_ns, f.end_ns)
+            files.append({'path': f.path.name, 'starting_time': f_start,
+                          'duration': f_duration, 'message_count': f.message_count})
+        topics = [{'topic_metadata': {
+            'name': t.name, 'type': t.type, 'serialization_format': MESSAGE_ENCODING,
+            'offered_qos_profiles': [p.to_dict() for p in t.offered_qos_profiles],
+            'type_description_hash': t.type_hash}, 'message_count': count}
+            for t, count in zip(self.topics, self.counts)]
+        return {'rosbag2_bagfile_information': {
+            'version': ROSBAG2_VERSION,
+            'storage_identifier': 'mcap',
+            'duration': duration,
+            'starting_time': start,
+            'message_count': self.message_count,
+            'topics_with_message_count': topics,
+            'compression_format': '',
+            'compression_mode': '',
+            'relative_file_paths': [f.path.name for f in self.files],
+            'files': files,
+            'custom_data': {},
+            'ros_distro': ROS_DISTRO,
+        }}
+
+    def _write_metadata(self):
+        path = self.directory / 'metadata.yaml'
+        temporary = self.directory / '.metadata.yaml.tmp'
+        try:
+            temporary.write_text(yaml.safe_dump(self._metadata(), sort_keys=False))
+            os.replace(temporary, path)
+        except OSError as error:
+            self._failed = bag_os_error('write', path, error)
+            raise self._failed from None
+        self._metadata_due = False
+        self._metadata_time = self._clock()
