@@ -6,13 +6,7 @@ after a line of ``=`` and ``MSG: pkg/Type``), ``cdr`` channels whose metadata ho
 QoS profiles (rosbag2 v9 YAML) and the type hash, chunks, a statistics record, and a
 ``metadata.yaml`` (version 9) beside the files of the bag directory.
 
-Crash safety: every chunk is committed to the file in one ``pwrite`` together with a valid
-provisional end (DataEnd, a Footer without summary, the magic), which the next commit
-overwrites. After a SIGKILL the file therefore ends like a complete, unindexed MCAP and any
-reader gets every committed chunk; a chunk is committed when it reaches ``chunk_size`` or
-when its first message is ``chunk_interval`` old, so a crash loses at most that much.
-``metadata.yaml`` is rewritten (atomically) when a topic or a file is added and after commits,
-so rosbags can open the directory of a killed recorder too.
+The writer is crash-safe: after a SIGKILL every committed chunk still reads (`bag_writer`).
 
 Times are integer nanoseconds (log time = receive time) unless a name says otherwise.
 """
