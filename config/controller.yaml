@@ -18,8 +18,7 @@ controller:
     start_enabled: true              # else duty 0 until ~/enable (std_srvs/SetBool) true
     gains:
       rate_loop_gain: 1.0            # Gamma on the LPV peak-gain snapshot, (0, 4]
-      sliding_bandwidth: 0.0         # 1/s, alpha near the target; 0 -> LPV design (32.9)
-      reaching_bandwidth: 0.0        # 1/s, slope beyond the knee; 0 -> LPV design (132)
+      sliding_bandwidth: 0.0         # 1/s, alpha; 0 -> LPV design (12.5 for the tube)
       fast_root: 0.0                 # 1/s, gamma; 0 -> LPV design (100)
       observer_bandwidth: 0.0        # rad/s; 0 -> a quarter of the slowest mechanical pole
       dead_zone: -1.0                # rad; < 0 -> one ADC count or 3 noise sd

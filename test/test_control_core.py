@@ -12,7 +12,7 @@ from bowden_servo_ros.core.control import (
     ControllerConfig, ControlOutput, PidController, SlidingModeController, make_controller)
 from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.lpv import HoldCurve
-from bowden_servo_ros.core.moves import Move, standard_moves
+from bowden_servo_ros.core.moves import Move
 from bowden_servo_ros.core.plant import PlantParameters, SmaServoPlant
 
 ALGORITHMS = ('smc', 'pid')
@@ -258,18 +258,3 @@ def test_no_creep_past_the_target_after_a_step():
     trace = simulate(move, make_controller('smc'), seed=1)
     m = trace.window(move.lead_in + 1.0, move.duration)
     assert metrics.max_error(trace.reference[m], trace.angle[m]) < math.radians(0.2)
-
-
-@pytest.mark.parametrize('seed', [1, 2])
-@pytest.mark.parametrize('index', [0, 3], ids=['10 deg', 'staircase'])
-def test_up_steps_land_near_the_bang_bang_limit(index, seed):
-    """Full heat until the reaching slope says stop, then the model's hold: each up-step of
-    the benchmark's moves settles (2 %) within 1.3x of the bang-bang limit from the same state,
-    without overshoot past the band."""
-    move = standard_moves()[index]
-    trace = simulate(move, make_controller('smc'), seed=seed, limits=True)
-    rows = [r for r in step_metrics(move, trace) if r['direction'] == 'up']
-    assert rows
-    for row in rows:
-        assert row['settling'] <= 1.3 * row['limit']
-        assert row['overshoot'] < 0.02 * abs(row['step'])

@@ -61,8 +61,6 @@ SPECS = [
                   'LPV peak-gain snapshot', '1', 0.01, 4.0),
     ParameterSpec('gains.sliding_bandwidth', 0.0, 'alpha, sliding bandwidth; 0 = from the LPV '
                   'design (lpv_table)', '1/s', 0.0, 100.0),
-    ParameterSpec('gains.reaching_bandwidth', 0.0, 'Slope of the sliding surface beyond its '
-                  'knee; 0 = from the LPV design (1 / stop delay)', '1/s', 0.0, 1000.0),
     ParameterSpec('gains.fast_root', 0.0, 'gamma, fast root of the sliding surface; 0 = from '
                   'the LPV design', '1/s', 0.0, 1000.0),
     ParameterSpec('gains.observer_bandwidth', 0.0, 'Poles of the rate observer; 0 = from the '
@@ -107,7 +105,6 @@ class ControllerNodeConfig:
             control_rate_hz=v['control_rate'], duty_max=v['duty_max'],
             rate_loop_gain=gains['rate_loop_gain'],
             sliding_bandwidth_rad_s=gains['sliding_bandwidth'],
-            reaching_bandwidth_rad_s=gains['reaching_bandwidth'],
             fast_root_rad_s=gains['fast_root'],
             observer_bandwidth_rad_s=gains['observer_bandwidth'],
             dead_zone_rad=gains['dead_zone'], reversal_dead_zone_rad=gains['reversal_dead_zone'],
