@@ -12,7 +12,7 @@ from bowden_servo_ros.core.control import (
     ControllerConfig, ControlOutput, PidController, SlidingModeController, make_controller)
 from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.lpv import HoldCurve
-from bowden_servo_ros.core.moves import Move
+from bowden_servo_ros.core.moves import CommandStream, Move
 from bowden_servo_ros.core.plant import PlantParameters, SmaServoPlant
 
 ALGORITHMS = ('smc', 'pid')
@@ -258,3 +258,33 @@ def test_no_creep_past_the_target_after_a_step():
     trace = simulate(move, make_controller('smc'), seed=1)
     m = trace.window(move.lead_in + 1.0, move.duration)
     assert metrics.max_error(trace.reference[m], trace.angle[m]) < math.radians(0.2)
+
+
+def test_the_commanded_stretch_is_first_to_last_command():
+    assert list(metrics.commanded([1, 5, 9, 12], [4, 10, 7])) == [False, True, True, False]
+    assert list(metrics.commanded([1, 2], [])) == [True, True]
+
+
+def test_a_command_stream_stamps_each_command_and_sends_it_ahead():
+    move = Move('two steps', 0.1, ((0.2, 0.3),), lead_in=0.1)
+    stream = CommandStream(move, start=0.0, t0=1.0, period=0.1, lead=0.05)
+
+    def drain(now):
+        out = []
+        while (command := stream.due(now)) is not None:
+            out.append(command)
+        return out
+
+    # Before t0 - lead, only early copies of command 0, one per period from the start.
+    assert drain(0.0) == [(1.0, 0.1)]
+    assert drain(0.05) == []
+    assert drain(0.25) == [(1.0, 0.1), (1.0, 0.1)]
+    # Then each command once, lead s before its stamp; references follow the move.
+    assert drain(0.95) == [(1.0, 0.1)]
+    assert drain(1.06) == [(pytest.approx(1.1), 0.3)]
+    assert not stream.finished(1.06)
+    sent = drain(5.0)
+    assert [round(s, 6) for s, _ in sent] == [1.2, 1.3]
+    assert stream.count == 4 and stream.finished(1.3) and not stream.finished(1.29)
+    with pytest.raises(ParameterError):
+        CommandStream(move, start=1.0, t0=0.5, period=0.1, lead=0.0)

@@ -80,3 +80,16 @@ def limit_cycle_amplitude(times, angle, window=3.0):
     """Peak-to-peak (rad) of ``angle`` over the last ``window`` seconds of a hold."""
     t, a = _arrays(times, angle)
     return float(np.ptp(a[t >= t[-1] - window]))
+
+
+def commanded(stamps, command_stamps):
+    """Mask of ``stamps`` inside the commanded stretch: first to last of ``command_stamps``.
+
+    Before the first command the servo idles and after the last it holds for as long as the
+    recording went on; scoring either would make whole-run figures depend on when the
+    recording started or stopped. All True when there are no commands. Any one time unit.
+    """
+    s = np.asarray(stamps)
+    if len(command_stamps) == 0:
+        return np.ones(s.shape, dtype=bool)
+    return (s >= min(command_stamps)) & (s <= max(command_stamps))

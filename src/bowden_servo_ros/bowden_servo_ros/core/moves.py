@@ -95,3 +95,37 @@ def sine_move(frequency, amplitude=_deg(20.0), cycles=3.0, lead_in=10.0):
     """A sine about 0 for the bandwidth sweep."""
     return Move(f'sine {frequency:.3g} Hz', 0.0, amplitude=amplitude, frequency=frequency,
                 cycles=cycles, lead_in=lead_in)
+
+
+class CommandStream:
+    """A `Move` as stamped joint commands, for a robot-like sender (times in s).
+
+    Command ``k`` carries ``move.reference(k * period)`` and the stamp ``t0 + k * period``, and
+    is due ``lead`` s before its stamp: the controller applies a command at its stamp, so the
+    run does not depend on how fast the messages travel. Command 0 is also due once per
+    ``period`` from ``start`` until then: a receiver that matches a moment after the sender
+    gets it in time for ``t0`` whichever copy it sees first.
+    """
+
+    def __init__(self, move, start, t0, period, lead):
+        if not (period > 0.0 and lead >= 0.0 and t0 >= start):
+            raise ParameterError('period', period, 'needs period > 0, lead >= 0, t0 >= start')
+        self.move, self.start, self.t0, self.period, self.lead = move, start, t0, period, lead
+        self.count = int(math.floor(move.duration / period)) + 1
+        self._sent = 0        # commands sent at their due time
+        self._repeats = 0     # early copies of command 0
+
+    def due(self, now):
+        """The ``(stamp s, reference rad)`` to send at ``now``, or None; call until None."""
+        k = self._sent
+        if k < self.count and now >= self.t0 + k * self.period - self.lead:
+            self._sent += 1
+        elif k == 0 and now >= self.start + self._repeats * self.period:
+            self._repeats += 1
+        else:
+            return None
+        return self.t0 + k * self.period, self.move.reference(k * self.period + 1e-9)
+
+    def finished(self, now):
+        """Every command sent and the last one's stamp reached."""
+        return self._sent == self.count and now >= self.t0 + (self.count - 1) * self.period

@@ -17,6 +17,7 @@ from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ControllerState, PlantTruth
 
+from bowden_servo_ros.core import metrics
 from bowden_servo_ros.core.bag import BagReader
 from bowden_servo_ros.core.errors import BowdenServoError
 from bowden_servo_ros.ros.conversions import time_to_ns
@@ -26,17 +27,14 @@ from bowden_servo_ros.tools.analysis import format_figures, run_figures, step_fi
 def read_run(bag, namespace='', progress=False):
     """ControllerState and PlantTruth messages of ``namespace`` in the bag, in time order.
 
-    When the bag holds ``<ns>/joint_command``, only the commanded stretch counts, from the
-    first command to the last (by their stamps, or their times in the bag when unstamped):
-    before it the servo idles, after
-    it the controller holds the last command for as long as the recording went on, and either
-    would make whole-run figures depend on when the recording was started or stopped.
+    When the bag holds ``<ns>/joint_command``, only the commanded stretch counts
+    (`metrics.commanded`), judged by the commands' stamps, or their times in the bag when
+    unstamped.
     """
     ns = namespace.rstrip('/')
     command_topic = f'{ns}/joint_command'
     wanted = {f'{ns}/controller/state': ControllerState, f'{ns}/simulator/truth': PlantTruth}
-    control, truth = [], []
-    first_command = last_command = None
+    control, truth, command_stamps = [], [], []
     with BagReader(bag) as reader:
         total = sum(t.message_count for t in reader.topics if t.name in wanted)
         bar = None
@@ -45,10 +43,8 @@ def read_run(bag, namespace='', progress=False):
             bar = tqdm(total=total, unit='msg', desc=pathlib.Path(bag).name, file=sys.stderr)
         for m in reader.messages(topics=[*wanted, command_topic]):
             if m.topic == command_topic:
-                t = time_to_ns(deserialize_message(m.data, JointState).header.stamp) \
-                    or m.log_time
-                first_command = t if first_command is None else min(first_command, t)
-                last_command = t if last_command is None else max(last_command, t)
+                command_stamps.append(time_to_ns(
+                    deserialize_message(m.data, JointState).header.stamp) or m.log_time)
                 continue
             msg = deserialize_message(m.data, wanted[m.topic])
             (control if wanted[m.topic] is ControllerState else truth).append(msg)
@@ -56,12 +52,11 @@ def read_run(bag, namespace='', progress=False):
                 bar.update(1)
         if bar is not None:
             bar.close()
-    if first_command is not None:
-        def commanded(msg):
-            return first_command <= time_to_ns(msg.header.stamp) <= last_command
-        control = [c for c in control if commanded(c)]
-        truth = [t for t in truth if commanded(t)]
-    return control, truth
+
+    def in_stretch(messages):
+        keep = metrics.commanded([time_to_ns(m.header.stamp) for m in messages], command_stamps)
+        return [m for m, k in zip(messages, keep) if k]
+    return in_stretch(control), in_stretch(truth)
 
 
 def main(argv=None):

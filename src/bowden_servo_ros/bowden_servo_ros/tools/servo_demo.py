@@ -25,7 +25,7 @@ from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ControllerState, PlantTruth
 
-from bowden_servo_ros.core.moves import Move
+from bowden_servo_ros.core.moves import CommandStream, Move
 from bowden_servo_ros.ros.conversions import time_from_ns, time_to_seconds
 from bowden_servo_ros.tools.analyse_bag import read_run
 from bowden_servo_ros.tools.analysis import format_figures, run_figures, step_figures, Trace
@@ -34,7 +34,7 @@ from bowden_servo_ros.tools.plots import plot_run
 PACKAGE = 'bowden_servo_ros'
 JOINT = 'servo_joint'
 COMMAND_PERIOD = 0.05   # s between joint commands, as a robot's 20 Hz motion loop would send
-COMMAND_LEAD = 0.1      # s that each command is sent ahead of its stamp
+COMMAND_LEAD = 0.1      # s that each command is sent ahead of its stamp (core.moves)
 START_WAIT = 2.0        # wall s from the servo being up to the first command's stamp
 
 
@@ -180,36 +180,28 @@ def drive(node, args, move):
         rclpy.spin_once(node, timeout_sec=0.05)
     run.close()
     clock = node.get_clock()
-    # Command k is stamped t0 + k * COMMAND_PERIOD and sent COMMAND_LEAD ahead: the controller
-    # applies it at its stamp (core.command_schedule), so on sim time in lockstep the run, and
-    # any replay of its bag, does not depend on how fast the messages travel. Command 0 is
-    # repeated from now until then: the controller (or the recorder) may match a moment after
-    # the publisher has, and whichever copy it gets first holds the lead-in to start at t0.
     start = clock.now().nanoseconds * 1e-9
-    t0 = start + max(START_WAIT * args.time_scale, COMMAND_LEAD)
-    repeated = 0
+    commands = CommandStream(move, start, start + max(START_WAIT * args.time_scale, COMMAND_LEAD),
+                             COMMAND_PERIOD, COMMAND_LEAD)
     progress = None
     if not args.no_progress and sys.stderr.isatty():
         from tqdm import tqdm
         progress = tqdm(total=round(move.duration), unit='s', desc=move.name, file=sys.stderr)
-    count = int(math.floor(move.duration / COMMAND_PERIOD)) + 1
-    k = 0
     shown = 0
     while True:
         now = clock.now().nanoseconds * 1e-9
-        send = k < count and now >= t0 + k * COMMAND_PERIOD - COMMAND_LEAD
-        if send or (k == 0 and now >= start + repeated * COMMAND_PERIOD):
-            msg = JointState(name=[JOINT], position=[move.reference(k * COMMAND_PERIOD + 1e-9)])
-            msg.header.stamp = time_from_ns(int(round((t0 + k * COMMAND_PERIOD) * 1e9)))
+        command = commands.due(now)
+        if command is not None:
+            stamp, reference = command
+            msg = JointState(name=[JOINT], position=[reference])
+            msg.header.stamp = time_from_ns(int(round(stamp * 1e9)))
             pub.publish(msg)
-            k += send
-            repeated += not send
             continue
-        if k == count and now >= t0 + (count - 1) * COMMAND_PERIOD:
+        if commands.finished(now):
             break
-        if progress is not None and int(now - t0) > shown:
-            progress.update(int(now - t0) - shown)
-            shown = int(now - t0)
+        if progress is not None and int(now - commands.t0) > shown:
+            progress.update(int(now - commands.t0) - shown)
+            shown = int(now - commands.t0)
         rclpy.spin_once(node, timeout_sec=0.005)
     if progress is not None:
         progress.close()
