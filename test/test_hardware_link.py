@@ -15,10 +15,9 @@ from hypothesis import given, settings, strategies as st
 import pytest
 
 from bowden_servo_ros.core.errors import CommandError, ParameterError
-from bowden_servo_ros.core.hardware_link import (
-    Calibration, HardwareLink, HardwareLinkConfig, LinkNotReadyError, LinkState,
-    NotCalibratedError,
-)
+from bowden_servo_ros.core.calibration import Calibration, NotCalibratedError
+from bowden_servo_ros.core.hardware_link import HardwareLink, HardwareLinkConfig, LinkNotReadyError
+from bowden_servo_ros.core.link_health import LinkState
 from bowden_servo_ros.core.mcu_emulator import McuEmulator
 from bowden_servo_ros.core.plant import PotentiometerParameters
 from bowden_servo_ros.core.protocol import (
@@ -506,7 +505,7 @@ def test_close_turns_the_heater_off_first(rig):
 
 
 def test_diagnostics_assessment(rig):
-    from bowden_servo_ros.core.hardware_link import assess
+    from bowden_servo_ros.core.link_health import assess
     rig.start()
     hardware = rig.link()
     rig.recorder.wait(lambda s: True)

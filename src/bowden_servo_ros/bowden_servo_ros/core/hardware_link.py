@@ -28,14 +28,15 @@ Times are float seconds of ``clock`` (time.monotonic by default); duties are fra
 import collections
 import contextlib
 from dataclasses import dataclass
-import enum
 import math
 import os
 import select
 import threading
 import time
 
+from bowden_servo_ros.core.calibration import Calibration, NotCalibratedError
 from bowden_servo_ros.core.errors import LinkError, ParameterError, ProtocolError
+from bowden_servo_ros.core.link_health import fault_names, LinkHealth, LinkState
 from bowden_servo_ros.core.mcu_link import McuLink
 from bowden_servo_ros.core.protocol import (
     ADC_FULL_SCALE, AckResult, BAUD_RATE, DEFAULT_FEEDBACK_RATE_HZ, duty_to_counts, FaultFlags,
@@ -59,16 +60,6 @@ _WATCHDOG = int(FaultFlags.WATCHDOG_TRIPPED)
 _LINK_LOST = int(FaultFlags.LINK_LOST)
 
 
-class NotCalibratedError(ParameterError):
-    """The potentiometer calibration is missing: the heater must not be enabled."""
-
-    def __init__(self, calibration):
-        super().__init__('calibration.counts_per_radian', calibration.counts_per_radian,
-                         'the servo is not calibrated, so the heater stays disabled: set '
-                         'calibration.zero_counts, counts_per_radian and direction (see the '
-                         'calibration procedure)')
-
-
 class LinkNotReadyError(LinkError):
     """A call needs a session with the MCU and there is none (the link is reconnecting)."""
 
@@ -77,87 +68,6 @@ class LinkNotReadyError(LinkError):
         self.state = state
         super().__init__(f'serial link {port} has no session with the MCU (state '
                          f'{state.value}): the heater cannot be enabled now')
-
-
-def fault_names(flags):
-    """Return the names of the FaultFlags bits set in ``flags``, e.g. ``['POT_OPEN']``."""
-    return [flag.name for flag in FaultFlags if flag and flags & flag]
-
-
-@dataclass(frozen=True)
-class Calibration:
-    """Potentiometer counts to joint angle: ``angle = direction (counts - zero_counts) / gain``.
-
-    ``counts_per_radian`` (the gain) 0 means not calibrated: angles are NaN and the heater
-    cannot be enabled.
-
-    Procedure, once per servo (after assembly, or after the potentiometer was remounted):
-
-    1. Start the node with ``calibration.counts_per_radian:=0.0`` and configure it (it will
-       not activate, so the heater stays off); watch ``potentiometer_counts`` on
-       ``servo/state``.
-    2. Cold stop: with the heater off the antagonist band holds the rocker at its -45 deg
-       stop. Note the mean counts over a second: ``c_low``.
-    3. Hot stop: turn the horn by hand to the +45 deg stop and hold it there (no heating is
-       needed); note ``c_high``. If the stops of your build are not at -45/+45 deg, measure
-       their angles with a protractor.
-    4. ``Calibration.from_stops(c_low, c_high[, angle_low, angle_high])`` computes the three
-       values: gain = ``|c_high - c_low| / (angle_high - angle_low)``, direction = the sign
-       of ``c_high - c_low``, zero_counts = ``c_low - direction gain angle_low`` (the mean of
-       the two for symmetric stops).
-    5. Put them in the node's YAML, restart (or set them while the node is inactive),
-       activate, and check that joint_states reads -0.785 and +0.785 rad at the stops.
-    """
-
-    zero_counts: float = ADC_FULL_SCALE / 2.0
-    counts_per_radian: float = 0.0
-    direction: int = 1
-
-    def __post_init__(self):
-        if not (math.isfinite(self.zero_counts) and 0.0 <= self.zero_counts <= ADC_FULL_SCALE):
-            raise ParameterError('zero_counts', self.zero_counts,
-                                 f'must be in [0, {ADC_FULL_SCALE}] counts')
-        if not (math.isfinite(self.counts_per_radian) and self.counts_per_radian >= 0.0):
-            raise ParameterError('counts_per_radian', self.counts_per_radian,
-                                 'must be > 0 counts/rad, or 0 for not calibrated')
-        if self.direction not in (1, -1):
-            raise ParameterError('direction', self.direction, 'must be +1 or -1')
-
-    @property
-    def is_calibrated(self):
-        return self.counts_per_radian > 0.0
-
-    def angle(self, counts):
-        """Return the joint angle in rad of a potentiometer reading; NaN if not calibrated."""
-        if not self.counts_per_radian > 0.0:
-            return math.nan
-        return self.direction * (counts - self.zero_counts) / self.counts_per_radian
-
-    def counts(self, angle):
-        """Return the potentiometer reading expected at a joint angle in rad, as a float."""
-        return self.zero_counts + self.direction * angle * self.counts_per_radian
-
-    @classmethod
-    def from_stops(cls, counts_low, counts_high, angle_low=-math.pi / 4, angle_high=math.pi / 4):
-        """Calibrate from the counts read at two known angles (rad), e.g. the hard stops."""
-        if not angle_high > angle_low:
-            raise ParameterError('angle_high', angle_high, f'must exceed angle_low={angle_low}')
-        span = counts_high - counts_low
-        if not abs(span) >= 1.0:
-            raise ParameterError('counts_high', counts_high,
-                                 f'must differ from counts_low={counts_low}: did the rocker '
-                                 'move between the stops?')
-        direction = 1 if span > 0 else -1
-        gain = abs(span) / (angle_high - angle_low)
-        return cls(zero_counts=counts_low - direction * gain * angle_low,
-                   counts_per_radian=gain, direction=direction)
-
-    @classmethod
-    def from_potentiometer(cls, params):
-        """Return the exact calibration of a modelled `plant.PotentiometerParameters`."""
-        return cls(zero_counts=float(params.counts_at_zero),
-                   counts_per_radian=params.nominal_counts_per_radian * (1.0 + params.gain_error),
-                   direction=params.direction)
 
 
 @dataclass(frozen=True)
@@ -219,17 +129,6 @@ class HardwareLinkConfig:
             pot_shorted_above=self.pot_shorted_above)
 
 
-class LinkState(enum.Enum):
-    """Where the link stands."""
-
-    CLOSED = 'closed'                      # not opened, or closed
-    WAITING_FOR_PORT = 'waiting for port'  # the port failed; reopening with backoff
-    HANDSHAKING = 'handshaking'            # port open, no session (HELLO, SET_CONFIG)
-    CONNECTED = 'connected'                # session up, heater disabled
-    ENABLED = 'enabled'                    # session up, heater enabled at the MCU
-    FAILED = 'failed'                      # the reader thread stopped on an unexpected error
-
-
 @dataclass(frozen=True)
 class ServoSample:
     """One FEEDBACK frame as the node publishes it (or the loss of the link)."""
@@ -247,64 +146,6 @@ class ServoSample:
     thermal_load: float      # fraction of the MCU's thermal budget used, 1 = spent
     feedback: Feedback = None  # the frame; None for the LINK_LOST sample
     pot_full_scale: int = ADC_FULL_SCALE
-
-
-@dataclass(frozen=True)
-class LinkHealth:
-    """A snapshot of the link's health, for diagnostics."""
-
-    state: LinkState
-    port: str
-    firmware: str            # e.g. 'bsv-fw 2.0'; '' before the first handshake
-    frame_rate: float        # Hz, FEEDBACK frames received over the last second
-    feedback_frames: int
-    lost_frames: int         # gaps in the MCU's sequence numbers
-    crc_errors: int
-    framing_errors: int
-    format_errors: int
-    mcu_rx_errors: int       # bad frames the MCU counted (wraps at 256)
-    sessions: int            # handshakes completed
-    reconnects: int          # sessions started again after a loss
-    link_losses: int         # feedback timeouts
-    port_failures: int       # the port failed (unplugged) and was reopened later
-    mcu_resets: int
-    watchdog_trips: int      # WATCHDOG_TRIPPED seen latched
-    command_timeouts: int    # heater commands went stale while heating was allowed
-    commands: int            # heater commands received
-    command_age: float       # s since the last heater command (inf: none yet)
-    latency_last: float      # s, SET_DUTY sent -> first FEEDBACK echoing its seq
-    latency_median: float    # s, over the last LATENCY_WINDOW samples
-    latency_p99: float       # s
-    latency_max: float       # s
-    latency_samples: int
-    thermal_load: float      # fraction of the budget
-    fault_flags: int         # latest MCU faults
-    duty_applied: float
-    duty_commanded: float
-    supply_voltage: float    # V
-    position: float          # rad
-    heating_allowed: bool    # `enable` was called and not undone
-    heater_enabled: bool     # heating allowed now (see ServoSample)
-    last_error: str
-
-
-def assess(health, config):
-    """Return the diagnostics level ('ok', 'warn' or 'error') and message of a `LinkHealth`."""
-    faults = health.fault_flags & ~int(FaultFlags.DUTY_CAPPED)
-    if health.state in (LinkState.WAITING_FOR_PORT, LinkState.HANDSHAKING, LinkState.FAILED):
-        return 'error', f'link {health.state.value}: heater off'
-    if faults:
-        return 'error', 'MCU faults: ' + ', '.join(fault_names(faults)) + ': heater off'
-    if not config.calibration.is_calibrated:
-        return 'warn', 'not calibrated: will not activate'
-    if not config.position_min <= health.position <= config.position_max:
-        return 'warn', (f'angle {health.position:.3f} rad outside the limits: check the '
-                        'calibration')
-    if health.fault_flags & FaultFlags.DUTY_CAPPED:
-        return 'warn', 'duty capped at the MCU duty_max'
-    if health.heating_allowed and health.command_age > config.command_timeout:
-        return 'ok', f'link {health.state.value}, no fresh heater command: heater off'
-    return 'ok', f'link {health.state.value}'
 
 
 def _percentile(values, q):

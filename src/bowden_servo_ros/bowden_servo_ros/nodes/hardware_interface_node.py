@@ -24,8 +24,9 @@ from sensor_msgs.msg import JointState
 from bowden_servo_msgs.msg import HeaterCommand, ServoState
 
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
-from bowden_servo_ros.core.hardware_link import assess, Calibration, fault_names, \
-    HardwareLink, HardwareLinkConfig
+from bowden_servo_ros.core.calibration import Calibration
+from bowden_servo_ros.core.hardware_link import HardwareLink, HardwareLinkConfig
+from bowden_servo_ros.core.link_health import assess, fault_names
 from bowden_servo_ros.core.plant import PotentiometerParameters
 from bowden_servo_ros.core.protocol import ADC_FULL_SCALE, BAUD_RATE
 from bowden_servo_ros.ros import conversions

@@ -154,8 +154,8 @@ def servo_sample_to_ros(joint_name, stamp_ns, sample):
 
 
 def link_health_values(health):
-    """Return a `core.hardware_link.LinkHealth` as DiagnosticStatus values, units in keys."""
-    from bowden_servo_ros.core.hardware_link import fault_names
+    """Return a `core.link_health.LinkHealth` as DiagnosticStatus values, units in keys."""
+    from bowden_servo_ros.core.link_health import fault_names
     ms = 1e3
     return {
         'link state': health.state.value,

@@ -3,8 +3,9 @@
     analyse_bag BAG [--namespace NS] [--output DIR] [--no-progress]
 
 Reads ``<ns>/controller/state`` and, when the bag holds the simulator's ground truth,
-``<ns>/simulator/truth``, over the stretch ``<ns>/joint_command`` was sent; prints the figures of each step (settling, overshoot, steady-state
-error, chattering, energy) and of the whole run, and writes ``<bag name>.png``.
+``<ns>/simulator/truth``, over the stretch ``<ns>/joint_command`` was sent; prints the
+figures of each step (settling, overshoot, steady-state error, chattering, energy) and of the
+whole run, and writes ``<bag name>.png``.
 """
 
 import argparse
