@@ -2,8 +2,9 @@
 
 A ROS-free codec in the style of mcap's records: each frame is a frozen dataclass with symmetric
 `encode` / `decode`, opcodes are an `IntEnum`, and the CRC is computed on encode and checked on
-decode. It works on bytes, so the tests need no port; `core.mcu_link.McuLink` puts it on a
-byte stream (a pyserial port or anything with ``read``/``write``/``in_waiting``).
+decode (the byte layer, CRC and COBS, is `core.framing`). It works on bytes, so the tests
+need no port; `core.mcu_link.McuLink` puts it on a byte stream (a pyserial port or anything
+with ``read``/``write``/``in_waiting``).
 
 On the wire a frame is ``COBS(opcode u8 | seq u16 | body | crc16 u16) 0x00``: all integers are
 little-endian, the CRC is CRC-16/CCITT-FALSE over opcode, seq and body, and COBS guarantees that
@@ -24,6 +25,7 @@ import struct
 from typing import ClassVar
 
 from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError, ProtocolError
+from bowden_servo_ros.core.framing import cobs_decode, cobs_encode, crc16, FramingError
 
 PROTOCOL_VERSION = 2
 BAUD_RATE = 250000                # bit/s, 8N1; exact on a 16 MHz AVR (UBRR 7 with U2X)
@@ -114,14 +116,6 @@ class AckResult(enum.IntEnum):
 # Errors (each builds its own message)
 
 
-class FramingError(ProtocolError):
-    """Bytes between two delimiters are not a valid COBS frame of a plausible size."""
-
-    def __init__(self, reason):
-        self.reason = reason
-        super().__init__(f'framing error: {reason}')
-
-
 class CrcError(ProtocolError):
     """The CRC of a frame does not match its content."""
 
@@ -177,76 +171,6 @@ class LinkTimeoutError(LinkError):
         self.what = what
         self.timeout = timeout
         super().__init__(f'serial link {port}: no {what} within {timeout:.3g} s')
-
-
-# --------------------------------------------------------------------------------------------
-# CRC and COBS
-
-
-def _crc_table():
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
-def crc16(data, crc=0xFFFF):
-    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no xor-out)."""
-    for byte in data:
-        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[((crc >> 8) ^ byte) & 0xFF]
-    return crc
-
-
-def cobs_encode(data):
-    """Consistent-overhead byte stuffing: the result has no 0x00 (delimiter not included)."""
-    out = bytearray()
-    block = bytearray()
-    full = False   # the last block closed was a full one (254 bytes, code 255)
-    for byte in data:
-        full = False
-        if byte == 0:
-            out.append(len(block) + 1)
-            out += block
-            block.clear()
-        else:
-            block.append(byte)
-            if len(block) == 254:
-                out.append(255)
-                out += block
-                block.clear()
-                full = True
-    if not full:   # canonical COBS: no empty block after a full one at the end
-        out.append(len(block) + 1)
-        out += block
-    return bytes(out)
-
-
-def cobs_decode(data):
-    """Invert `cobs_encode`; raise `FramingError` on a malformed block."""
-    out = bytearray()
-    i, n = 0, len(data)
-    while i < n:
-        code = data[i]
-        if code == 0:
-            raise FramingError('0x00 inside a frame')
-        end = i + code
-        if end > n:
-            raise FramingError(f'block of {code - 1} bytes runs past the end of the frame')
-        block = data[i + 1:end]
-        if 0 in block:
-            raise FramingError('0x00 inside a frame')
-        out += block
-        i = end
-        # A 255 code is a full block without an implied zero; the last block has none either.
-        if code != 255 and i < n:
-            out.append(0)
-    return bytes(out)
 
 
 # --------------------------------------------------------------------------------------------
