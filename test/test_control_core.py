@@ -288,3 +288,22 @@ def test_a_command_stream_stamps_each_command_and_sends_it_ahead():
     assert stream.count == 4 and stream.finished(1.3) and not stream.finished(1.29)
     with pytest.raises(ParameterError):
         CommandStream(move, start=1.0, t0=0.5, period=0.1, lead=0.0)
+
+
+@pytest.mark.parametrize('delay', [0, 2])
+def test_a_command_delay_holds_each_duty_back_that_many_periods(delay):
+    """The transport stand-in of `simulate`: the plant gets duty k - delay, heater off before."""
+    ctl = make_controller('smc')
+    outputs = []
+    update = ctl.update
+
+    def recorded(*args):
+        out = update(*args)
+        outputs.append(out.duty)
+        return out
+
+    ctl.update = recorded
+    move = Move('10 deg', 0.0, ((0.5, math.radians(10.0)),), lead_in=0.5)
+    trace = simulate(move, ctl, seed=1, command_delay=delay)
+    assert len(outputs) == len(trace.duty) and max(outputs) > 0.0
+    assert list(trace.duty) == pytest.approx([0.0] * delay + outputs[:len(outputs) - delay])

@@ -6,7 +6,8 @@ to the bang-bang limit from the same plant state), overshoot, steady-state error
 angle, RMS and max tracking error, duty total variation per second, heating energy. Then the
 closed-loop bandwidth (the paper's 70 % swing measure) and robustness on perturbed plants.
 
-Usage: ``bench_control.py [--quick] [--plants N] [--seed S] [--alpha A] [--observer W]``.
+Usage: ``bench_control.py [--quick] [--plants N] [--seed S] [--alpha A] [--observer W]
+[--delay N]`` (N control periods of transport between a measurement and its duty).
 """
 
 import argparse
@@ -28,6 +29,14 @@ from bowden_servo_ros.core.plant import PlantParameters  # noqa: E402
 RATED_TORQUE = 49e-3          # N m, the paper's output torque with no antagonist
 OPEN_LOOP_PAPER = 0.10        # Hz, the paper's open-loop 70 % figure for the tube
 DEG = math.degrees
+
+
+COMMAND_DELAY = [0]   # control periods of transport (--delay); a list so main can set it
+
+
+def run(move, controller, **options):
+    """`simulate` with the transport delay of this run."""
+    return simulate(move, controller, command_delay=COMMAND_DELAY[0], **options)
 
 
 def _fmt(value, digits=2):
@@ -81,7 +90,7 @@ def bench_moves(cfg, seed):
         names = ('smc', 'pid') if move.is_sine else ('smc', 'pid', 'bangbang')
         for name in names:
             ctl = 'bangbang' if name == 'bangbang' else make_controller(name, cfg)
-            trace = simulate(move, ctl, seed=seed, limits=(name != 'bangbang'
+            trace = run(move, ctl, seed=seed, limits=(name != 'bangbang'
                                                            and not move.is_sine))
             fig = move_figures(move, trace)
             results[(move.name, name)] = fig
@@ -126,7 +135,7 @@ def check_goals(results):
 
 def swing_ratio(cfg, name, frequency, seed):
     move = sine_move(frequency, cycles=4.0)
-    trace = simulate(move, make_controller(name, cfg), seed=seed)
+    trace = run(move, make_controller(name, cfg), seed=seed)
     t0 = move.duration - 2.0 / frequency
     m = trace.window(t0, move.duration)
     return metrics.swing_ratio(trace.angle[m], trace.reference[m])
@@ -196,8 +205,8 @@ ROBUST_SINE = sine_move(0.1, cycles=2.0)
 
 def robust_run(cfg, name, params, seed):
     """RMS (deg) over steps + sine, worst hold peak-to-peak and steady error (deg)."""
-    steps = simulate(ROBUST_STEPS, make_controller(name, cfg), params=params, seed=seed)
-    sine = simulate(ROBUST_SINE, make_controller(name, cfg), params=params, seed=seed)
+    steps = run(ROBUST_STEPS, make_controller(name, cfg), params=params, seed=seed)
+    sine = run(ROBUST_SINE, make_controller(name, cfg), params=params, seed=seed)
     sq, n = 0.0, 0
     for move, trace in ((ROBUST_STEPS, steps), (ROBUST_SINE, sine)):
         m = trace.window(move.lead_in, move.duration)
@@ -255,8 +264,13 @@ def main(argv=None):
                         help='sliding bandwidth, 1/s (0: the LPV design)')
     parser.add_argument('--observer', type=float, default=0.0,
                         help='observer bandwidth, rad/s (0: the LPV design)')
+    parser.add_argument('--delay', type=int, default=0,
+                        help='control periods of transport between a measurement and its duty')
     args = parser.parse_args(argv)
     plants = args.plants or (8 if args.quick else 30)
+    if args.delay < 0:
+        parser.error('--delay must be >= 0 control periods')
+    COMMAND_DELAY[0] = args.delay
     start = time.monotonic()
     cfg = ControllerConfig(sliding_bandwidth_rad_s=args.alpha,
                            observer_bandwidth_rad_s=args.observer)

@@ -5,6 +5,7 @@ Shared by the tests and the benchmark. ``controller`` is anything with the contr
 re-planned at each step of the reference).
 """
 
+import collections
 import copy
 from dataclasses import dataclass
 import math
@@ -50,8 +51,13 @@ def _limit_settling(plant, target, previous, duration, duty_max, plant_dt, contr
 
 
 def simulate(move, controller, params=None, pot_params=None, seed=0, control_rate_hz=200.0,
-             plant_dt=1e-3, limits=False, duty_max=1.0, plant=None):
-    """Run ``move`` on a fresh plant (or ``plant``); return a `Trace`."""
+             plant_dt=1e-3, limits=False, duty_max=1.0, plant=None, command_delay=0):
+    """Run ``move`` on a fresh plant (or ``plant``); return a `Trace`.
+
+    ``command_delay``: control periods between a measurement and the plant getting the duty
+    computed from it (0: at once, as the design assumes); the heater is off meanwhile. It
+    stands for the transport of a real loop (the ROS graph, the serial link).
+    """
     params = params or PlantParameters()
     pot_params = pot_params or PotentiometerParameters()
     plant = plant or SmaServoPlant(params)
@@ -70,6 +76,7 @@ def simulate(move, controller, params=None, pot_params=None, seed=0, control_rat
     out = {k: np.empty(n_control) for k in ('t', 'r', 'a', 'm', 'd', 'p')}
     limit_list = []
     duty = 0.0
+    in_flight = collections.deque([0.0] * command_delay)
     for k in range(n_control):
         t = k * period
         reference = move.reference(t + 1e-9)
@@ -82,7 +89,9 @@ def simulate(move, controller, params=None, pot_params=None, seed=0, control_rat
             if bang:
                 runner = BangBangRunner(plan_move(plant, seg[3], duty_max, plant_dt))
         if not bang:
-            duty = controller.update(t, measured, reference, params.supply_voltage).duty
+            in_flight.append(controller.update(t, measured, reference,
+                                               params.supply_voltage).duty)
+            duty = in_flight.popleft()
         out['t'][k], out['r'][k], out['a'][k], out['m'][k] = t, reference, plant.angle, measured
         energy = 0.0
         duties = 0.0
