@@ -18,7 +18,8 @@ controller:
     start_enabled: true              # else duty 0 until ~/enable (std_srvs/SetBool) true
     gains:
       rate_loop_gain: 1.0            # Gamma on the LPV peak-gain snapshot, (0, 4]
-      sliding_bandwidth: 0.0         # 1/s, alpha; 0 -> LPV design (12.5 for the tube)
+      sliding_bandwidth: 0.0         # 1/s, alpha near the target; 0 -> LPV design (32.9)
+      reaching_bandwidth: 0.0        # 1/s, slope beyond the knee; 0 -> LPV design (132)
       fast_root: 0.0                 # 1/s, gamma; 0 -> LPV design (100)
       observer_bandwidth: 0.0        # rad/s; 0 -> a quarter of the slowest mechanical pole
       dead_zone: -1.0                # rad; < 0 -> one ADC count or 3 noise sd
@@ -27,6 +28,8 @@ controller:
       pid_kp: 0.0                    # W/rad; 0 -> SIMC design (pid only)
       pid_ti: 0.0                    # s; 0 -> SIMC design
       pid_td: 0.0                    # s; 0 -> SIMC design
+    assumed_latency: 0.005           # s of transport in the loop until servo/state reports
+                                     # its command_latency (the surface is scheduled on it)
     max_update_gap: 0.5              # s: a longer gap restarts the law bumplessly
     min_supply_voltage: 1.0          # V: below it the heater cannot work, duty 0
     diagnostics_period: 1.0          # s

@@ -9,10 +9,11 @@ from bowden_servo_ros.core import metrics
 from bowden_servo_ros.core.bangbang import plan_move
 from bowden_servo_ros.core.closed_loop import simulate, step_metrics
 from bowden_servo_ros.core.control import (
-    ControllerConfig, ControlOutput, PidController, SlidingModeController, make_controller)
+    ControllerConfig, ControlOutput, LatencyEstimate, PidController, SlidingModeController,
+    make_controller)
 from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.lpv import HoldCurve
-from bowden_servo_ros.core.moves import CommandStream, Move
+from bowden_servo_ros.core.moves import CommandStream, Move, standard_moves
 from bowden_servo_ros.core.plant import PlantParameters, SmaServoPlant
 
 ALGORITHMS = ('smc', 'pid')
@@ -307,3 +308,52 @@ def test_a_command_delay_holds_each_duty_back_that_many_periods(delay):
     trace = simulate(move, ctl, seed=1, command_delay=delay)
     assert len(outputs) == len(trace.duty) and max(outputs) > 0.0
     assert list(trace.duty) == pytest.approx([0.0] * delay + outputs[:len(outputs) - delay])
+
+
+def test_the_latency_estimate_rises_at_once_and_falls_slowly():
+    est = LatencyEstimate(0.005, release_s=10.0)
+    assert est.add(math.nan, 0.0) == 0.005, 'the prior until a sample'
+    assert est.add(0.001, 0.0) == 0.001, 'the first sample replaces the prior'
+    assert est.add(0.02, 1.0) == 0.02, 'larger: at once'
+    assert est.add(0.0, 11.0) == pytest.approx(0.02 * math.exp(-1.0))
+    assert est.add(-1.0, 12.0) == pytest.approx(0.02 * math.exp(-1.0)), 'negative ignored'
+
+
+def test_the_sliding_surface_is_scheduled_on_the_loop_latency():
+    """More transport, gentler slopes (the stop delay grows); configured slopes stay."""
+    ctl = make_controller('smc', ControllerConfig(assumed_latency_s=0.0))
+    alpha, reaching = ctl.alpha, ctl.reaching
+    assert (alpha, reaching) == pytest.approx(ctl.design.surface_slopes(0.0))
+    ctl.observe_latency(0.0, 0.0)
+    ctl.observe_latency(0.01, 0.1)
+    assert (ctl.alpha, ctl.reaching) == pytest.approx(ctl.design.surface_slopes(0.01))
+    assert ctl.alpha < alpha and ctl.reaching < reaching
+    fixed = make_controller('smc', ControllerConfig(sliding_bandwidth_rad_s=20.0))
+    fixed.observe_latency(0.05, 0.0)
+    assert fixed.alpha == 20.0 and fixed.reaching >= 20.0
+
+
+@pytest.mark.parametrize('seed', [1, 2])
+@pytest.mark.parametrize('index', [0, 3], ids=['10 deg', 'staircase'])
+def test_up_steps_land_near_the_bang_bang_limit(index, seed):
+    """Full heat until the reaching slope says stop, then the model's hold: each up-step of
+    the benchmark's moves settles (2 %) within 1.3x of the bang-bang limit from the same state,
+    without overshoot past the band."""
+    move = standard_moves()[index]
+    trace = simulate(move, make_controller('smc'), seed=seed, limits=True)
+    rows = [r for r in step_metrics(move, trace) if r['direction'] == 'up']
+    assert rows
+    for row in rows:
+        assert row['settling'] <= 1.3 * row['limit']
+        assert row['overshoot'] < 0.02 * abs(row['step'])
+
+
+@pytest.mark.parametrize('delay', [1, 2])
+def test_a_slower_loop_costs_time_not_stability(delay):
+    """With one or two periods of transport, known to the controller, steps still settle
+    without an overshoot of a degree (the surface designed for no delay overshot and hunted)."""
+    move = standard_moves()[0]
+    trace = simulate(move, make_controller('smc'), seed=1, limits=True, command_delay=delay)
+    for row in step_metrics(move, trace):
+        assert math.isfinite(row['settling']) and row['settling'] <= 2.0 * row['limit']
+        assert row['overshoot'] < math.radians(1.0)

@@ -58,7 +58,11 @@ class Graph:
 
     def _drive(self):
         if self.duty is not None:
-            self.heater.publish(HeaterCommand(duty=self.duty))
+            # Answering the latest joint_states, as a controller does (source_stamp).
+            command = HeaterCommand(duty=self.duty)
+            if self.joints:
+                command.source_stamp = self.joints[-1].header.stamp
+            self.heater.publish(command)
             self.last_sent = time.monotonic()
 
     def ready(self, proc, timeout=30):
@@ -170,6 +174,9 @@ def test_lifecycle_heats_only_while_active(ros, process, tmp_path):
     assert float(values['feedback rate (Hz)']) == pytest.approx(200, abs=15)
     assert float(values['round-trip latency median (ms)']) < 10.0
     assert values['CRC errors'] == '0' and values['calibrated'] == 'True'
+    # The loop latency of the commands: the graph's share plus the serial link's (3.6 ms).
+    latency = g.states[-1][1].command_latency
+    assert 0.0036 < latency < 0.1, latency
     # The command stream stops: the host's timeout turns the heater off.
     g.duty = None
     t, state = g.wait_state(lambda m: m.duty_applied == 0.0, since=g.last_sent)

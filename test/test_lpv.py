@@ -118,9 +118,16 @@ def test_linearisation_at_zero_duty_has_no_electrical_feedback():
 def test_design_is_consistent(params):
     d = design_controller(params, 200.0)
     assert d.fast_root >= d.sliding_bandwidth > 0.0
-    assert d.sliding_bandwidth * d.loop_delay <= 0.25 + 1e-12
+    assert d.sliding_bandwidth * d.stop_delay <= 0.25 + 1e-12
+    assert d.reaching_bandwidth * d.stop_delay == pytest.approx(1.0)
+    assert d.reaching_bandwidth > d.sliding_bandwidth
+    # from the knee's rate a stop lands inside the reversal dead zone
+    assert d.sliding_bandwidth * d.knee * d.stop_delay < d.reversal_dead_zone
+    assert d.knee > d.reversal_dead_zone
     assert d.observer_bandwidth <= 0.5 / d.control_period
     assert d.observer_bandwidth < d.slowest_mechanical_pole
+    assert d.observer_bandwidth < d.fast_observer_bandwidth <= math.pi / d.control_period
+    assert d.stop_delay < d.loop_delay
     assert d.sliding_bandwidth > 10.0 * abs(d.slowest_thermal_pole)
     assert d.reversal_dead_zone > d.dead_zone > 0.0
     assert d.gain * d.peak_rate_gain == pytest.approx(d.rate_loop_gain)

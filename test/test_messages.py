@@ -19,7 +19,8 @@ def filled_messages():
     state = ServoState(joint_name='elbow', potentiometer_counts=3071,
                        potentiometer_full_scale=4095, position=-0.5, duty_applied=0.25,
                        duty_commanded=0.75, supply_voltage=9.5, heater_enabled=True,
-                       fault_flags=ServoState.FAULT_DUTY_CAPPED | ServoState.FAULT_LINK_LOST)
+                       fault_flags=ServoState.FAULT_DUTY_CAPPED | ServoState.FAULT_LINK_LOST,
+                       command_latency=0.0035)
     state.header.stamp = stamp
     control = ControllerState(joint_name='elbow', algorithm='smc',
                               mode=ControllerState.MODE_HOLDING, reference=0.7, position=0.69,

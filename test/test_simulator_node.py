@@ -103,3 +103,36 @@ def test_an_inconsistent_configuration_fails_at_start_with_the_reason(process):
     sim = start_simulator(process, '-p', 'lockstep:=true')
     assert sim.popen.wait(30) != 0
     assert 'lockstep' in sim.output() and 'needs sim time' in sim.output(), sim.output()
+
+
+def test_servo_state_reports_the_latency_of_the_command_in_effect(ros, process):
+    """command_latency: from the measurement a command answers (source_stamp) to the tick from
+    which the plant runs on it; NaN before any command."""
+    sim = start_simulator(process)
+    node = ros.node('latency_probe')
+    seen = Recorder(node, '/sim_test')
+    pub = node.create_publisher(HeaterCommand, '/sim_test/servo/heater_command', 10)
+    assert ros.spin_until(lambda: len(seen.state) > 3 and pub.get_subscription_count(), 30), \
+        sim.output()
+    assert math.isnan(seen.state[-1].command_latency)
+    lag = {'s': 0.0}
+
+    def answer(msg):   # a controller that answers each joint_states at once, from `lag` back
+        command = HeaterCommand(duty=0.0)
+        ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec - int(lag['s'] * 1e9)
+        command.source_stamp.sec, command.source_stamp.nanosec = divmod(ns, 10**9)
+        pub.publish(command)
+
+    node.create_subscription(JointState, '/sim_test/joint_states', answer,
+                             qos_profile_sensor_data)
+    count = len(seen.state)
+    assert ros.spin_until(lambda: len(seen.state) > count + 100, 30)
+    prompt = [m.command_latency for m in seen.state[count + 5:]]
+    period = 1.0 / 200.0
+    assert min(prompt) == 0.0, 'answered within the tick: runs from the next one, no latency'
+    # Otherwise the difference of two tick stamps: at least about a period.
+    assert all(v == 0.0 or v > 0.5 * period for v in prompt), prompt[:20]
+    lag['s'] = 0.1
+    assert ros.spin_until(lambda: seen.state[-1].command_latency >= 0.1, 10), \
+        [m.command_latency for m in seen.state[-5:]]
+    assert sim.stop() == 0, sim.output()

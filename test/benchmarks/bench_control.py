@@ -275,8 +275,12 @@ def main(argv=None):
     cfg = ControllerConfig(sliding_bandwidth_rad_s=args.alpha,
                            observer_bandwidth_rad_s=args.observer)
     smc = make_controller('smc', cfg)
-    print(f'SMC: alpha {smc.alpha:.2f} 1/s, gamma {smc.gamma:.1f} 1/s, k {smc.gain:.3f} W/(rad/s),'
-          f' observer {smc.observer_bandwidth:.1f} rad/s; PID: Kp {smc.design.pid_kp:.1f} W/rad, '
+    alpha, reaching = smc.design.surface_slopes(COMMAND_DELAY[0] * smc.design.control_period)
+    print(f'SMC: alpha {args.alpha or alpha:.2f} 1/s, reaching {reaching:.1f} 1/s beyond '
+          f'{math.degrees(smc.knee):.2f} deg (at {COMMAND_DELAY[0]} periods of latency), gamma '
+          f'{smc.gamma:.1f} 1/s, k {smc.gain:.3f} W/(rad/s), observer '
+          f'{smc.observer_bandwidth:.1f} rad/s (fast {smc.fast_observer.bandwidth:.0f}); '
+          f'PID: Kp {smc.design.pid_kp:.1f} W/rad, '
           f'Ti {smc.design.pid_ti:.3f} s, Td {smc.design.pid_td:.4f} s\n')
     results = bench_moves(cfg, args.seed)
     check_goals(results)

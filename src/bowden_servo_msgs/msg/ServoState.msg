@@ -41,3 +41,9 @@ bool heater_enabled
 
 # Bitwise OR of the FAULT_* constants above.
 uint32 fault_flags
+
+# Loop latency of the heater command in effect, s: from the measurement it was computed from
+# (its source_stamp) to the moment it reached the heater, as this servo measured it. NaN if
+# unknown (no heater command yet, or one without a source_stamp). The controller schedules
+# its sliding surface on it.
+float64 command_latency

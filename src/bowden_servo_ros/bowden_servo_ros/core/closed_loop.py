@@ -55,8 +55,9 @@ def simulate(move, controller, params=None, pot_params=None, seed=0, control_rat
     """Run ``move`` on a fresh plant (or ``plant``); return a `Trace`.
 
     ``command_delay``: control periods between a measurement and the plant getting the duty
-    computed from it (0: at once, as the design assumes); the heater is off meanwhile. It
-    stands for the transport of a real loop (the ROS graph, the serial link).
+    computed from it (0: at once); the heater is off meanwhile. It stands for the transport of
+    a real loop (the ROS graph, the serial link), and the controller is told of it as a servo
+    tells it in ServoState.command_latency.
     """
     params = params or PlantParameters()
     pot_params = pot_params or PotentiometerParameters()
@@ -89,6 +90,8 @@ def simulate(move, controller, params=None, pot_params=None, seed=0, control_rat
             if bang:
                 runner = BangBangRunner(plan_move(plant, seg[3], duty_max, plant_dt))
         if not bang:
+            # The loop measures its transport, as the servo does in ServoState.
+            controller.observe_latency(command_delay * period, t)
             in_flight.append(controller.update(t, measured, reference,
                                                params.supply_voltage).duty)
             duty = in_flight.popleft()

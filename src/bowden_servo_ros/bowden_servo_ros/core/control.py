@@ -31,6 +31,18 @@ power), started from the model's hold power (bumpless) and clamped to ``[0, P_ma
 ``K / Phi = Gamma / b_max`` comes from the LPV peak gain, so the loop is stable on the stiffest
 snapshot; on softer ones the fast root slows and ``alpha`` stays.
 
+The surface has a knee (`lpv.design_controller` gives the numbers): the error term is
+``alpha e`` within ``knee`` (three reversal dead zones) of the target and rises with the
+steeper reaching slope (1 / stop delay) beyond it. Inside the transformation the wire stops as
+soon as the heating drops to the hold power, so only the stop delay (half a sample, the
+mechanical pole, the fast observer) carries a move past the instant the law decides to stop:
+the reaching slope keeps full heat until that delay would land the move on the knee, and
+``alpha`` brings it in from there. On reaching the surface the equivalent control, wound up on
+the approach, restarts from the model's hold power on the branch of the move, and is not
+integrated past it while the stop lands (see `_reach`). The loop's transport adds to the stop
+delay: `observe_latency` takes it as the servo measures it (ServoState.command_latency) and
+both slopes are scheduled on a cautious estimate of it (`LatencyEstimate`).
+
 Hysteresis-aware integration: the equivalent control is frozen inside a dead zone of about one
 ADC count, and after a stop just past the reference (an overshoot below the reversal dead zone)
 it is not driven the other way: correcting it would mean crossing the whole hysteresis gap and
@@ -45,7 +57,9 @@ the plateau that the gap makes unavoidable on the turn (gated by ``reference_fee
 
 Derivative estimates: an alpha-beta (constant-velocity) observer with both poles at the LPV
 observer bandwidth (a quarter of the slowest mechanical pole), re-discretised for each actual
-time step; its noise gains are computed from the potentiometer's count and noise. The reference
+time step; its noise gains are computed from the potentiometer's count and noise. A second one
+at the mechanical pole gives the estimate while its rate exceeds ten of its noise deviations:
+at speed its noise is small beside the rate, and its lag sets where a stop lands. The reference
 rate is a filtered difference of the reference, zeroed on jumps that no plant could follow (a
 step command has no derivative kick). e'' is reported from a filtered difference of e' only.
 
@@ -60,11 +74,14 @@ from dataclasses import dataclass, field, fields
 import math
 
 from bowden_servo_ros.core.errors import ParameterError
-from bowden_servo_ros.core.lpv import HoldCurve, design_controller, observer_noise
+from bowden_servo_ros.core.lpv import (
+    HoldCurve, KNEE_DEAD_ZONES, design_controller, observer_noise)
 from bowden_servo_ros.core.plant import (
     COOLING, HEATING, PlantParameters, PotentiometerParameters)
 
 ALGORITHMS = ('smc', 'pid')
+FAST_RATE_NOISE_SD = 10.0   # the fast observer's rate is used above this many noise sd
+LATENCY_RELEASE_S = 10.0    # s: after a larger loop latency the estimate falls back this slowly
 
 
 @dataclass(frozen=True)
@@ -78,13 +95,15 @@ class ControllerConfig:
     * ``control_rate_hz``: nominal update rate, Hz (the design's sample period);
     * ``duty_max``: heater duty ceiling, 0..1;
     * ``rate_loop_gain``: Gamma, loop gain of the rate feedback on the LPV peak snapshot;
-    * ``sliding_bandwidth_rad_s``: alpha, 1/s (0: LPV design);
+    * ``sliding_bandwidth_rad_s``: alpha, 1/s, the surface's slope near the target (0: LPV);
+    * ``reaching_bandwidth_rad_s``: the surface's slope beyond the knee, 1/s (0: LPV design);
     * ``fast_root_rad_s``: gamma, 1/s (0: LPV design);
     * ``observer_bandwidth_rad_s``: derivative observer's poles, rad/s (0: LPV design);
     * ``dead_zone_rad``: no integration inside it, rad (< 0: one ADC count or 3 noise sd);
     * ``reversal_dead_zone_rad``: overshoots below it are accepted, rad (< 0: 3 ADC counts);
     * ``reference_feedforward``: use the reference rate in e' and anticipate its turns (SMC);
     * ``max_update_gap_s``: a longer gap between updates resets the controller, s;
+    * ``assumed_latency_s``: the loop's transport latency until one is observed, s;
     * ``min_supply_voltage_v``: below it the heater cannot work: duty 0, integrators held, V;
     * ``pid_kp_w_per_rad``, ``pid_ti_s``, ``pid_td_s``: PID gains (0: LPV/SIMC design).
     """
@@ -95,12 +114,14 @@ class ControllerConfig:
     duty_max: float = 1.0
     rate_loop_gain: float = 1.0
     sliding_bandwidth_rad_s: float = 0.0
+    reaching_bandwidth_rad_s: float = 0.0
     fast_root_rad_s: float = 0.0
     observer_bandwidth_rad_s: float = 0.0
     dead_zone_rad: float = -1.0
     reversal_dead_zone_rad: float = -1.0
     reference_feedforward: bool = True
     max_update_gap_s: float = 0.5
+    assumed_latency_s: float = 0.005
     min_supply_voltage_v: float = 1.0
     pid_kp_w_per_rad: float = 0.0
     pid_ti_s: float = 0.0
@@ -129,7 +150,8 @@ class ControllerConfig:
         if not 0.0 < self.rate_loop_gain <= 4.0:
             raise ParameterError('rate_loop_gain', self.rate_loop_gain,
                                  'must be in (0, 4]: above it the sampled rate loop oscillates')
-        nonnegative = ('sliding_bandwidth_rad_s', 'fast_root_rad_s', 'observer_bandwidth_rad_s',
+        nonnegative = ('sliding_bandwidth_rad_s', 'reaching_bandwidth_rad_s', 'fast_root_rad_s',
+                       'observer_bandwidth_rad_s',
                        'pid_kp_w_per_rad', 'pid_ti_s', 'pid_td_s', 'min_supply_voltage_v')
         for name in nonnegative:
             if getattr(self, name) < 0.0:
@@ -142,6 +164,13 @@ class ControllerConfig:
                 self.fast_root_rad_s < self.sliding_bandwidth_rad_s:
             raise ParameterError('fast_root_rad_s', self.fast_root_rad_s,
                                  'must be >= sliding_bandwidth_rad_s')
+        if self.sliding_bandwidth_rad_s and self.reaching_bandwidth_rad_s and \
+                self.reaching_bandwidth_rad_s < self.sliding_bandwidth_rad_s:
+            raise ParameterError('reaching_bandwidth_rad_s', self.reaching_bandwidth_rad_s,
+                                 'must be >= sliding_bandwidth_rad_s')
+        if not 0.0 <= self.assumed_latency_s <= 1.0:
+            raise ParameterError('assumed_latency_s', self.assumed_latency_s,
+                                 'must be in [0, 1] s')
         if not 0.0 < self.max_update_gap_s <= 10.0:
             raise ParameterError('max_update_gap_s', self.max_update_gap_s,
                                  'must be in (0, 10] s')
@@ -191,6 +220,34 @@ class RateObserver:
         self.rate += (1.0 - p) ** 2 / dt * innovation
 
 
+class LatencyEstimate:
+    """The loop's transport latency (s), read cautiously.
+
+    ``prior`` until the first sample; then a larger sample counts at once and a smaller one
+    only slowly (time constant ``release_s``): one late command makes the next stops careful
+    for a while, and a busy moment does not have to recur to be remembered.
+    """
+
+    __slots__ = ('value', 'release_s', '_time')
+
+    def __init__(self, prior, release_s=LATENCY_RELEASE_S):
+        self.value = float(prior)
+        self.release_s = release_s
+        self._time = None
+
+    def add(self, latency_s, time_s):
+        """Fold in one sample (s) observed at ``time_s``; NaN or negative is ignored."""
+        if not (math.isfinite(latency_s) and latency_s >= 0.0):
+            return self.value
+        if self._time is None or latency_s >= self.value:
+            self.value = float(latency_s)
+        else:
+            dt = max(0.0, time_s - self._time)
+            self.value += (latency_s - self.value) * (1.0 - math.exp(-dt / self.release_s))
+        self._time = float(time_s)
+        return self.value
+
+
 class _Controller:
     """Time handling, estimates and the power-to-duty map shared by both laws."""
 
@@ -216,6 +273,14 @@ class _Controller:
         peak = max(d.peak_rate_gain_duty, 1e-9)
         self.jump_rate = 2.0 * peak
         self.observer = RateObserver(self.observer_bandwidth)
+        # At speed the rate comes from a fast observer: its noise is small beside the rate
+        # there, and its short lag is what lets a stop land where the law decided it.
+        self.fast_observer = RateObserver(max(d.fast_observer_bandwidth,
+                                              self.observer_bandwidth))
+        _, fast_noise = observer_noise(c.potentiometer, self.fast_observer.bandwidth,
+                                       d.control_period)
+        self.fast_rate = FAST_RATE_NOISE_SD * fast_noise
+        self.latency = LatencyEstimate(c.assumed_latency_s)
         self._time = None
         self._last = None
 
@@ -225,6 +290,7 @@ class _Controller:
         """Start afresh from the measured position: no jump in duty, no derivative kick."""
         position = float(position_rad)
         self.observer.reset(position)
+        self.fast_observer.reset(position)
         self._time = float(time_s)
         self._reference = None
         self._reference_rate = 0.0
@@ -235,6 +301,15 @@ class _Controller:
         self._slow_rate = 0.0
         self._last = None
         self._reset_law(position)
+
+    def observe_latency(self, latency_s, time_s):
+        """Take the loop's transport latency (s) as the servo measured it (ServoState)."""
+        before = self.latency.value
+        if self.latency.add(latency_s, time_s) != before:
+            self._latency_changed()
+
+    def _latency_changed(self):
+        """The PID's SIMC tuning carries its own delay margin: nothing to reschedule."""
 
     def update(self, time_s, position_rad, reference_rad, supply_voltage_v):
         """One control step; returns a `ControlOutput`. A backwards time resets first."""
@@ -252,9 +327,12 @@ class _Controller:
             dt = 0.0
         else:
             self.observer.update(position, dt)
+            self.fast_observer.update(position, dt)
         self._time = t
         reference_rate = self._track_reference(reference, dt)
         angle, rate = self.observer.angle, self.observer.rate
+        if abs(self.fast_observer.rate) > self.fast_rate:
+            angle, rate = self.fast_observer.angle, self.fast_observer.rate
         if dt > 0.0:
             self._slow_rate += (1.0 - math.exp(-self.motion_bandwidth * dt)) * (
                 rate - self._slow_rate)
@@ -332,17 +410,27 @@ class SlidingModeController(_Controller):
     def __init__(self, config):
         super().__init__(config)
         d = self.design
-        self.alpha = config.sliding_bandwidth_rad_s or d.sliding_bandwidth
+        self.knee = KNEE_DEAD_ZONES * self.reversal_dead_zone
+        self._latency_changed()
         self.gamma = max(config.fast_root_rad_s or d.fast_root, self.alpha)
         self.gain = d.gain   # K / Phi, W per rad/s
 
+    def _latency_changed(self):
+        """The surface's slopes for the stop delay plus the latency (unless configured)."""
+        alpha, reaching = self.design.surface_slopes(self.latency.value)
+        self.alpha = self.config.sliding_bandwidth_rad_s or alpha
+        self.reaching = max(self.config.reaching_bandwidth_rad_s or reaching, self.alpha)
+
     def describe(self):
-        return (f'alpha {self.alpha:.3g} 1/s, gamma {self.gamma:.3g} 1/s, rate gain '
+        return (f'alpha {self.alpha:.3g} 1/s, reaching {self.reaching:.3g} 1/s beyond '
+                f'{math.degrees(self.knee):.2g} deg, gamma {self.gamma:.3g} 1/s, rate gain '
                 f'{self.gain:.3g} W s/rad, observer {self.observer_bandwidth:.3g} rad/s')
 
     def _reset_law(self, position):
         self._equivalent = self.hold.hold_power(position)
         self._approach = 0       # sign of the move under way (0: holding, centred)
+        self._reached = True     # the move under way has reached the sliding surface
+        self._landing = None     # W: the bound on the equivalent control while a stop lands
         self._reversing = 0      # +1 heating ahead of a bottom, -1 cut ahead of a top
 
     def _centre(self, error, angle):
@@ -358,7 +446,10 @@ class SlidingModeController(_Controller):
         transfer the model does not know shifts both alike.
         """
         if abs(error) > self.reversal_dead_zone:
-            self._approach = 1 if error > 0.0 else -1
+            approach = 1 if error > 0.0 else -1
+            if approach != self._approach or abs(error) > self.knee + self.reversal_dead_zone:
+                self._reached = False
+            self._approach = approach
         elif self._approach and error * self._approach < -self.dead_zone:
             self._equivalent -= self._approach * self.hold.gap_margin(angle)
             self._approach = 0
@@ -387,9 +478,44 @@ class SlidingModeController(_Controller):
             self._reversing = -1 if r1 > 0.0 else 1
         return self._reversing
 
+    def _shaped_error(self, error):
+        """The surface's error term (rad/s): ``alpha e`` inside the knee, the reaching slope
+        beyond it (continuous at the knee)."""
+        size = abs(error)
+        if size <= self.knee:
+            return self.alpha * error
+        return math.copysign(self.alpha * self.knee + self.reaching * (size - self.knee), error)
+
+    def _reach(self, sigma_1, angle):
+        """On reaching the surface, start the equivalent control from the model's hold.
+
+        During the approach the estimate ``v`` has wound up to full heat (or down to none);
+        integrating it back on the surface takes longer than the stop itself, and the wire,
+        which stops as soon as the heating drops to the hold power, would be braked to a halt
+        short of the target. So at the crossing ``v`` is set to the model's hold power on the
+        branch the move is on, and while the stop lands (the angle still moving that way) it is
+        not integrated past that value: the estimate's lag after the sudden stop must not turn
+        the heater off (or full on).
+        """
+        if self._approach and not self._reached and sigma_1 * self._approach < 0.0:
+            self._reached = True
+            self._equivalent = self.hold.hold_power(angle) + \
+                self._approach * self.hold.gap_margin(angle)
+            self._landing = self._equivalent
+
+    def _bound_landing(self):
+        if self._landing is None:
+            return
+        if self._slow_rate * self._approach < self.moving_rate:
+            self._landing = None
+        elif self._approach > 0:
+            self._equivalent = max(self._equivalent, self._landing)
+        else:
+            self._equivalent = min(self._equivalent, self._landing)
+
     def _law(self, error, error_rate, rate, reference, p_max, dt, powered):
         angle = reference - error
-        sigma_1 = error_rate + self.alpha * error
+        sigma_1 = error_rate + self._shaped_error(error)
         # K sat(sigma_1 / Phi) with K = P_max: Phi = P_max / gain
         switching = max(-p_max, min(p_max, self.gain * sigma_1))
         reversing = self._anticipate(error, angle) if self.config.reference_feedforward else 0
@@ -399,11 +525,14 @@ class SlidingModeController(_Controller):
             return power, sliding, True
         if powered:
             self._centre(error, angle)
+            self._reach(sigma_1, angle)
         raw = self._equivalent + switching
         power = max(0.0, min(p_max, raw))
         saturated = raw <= 0.0 or raw >= p_max
         if powered and dt > 0.0 and self._integrate(error, rate):
             self._equivalent += self.gamma * switching * dt
+        if powered:
+            self._bound_landing()
         self._equivalent = max(0.0, min(p_max, self._equivalent)) if powered else \
             self._equivalent
         sliding = sigma_1 + (self._equivalent - self.hold.hold_power(reference)) / self.gain

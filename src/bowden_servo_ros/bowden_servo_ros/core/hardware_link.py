@@ -39,9 +39,9 @@ from bowden_servo_ros.core.errors import LinkError, ParameterError, ProtocolErro
 from bowden_servo_ros.core.link_health import fault_names, LinkHealth, LinkState
 from bowden_servo_ros.core.mcu_link import McuLink
 from bowden_servo_ros.core.protocol import (
-    ADC_FULL_SCALE, AckResult, BAUD_RATE, DEFAULT_FEEDBACK_RATE_HZ, duty_to_counts, FaultFlags,
-    Feedback, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ, LATCHED_FAULTS, LinkDownError,
-    LinkTimeoutError, McuConfig, SetEnable, StatusFlags,
+    ADC_FULL_SCALE, AckResult, BAUD_RATE, BITS_PER_BYTE, DEFAULT_FEEDBACK_RATE_HZ,
+    duty_to_counts, FaultFlags, Feedback, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ,
+    LATCHED_FAULTS, LinkDownError, LinkTimeoutError, McuConfig, SetDuty, SetEnable, StatusFlags,
 )
 
 HANDSHAKE_SLICE = 0.3       # s: one reconnect attempt holds the port this long at most
@@ -322,6 +322,16 @@ class HardwareLink:
         self._command = (float(duty), self.clock() if now is None else now)
         self._commands += 1
         self._wake()
+
+    @property
+    def serial_latency(self):
+        """s the serial link adds between a measurement and the heater, at most.
+
+        A FEEDBACK frame's transit (its first copy), the wait for SET_DUTY's spacing, and
+        SET_DUTY's transit; the host's share (the ROS graph) is the node's to add.
+        """
+        byte_time = BITS_PER_BYTE / self.config.baud
+        return (Feedback.wire_size() + SetDuty.wire_size()) * byte_time + self._min_spacing()
 
     def set_config(self, config):
         """Take a new `HardwareLinkConfig` now; MCU settings are sent again if they changed."""

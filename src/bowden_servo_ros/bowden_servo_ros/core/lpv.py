@@ -37,6 +37,7 @@ DEFAULT_FRACTIONS = (0.02, 0.1, 0.25, 0.5, 0.75, 0.9, 0.98)
 DEFAULT_SLOPE_FRACTIONS = (0.0, 0.25, 0.5, 1.0)
 
 _BRANCH_NAMES = {HEATING: 'heating', COOLING: 'cooling'}
+KNEE_DEAD_ZONES = 3.0   # the sliding surface's knee, in reversal dead zones
 
 
 @dataclass(frozen=True)
@@ -308,9 +309,13 @@ class SlidingDesign:
     rate_loop_gain: float        # Gamma, loop gain of the rate feedback on the peak snapshot
     gain: float                  # k, W per rad/s of sliding variable
     fast_root: float             # gamma, 1/s
-    sliding_bandwidth: float     # alpha, 1/s
+    sliding_bandwidth: float     # alpha, 1/s, the surface's slope near the target
+    reaching_bandwidth: float    # 1/s, the surface's slope beyond the knee
+    knee: float                  # rad, error where the slope changes
     observer_bandwidth: float    # rad/s
+    fast_observer_bandwidth: float  # rad/s, the estimate used at speed
     loop_delay: float            # s, ZOH + mechanics + observer
+    stop_delay: float            # s, ZOH + mechanics + fast observer: where a stop lands
     dead_zone: float             # rad
     reversal_dead_zone: float    # rad
     pid_kp: float                # W/rad
@@ -318,10 +323,21 @@ class SlidingDesign:
     pid_td: float                # s
     reasons: tuple               # text, one line each
 
+    def surface_slopes(self, latency=0.0):
+        """``(alpha, reaching slope)`` in 1/s when the loop adds ``latency`` s of transport to
+        the stop delay (the ROS graph, the serial link): step 6 of `design_controller`."""
+        return surface_slopes(self.stop_delay + latency,
+                              self.fast_root * self.rate_loop_gain / (1.0 + self.rate_loop_gain))
+
     @property
     def boundary_layer(self):
         """Boundary-layer width in rad/s for a switching amplitude of 1 W (Phi = K / k)."""
         return 1.0 / self.gain
+
+
+def surface_slopes(stop_delay, fast_pole):
+    """``(alpha, reaching slope)`` in 1/s for a stop delay in s (see `design_controller`)."""
+    return min(0.25 / stop_delay, fast_pole), 1.0 / stop_delay
 
 
 def potentiometer_count(pot):
@@ -360,14 +376,21 @@ def design_controller(params=None, control_rate_hz=200.0, pot=None, rate_loop_ga
        the quasi-static angle, not the rocker's transient) and at most half the sample rate;
     4. fast root ``gamma`` of the surface: the closed loop's fast pole on the peak snapshot,
        ``gamma Gamma / (1 + Gamma)``, is a quarter of the sample rate;
-    5. sliding bandwidth ``alpha``: four times slower than that fast pole, so the sliding
-       dynamics ``(d/dt + alpha)`` hold for plant gains down to a few times below the peak, and
-       ``alpha`` times the loop delay stays below 1/4 (a stop, which the hysteresis makes
-       instant, lands within a quarter of the remaining error);
-    6. dead zones: one ADC count (or three noise deviations of the estimate); reversal dead
+    5. stop delay: half a sample, the slowest mechanical pole and a fast observer at that pole
+       (at most the Nyquist rate), which gives the rate at speed, where its noise is small
+       beside the rate. Inside the transformation the wire stops as soon as the heating drops
+       to the hold power, so this delay is all that carries a move on past the instant the
+       law decides to stop;
+    6. surface slopes: beyond the knee (three reversal dead zones) the reaching slope is
+       ``1 / stop delay``, so a move at full heat is stopped where the delay lands it on the
+       knee; inside it, ``alpha = 1/4 / stop delay`` (at most the fast pole), so a stop lands
+       within a quarter of the remaining error, and from the knee's rate inside the reversal
+       dead zone. A loop that adds transport (measured online, `SlidingModeController.
+       observe_latency`) adds it to the stop delay: both slopes fall with it;
+    7. dead zones: one ADC count (or three noise deviations of the estimate); reversal dead
        zone three counts plus three noise deviations: an overshoot below it is not worth a trip
        through the hysteresis gap;
-    7. PID (baseline): SIMC rules for an integrating plant ``b_max / s`` with the loop delay,
+    8. PID (baseline): SIMC rules for an integrating plant ``b_max / s`` with the loop delay,
        tight setting (closed-loop time constant = delay; a slower one, e.g. ``1 / alpha``, only
        lets the integral creep through the hysteresis gap and overshoot more), derivative
        ``Td`` (half a sample) on the measurement from the same observer.
@@ -388,15 +411,16 @@ def design_controller(params=None, control_rate_hz=200.0, pot=None, rate_loop_ga
     gain = rate_loop_gain / b_max_power
     closed = rate_loop_gain / (1.0 + rate_loop_gain)
     observer = min(mech / 4.0, 0.5 / period)
+    fast_observer = max(observer, min(mech, math.pi / period))
     fast_root = 0.25 / (period * closed)
-    alpha = closed * fast_root / 4.0
     delay = 0.5 * period + 1.0 / mech + 1.0 / observer
-    if alpha * delay > 0.25:
-        alpha = 0.25 / delay
+    stop_delay = 0.5 * period + 1.0 / mech + 1.0 / fast_observer
+    alpha, reaching = surface_slopes(stop_delay, closed * fast_root)
     count = potentiometer_count(pot)
     noise_angle, noise_rate = observer_noise(pot, observer, period)
     dead_zone = max(count, 3.0 * noise_angle)
     reversal = 3.0 * count + 3.0 * noise_angle   # what the estimate's noise can fake
+    knee = KNEE_DEAD_ZONES * reversal
     pid_kp = 1.0 / (b_max_power * 2.0 * delay)
     pid_ti = 4.0 * 2.0 * delay
     pid_td = 0.5 * period
@@ -413,8 +437,17 @@ def design_controller(params=None, control_rate_hz=200.0, pot=None, rate_loop_ga
         f'angle noise {deg(noise_angle):.3f} deg',
         f'fast root gamma = {fast_root:.1f} 1/s: fast closed-loop pole gamma*Gamma/(1+Gamma) '
         f'= {closed * fast_root:.1f} 1/s, a quarter of the sample rate',
-        f'sliding bandwidth alpha = {alpha:.2f} 1/s: fast pole / 4; loop delay '
-        f'{delay * 1e3:.1f} ms gives alpha*delay = {alpha * delay:.2f} <= 0.25',
+        f'stop delay {stop_delay * 1e3:.1f} ms = half a sample + 1/mechanical pole + '
+        f'1/fast observer ({fast_observer:.0f} rad/s, used above 10 noise sd of its rate)',
+        f'reaching slope {reaching:.0f} 1/s = 1/stop delay beyond the knee '
+        f'{deg(knee):.2f} deg ({KNEE_DEAD_ZONES:g} reversal dead zones): full heat until the '
+        f'delay would carry the move onto the knee',
+        f'sliding bandwidth alpha = {alpha:.2f} 1/s = min(1/4 / stop delay, fast pole): a stop '
+        f'lands within a quarter of the remaining error; from the knee\'s rate '
+        f'{deg(alpha * knee):.0f} deg/s the delay carries '
+        f'{deg(alpha * knee * stop_delay):.2f} deg, inside the reversal dead zone; both '
+        f'slopes for a loop without transport: the controller adds the latency the servo '
+        f'reports (ServoState.command_latency) to the stop delay',
         f'alpha is {alpha / abs(max(thermal)):.0f}x the slowest thermal pole '
         f'{max(thermal):.3f} 1/s: inside the transformation the angle rate is set by the '
         f'heating power (fast) and hysteresis stops the motion when heating stops; the thermal '
@@ -431,6 +464,8 @@ def design_controller(params=None, control_rate_hz=200.0, pot=None, rate_loop_ga
         slowest_thermal_pole=max(thermal), fastest_thermal_pole=min(thermal),
         slowest_mechanical_pole=mech, peak_cooling_rate=cooling,
         rate_loop_gain=rate_loop_gain, gain=gain, fast_root=fast_root, sliding_bandwidth=alpha,
-        observer_bandwidth=observer, loop_delay=delay, dead_zone=dead_zone,
+        reaching_bandwidth=reaching, knee=knee, observer_bandwidth=observer,
+        fast_observer_bandwidth=fast_observer, loop_delay=delay, stop_delay=stop_delay,
+        dead_zone=dead_zone,
         reversal_dead_zone=reversal, pid_kp=pid_kp, pid_ti=pid_ti, pid_td=pid_td,
         reasons=reasons)

@@ -61,6 +61,8 @@ SPECS = [
                   'LPV peak-gain snapshot', '1', 0.01, 4.0),
     ParameterSpec('gains.sliding_bandwidth', 0.0, 'alpha, sliding bandwidth; 0 = from the LPV '
                   'design (lpv_table)', '1/s', 0.0, 100.0),
+    ParameterSpec('gains.reaching_bandwidth', 0.0, 'Slope of the sliding surface beyond its '
+                  'knee; 0 = from the LPV design (1 / stop delay)', '1/s', 0.0, 1000.0),
     ParameterSpec('gains.fast_root', 0.0, 'gamma, fast root of the sliding surface; 0 = from '
                   'the LPV design', '1/s', 0.0, 1000.0),
     ParameterSpec('gains.observer_bandwidth', 0.0, 'Poles of the rate observer; 0 = from the '
@@ -75,6 +77,9 @@ SPECS = [
                   0.0, 1e4),
     ParameterSpec('gains.pid_ti', 0.0, 'PID integral time; 0 = SIMC design', 's', 0.0, 1e3),
     ParameterSpec('gains.pid_td', 0.0, 'PID derivative time; 0 = SIMC design', 's', 0.0, 1e2),
+    ParameterSpec('assumed_latency', 0.005, 'Transport latency of the loop assumed until '
+                  'servo/state reports one (command_latency); the sliding surface is scheduled '
+                  'on it', 's', 0.0, 1.0),
     ParameterSpec('max_update_gap', 0.5, 'A longer gap between measurements restarts the law '
                   'bumplessly', 's', 0.001, 10.0),
     ParameterSpec('min_supply_voltage', 1.0, 'Below it the heater cannot work: duty 0', 'V',
@@ -105,11 +110,13 @@ class ControllerNodeConfig:
             control_rate_hz=v['control_rate'], duty_max=v['duty_max'],
             rate_loop_gain=gains['rate_loop_gain'],
             sliding_bandwidth_rad_s=gains['sliding_bandwidth'],
+            reaching_bandwidth_rad_s=gains['reaching_bandwidth'],
             fast_root_rad_s=gains['fast_root'],
             observer_bandwidth_rad_s=gains['observer_bandwidth'],
             dead_zone_rad=gains['dead_zone'], reversal_dead_zone_rad=gains['reversal_dead_zone'],
             reference_feedforward=gains['reference_feedforward'],
             max_update_gap_s=v['max_update_gap'], min_supply_voltage_v=v['min_supply_voltage'],
+            assumed_latency_s=v['assumed_latency'],
             pid_kp_w_per_rad=gains['pid_kp'], pid_ti_s=gains['pid_ti'], pid_td_s=gains['pid_td'])
         supervisor = SupervisorConfig(
             position_min_rad=v['limits.position_min'], position_max_rad=v['limits.position_max'],
@@ -190,6 +197,7 @@ class ControllerNode(Node):
 
     def _on_servo_state(self, msg):
         self.supply_voltage = msg.supply_voltage
+        self.controller.observe_latency(msg.command_latency, self._now())
 
     def _on_joint_states(self, msg):
         cfg = self.parameters.config
@@ -260,6 +268,7 @@ class ControllerNode(Node):
                 'duty': s.duty if s else 0.0,
                 'saturated': s.saturated if s else False,
                 'supply voltage (V)': self.supply_voltage,
+                'loop latency (s)': self.controller.latency.value,
                 'commands refused': self.refused,
             })]
         self.diagnostics_pub.publish(array)

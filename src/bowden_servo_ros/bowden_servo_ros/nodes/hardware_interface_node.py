@@ -15,6 +15,7 @@ reconnects by itself; the rules are in core/hardware_link.py, with the calibrati
 """
 
 from dataclasses import dataclass
+import math
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
@@ -134,6 +135,7 @@ class HardwareInterfaceNode(LifecycleNode):
         self.heater_sub = subscription(self, HeaterCommand, 'servo/heater_command',
                                        self._on_heater_command, 10)
         self.commands_refused = 0
+        self.command_latency = math.nan   # s, of the latest heater command (ServoState)
         self.get_logger().info(f'hardware interface for joint {cfg.joint_name!r} on '
                                f'{cfg.link.port}: configure to connect')
 
@@ -246,6 +248,10 @@ class HardwareInterfaceNode(LifecycleNode):
         duty, refused = conversions.heater_duty_or_off(msg, self.get_logger())
         self.commands_refused += refused
         hardware.command(duty)
+        source_ns = conversions.time_to_ns(msg.source_stamp)
+        if source_ns:
+            self.command_latency = max(0.0, (self.get_clock().now().nanoseconds - source_ns)
+                                       * 1e-9) + hardware.serial_latency
 
     def _publish_sample(self, sample):
         """From the serial reader thread, once per FEEDBACK frame."""
@@ -257,7 +263,7 @@ class HardwareInterfaceNode(LifecycleNode):
             self.joint_pub.publish(conversions.joint_state_to_ros(
                 cfg.joint_name, stamp_ns, sample.position, sample.velocity))
         self.state_pub.publish(conversions.servo_sample_to_ros(cfg.joint_name, stamp_ns,
-                                                               sample))
+                                                               sample, self.command_latency))
 
     def _on_link_event(self, level, text):
         # Not throttled: the link reports transitions only, never once per frame. One call

@@ -124,6 +124,10 @@ class SimulatorNode(Node):
         self.lockstep = Lockstep(cfg.lockstep_timeout) if cfg.lockstep else None
         self.applied_duty = 0.0
         self.commands_received = 0
+        # A command takes effect from the start of the next tick, the last stamp published.
+        self.published_ns = None
+        self.command_latency = math.nan      # s, of the command in effect (ServoState)
+        self.tick_latency = math.nan         # s, largest of the commands of this tick
         self.commands_refused = 0
 
         self.joint_pub = publisher(self, JointState, 'joint_states', qos_profile_sensor_data)
@@ -155,6 +159,11 @@ class SimulatorNode(Node):
         self.commands_refused += refused
         self.commands_received += 1
         self.guard.command(duty, self.plant.state.time)
+        source_ns = conversions.time_to_ns(msg.source_stamp)
+        if source_ns and self.published_ns is not None:
+            latency = max(0.0, (self.published_ns - source_ns) * 1e-9)
+            self.tick_latency = latency if math.isnan(self.tick_latency) else \
+                max(self.tick_latency, latency)
         if self.lockstep is not None:
             self.lockstep.answered(conversions.time_to_ns(msg.source_stamp))
 
@@ -190,12 +199,16 @@ class SimulatorNode(Node):
         if self.lockstep is not None:
             self.lockstep.published(stamp_ns, time.monotonic())
         stamp = conversions.time_from_ns(stamp_ns)
+        self.published_ns = stamp_ns
+        if not math.isnan(self.tick_latency):
+            self.command_latency, self.tick_latency = self.tick_latency, math.nan
         state = ServoState(joint_name=cfg.joint_name, potentiometer_counts=counts,
                            potentiometer_full_scale=pot.full_scale, position=measured,
                            duty_applied=self.applied_duty,
                            duty_commanded=self.guard.commanded_duty,
                            supply_voltage=cfg.plant.supply_voltage, heater_enabled=True,
-                           fault_flags=self.guard.fault_flags)
+                           fault_flags=self.guard.fault_flags,
+                           command_latency=self.command_latency)
         state.header.stamp = stamp
         self.state_pub.publish(state)
         if self.truth_pub is not None:

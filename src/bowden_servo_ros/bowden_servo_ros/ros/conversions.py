@@ -140,15 +140,18 @@ def _format(value):
     return str(value)
 
 
-def servo_sample_to_ros(joint_name, stamp_ns, sample):
-    """Convert a `core.hardware_link.ServoSample` to bowden_servo_msgs/ServoState."""
+def servo_sample_to_ros(joint_name, stamp_ns, sample, command_latency=math.nan):
+    """Convert a `core.hardware_link.ServoSample` to bowden_servo_msgs/ServoState.
+
+    ``command_latency``: s, see ServoState.msg (the link does not know the ROS side of it).
+    """
     msg = ServoState(joint_name=joint_name, potentiometer_counts=int(sample.pot_counts),
                      potentiometer_full_scale=int(sample.pot_full_scale),
                      position=float(sample.position), duty_applied=float(sample.duty_applied),
                      duty_commanded=float(sample.duty_commanded),
                      supply_voltage=float(sample.supply_voltage),
                      heater_enabled=bool(sample.heater_enabled),
-                     fault_flags=int(sample.fault_flags))
+                     fault_flags=int(sample.fault_flags), command_latency=float(command_latency))
     msg.header.stamp = time_from_ns(stamp_ns)
     return msg
 
