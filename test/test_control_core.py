@@ -310,13 +310,16 @@ def test_a_command_delay_holds_each_duty_back_that_many_periods(delay):
     assert list(trace.duty) == pytest.approx([0.0] * delay + outputs[:len(outputs) - delay])
 
 
-def test_the_latency_estimate_rises_at_once_and_falls_slowly():
-    est = LatencyEstimate(0.005, release_s=10.0)
+def test_the_latency_estimate_is_the_largest_of_its_window():
+    est = LatencyEstimate(0.005, window_s=5.0)
     assert est.add(math.nan, 0.0) == 0.005, 'the prior until a sample'
     assert est.add(0.001, 0.0) == 0.001, 'the first sample replaces the prior'
     assert est.add(0.02, 1.0) == 0.02, 'larger: at once'
-    assert est.add(0.0, 11.0) == pytest.approx(0.02 * math.exp(-1.0))
-    assert est.add(-1.0, 12.0) == pytest.approx(0.02 * math.exp(-1.0)), 'negative ignored'
+    assert est.add(0.0, 5.9) == 0.02, 'smaller: the late one is still in the window'
+    assert est.add(0.003, 6.0) == 0.02 and est.add(0.0, 6.5) == 0.003, 'then the next largest'
+    assert est.add(0.0, 11.1) == 0.0, 'exactly what the loop shows now'
+    assert est.add(-1.0, 12.0) == 0.0, 'negative ignored'
+    assert est.add(0.004, 1.0) == 0.004, 'time going backwards starts afresh'
 
 
 def test_the_sliding_surface_is_scheduled_on_the_loop_latency():

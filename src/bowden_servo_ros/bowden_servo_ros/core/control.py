@@ -71,6 +71,7 @@ to ``[0, P_max]``; gains by SIMC from the same LPV peak gain and delay.
 """
 
 from dataclasses import dataclass, field, fields
+import collections
 import math
 
 from bowden_servo_ros.core.errors import ParameterError
@@ -81,7 +82,7 @@ from bowden_servo_ros.core.plant import (
 
 ALGORITHMS = ('smc', 'pid')
 FAST_RATE_NOISE_SD = 10.0   # the fast observer's rate is used above this many noise sd
-LATENCY_RELEASE_S = 10.0    # s: after a larger loop latency the estimate falls back this slowly
+LATENCY_WINDOW_S = 5.0      # s: the loop latency is the largest one seen over this window
 
 
 @dataclass(frozen=True)
@@ -221,30 +222,37 @@ class RateObserver:
 
 
 class LatencyEstimate:
-    """The loop's transport latency (s), read cautiously.
+    """The loop's transport latency (s), read cautiously: the largest sample of the last
+    ``window_s`` s, so one late command makes the next stops careful for a while.
 
-    ``prior`` until the first sample; then a larger sample counts at once and a smaller one
-    only slowly (time constant ``release_s``): one late command makes the next stops careful
-    for a while, and a busy moment does not have to recur to be remembered.
+    ``prior`` until the first sample. A window, not a decay: once the late samples have left it
+    the estimate is exactly what the loop shows now, so a lockstep run (latency 0) does not
+    depend on how its start-up went. Time going backwards (a bag in a loop) starts afresh.
     """
 
-    __slots__ = ('value', 'release_s', '_time')
+    __slots__ = ('prior', 'window_s', '_samples')
 
-    def __init__(self, prior, release_s=LATENCY_RELEASE_S):
-        self.value = float(prior)
-        self.release_s = release_s
-        self._time = None
+    def __init__(self, prior, window_s=LATENCY_WINDOW_S):
+        self.prior = float(prior)
+        self.window_s = window_s
+        self._samples = collections.deque()   # (time s, latency s), latencies decreasing
+
+    @property
+    def value(self):
+        return self._samples[0][1] if self._samples else self.prior
 
     def add(self, latency_s, time_s):
         """Fold in one sample (s) observed at ``time_s``; NaN or negative is ignored."""
         if not (math.isfinite(latency_s) and latency_s >= 0.0):
             return self.value
-        if self._time is None or latency_s >= self.value:
-            self.value = float(latency_s)
-        else:
-            dt = max(0.0, time_s - self._time)
-            self.value += (latency_s - self.value) * (1.0 - math.exp(-dt / self.release_s))
-        self._time = float(time_s)
+        samples = self._samples
+        if samples and time_s < samples[-1][0]:
+            samples.clear()
+        while samples and samples[-1][1] <= latency_s:
+            samples.pop()
+        samples.append((float(time_s), float(latency_s)))
+        while samples[0][0] < time_s - self.window_s:
+            samples.popleft()
         return self.value
 
 
