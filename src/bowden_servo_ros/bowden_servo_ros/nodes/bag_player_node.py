@@ -36,7 +36,7 @@ from bowden_servo_ros.nodes.bag_recorder_node import message_class, string_list,
     StringArraySpec
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.endpoints import subscription
-from bowden_servo_ros.ros.node_main import run_node, stop_requested
+from bowden_servo_ros.ros.node_main import run_node, running, stop_requested
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
 from bowden_servo_ros.ros.spinning import FastLane
 
@@ -234,7 +234,7 @@ class BagPlayerNode(Node):
         gc.freeze()
         lane = FastLane(self.context, 1) if self.graph_clock_sub is not None else None
         try:
-            while lane is not None and self.graph_clock_s is None and self._playing():
+            while lane is not None and self.graph_clock_s is None and running(self.context):
                 executor.spin_once(timeout_sec=0.0)
                 self._wait(lane, SERVICE_PERIOD)
             if lane is not None and self._now() > self.start_ns * 1e-9:
@@ -242,12 +242,12 @@ class BagPlayerNode(Node):
                     f'the /clock was at {self._now():.3f} s when the player joined, past the '
                     f'bag start ({self.start_ns * 1e-9:.3f} s): start the player before the '
                     'simulation, or the first messages go out late')
-            while self._playing():
+            while running(self.context):
                 if not self._play_once(executor, lane):
                     self.get_logger().warn('nothing to play: no message of the selected '
                                            'topics in the time range')
                     return
-                if not (self.parameters.config.loop and self._playing()):
+                if not (self.parameters.config.loop and running(self.context)):
                     return
                 self.timeline.restart(self.start_ns, self._now())
         finally:
@@ -256,9 +256,6 @@ class BagPlayerNode(Node):
             executor.shutdown(timeout_sec=0.0)
             if lane is not None:
                 lane.destroy()
-
-    def _playing(self):
-        return self.context.ok() and not stop_requested()
 
     def await_delivery(self):
         """Wait for reliable subscribers to acknowledge what was played, as far as they do.
@@ -286,7 +283,7 @@ class BagPlayerNode(Node):
         started = None
         next_clock = now if self.clock_pub else math.inf
         next_service = time.monotonic()   # services run on the wall clock, /clock or not
-        while msg is not None and self._playing():
+        while msg is not None and running(self.context):
             now = self._now()
             due = timeline.due(msg.log_time)
             if now >= due:

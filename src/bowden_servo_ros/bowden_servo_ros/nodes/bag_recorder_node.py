@@ -38,7 +38,7 @@ from std_srvs.srv import Trigger
 from bowden_servo_ros.core import bag
 from bowden_servo_ros.core.errors import BagError, ParameterError
 from bowden_servo_ros.ros import conversions
-from bowden_servo_ros.ros.node_main import run_node, stop_requested
+from bowden_servo_ros.ros.node_main import run_node, running
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
 
 # The stack's topics (README, topic contract); relative ones are resolved in the namespace.
@@ -376,7 +376,7 @@ class BagRecorderNode(Node):
         try:
             now = time.monotonic()
             next_service = next_discovery = last_take = now
-            while context.ok() and not stop_requested():
+            while running(context):
                 if self.writer.failed:
                     raise self.writer.failed  # from a service call (split)
                 now = time.monotonic()

@@ -29,7 +29,8 @@ from bowden_servo_ros.core.calibration import Calibration
 from bowden_servo_ros.core.hardware_link import HardwareLink, HardwareLinkConfig
 from bowden_servo_ros.core.link_health import assess, fault_names
 from bowden_servo_ros.core.plant import PotentiometerParameters
-from bowden_servo_ros.core.protocol import ADC_FULL_SCALE, BAUD_RATE
+from bowden_servo_ros.core.protocol import (
+    ADC_FULL_SCALE, BAUD_RATE, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ)
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import publisher, subscription
@@ -48,10 +49,11 @@ SPECS = [
                   'do; false: wait for lifecycle transitions', read_only=True),
     ParameterSpec('port', PORT_EXAMPLE, 'Serial port of the servo MCU; a /dev/serial/by-id '
                   'path names the board and survives replugging', read_only=True),
-    ParameterSpec('baud', BAUD_RATE, 'Serial baud rate, 8N1 (the firmware runs 250000)',
+    ParameterSpec('baud', BAUD_RATE, f'Serial baud rate, 8N1 (the firmware runs {BAUD_RATE})',
                   'bit/s', 1200, 2000000, read_only=True),
     ParameterSpec('feedback_rate', LINK.feedback_rate, 'FEEDBACK rate asked of the MCU, a '
-                  'whole number; joint_states and servo/state follow it', 'Hz', 10.0, 200.0,
+                  'whole number; joint_states and servo/state follow it', 'Hz',
+                  float(FEEDBACK_RATE_MIN_HZ), float(FEEDBACK_RATE_MAX_HZ),
                   read_only=True),
     ParameterSpec('velocity_filter', LINK.velocity_filter, 'Time constant of the low-pass on '
                   'the differentiated angle (joint_states velocity); 0 = raw', 's', 0.0, 1.0),

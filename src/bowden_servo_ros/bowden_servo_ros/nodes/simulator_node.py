@@ -87,6 +87,15 @@ class SimulatorConfig:
     plant: PlantParameters
     potentiometer: PotentiometerParameters
 
+    @staticmethod
+    def owns_clock(publish_clock, time_scale):
+        """Whether the simulator runs sim time and publishes /clock."""
+        return publish_clock or time_scale != 1.0
+
+    @property
+    def clock_owner(self):
+        return self.owns_clock(self.publish_clock, self.time_scale)
+
     @classmethod
     def from_values(cls, values):
         plain = {k: v for k, v in values.items() if '.' not in k}
@@ -96,7 +105,7 @@ class SimulatorConfig:
         if abs(steps - round(steps)) > 1e-9 or steps < 1:
             raise ParameterError('physics_rate', plain['physics_rate'],
                                  'must be a whole multiple of feedback_rate')
-        if plain['lockstep'] and not (plain['publish_clock'] or plain['time_scale'] != 1.0):
+        if plain['lockstep'] and not cls.owns_clock(plain['publish_clock'], plain['time_scale']):
             raise ParameterError('lockstep', True, 'needs sim time: set publish_clock, or a '
                                  'time_scale other than 1')
         return cls(safety=HeaterSafetyConfig(**grouped(values, 'safety')),
@@ -119,7 +128,7 @@ class SimulatorNode(Node):
         self.guard = HeaterGuard(cfg.safety)
         self.steps_per_tick = int(round(cfg.physics_rate / cfg.feedback_rate))
         self.physics_dt = 1.0 / cfg.physics_rate
-        self.clock_owner = cfg.publish_clock or cfg.time_scale != 1.0
+        self.clock_owner = cfg.clock_owner
         self.sim_time_ns = self.get_clock().now().nanoseconds if not self.clock_owner else 0
         self.lockstep = Lockstep(cfg.lockstep_timeout) if cfg.lockstep else None
         self.applied_duty = 0.0

@@ -18,6 +18,11 @@ def stop_requested():
     return _stop.is_set()
 
 
+def running(context):
+    """Whether a spin loop on ``context`` goes on: the context is up and no stop was asked."""
+    return context.ok() and not _stop.is_set()
+
+
 def _on_signal(signum, frame):
     # The first signal only asks: an exception raised at an arbitrary bytecode surfaced, for
     # one, as a RuntimeError out of rclpy's take_message. A second one does not wait.

@@ -16,7 +16,7 @@ from rclpy.executors import SingleThreadedExecutor
 # The wait set is rclpy's own (rclpy.wait_for_message uses it the same way).
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
-from bowden_servo_ros.ros.node_main import stop_requested
+from bowden_servo_ros.ros.node_main import running
 
 
 class TickStatistics:
@@ -41,10 +41,11 @@ class FastLane:
     def take(self, subscriptions, timeout_s):
         """Wait up to ``timeout_s`` for messages; [(subscription, message)], None on shutdown.
 
-        The handles are held (as rclpy's executor does) so that a shutdown from another thread
-        cannot free them while the wait uses them. A shutdown that lands in between ends the
-        wait like context.ok() would (rclpy then raises any of these: seen, a RuntimeError from
-        take_message of the /clock subscription).
+        The handles are held, as rclpy's executor holds them. Under `run_node` no other thread
+        shuts the context down (a signal only sets `stop_requested`), so this and the except
+        clause are guards for a caller that does: a shutdown in between then ends the wait like
+        context.ok() would (rclpy raises any of these; seen before run_node took the signals
+        over, a RuntimeError from take_message of the /clock subscription).
         """
         context = self.context
         wait_set = self._wait_set
@@ -92,7 +93,7 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
         now = time.monotonic()
         deadline = now
         next_service = now
-        while context.ok() and not stop_requested():
+        while running(context):
             now = time.monotonic()
             if now >= deadline:
                 tick()

@@ -21,7 +21,7 @@ from bowden_servo_msgs.msg import ControllerState, PlantTruth
 from bowden_servo_ros.core import metrics
 from bowden_servo_ros.core.bag import BagReader
 from bowden_servo_ros.core.errors import BowdenServoError
-from bowden_servo_ros.ros.conversions import time_to_ns
+from bowden_servo_ros.ros.conversions import time_to_ns, time_to_seconds
 from bowden_servo_ros.tools.analysis import format_figures, run_figures, step_figures, Trace
 
 
@@ -83,7 +83,7 @@ def main(argv=None):
     output = pathlib.Path(args.output)
     output.mkdir(parents=True, exist_ok=True)
     png = plot_run(output / (pathlib.Path(args.bag).stem + '.png'), control, truth,
-                   control[0].header.stamp.sec + control[0].header.stamp.nanosec * 1e-9)
+                   time_to_seconds(control[0].header.stamp))
     print(f'plot: {os.path.abspath(png)}')
     return 0
 

@@ -20,7 +20,6 @@ import time
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 import rclpy
 from rclpy.parameter import Parameter
-from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ControllerState, PlantTruth
@@ -79,11 +78,9 @@ class Run:
     """What the demo node sees live, until the run starts: enough to know the servo is up."""
 
     def __init__(self, node, namespace):
-        self.joint, self.control, self.truth = [], [], []
+        self.control, self.truth = [], []
         self.node = node
         self.subscriptions = [
-            node.create_subscription(JointState, f'{namespace}/joint_states', self.joint.append,
-                                     qos_profile_sensor_data),
             node.create_subscription(ControllerState, f'{namespace}/controller/state',
                                      self.control.append, 100),
             node.create_subscription(PlantTruth, f'{namespace}/simulator/truth',
