@@ -455,6 +455,8 @@ class SlidingModeController(_Controller):
         """
         if abs(error) > self.reversal_dead_zone:
             approach = 1 if error > 0.0 else -1
+            # A reach lands within a reversal dead zone of the knee: farther out (or the other
+            # way) the law is reaching again, a new move.
             if approach != self._approach or abs(error) > self.knee + self.reversal_dead_zone:
                 self._reached = False
             self._approach = approach
@@ -512,6 +514,8 @@ class SlidingModeController(_Controller):
             self._landing = self._equivalent
 
     def _bound_landing(self):
+        """Keep the equivalent control at the reach value or towards the move, until the
+        angle stops moving that way (see `_reach`)."""
         if self._landing is None:
             return
         if self._slow_rate * self._approach < self.moving_rate:
