@@ -3,7 +3,7 @@
 #     -p bag:=runs/step_test
 # Each topic keeps the reliability and durability it was recorded with (rosbag2's rule).
 # With loop, bag time (and /clock) jumps back to start_offset at each new pass.
-bag_player:
+/**/bag_player:  # any namespace: /bag_player, /left/bag_player, ...
   ros__parameters:
     bag: ''                    # a bag directory or one .mcap file (required)
     rate: 1.0                  # bag s per wall s, 0.1 .. 10; can change while playing

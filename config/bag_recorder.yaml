@@ -3,7 +3,7 @@
 #   ... -p output:=runs/step_test      # the bag directory to create
 # Messages are stamped with their receive time (system clock). SIGINT/SIGTERM finish the bag;
 # a SIGKILL loses at most chunk_interval; a disk error stops it with exit status 1.
-bag_recorder:
+/**/bag_recorder:  # any namespace: /bag_recorder, /left/bag_recorder, ...
   ros__parameters:
     output: ''                 # bag directory (new or empty); '' = rosbag2_YYYY_MM_DD-HH_MM_SS
     topics: []                 # names (relative ones in the node namespace) or regular

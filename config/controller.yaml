@@ -2,7 +2,7 @@
 #   ros2 run bowden_servo_ros controller --ros-args --params-file config/controller.yaml
 # Gains of 0 (or dead zones < 0) mean "from the LPV design": `lpv_table` prints the values
 # and why. Units SI, angles in rad.
-controller:
+/**/controller:  # any namespace: /controller, /left/controller, ...
   ros__parameters:
     joint_name: servo_joint          # the entry of joint_command and joint_states to use
     algorithm: smc                   # smc: second-order sliding mode (the paper's); pid

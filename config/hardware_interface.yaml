@@ -4,7 +4,7 @@
 #     --params-file config/hardware_interface.yaml -p port:=/dev/serial/by-id/usb-...
 # Units are SI, angles in rad. Every value here is the declared default; "live" ones can be
 # set while the node runs, the others are read-only.
-hardware_interface:
+/**/hardware_interface:  # any namespace: /hardware_interface, /left/hardware_interface, ...
   ros__parameters:
     joint_name: servo_joint          # shared by every node of one servo
     autostart: false                 # true: configure and activate at start (launch files);

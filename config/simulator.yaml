@@ -2,7 +2,7 @@
 #   ros2 run bowden_servo_ros simulator --ros-args --params-file config/simulator.yaml
 # Units are SI, angles in rad, temperatures in degC. Sources: shared/reference
 # sma-device-facts.md ([paper] = the seed paper, [datasheet] = Dynalloy Flexinol, [lit]).
-simulator:
+/**/simulator:  # any namespace: /simulator, /left/simulator, ...
   ros__parameters:
     joint_name: servo_joint          # shared by every node of one servo
     feedback_rate: 200.0             # Hz, joint_states and servo/state (the MCU's rate)

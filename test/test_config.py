@@ -31,8 +31,9 @@ def same(a, b):
 def test_yaml_holds_every_declared_parameter_at_its_default(node, module):
     specs = __import__(module, fromlist=['SPECS']).SPECS
     tree = yaml.safe_load((TOP / f'config/{node}.yaml').read_text())
-    assert list(tree) == [node], 'one node per file, keyed by its name'
-    shipped = flatten(tree[node]['ros__parameters'])
+    key = f'/**/{node}'
+    assert list(tree) == [key], 'one node per file, keyed by its name in any namespace'
+    shipped = flatten(tree[key]['ros__parameters'])
     declared = {s.name: s.default for s in specs}
     assert sorted(shipped) == sorted(declared)
     wrong = {k: (shipped[k], v) for k, v in declared.items() if not same(shipped[k], v)}

@@ -19,7 +19,6 @@ import math
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
-from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import HeaterCommand, ServoState
@@ -33,7 +32,7 @@ from bowden_servo_ros.core.protocol import (
     ADC_FULL_SCALE, BAUD_RATE, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ)
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node
-from bowden_servo_ros.ros.endpoints import publisher, subscription
+from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS, publisher, subscription
 from bowden_servo_ros.ros.parameters import grouped, joint_name_spec, ParameterSpec, \
     ParameterTable
 from bowden_servo_ros.ros.spinning import spin_ticked
@@ -165,7 +164,7 @@ class HardwareInterfaceNode(LifecycleNode):
     def on_configure(self, state):
         """Open the port and shake hands: SUCCESS -> inactive, FAILURE -> unconfigured."""
         cfg = self.parameters.config
-        self.joint_pub = publisher(self, JointState, 'joint_states', qos_profile_sensor_data)
+        self.joint_pub = publisher(self, JointState, 'joint_states', JOINT_STATES_QOS)
         self.state_pub = publisher(self, ServoState, 'servo/state', 10)
         self.hardware = HardwareLink(cfg.link, self._publish_sample, self._on_link_event)
         try:

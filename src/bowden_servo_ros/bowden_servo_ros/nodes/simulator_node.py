@@ -14,7 +14,6 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
@@ -27,7 +26,7 @@ from bowden_servo_ros.core.plant import (PlantParameters, Potentiometer,
 from bowden_servo_ros.core.safety import HeaterGuard, HeaterSafetyConfig
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node
-from bowden_servo_ros.ros.endpoints import publisher, subscription
+from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS, publisher, subscription
 from bowden_servo_ros.ros.spinning import spin_ticked, TickStatistics
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
     joint_name_spec
@@ -139,7 +138,7 @@ class SimulatorNode(Node):
         self.tick_latency = math.nan         # s, largest of the commands of this tick
         self.commands_refused = 0
 
-        self.joint_pub = publisher(self, JointState, 'joint_states', qos_profile_sensor_data)
+        self.joint_pub = publisher(self, JointState, 'joint_states', JOINT_STATES_QOS)
         self.state_pub = publisher(self, ServoState, 'servo/state', 10)
         self.truth_pub = (publisher(self, PlantTruth, 'simulator/truth', 10)
                           if cfg.publish_truth else None)

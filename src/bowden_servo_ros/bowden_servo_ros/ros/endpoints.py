@@ -6,6 +6,14 @@ stack's endpoints use fixed, documented QoS (README, topic contract), so the han
 """
 
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+# joint_states is offered reliable: a reliable writer matches both a default (reliable)
+# reader, as robot_state_publisher creates, and a sensor-data (best effort) one; a best-effort
+# writer matches only the latter. Keep-last never blocks the writer on a slow reader.
+JOINT_STATES_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                              reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.VOLATILE)
 
 
 def publisher(node, msg_type, topic, qos):
