@@ -19,6 +19,8 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', sorted(glob(os.path.join(CONFIG, '*.yaml'))
                                               + glob(os.path.join(CONFIG, '*.xml')))),
+        ('share/' + PACKAGE + '/config/security',
+         sorted(glob(os.path.join(CONFIG, 'security', '*.policy.xml')))),
         ('share/' + PACKAGE + '/launch', sorted(glob('launch/*.launch.xml'))),
     ],
     install_requires=['setuptools'],
@@ -39,6 +41,7 @@ setup(
             'hardware_interface = bowden_servo_ros.nodes.hardware_interface_node:main',
             'bag_recorder = bowden_servo_ros.nodes.bag_recorder_node:main',
             'bag_player = bowden_servo_ros.nodes.bag_player_node:main',
+            'security_policy = bowden_servo_ros.tools.security_policy:main',
         ],
     },
 )

@@ -1,0 +1,42 @@
+<?xml version="1.0" encoding="UTF-8"?>
+<!-- SROS2 access-control policy of bowden_servo: bag_player only. It may publish every topic it plays,
+     servo/heater_command included: keep it out of a production keystore.
+     Written by security_policy --replay; regenerate it rather than edit it:
+     test/test_security_policy.py holds the shipped files to the generator, and the
+     generator to the endpoints the running nodes create. -->
+<policy version="0.2.0">
+  <enclaves>
+    <enclave path="/bowden_servo/bag_player">
+      <profiles>
+        <profile ns="/" node="bag_player">
+          <topics publish="ALLOW">
+            <topic>/clock</topic>
+            <topic>/diagnostics</topic>
+            <topic>/parameter_events</topic>
+            <topic>/rosout</topic>
+            <topic>controller/state</topic>
+            <topic>joint_command</topic>
+            <topic>joint_states</topic>
+            <topic>servo/heater_command</topic>
+            <topic>servo/state</topic>
+            <topic>simulator/truth</topic>
+          </topics>
+          <topics subscribe="ALLOW">
+            <topic>/clock</topic>
+          </topics>
+          <services reply="ALLOW">
+            <service>~/describe_parameters</service>
+            <service>~/get_parameter_types</service>
+            <service>~/get_parameters</service>
+            <service>~/get_type_description</service>
+            <service>~/list_parameters</service>
+            <service>~/pause</service>
+            <service>~/resume</service>
+            <service>~/set_parameters</service>
+            <service>~/set_parameters_atomically</service>
+          </services>
+        </profile>
+      </profiles>
+    </enclave>
+  </enclaves>
+</policy>
