@@ -1,6 +1,7 @@
 <?xml version="1.0" encoding="UTF-8"?>
 <!-- SROS2 access-control policy of bowden_servo: the servo nodes, one enclave each.
-     Written by security_policy; regenerate it rather than edit it:
+     Servo namespaces: /; enclaves /bowden_servo<namespace>/<node>.
+     Written by the security_policy command; regenerate it rather than edit it:
      test/test_security_policy.py holds the shipped files to the generator, and the
      generator to the endpoints the running nodes create. -->
 <policy version="0.2.0">

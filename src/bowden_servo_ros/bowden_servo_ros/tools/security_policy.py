@@ -18,9 +18,11 @@ from bowden_servo_ros.core import contract
 from bowden_servo_ros.core.errors import ParameterError
 
 POLICY_VERSION = '0.2.0'
+# An XML comment may not hold a double hyphen, so the header names the options in words.
 HEADER = ('<?xml version="1.0" encoding="UTF-8"?>\n'
           '<!-- SROS2 access-control policy of bowden_servo: {what}.\n'
-          '     Written by security_policy{args}; regenerate it rather than edit it:\n'
+          '     Servo namespaces: {namespaces}; enclaves {root}<namespace>/<node>{played}.\n'
+          '     Written by the security_policy command; regenerate it rather than edit it:\n'
           '     test/test_security_policy.py holds the shipped files to the generator, and '
           'the\n     generator to the endpoints the running nodes create. -->\n')
 WHAT = {False: 'the servo nodes, one enclave each',
@@ -64,14 +66,16 @@ def policy(namespaces, nodes, root=contract.ENCLAVE_ROOT, player_topics=None):
     return top
 
 
-def policy_text(namespaces, replay=False, root=contract.ENCLAVE_ROOT, player_topics=None,
-                args=''):
+def policy_text(namespaces, replay=False, root=contract.ENCLAVE_ROOT, player_topics=None):
     """The policy file's text: the servo nodes' enclaves, or (``replay``) the player's."""
     nodes = contract.REPLAY_NODES if replay else contract.SERVO_NODES
     top = policy(namespaces, nodes, root, player_topics)
     ET.indent(top, space='  ')
-    return (HEADER.format(what=WHAT[replay], args=f' {args}' if args else '')
-            + ET.tostring(top, encoding='unicode') + '\n')
+    played = ('; bag_player may play only ' + ', '.join(player_topics)
+              if replay and player_topics else '')
+    header = HEADER.format(what=WHAT[replay], namespaces=' '.join(namespaces),
+                           root=root.rstrip('/'), played=played)
+    return header + ET.tostring(top, encoding='unicode') + '\n'
 
 
 def parse_args(argv):
@@ -97,22 +101,12 @@ def parse_args(argv):
     return args
 
 
-def _options(args):
-    """The options that shaped the policy, for its header (the output file left out)."""
-    words = [f'--namespace {ns}' for ns in args.namespace or []]
-    words += ['--replay'] if args.replay else []
-    words += ['--player-topics ' + ' '.join(args.player_topics)] if args.player_topics else []
-    if args.enclave_root != contract.ENCLAVE_ROOT:
-        words.append(f'--enclave-root {args.enclave_root}')
-    return ' '.join(words)
-
-
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     args = parse_args(argv)
     try:
         text = policy_text(args.namespace or ['/'], args.replay, args.enclave_root,
-                           args.player_topics, _options(args))
+                           args.player_topics)
     except ParameterError as error:
         print(f'security_policy: {error}', file=sys.stderr)
         return 2
