@@ -259,7 +259,7 @@ def test_an_unwritable_output_is_refused_with_the_reason(process):
     assert 'cannot create bag /proc/no_bag_here' in rec.output(), rec.output()
     rec = recorder(process, '/tmp/x', '-p', 'compression:=gzip')
     assert rec.popen.wait(30) == 1
-    assert 'compression must be one of' in rec.output(), rec.output()
+    assert "parameter compression='gzip' refused: must be one of" in rec.output(), rec.output()
 
 
 def test_the_player_refuses_a_rate_or_delay_it_cannot_keep_on_the_clock(process, tmp_path):

@@ -4,6 +4,7 @@ import signal
 import threading
 
 import rclpy
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.signals import SignalHandlerOptions
 
@@ -35,8 +36,8 @@ def run_node(name, make_node, spin, on_exit=None, args=None):
     """Create a node with ``make_node()``, ``spin(node)`` it, and always call ``on_exit(node)``.
 
     ``on_exit`` commands the safe state (heater off) before the node is destroyed. Only the
-    shutdown exceptions end the spin quietly; a `BowdenServoError` is logged as fatal and the
-    process exits with status 1.
+    shutdown exceptions end the spin quietly; a `BowdenServoError` (a parameter refused at
+    start-up among them) is logged as one fatal line and the process exits with status 1.
 
     SIGINT and SIGTERM are handled here, in the main thread, rather than by rclpy: rclpy's own
     handler shuts the context down from a thread of its own, racing this teardown (seen: a
@@ -55,6 +56,11 @@ def run_node(name, make_node, spin, on_exit=None, args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except BowdenServoError as error:
+        logger.fatal(f'{error}; {name} stopped')
+        failed = True
+    except (InvalidParameterTypeException, InvalidParameterValueException) as error:
+        # rclpy's own parameters (use_sim_time), declared in Node.__init__; the stack's own
+        # are checked by ParameterTable and arrive above as a ParameterError.
         logger.fatal(f'{error}; {name} stopped')
         failed = True
     finally:

@@ -1,0 +1,41 @@
+"""Reading and setting a running node's parameters through its services, as ros2 param does."""
+
+from rcl_interfaces.msg import ParameterType
+from rcl_interfaces.srv import GetParameters, SetParameters
+from rclpy.parameter import Parameter
+
+
+def _call(ros, node, srv_type, service, request, timeout=20):
+    client = node.create_client(srv_type, service)
+    try:
+        assert ros.spin_until(client.service_is_ready, timeout), f'{service} not served'
+        future = client.call_async(request)
+        assert ros.spin_until(future.done, 10), f'{service} did not answer'
+        return future.result()
+    finally:
+        node.destroy_client(client)
+
+
+def get_parameters(ros, node, node_name, names):
+    """{name: (ParameterType, value)} of ``node_name``'s parameters ``names``."""
+    response = _call(ros, node, GetParameters, f'{node_name}/get_parameters',
+                     GetParameters.Request(names=list(names)))
+    values = {}
+    for name, value in zip(names, response.values):
+        values[name] = (value.type, Parameter.from_parameter_msg(
+            _message(name, value)).value if value.type != ParameterType.PARAMETER_NOT_SET
+            else None)
+    return values
+
+
+def _message(name, value):
+    from rcl_interfaces.msg import Parameter as ParameterMsg
+    return ParameterMsg(name=name, value=value)
+
+
+def set_parameters(ros, node, node_name, **values):
+    """Set ``node_name``'s parameters ('a__b' stands for 'a.b'); one SetParametersResult each."""
+    parameters = [Parameter(k.replace('__', '.'), value=v).to_parameter_msg()
+                  for k, v in values.items()]
+    return _call(ros, node, SetParameters, f'{node_name}/set_parameters',
+                 SetParameters.Request(parameters=parameters)).results
