@@ -151,6 +151,31 @@ def test_the_recorder_records_the_topics_the_contract_names():
     assert tuple(STACK_TOPICS) == contract.STACK_TOPICS
 
 
+LAUNCH_FILES = sorted((TOP / 'src/bowden_servo_ros/launch').glob('*.launch.xml'))
+
+
+@pytest.mark.parametrize('path', LAUNCH_FILES, ids=lambda p: p.name)
+def test_the_launch_files_start_each_node_in_its_enclave(path):
+    root = ET.parse(path).getroot()
+    arguments = {a.get('name'): a.get('default') for a in root.iter('arg')}
+    assert arguments.get('enclave') == contract.ENCLAVE_ROOT, \
+        f'{path.name}: no enclave argument defaulting to {contract.ENCLAVE_ROOT}'
+    enclaves = {**by_node(parse_policy(POLICY.read_text())),
+                **by_node(parse_policy(REPLAY_POLICY.read_text()))}
+    for node in root.iter('node'):
+        name = node.get('name')
+        ros_args = node.get('ros_args') or ''
+
+        def words(enclave_root):
+            # launch_ros substitutes, then splits the command line into words.
+            return ros_args.replace('$(var enclave)', enclave_root).split()
+        # At the default namespace the enclave is the shipped policy's; with namespace:=/x
+        # and enclave:=/bowden_servo/x, the one security_policy --namespace /x writes.
+        assert words(arguments['enclave']) == ['--enclave', enclaves[('/', name)][0]], \
+            (path.name, name, ros_args)
+        assert words('/bowden_servo/left') == ['--enclave', contract.enclave('/left', name)]
+
+
 # ---- the real nodes
 
 def graph_of(probe, node, ns):
