@@ -12,6 +12,7 @@ BOWDEN_REQUIRE_FIRMWARE_TESTS=1, as CI does, to make a missing tool a failure):
 
 import ctypes
 from ctypes import c_char, c_uint16, c_uint32, c_uint8
+from dataclasses import asdict
 import json
 import os
 from pathlib import Path
@@ -24,8 +25,9 @@ import time
 from bowden_servo_ros.core.mcu_emulator import FirmwareSafety
 from bowden_servo_ros.core.mcu_link import McuLink
 from bowden_servo_ros.core.protocol import (
-    Ack, ClearFault, cobs_encode, crc16, FaultFlags, Feedback, Frame, FrameDecoder, Hello,
-    HelloAck, McuConfig, ResetCause, SetConfig, SetDuty, SetEnable, StatusFlags,
+    Ack, AckResult, ClearFault, cobs_encode, crc16, FaultFlags, Feedback, Frame, FrameDecoder,
+    Hello, HelloAck, McuConfig, ResetCause, SetConfig, SetDuty, SetEnable, StatusFlags,
+    THERMAL_LIMIT_CEILING_DK, WATCHDOG_CEILING_MS,
 )
 from hypothesis import given, settings, strategies as st
 import pytest
@@ -97,8 +99,8 @@ class CDecoder(ctypes.Structure):
 
 class CConfig(ctypes.Structure):
     _fields_ = [(name, c_uint16) for name in (
-        'watchdog_timeout_ms', 'duty_cap_counts', 'thermal_budget_ms', 'thermal_tau_ms',
-        'feedback_rate_hz', 'pot_open_below', 'pot_shorted_above')]
+        'watchdog_timeout_ms', 'duty_cap_counts', 'thermal_limit_dk', 'feedback_rate_hz',
+        'pot_open_below', 'pot_shorted_above')]
 
 
 class CFeedback(ctypes.Structure):
@@ -115,7 +117,8 @@ class CHelloAck(ctypes.Structure):
 
 class CSafety(ctypes.Structure):
     _fields_ = [('cfg', CConfig), ('enabled', c_uint8), ('faults', c_uint8),
-                ('duty_cmd', c_uint16), ('last_cmd_ms', c_uint32), ('thermal_acc', c_uint32),
+                ('duty_cmd', c_uint16), ('duty_ceiling', c_uint16), ('power_full', c_uint32),
+                ('last_cmd_ms', c_uint32), ('heat_uj', c_uint32), ('heat_limit_uj', c_uint32),
                 ('pot_low', c_uint8), ('pot_high', c_uint8)]
 
 
@@ -142,6 +145,7 @@ def lib(build_dir):
     lib.safety_command.argtypes = [ctypes.POINTER(CSafety), c_uint16, c_uint32]
     lib.safety_clear.argtypes = [ctypes.POINTER(CSafety), c_uint8, c_uint32]
     lib.safety_pot_sample.argtypes = [ctypes.POINTER(CSafety), c_uint16]
+    lib.safety_supply_sample.argtypes = [ctypes.POINTER(CSafety), c_uint16]
     lib.safety_tick.argtypes = [ctypes.POINTER(CSafety), c_uint32]
     lib.safety_output.restype = c_uint16
     lib.safety_thermal_load.restype = c_uint16
@@ -214,7 +218,7 @@ mcu_frames = st.one_of(
               st.text(st.characters(min_codepoint=1, max_codepoint=127), max_size=8),
               u8, u16, u16),
     st.builds(Ack, u16, u8, u16, u8),
-    st.builds(SetConfig, u16, u16, u16, u16, u16, u16, u16, u16),
+    st.builds(SetConfig, u16, u16, u16, u16, u16, u16, u16),
 )
 host_frames = st.one_of(
     st.builds(Hello, u16, u8), st.builds(SetDuty, u16, st.integers(0, 10000)),
@@ -265,12 +269,17 @@ def test_c_and_python_decoders_agree_on_any_stream(lib, pieces):
 safety_ops = st.lists(st.one_of(
     st.tuples(st.just('command'), st.integers(0, 10001)),
     st.tuples(st.just('tick'), st.integers(1, 400)),
+    st.tuples(st.just('tick'), st.integers(2000, 6000)),
     st.tuples(st.just('pot'), st.sampled_from([0, 15, 16, 2048, 4079, 4080, 4095])),
+    # Supply counts: 0 V, 4.2, 7, 10, 12, 13, 17.4 V and the ADC's full scale (28.5 V).
+    st.tuples(st.just('supply'), st.sampled_from([0, 600, 1006, 1437, 1725, 1869, 2500,
+                                                   4095])),
     st.tuples(st.just('enable'), st.integers(0, 1)),
     st.tuples(st.just('clear'), u8),
     st.tuples(st.just('configure'), st.tuples(
-        st.sampled_from([5, 10, 50, 100, 5000, 5001]), st.sampled_from([0, 3000, 10000, 10001]),
-        st.sampled_from([0, 1, 20, 200, 2000]), st.sampled_from([99, 100, 300, 6000]),
+        st.sampled_from([5, 10, 50, 100, 250, 251, 5000]),
+        st.sampled_from([0, 3000, 10000, 10001]),
+        st.sampled_from([0, 9, 10, 20, 500, 1150, 1151, 65535]),
         st.sampled_from([9, 10, 200, 201, 250]), st.sampled_from([0, 16, 4000]),
         st.sampled_from([16, 4079, 4095, 4096]))),
 ), max_size=50)
@@ -291,9 +300,10 @@ def test_c_safety_matches_firmware_safety(lib, after_reset, start_ms, ops):
     now = start_ms
 
     def same(where):
-        assert (c.enabled, c.faults, c.duty_cmd, c.thermal_acc, c.pot_low, c.pot_high) == (
-            int(py.enabled), py.faults, py.duty_cmd, py.thermal_acc, py.pot_low, py.pot_high
-        ), where
+        assert (c.enabled, c.faults, c.duty_cmd, c.duty_ceiling, c.power_full, c.heat_uj,
+                c.heat_limit_uj, c.pot_low, c.pot_high) == (
+            int(py.enabled), py.faults, py.duty_cmd, py.duty_ceiling, py.power_full, py.heat_uj,
+            py.heat_limit_uj, py.pot_low, py.pot_high), where
         assert lib.safety_output(ctypes.byref(c)) == py.output(), where
         assert lib.safety_thermal_load(ctypes.byref(c)) == py.thermal_load(), where
 
@@ -309,6 +319,9 @@ def test_c_safety_matches_firmware_safety(lib, after_reset, start_ms, ops):
         elif op == 'pot':
             lib.safety_pot_sample(ctypes.byref(c), value)
             py.pot_sample(value)
+        elif op == 'supply':
+            lib.safety_supply_sample(ctypes.byref(c), value)
+            py.supply_sample(value)
         elif op == 'enable':
             assert lib.safety_set_enabled(ctypes.byref(c), value, now) == py.set_enabled(value,
                                                                                          now)
@@ -393,7 +406,7 @@ def session(link, config):
 
 def test_sim_handshake_and_feedback_rate(sim_link):
     hello = sim_link.handshake(timeout=WAIT)
-    assert hello.firmware == 'bsv-fw 2.0' and hello.reset_cause == ResetCause.POWER_ON
+    assert hello.firmware == 'bsv-fw 3.0' and hello.reset_cause == ResetCause.POWER_ON
     assert hello.pwm_frequency_hz == 8000 and hello.supply_full_scale_mv == 28488
     frames = [wait_feedback(sim_link, lambda f: f.status & StatusFlags.CONNECTED)]
     # Opening the port can catch the MCU mid-frame: that first fragment may fail its CRC.
@@ -443,7 +456,9 @@ def test_sim_watchdog_latch_and_clear(sim, sim_link):
 
 
 def test_sim_thermal_budget(sim_link):
-    session(sim_link, McuConfig(duty_cap_counts=10000, thermal_budget_ms=30, thermal_tau_ms=500))
+    # A 2 K limit is 1.41 J of stored heat: at 10 V (30.7 W on R_M) full duty spends it in
+    # about 46 ms.
+    session(sim_link, McuConfig(thermal_limit_dk=20))
     deadline = time.monotonic() + WAIT
     frame = None
     while not (frame and frame.faults & FaultFlags.THERMAL_BUDGET_SPENT):
@@ -451,6 +466,52 @@ def test_sim_thermal_budget(sim_link):
         sim_link.send_duty(1.0)
         frame = sim_link.read_feedback(timeout=0.05)
     assert frame.duty_counts == 0 and frame.thermal_load > 9000   # leaking since the trip
+
+
+def loosening_configs():
+    """SET_CONFIG bodies past a compiled ceiling, each with the others at their boot value."""
+    return ({'watchdog_timeout_ms': WATCHDOG_CEILING_MS + 1}, {'watchdog_timeout_ms': 5000},
+            {'thermal_limit_dk': THERMAL_LIMIT_CEILING_DK + 1}, {'thermal_limit_dk': 65535})
+
+
+def test_sim_a_loosening_set_config_is_refused_and_changes_nothing(sim_link):
+    session(sim_link, McuConfig(watchdog_timeout_ms=50))
+    for change in loosening_configs():
+        values = {**asdict(McuConfig(watchdog_timeout_ms=50)), **change}
+        ack = sim_link.request(SetConfig, check=False, **values)
+        assert ack.result == AckResult.ABOVE_CEILING, change
+    # The 50 ms watchdog still holds: a duty that is not renewed trips it.
+    sim_link.send_duty(0.5)
+    wait_feedback(sim_link, lambda f: f.duty_counts == 5000)
+    frame = wait_feedback(sim_link, lambda f: f.faults & FaultFlags.WATCHDOG_TRIPPED,
+                          timeout=0.5)
+    assert frame.duty_counts == 0
+    # Stricter is taken.
+    assert sim_link.configure(McuConfig(watchdog_timeout_ms=20, thermal_limit_dk=500)).ok
+
+
+def test_sim_a_replayed_set_duty_is_dropped_and_does_not_feed_the_watchdog(sim, sim_link):
+    session(sim_link, McuConfig(watchdog_timeout_ms=50))
+    seq = sim_link.send_duty(0.3)
+    frame = wait_feedback(sim_link, lambda f: f.last_duty_seq == seq and f.duty_counts == 3000)
+    errors = frame.rx_errors
+    # The same frame again, and an older one with another duty: neither is taken.
+    deadline = time.monotonic() + 0.3
+    while time.monotonic() < deadline:
+        sim_link.stream.write(SetDuty(seq, 6000).encode())
+        sim_link.stream.write(SetDuty((seq - 5) & 0xFFFF, 6000).encode())
+        frame = sim_link.read_feedback(timeout=0.01)
+        assert frame is None or frame.duty_counts in (0, 3000)
+        if frame is not None and frame.faults & FaultFlags.WATCHDOG_TRIPPED:
+            break
+    frame = wait_feedback(sim_link, lambda f: f.faults & FaultFlags.WATCHDOG_TRIPPED,
+                          timeout=0.2)
+    assert frame.duty_counts == 0 and frame.last_duty_seq == seq
+    assert (frame.rx_errors - errors) & 0xFF >= 4
+    # A newer one is taken again once the trip is cleared.
+    assert sim_link.clear_fault().ok
+    seq = sim_link.send_duty(0.4)
+    wait_feedback(sim_link, lambda f: f.last_duty_seq == seq and f.duty_counts == 4000)
 
 
 def test_sim_pot_open_cuts_heater(sim, sim_link):
@@ -467,7 +528,7 @@ def test_sim_pot_open_cuts_heater(sim, sim_link):
 
 
 def test_sim_hung_loop_is_reset_by_the_hardware_watchdog(sim, sim_link):
-    session(sim_link, McuConfig(duty_cap_counts=8000, watchdog_timeout_ms=1000))
+    session(sim_link, McuConfig(duty_cap_counts=8000, watchdog_timeout_ms=WATCHDOG_CEILING_MS))
     sim_link.send_duty(0.6)
     wait_feedback(sim_link, lambda f: f.duty_counts == 6000)
     assert sim.pwm()['duty'] == pytest.approx(0.6, abs=1e-3)

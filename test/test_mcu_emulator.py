@@ -9,12 +9,14 @@ import time
 
 from bowden_servo_ros.core.errors import LinkError, ParameterError
 from bowden_servo_ros.core.mcu_emulator import (
-    EmulatorFaults, FirmwareSafety, McuEmulator, SUPPLY_FULL_SCALE_MV,
+    EmulatorFaults, FirmwareSafety, McuEmulator, POWER_CEILING_UNITS, POWER_FRACTION_BITS,
+    SUPPLY_FULL_SCALE_MV,
 )
 from bowden_servo_ros.core.mcu_link import McuLink
 from bowden_servo_ros.core.protocol import (
-    AckResult, ClearFault, CommandRefusedError, DUTY_FULL_SCALE, FaultFlags, LinkDownError,
-    LinkTimeoutError, McuConfig, ResetCause, SetConfig, StatusFlags,
+    ADC_FULL_SCALE, AckResult, ClearFault, CommandRefusedError, DUTY_FULL_SCALE, FaultFlags,
+    LinkDownError, LinkTimeoutError, McuConfig, ResetCause, SetConfig, SetDuty, StatusFlags,
+    THERMAL_LIMIT_CEILING_DK,
 )
 from hypothesis import given, settings, strategies as st
 import pytest
@@ -70,7 +72,7 @@ def make(faults=None, **kwargs):
 
 def test_handshake(link):
     hello = link.handshake(timeout=WAIT)
-    assert hello.firmware_name == 'bsv-emu' and hello.firmware == 'bsv-emu 2.0'
+    assert hello.firmware_name == 'bsv-emu' and hello.firmware == 'bsv-emu 3.0'
     assert hello.reset_cause == ResetCause.POWER_ON
     assert hello.supply_full_scale_mv == SUPPLY_FULL_SCALE_MV == 28488
     frame = wait_feedback(link, lambda f: f.status & StatusFlags.CONNECTED)
@@ -145,12 +147,17 @@ def test_commands_refused_before_handshake_and_with_faults(link):
     assert link.set_enabled(True, check=False).result == AckResult.FAULT_ACTIVE
     ack = link.request(SetConfig, watchdog_timeout_ms=1, check=False)
     assert ack.result == AckResult.INVALID_VALUE
+    # Looser than the firmware's ceilings: refused with a result of its own.
+    for loose in ({'watchdog_timeout_ms': 5000}, {'thermal_limit_dk': 65535}):
+        assert link.request(SetConfig, check=False, **loose).result == AckResult.ABOVE_CEILING
     assert link.request(ClearFault, mask=0x3D).ok
     assert link.set_enabled(True).ok
 
 
 def test_thermal_budget_cuts_and_clears_after_leaking(link):
-    config = McuConfig(duty_cap_counts=10000, thermal_budget_ms=50, thermal_tau_ms=400)
+    # 2 K of stored heat, 1.41 J: full duty at the emulator's 10 V (30.7 W on R_M) spends it
+    # in about 46 ms.
+    config = McuConfig(thermal_limit_dk=20)
     start_session(link, config)
     t0 = time.monotonic()
     while time.monotonic() - t0 < WAIT:
@@ -161,11 +168,33 @@ def test_thermal_budget_cuts_and_clears_after_leaking(link):
     assert frame.faults & FaultFlags.THERMAL_BUDGET_SPENT and frame.duty_counts == 0
     assert frame.thermal_load > 9000   # it leaks from the moment of the trip
     assert link.clear_fault(check=False).result == AckResult.FAULT_PERSISTS
-    # Below half the budget after tau ln 2 = 0.28 s: then it clears.
-    deadline = time.monotonic() + WAIT
+    # Below half the limit after tau ln 2 = 4.0 s (the device's 5.81 s): then it clears.
+    deadline = time.monotonic() + 3 * WAIT + 1.0
     while link.clear_fault(check=False).result != AckResult.OK:
         link.send_duty(0.0)
         assert time.monotonic() < deadline
+
+
+def test_a_replayed_or_reordered_set_duty_is_dropped_and_counted(emulator, link):
+    start_session(link, McuConfig(watchdog_timeout_ms=50))
+    seq = link.send_duty(0.3)
+    frame = wait_feedback(link, lambda f: f.last_duty_seq == seq and f.duty_counts == 3000)
+    errors = frame.rx_errors
+    # Replays of the last frame and of an older one, with another duty, for 0.3 s: the duty
+    # stays, and the watchdog, fed by none of them, trips 50 ms after the last fresh one.
+    deadline = time.monotonic() + 0.3
+    while time.monotonic() < deadline:
+        link.stream.write(SetDuty(seq, 6000).encode() + SetDuty((seq - 3) & 0xFFFF,
+                                                                7000).encode())
+        frame = link.read_feedback(timeout=0.01)
+        assert frame is None or frame.duty_counts in (0, 3000)
+    frame = wait_feedback(link, lambda f: f.faults & FaultFlags.WATCHDOG_TRIPPED)
+    assert frame.duty_counts == 0 and frame.last_duty_seq == seq
+    assert emulator.call(lambda: emulator.stale_commands) >= 4
+    assert (frame.rx_errors - errors) & 0xFF >= 4
+    # A new session (HELLO) starts the count again: only commands after it are taken.
+    start_session(link, McuConfig(), duty=0.2)
+    wait_feedback(link, lambda f: f.duty_counts == 2000)
 
 
 @pytest.mark.parametrize('kind, flag', [('open', FaultFlags.POT_OPEN),
@@ -405,19 +434,71 @@ def test_executable_rejects_bad_options():
 # ---- FirmwareSafety on its own
 
 
+SUPPLY_COUNTS = {5.0: 719, 7.0: 1006, 10.0: 1437, 12.0: 1725}   # V -> counts, 47k/10k divider
+
+
 def test_safety_boot_state_and_enable():
     s = FirmwareSafety()
     assert s.fault_flags == FaultFlags.RESET_BROWN_OUT and not s.enabled
+    assert s.config.thermal_limit_dk == THERMAL_LIMIT_CEILING_DK
+    assert s.config.duty_cap_counts == DUTY_FULL_SCALE
     assert s.set_enabled(True, 0) == AckResult.FAULT_ACTIVE
     assert s.clear(0xFF, 0) == AckResult.OK
     assert s.set_enabled(True, 0) == AckResult.OK
-    assert s.command(4000, 1) and s.output() == 4000
+    # Until the ADC has measured the supply, it is taken at full scale (28.5 V): the power
+    # ceiling then allows 20.8 % duty.
+    assert s.command(4000, 1) and s.output() == 2079 and s.faults & FaultFlags.DUTY_CAPPED
+    s.supply_sample(SUPPLY_COUNTS[10.0])
+    assert s.output() == 4000 and not s.faults & FaultFlags.DUTY_CAPPED
     assert not s.command(DUTY_FULL_SCALE + 1, 2) and s.output() == 4000
+    s.configure(McuConfig(duty_cap_counts=5000))
     assert s.command(9000, 3) and s.output() == 5000 and s.faults & FaultFlags.DUTY_CAPPED
+
+
+def held_full_power(volts, seconds):
+    """Full duty from cold at ``volts``: ms to the thermal trip (None) and the peak load."""
+    s = FirmwareSafety(after_reset=False)
+    s.supply_sample(SUPPLY_COUNTS[volts])
+    s.set_enabled(True, 0)
+    peak = 0
+    for now in range(1, int(seconds * 1000) + 1):
+        s.command(DUTY_FULL_SCALE, now)
+        s.tick(now)
+        peak = max(peak, s.thermal_load())
+        if s.faults & FaultFlags.THERMAL_BUDGET_SPENT:
+            return now, peak
+    return None, peak
+
+
+@pytest.mark.parametrize('volts, low, high', [(7.0, 14.0, 17.0), (10.0, 3.2, 3.8),
+                                              (12.0, 2.1, 2.5)])
+def test_full_power_held_trips_the_budget_as_the_device_heats(volts, low, high):
+    # First order, from cold: t = -tau ln(1 - C dT_max / (tau P)), P = V^2 / R_M;
+    # 7 V: 15.0 W, 124 K of steady rise against 115 K; 10 V: 30.7 W; 12 V: 44.2 W.
+    trip_ms, _ = held_full_power(volts, 30.0)
+    assert trip_ms is not None and low <= trip_ms / 1000.0 <= high
+
+
+def test_full_power_at_5_v_is_shed_and_never_trips():
+    # 7.7 W on R_M: the device sheds it at 63 K of rise, under the 115 K limit.
+    trip_ms, peak = held_full_power(5.0, 60.0)
+    assert trip_ms is None and 5000 < peak < 5700
+
+
+def test_the_power_ceiling_lowers_the_duty_above_13_v():
+    s = FirmwareSafety(after_reset=False)
+    s.set_enabled(True, 0)
+    s.command(DUTY_FULL_SCALE, 0)
+    s.supply_sample(SUPPLY_COUNTS[12.0])
+    assert s.output() == DUTY_FULL_SCALE           # 5-12 V: full duty
+    s.supply_sample(2500)                          # 17.4 V
+    assert 5500 < s.output() < 5800 and s.faults & FaultFlags.DUTY_CAPPED
+    assert s.output() * s.power_full <= POWER_CEILING_UNITS * DUTY_FULL_SCALE
 
 
 def test_safety_watchdog_in_ms():
     s = FirmwareSafety(after_reset=False)
+    s.supply_sample(SUPPLY_COUNTS[10.0])
     s.set_enabled(True, 1000)
     s.command(3000, 1000)
     for now in range(1001, 1101):
@@ -444,6 +525,8 @@ operations = st.lists(st.one_of(
     st.tuples(st.just('enable'), st.booleans()),
     st.tuples(st.just('clear'), st.integers(0, 255)),
     st.tuples(st.just('cap'), st.integers(0, 10000)),
+    st.tuples(st.just('supply'), st.integers(0, ADC_FULL_SCALE)),
+    st.tuples(st.just('limit'), st.integers(10, THERMAL_LIMIT_CEILING_DK)),
 ), max_size=60)
 
 
@@ -459,15 +542,23 @@ def test_safety_duty_never_exceeds_cap_and_budget_holds(ops):
             for _ in range(value):
                 now += 1
                 s.tick(now)
-                assert s.thermal_acc <= s.config.thermal_budget_ms * 10000 + DUTY_FULL_SCALE
+                # At most one tick of heat past the limit, and never more than the ceiling's
+                # power, whatever the supply.
+                assert s.heat_uj <= s.heat_limit_uj + (
+                    POWER_CEILING_UNITS * DUTY_FULL_SCALE >> POWER_FRACTION_BITS) + 1
         elif op == 'pot':
             s.pot_sample(value)
         elif op == 'enable':
             s.set_enabled(value, now)
         elif op == 'clear':
             s.clear(value, now)
+        elif op == 'supply':
+            s.supply_sample(value)
+        elif op == 'limit':
+            s.configure(McuConfig(thermal_limit_dk=value))
         else:
             s.configure(McuConfig(duty_cap_counts=value))
-        assert 0 <= s.output() <= s.config.duty_cap_counts
+        assert 0 <= s.output() <= min(s.config.duty_cap_counts, s.duty_ceiling)
+        assert s.output() * s.power_full <= POWER_CEILING_UNITS * DUTY_FULL_SCALE
         if s.faults & 0x3D or not s.enabled:
             assert s.output() == 0

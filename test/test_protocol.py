@@ -12,11 +12,12 @@ from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError
 from bowden_servo_ros.core.mcu_link import McuLink
 from bowden_servo_ros.core.protocol import (
     Ack, AckResult, BAUD_RATE, ClearFault, cobs_decode, cobs_encode, CommandRefusedError,
-    CONFIG_LIMITS, crc16, CrcError, decode_payload, DEFAULT_CONFIG, DUTY_FULL_SCALE, FaultFlags,
+    CONFIG_LIMITS, config_problem, crc16, CrcError, decode_payload, DEFAULT_CONFIG, DUTY_FULL_SCALE, FaultFlags,
     Feedback, FEEDBACK_COPIES, FEEDBACK_RATE_MAX_HZ, Frame, FrameDecoder, FrameFormatError,
     FramingError, Hello, HelloAck, HOST_TO_MCU, iter_frames, LATCHED_FAULTS, link_budget,
     LinkDownError, LinkTimeoutError, MAX_ENCODED_FRAME, MAX_LINK_UTILISATION, MCU_TO_HOST,
-    McuConfig, Opcode, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable, VersionMismatchError,
+    McuConfig, Opcode, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable,
+    THERMAL_LIMIT_CEILING_DK, VersionMismatchError, WATCHDOG_CEILING_MS,
 )
 from hypothesis import given, settings, strategies as st
 import pytest
@@ -37,7 +38,7 @@ def frames():
     return st.one_of(
         st.builds(Hello, u16, u8),
         st.builds(SetDuty, u16, st.integers(0, DUTY_FULL_SCALE)),
-        st.builds(SetConfig, u16, u16, u16, u16, u16, u16, u16, u16),
+        st.builds(SetConfig, u16, u16, u16, u16, u16, u16, u16),
         st.builds(SetEnable, u16, u8),
         st.builds(ClearFault, u16, u8),
         st.builds(HelloAck, u16, u8, u16, names, u8, u16, u16),
@@ -178,9 +179,9 @@ def test_fault_flag_values():
 
 def test_config_validation_and_si():
     assert DEFAULT_CONFIG == SetConfig(0).config
-    config = McuConfig.from_si(watchdog_timeout=0.05, duty_cap=0.6, thermal_budget=1.5,
-                               thermal_tau=5.0, feedback_rate=100)
-    assert config == McuConfig(50, 6000, 1500, 5000, 100, 16, 4079)
+    config = McuConfig.from_si(watchdog_timeout=0.05, duty_cap=0.6, thermal_limit=90.0,
+                               feedback_rate=100)
+    assert config == McuConfig(50, 6000, 900, 100, 16, 4079)
     assert SetConfig.from_config(4, config).config == config
     for name, (low, high) in CONFIG_LIMITS.items():
         with pytest.raises(ParameterError, match=name):
@@ -192,6 +193,24 @@ def test_config_validation_and_si():
         McuConfig(pot_open_below=2000, pot_shorted_above=2000)
     with pytest.raises(ParameterError):
         McuConfig(watchdog_timeout_ms=100.0)
+
+
+def test_the_ceilings_are_refused_with_their_own_result():
+    # The firmware's boot values sit at the heat ceilings; no field may go past them.
+    assert DEFAULT_CONFIG.thermal_limit_dk == THERMAL_LIMIT_CEILING_DK
+    assert DEFAULT_CONFIG.watchdog_timeout_ms <= WATCHDOG_CEILING_MS
+    for name, ceiling in (('watchdog_timeout_ms', WATCHDOG_CEILING_MS),
+                          ('thermal_limit_dk', THERMAL_LIMIT_CEILING_DK)):
+        loose = SetConfig(0, **{name: ceiling + 1})
+        assert config_problem(loose)[0] == name
+        assert config_problem(loose)[3] == AckResult.ABOVE_CEILING
+        with pytest.raises(ParameterError, match='ceiling'):
+            McuConfig(**{name: ceiling + 1})
+        assert config_problem(SetConfig(0, **{name: ceiling})) is None
+    # Above a ceiling wins over a malformed field elsewhere, as in safety_config_valid.
+    assert config_problem(SetConfig(0, watchdog_timeout_ms=5000,
+                                    feedback_rate_hz=0))[3] == AckResult.ABOVE_CEILING
+    assert config_problem(SetConfig(0, feedback_rate_hz=0))[3] == AckResult.INVALID_VALUE
 
 
 # ---- the stream decoder
@@ -239,9 +258,9 @@ def test_baud_budget():
     budget = link_budget()   # 200 Hz each way, 10/s of other frames
     assert budget.baud_rate == BAUD_RATE == 250000
     assert budget.mcu_to_host_bps == (200 * FEEDBACK_COPIES * 24 + 10 * 23) * 10
-    assert budget.host_to_mcu_bps == (200 * 9 + 10 * 21) * 10
+    assert budget.host_to_mcu_bps == (200 * 9 + 10 * 19) * 10
     assert link_budget(FEEDBACK_RATE_MAX_HZ).worst_utilisation < MAX_LINK_UTILISATION
-    # Version 2 does not fit 115200 baud, which is why it runs 250000.
+    # Three copies do not fit 115200 baud, which is why versions 2 and 3 run 250000.
     assert link_budget(baud_rate=115200).mcu_to_host_utilisation > 1.0
     # At the default rate the FEEDBACK copies fit their period with room for an ACK.
     assert (FEEDBACK_COPIES * Feedback.wire_size() + Ack.wire_size()) * 10 / BAUD_RATE \

@@ -9,7 +9,7 @@
 #endif
 
 #define FIRMWARE_NAME "bsv-fw"
-#define FIRMWARE_VERSION 0x0200        /* major << 8 | minor */
+#define FIRMWARE_VERSION 0x0300        /* major << 8 | minor */
 
 /* Heater MOSFET gate: OC1A = PB1 = Arduino D9. */
 #define HEATER_DDR DDRB
@@ -34,8 +34,8 @@
 #define SUPPLY_FULL_SCALE_MV ((uint16_t)((uint32_t)VREF_MV * 4095u / 4096u \
     * (SUPPLY_DIVIDER_TOP_OHM + SUPPLY_DIVIDER_BOTTOM_OHM) / SUPPLY_DIVIDER_BOTTOM_OHM))
 
-/* UART: 250000 8N1 with U2X: UBRR 7, exact at 16 MHz (and on the Uno's 16U2 bridge). Protocol
-   version 2 sends each FEEDBACK frame three times, which 115200 baud cannot carry. */
+/* UART: 250000 8N1 with U2X: UBRR 7, exact at 16 MHz (and on the Uno's 16U2 bridge). Since
+   protocol version 2 each FEEDBACK frame goes out three times, which 115200 baud cannot carry. */
 #define UART_BAUD 250000UL
 #define UART_UBRR ((uint16_t)((F_CPU + 4UL * UART_BAUD) / (8UL * UART_BAUD) - 1UL))
 #define UART_RX_SIZE 64                /* powers of two */

@@ -187,22 +187,20 @@ void bsp_unpack_config(const uint8_t *body, struct bsp_config *c)
 {
     c->watchdog_timeout_ms = bsp_get_u16(body);
     c->duty_cap_counts = bsp_get_u16(body + 2);
-    c->thermal_budget_ms = bsp_get_u16(body + 4);
-    c->thermal_tau_ms = bsp_get_u16(body + 6);
-    c->feedback_rate_hz = bsp_get_u16(body + 8);
-    c->pot_open_below = bsp_get_u16(body + 10);
-    c->pot_shorted_above = bsp_get_u16(body + 12);
+    c->thermal_limit_dk = bsp_get_u16(body + 4);
+    c->feedback_rate_hz = bsp_get_u16(body + 6);
+    c->pot_open_below = bsp_get_u16(body + 8);
+    c->pot_shorted_above = bsp_get_u16(body + 10);
 }
 
 uint8_t bsp_pack_config(const struct bsp_config *c, uint8_t *body)
 {
     bsp_put_u16(body, c->watchdog_timeout_ms);
     bsp_put_u16(body + 2, c->duty_cap_counts);
-    bsp_put_u16(body + 4, c->thermal_budget_ms);
-    bsp_put_u16(body + 6, c->thermal_tau_ms);
-    bsp_put_u16(body + 8, c->feedback_rate_hz);
-    bsp_put_u16(body + 10, c->pot_open_below);
-    bsp_put_u16(body + 12, c->pot_shorted_above);
+    bsp_put_u16(body + 4, c->thermal_limit_dk);
+    bsp_put_u16(body + 6, c->feedback_rate_hz);
+    bsp_put_u16(body + 8, c->pot_open_below);
+    bsp_put_u16(body + 10, c->pot_shorted_above);
     return BSP_SET_CONFIG_SIZE;
 }
 

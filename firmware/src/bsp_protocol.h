@@ -1,5 +1,5 @@
 /*
- * Bowden servo protocol (firmware/PROTOCOL.md), version 1: framing, CRC and message layouts.
+ * Bowden servo protocol (firmware/PROTOCOL.md), version 3: framing, CRC and message layouts.
  *
  * Portable C99 with no AVR headers, so the host test suite compiles this same file with gcc
  * and checks it byte for byte against the Python codec (core/protocol.py).
@@ -11,7 +11,7 @@
 
 #include <stdint.h>
 
-#define BSP_PROTOCOL_VERSION 2
+#define BSP_PROTOCOL_VERSION 3
 #define BSP_FEEDBACK_COPIES 3          /* each FEEDBACK frame goes out this many times */
 #define BSP_HEADER_SIZE 3
 #define BSP_CRC_SIZE 2
@@ -19,7 +19,7 @@
 #define BSP_MAX_ENCODED (BSP_MAX_RAW + 1)
 #define BSP_MAX_BODY (BSP_MAX_RAW - BSP_HEADER_SIZE - BSP_CRC_SIZE)
 #define BSP_DUTY_FULL_SCALE 10000u     /* duty counts at 100 % on */
-#define BSP_THERMAL_FULL_SCALE 10000u  /* thermal_load with the budget spent */
+#define BSP_THERMAL_FULL_SCALE 10000u  /* thermal_load with the stored heat at its limit */
 #define BSP_ADC_FULL_SCALE 4095u       /* 12-bit oversampled counts */
 
 enum bsp_opcode {
@@ -36,7 +36,7 @@ enum bsp_opcode {
 /* Body sizes, bytes. */
 #define BSP_HELLO_SIZE 1
 #define BSP_SET_DUTY_SIZE 2
-#define BSP_SET_CONFIG_SIZE 14
+#define BSP_SET_CONFIG_SIZE 12
 #define BSP_SET_ENABLE_SIZE 1
 #define BSP_CLEAR_FAULT_SIZE 1
 #define BSP_HELLO_ACK_SIZE 16
@@ -64,6 +64,7 @@ enum bsp_result {
     BSP_NOT_CONNECTED = 2,
     BSP_FAULT_ACTIVE = 3,
     BSP_FAULT_PERSISTS = 4,
+    BSP_ABOVE_CEILING = 5,             /* SET_CONFIG asks for more than a compiled ceiling */
 };
 
 struct bsp_frame {
@@ -88,8 +89,7 @@ struct bsp_decoder {
 struct bsp_config {
     uint16_t watchdog_timeout_ms;
     uint16_t duty_cap_counts;
-    uint16_t thermal_budget_ms;
-    uint16_t thermal_tau_ms;
+    uint16_t thermal_limit_dk;         /* stored heat limit, as a rise above ambient, 0.1 K */
     uint16_t feedback_rate_hz;
     uint16_t pot_open_below;
     uint16_t pot_shorted_above;

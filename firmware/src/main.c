@@ -108,6 +108,7 @@ static void pwm_apply(uint16_t duty_counts)
 static volatile uint16_t adc_pot;
 static volatile uint16_t adc_supply;
 static volatile uint8_t adc_pot_fresh;
+static volatile uint8_t adc_supply_fresh;
 static uint16_t adc_sum;
 static uint8_t adc_count;
 static uint8_t adc_channel;
@@ -134,6 +135,7 @@ ISR(ADC_vect)
         adc_channel = ADC_SUPPLY_CHANNEL;
     } else {
         adc_supply = adc_sum >> 2;
+        adc_supply_fresh = 1;
         adc_channel = ADC_POT_CHANNEL;
     }
     adc_sum = 0;
@@ -222,9 +224,9 @@ static struct safety safety;
 static struct bsp_decoder decoder;
 static struct bsp_frame frame;
 static uint16_t tx_seq;
-static uint16_t last_duty_seq;
+static uint16_t last_duty_seq;           /* newest SET_DUTY taken, or the session's HELLO */
 static uint8_t connected;
-static uint8_t invalid_commands;
+static uint8_t invalid_commands;         /* refused SET_DUTY: out of range, or not newer */
 static uint32_t feedback_period_us;
 
 /* Queue a frame ``copies`` times under one sequence number; the host keeps the first copy
@@ -269,6 +271,13 @@ static void send_hello_ack(void)
     send_frame(BSP_HELLO_ACK, body, bsp_pack_hello_ack(&h, body));
 }
 
+/* Whether 16-bit sequence number seq comes after ref (modular: less than half a turn on). */
+static uint8_t seq_newer(uint16_t seq, uint16_t ref)
+{
+    uint16_t ahead = (uint16_t)(seq - ref);
+    return ahead != 0 && ahead < 0x8000u;
+}
+
 static void handle_frame(uint32_t now_ms)
 {
     struct bsp_config config;
@@ -277,6 +286,7 @@ static void handle_frame(uint32_t now_ms)
         /* A new session starts disabled, whatever the version; a mismatch stays unconnected. */
         connected = frame.body[0] == BSP_PROTOCOL_VERSION;
         safety_set_enabled(&safety, 0, now_ms);
+        last_duty_seq = frame.seq;       /* only SET_DUTY sent after this HELLO counts */
         send_hello_ack();
         return;
     case BSP_SET_DUTY:
@@ -301,21 +311,24 @@ static void handle_frame(uint32_t now_ms)
     }
     switch (frame.opcode) {
     case BSP_SET_DUTY:
-        if (safety_command(&safety, bsp_get_u16(frame.body), now_ms)) {
+        /* A replayed or reordered command is dropped: it neither heats nor feeds the
+           watchdog. */
+        if (seq_newer(frame.seq, last_duty_seq)
+            && safety_command(&safety, bsp_get_u16(frame.body), now_ms)) {
             last_duty_seq = frame.seq;
         } else {
             invalid_commands++;
         }
         break;
-    case BSP_SET_CONFIG:
+    case BSP_SET_CONFIG: {
         bsp_unpack_config(frame.body, &config);
-        if (safety_configure(&safety, &config) == BSP_OK) {
+        uint8_t result = safety_configure(&safety, &config);
+        if (result == BSP_OK) {
             feedback_period_us = 1000000UL / config.feedback_rate_hz;
-            send_ack(BSP_OK);
-        } else {
-            send_ack(BSP_INVALID_VALUE);
         }
+        send_ack(result);
         break;
+    }
     case BSP_SET_ENABLE:
         send_ack(frame.body[0] > 1 ? BSP_INVALID_VALUE
                  : safety_set_enabled(&safety, frame.body[0], now_ms));
@@ -381,6 +394,13 @@ int main(void)
             adc_pot_fresh = 0;
             sei();
             safety_pot_sample(&safety, pot);
+        }
+        if (adc_supply_fresh) {
+            cli();
+            uint16_t supply = adc_supply;
+            adc_supply_fresh = 0;
+            sei();
+            safety_supply_sample(&safety, supply);
         }
         uint32_t now_ms = millis();
         while (tick_ms != now_ms) {

@@ -3,10 +3,11 @@
 
 void safety_default_config(struct bsp_config *c)
 {
+    /* Boot at the ceilings for the heat (they are safe on their own) and at 100 ms for the
+     * watchdog: four of the host's 25 ms keepalives, a hung host cuts within 0.1 s. */
     c->watchdog_timeout_ms = 100;
-    c->duty_cap_counts = 5000;
-    c->thermal_budget_ms = 2000;
-    c->thermal_tau_ms = 6000;
+    c->duty_cap_counts = BSP_DUTY_FULL_SCALE;
+    c->thermal_limit_dk = THERMAL_LIMIT_CEILING_DK;
     c->feedback_rate_hz = 200;
     c->pot_open_below = 16;
     c->pot_shorted_above = 4079;
@@ -14,10 +15,13 @@ void safety_default_config(struct bsp_config *c)
 
 uint8_t safety_config_valid(const struct bsp_config *c)
 {
-    if (c->watchdog_timeout_ms < 10 || c->watchdog_timeout_ms > 5000
+    if (c->watchdog_timeout_ms > WATCHDOG_CEILING_MS
+        || c->thermal_limit_dk > THERMAL_LIMIT_CEILING_DK) {
+        return BSP_ABOVE_CEILING;
+    }
+    if (c->watchdog_timeout_ms < 10
         || c->duty_cap_counts > BSP_DUTY_FULL_SCALE
-        || c->thermal_budget_ms < 1
-        || c->thermal_tau_ms < 100
+        || c->thermal_limit_dk < 10
         || c->feedback_rate_hz < 10 || c->feedback_rate_hz > 200
         || c->pot_open_below > BSP_ADC_FULL_SCALE || c->pot_shorted_above > BSP_ADC_FULL_SCALE
         || c->pot_open_below >= c->pot_shorted_above) {
@@ -26,9 +30,14 @@ uint8_t safety_config_valid(const struct bsp_config *c)
     return BSP_OK;
 }
 
+static uint16_t duty_limit(const struct safety *s)
+{
+    return s->cfg.duty_cap_counts < s->duty_ceiling ? s->cfg.duty_cap_counts : s->duty_ceiling;
+}
+
 static void update_capped(struct safety *s)
 {
-    if (s->duty_cmd > s->cfg.duty_cap_counts) {
+    if (s->duty_cmd > duty_limit(s)) {
         s->faults |= BSP_FAULT_DUTY_CAPPED;
     } else {
         s->faults &= (uint8_t)~BSP_FAULT_DUTY_CAPPED;
@@ -42,26 +51,36 @@ static void trip(struct safety *s, uint8_t fault)
     update_capped(s);
 }
 
+static void apply_config(struct safety *s, const struct bsp_config *c)
+{
+    s->cfg = *c;
+    s->heat_limit_uj = (uint32_t)c->thermal_limit_dk * (DEVICE_HEAT_CAPACITY_UJ_PER_K / 10u);
+    update_capped(s);
+}
+
 void safety_init(struct safety *s, uint8_t after_reset)
 {
-    safety_default_config(&s->cfg);
+    struct bsp_config c;
     s->enabled = 0;
     s->faults = after_reset ? BSP_FAULT_RESET_BROWN_OUT : 0;
     s->duty_cmd = 0;
     s->last_cmd_ms = 0;
-    s->thermal_acc = 0;
+    s->heat_uj = 0;
     s->pot_low = 0;
     s->pot_high = 0;
+    s->duty_ceiling = BSP_DUTY_FULL_SCALE;
+    safety_default_config(&c);
+    apply_config(s, &c);
+    safety_supply_sample(s, BSP_ADC_FULL_SCALE);
 }
 
 uint8_t safety_configure(struct safety *s, const struct bsp_config *c)
 {
-    if (safety_config_valid(c) != BSP_OK) {
-        return BSP_INVALID_VALUE;
+    uint8_t result = safety_config_valid(c);
+    if (result == BSP_OK) {
+        apply_config(s, c);
     }
-    s->cfg = *c;
-    update_capped(s);
-    return BSP_OK;
+    return result;
 }
 
 uint8_t safety_set_enabled(struct safety *s, uint8_t enable, uint32_t now_ms)
@@ -99,9 +118,9 @@ uint8_t safety_command(struct safety *s, uint16_t duty_counts, uint32_t now_ms)
 uint8_t safety_clear(struct safety *s, uint8_t mask, uint32_t now_ms)
 {
     uint8_t keep = 0;
-    /* Faults whose cause is still present stay latched; the thermal one until the integral
-     * has leaked to half the budget, so that clearing it does not chatter at the limit. */
-    if (s->thermal_acc > (uint32_t)s->cfg.thermal_budget_ms * (BSP_THERMAL_FULL_SCALE / 2)) {
+    /* Faults whose cause is still present stay latched; the thermal one until the stored
+     * heat has leaked to half the limit, so that clearing it does not chatter at the limit. */
+    if (s->heat_uj > s->heat_limit_uj / 2u) {
         keep |= BSP_FAULT_THERMAL_BUDGET_SPENT;
     }
     if (s->pot_low) {
@@ -142,20 +161,39 @@ void safety_pot_sample(struct safety *s, uint16_t counts)
     }
 }
 
+void safety_supply_sample(struct safety *s, uint16_t counts)
+{
+    if (counts > BSP_ADC_FULL_SCALE) {
+        counts = BSP_ADC_FULL_SCALE;
+    }
+    uint32_t squared = ((uint32_t)counts * counts) >> 8;
+    s->power_full = (squared * POWER_SCALE) >> 8;
+    /* At most POWER_CEILING: one 32-bit division per supply sample (~140 Hz), not per tick. */
+    if (s->power_full > POWER_CEILING_UNITS) {
+        s->duty_ceiling = (uint16_t)(POWER_CEILING_UNITS * BSP_DUTY_FULL_SCALE / s->power_full);
+    } else {
+        s->duty_ceiling = BSP_DUTY_FULL_SCALE;
+    }
+    update_capped(s);
+}
+
 uint16_t safety_output(const struct safety *s)
 {
     if (!s->enabled || (s->faults & BSP_FAULTS_LATCHED)) {
         return 0;
     }
-    return s->duty_cmd < s->cfg.duty_cap_counts ? s->duty_cmd : s->cfg.duty_cap_counts;
+    uint16_t limit = duty_limit(s);
+    return s->duty_cmd < limit ? s->duty_cmd : limit;
 }
 
 void safety_tick(struct safety *s, uint32_t now_ms)
 {
-    /* Leaky integral of the duty applied during the millisecond that ends now. */
-    s->thermal_acc -= s->thermal_acc / s->cfg.thermal_tau_ms;
-    s->thermal_acc += safety_output(s);
-    if (s->thermal_acc >= (uint32_t)s->cfg.thermal_budget_ms * BSP_THERMAL_FULL_SCALE) {
+    /* The heat stored above ambient over the millisecond that ends now: dE/dt = P - E/tau,
+     * with P = d V^2 / R_M from the measured supply (rounded up) and the leak rounded down. */
+    s->heat_uj -= ((s->heat_uj >> 8) * LEAK_SCALE) >> 16;
+    s->heat_uj += ((uint32_t)safety_output(s) * s->power_full
+                   + ((1UL << POWER_FRACTION_BITS) - 1u)) >> POWER_FRACTION_BITS;
+    if (s->heat_uj >= s->heat_limit_uj) {
         trip(s, BSP_FAULT_THERMAL_BUDGET_SPENT);
     }
     if (s->enabled && !(s->faults & BSP_FAULTS_LATCHED)
@@ -166,6 +204,7 @@ void safety_tick(struct safety *s, uint32_t now_ms)
 
 uint16_t safety_thermal_load(const struct safety *s)
 {
-    uint32_t load = s->thermal_acc / s->cfg.thermal_budget_ms;
+    /* heat_limit_uj / 10000 >= 70 (the limit is at least 1 K): no division by zero. */
+    uint32_t load = s->heat_uj / (s->heat_limit_uj / BSP_THERMAL_FULL_SCALE);
     return load > BSP_THERMAL_FULL_SCALE ? (uint16_t)BSP_THERMAL_FULL_SCALE : (uint16_t)load;
 }

@@ -3,13 +3,15 @@
  *
  * Portable C99: the AVR firmware calls it from its main loop, the host tests compile it with
  * gcc and drive it against its Python mirror (core/mcu_emulator.py: FirmwareSafety), so the
- * two must stay identical. Time is a free-running millisecond counter (wraps at 2^32).
+ * two must stay identical. Time is a free-running millisecond counter (wraps at 2^32). The
+ * ceilings that no SET_CONFIG can raise, and the device facts behind them, are in device.h.
  */
 #ifndef SAFETY_H
 #define SAFETY_H
 
 #include <stdint.h>
 #include "bsp_protocol.h"
+#include "device.h"
 
 #define SAFETY_POT_DEBOUNCE 3          /* consecutive out-of-range pot samples to trip */
 
@@ -18,8 +20,11 @@ struct safety {
     uint8_t enabled;
     uint8_t faults;                    /* BSP_FAULT_* bits */
     uint16_t duty_cmd;                 /* last accepted command, counts of 10000 */
+    uint16_t duty_ceiling;             /* duty that gives POWER_CEILING at this supply */
+    uint32_t power_full;               /* power at full duty, power units (device.h) */
     uint32_t last_cmd_ms;              /* time of the last valid SET_DUTY (or enable/clear) */
-    uint32_t thermal_acc;              /* leaky integral of applied duty, counts x ms */
+    uint32_t heat_uj;                  /* heat stored above ambient, uJ (first-order model) */
+    uint32_t heat_limit_uj;            /* C x thermal_limit_dk: THERMAL_BUDGET_SPENT at this */
     uint8_t pot_low;                   /* consecutive samples below pot_open_below */
     uint8_t pot_high;                  /* consecutive samples above pot_shorted_above */
 };
@@ -27,10 +32,12 @@ struct safety {
 /* Boot values of the configuration (PROTOCOL.md, SET_CONFIG). */
 void safety_default_config(struct bsp_config *c);
 
-/* BSP_OK if every field is in range, else BSP_INVALID_VALUE. */
+/* BSP_OK; BSP_ABOVE_CEILING if a field asks for more than its ceiling; else
+ * BSP_INVALID_VALUE if a field is out of range. */
 uint8_t safety_config_valid(const struct bsp_config *c);
 
-/* Start disabled, with the default config; after a reset, latch RESET_BROWN_OUT. */
+/* Start disabled, with the default config; after a reset, latch RESET_BROWN_OUT. Until the
+ * first supply sample the supply is taken as the ADC's full scale (the worst case). */
 void safety_init(struct safety *s, uint8_t after_reset);
 
 /* Apply a new config atomically if valid; return the Ack result. */
@@ -48,13 +55,16 @@ uint8_t safety_clear(struct safety *s, uint8_t mask, uint32_t now_ms);
 /* One oversampled potentiometer reading, 12-bit counts. */
 void safety_pot_sample(struct safety *s, uint16_t counts);
 
-/* Advance one millisecond to now_ms: link watchdog and thermal budget. */
+/* One oversampled heater supply reading, 12-bit counts: the power the budget counts. */
+void safety_supply_sample(struct safety *s, uint16_t counts);
+
+/* Advance one millisecond to now_ms: thermal budget, then link watchdog. */
 void safety_tick(struct safety *s, uint32_t now_ms);
 
 /* Duty to apply now (counts of 10000): 0 unless enabled and free of latched faults. */
 uint16_t safety_output(const struct safety *s);
 
-/* Thermal integral as a fraction of the budget, counts of 10000 (saturates). */
+/* Stored heat as a fraction of the limit in force, counts of 10000 (saturates). */
 uint16_t safety_thermal_load(const struct safety *s);
 
 #endif /* SAFETY_H */

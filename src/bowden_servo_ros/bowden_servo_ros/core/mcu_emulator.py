@@ -4,7 +4,8 @@
 the slave path like /dev/ttyACM0), streams FEEDBACK at the configured rate, answers HELLO,
 SET_CONFIG, SET_ENABLE and CLEAR_FAULT, and heats a `SmaServoPlant` whose angle it reads back
 through a `Potentiometer`. Its heater safety is `FirmwareSafety`, a line-by-line mirror of
-firmware/src/safety.c (the tests drive both with the same sequences and compare).
+firmware/src/safety.c (the tests drive both with the same sequences and compare), and its
+frame handling mirrors firmware/src/main.c (a SET_DUTY must be newer than the last one taken).
 
 Faults can be injected on a schedule (`EmulatorFaults`) or at run time: garbage bytes, dropped
 or corrupted frames, a frozen MCU, a reset, unplugging and replugging the port, and an open or
@@ -26,20 +27,27 @@ import tty
 from bowden_servo_ros.core.errors import LinkError, ParameterError
 from bowden_servo_ros.core.plant import Potentiometer, SmaServoPlant
 from bowden_servo_ros.core.protocol import (
-    Ack, AckResult, ADC_FULL_SCALE, ClearFault, config_problem, DEFAULT_CONFIG, DUTY_FULL_SCALE,
-    FEEDBACK_COPIES,
-    FaultFlags, Feedback, FrameDecoder, Hello, HelloAck, HOST_TO_MCU, LATCHED_FAULTS, McuConfig,
-    PROTOCOL_VERSION, ResetCause, SetConfig, SetDuty, SetEnable, StatusFlags,
-    THERMAL_FULL_SCALE,
+    Ack, AckResult, ADC_FULL_SCALE, ClearFault, config_problem, DEFAULT_CONFIG,
+    DEVICE_HEAT_CAPACITY_UJ_PER_K, DEVICE_RESISTANCE_MOHM, DEVICE_TAU_MS, DUTY_FULL_SCALE,
+    FEEDBACK_COPIES, FaultFlags, Feedback, FrameDecoder, Hello, HelloAck, HOST_TO_MCU,
+    LATCHED_FAULTS, McuConfig, POWER_CEILING_MW, PROTOCOL_VERSION, ResetCause, SetConfig,
+    SetDuty, SetEnable, StatusFlags, THERMAL_FULL_SCALE,
 )
 
 FIRMWARE_NAME = 'bsv-emu'
-FIRMWARE_VERSION = 0x0200
+FIRMWARE_VERSION = 0x0300
 PWM_FREQUENCY_HZ = 8000
 # As firmware/src/board.h: 5 V AVCC, 47k / 10k divider, mV at 4095 counts (integer arithmetic).
 SUPPLY_FULL_SCALE_MV = 5000 * 4095 // 4096 * 57 // 10
 ADC_PERIOD_MS = 4          # a new oversampled pot reading every ~3.5 ms on the AVR
 TICK_S = 1e-3              # the firmware's safety tick and the plant's step
+
+# The thermal budget's fixed point, as firmware/src/device.h computes it.
+POWER_FRACTION_BITS = 13   # power units of 10000/8192 mW: duty x power >> 13 is uJ per ms
+POWER_SCALE = -(-(SUPPLY_FULL_SCALE_MV ** 2 * 65536 * 8192)
+                // (4095 * 4095 * DEVICE_RESISTANCE_MOHM * 10000))   # rounded up: 798
+POWER_CEILING_UNITS = POWER_CEILING_MW * 8192 // 10000
+LEAK_SCALE = (1 << 24) // DEVICE_TAU_MS                             # rounded down: 2887
 
 _U32 = 0xFFFFFFFF
 _LATCHED = int(LATCHED_FAULTS)
@@ -50,30 +58,34 @@ class FirmwareSafety:
     """Python twin of firmware/src/safety.c: same state, same integer arithmetic, same order.
 
     Time is the MCU's millisecond counter (wraps at 2^32). Duty is in counts of
-    `DUTY_FULL_SCALE`; the thermal integral ``thermal_acc`` in counts x ms.
+    `DUTY_FULL_SCALE`; ``heat_uj`` is the heat stored above ambient (uJ) of the first-order
+    model dE/dt = d V^2 / R_M - E / tau, tripping at ``heat_limit_uj`` = C x thermal_limit.
     """
 
     POT_DEBOUNCE = 3
 
     def __init__(self, after_reset=True):
-        self.config = DEFAULT_CONFIG
         self.enabled = False
         self.faults = int(FaultFlags.RESET_BROWN_OUT) if after_reset else 0
         self.duty_cmd = 0
         self.last_cmd_ms = 0
-        self.thermal_acc = 0
+        self.heat_uj = 0
         self.pot_low = 0
         self.pot_high = 0
+        self.duty_ceiling = DUTY_FULL_SCALE
+        self.power_full = 0
+        self._apply(DEFAULT_CONFIG)
+        self.supply_sample(ADC_FULL_SCALE)   # the worst case until the ADC has measured
 
     @property
     def fault_flags(self):
         return FaultFlags(self.faults)
 
-    def _budget(self):
-        return self.config.thermal_budget_ms * THERMAL_FULL_SCALE
+    def _duty_limit(self):
+        return min(self.config.duty_cap_counts, self.duty_ceiling)
 
     def _update_capped(self):
-        if self.duty_cmd > self.config.duty_cap_counts:
+        if self.duty_cmd > self._duty_limit():
             self.faults |= _DUTY_CAPPED
         else:
             self.faults &= ~_DUTY_CAPPED & 0xFF
@@ -83,12 +95,17 @@ class FirmwareSafety:
         self.duty_cmd = 0
         self._update_capped()
 
+    def _apply(self, config):
+        self.config = config
+        self.heat_limit_uj = config.thermal_limit_dk * (DEVICE_HEAT_CAPACITY_UJ_PER_K // 10)
+        self._update_capped()
+
     def configure(self, values):
         """Apply a config (any object with `McuConfig`'s fields) if valid; an `AckResult`."""
-        if config_problem(values) is not None:
-            return AckResult.INVALID_VALUE
-        self.config = McuConfig(**{f.name: getattr(values, f.name) for f in fields(McuConfig)})
-        self._update_capped()
+        problem = config_problem(values)
+        if problem is not None:
+            return problem[3]
+        self._apply(McuConfig(**{f.name: getattr(values, f.name) for f in fields(McuConfig)}))
         return AckResult.OK
 
     def set_enabled(self, enable, now_ms):
@@ -119,9 +136,9 @@ class FirmwareSafety:
     def clear(self, mask, now_ms):
         """Clear the latched faults in ``mask`` whose cause is gone; an `AckResult`."""
         keep = 0
-        # A cause still present keeps its fault; the thermal one stays until the integral
-        # has leaked to half the budget, so that clearing it does not chatter at the limit.
-        if self.thermal_acc > self.config.thermal_budget_ms * (THERMAL_FULL_SCALE // 2):
+        # A cause still present keeps its fault; the thermal one stays until the stored heat
+        # has leaked to half the limit, so that clearing it does not chatter at the limit.
+        if self.heat_uj > self.heat_limit_uj // 2:
             keep |= int(FaultFlags.THERMAL_BUDGET_SPENT)
         if self.pot_low:
             keep |= int(FaultFlags.POT_OPEN)
@@ -150,25 +167,42 @@ class FirmwareSafety:
             self.pot_low = 0
             self.pot_high = 0
 
+    def supply_sample(self, counts):
+        """One supply reading (12-bit counts): the power at full duty, and the duty ceiling."""
+        counts = min(counts, ADC_FULL_SCALE)
+        self.power_full = (((counts * counts) >> 8) * POWER_SCALE) >> 8
+        if self.power_full > POWER_CEILING_UNITS:
+            self.duty_ceiling = POWER_CEILING_UNITS * DUTY_FULL_SCALE // self.power_full
+        else:
+            self.duty_ceiling = DUTY_FULL_SCALE
+        self._update_capped()
+
     def output(self):
         """Duty to apply now, counts: 0 unless enabled and free of latched faults."""
         if not self.enabled or self.faults & _LATCHED:
             return 0
-        return min(self.duty_cmd, self.config.duty_cap_counts)
+        return min(self.duty_cmd, self._duty_limit())
 
     def tick(self, now_ms):
         """Advance one millisecond to ``now_ms``: thermal budget, then link watchdog."""
-        self.thermal_acc -= self.thermal_acc // self.config.thermal_tau_ms
-        self.thermal_acc += self.output()
-        if self.thermal_acc >= self._budget():
+        self.heat_uj -= ((self.heat_uj >> 8) * LEAK_SCALE) >> 16
+        self.heat_uj += (self.output() * self.power_full
+                         + (1 << POWER_FRACTION_BITS) - 1) >> POWER_FRACTION_BITS
+        if self.heat_uj >= self.heat_limit_uj:
             self._trip(FaultFlags.THERMAL_BUDGET_SPENT)
         if (self.enabled and not self.faults & _LATCHED
                 and ((now_ms - self.last_cmd_ms) & _U32) > self.config.watchdog_timeout_ms):
             self._trip(FaultFlags.WATCHDOG_TRIPPED)
 
     def thermal_load(self):
-        """Thermal integral in counts of `THERMAL_FULL_SCALE` of the budget (saturates)."""
-        return min(THERMAL_FULL_SCALE, self.thermal_acc // self.config.thermal_budget_ms)
+        """Stored heat in counts of `THERMAL_FULL_SCALE` of its limit (saturates)."""
+        return min(THERMAL_FULL_SCALE,
+                   self.heat_uj // (self.heat_limit_uj // THERMAL_FULL_SCALE))
+
+
+def _seq_newer(seq, reference):
+    """Whether 16-bit ``seq`` comes after ``reference`` (less than half a turn on)."""
+    return 0 < ((seq - reference) & 0xFFFF) < 0x8000
 
 
 @dataclass(frozen=True)
@@ -392,8 +426,9 @@ class McuEmulator:
         self.decoder = FrameDecoder(HOST_TO_MCU)
         self.connected = False
         self.tx_seq = 0
-        self.last_duty_seq = 0
-        self.invalid_commands = 0
+        self.last_duty_seq = 0       # newest SET_DUTY taken, or the session's HELLO
+        self.invalid_commands = 0    # refused SET_DUTY: out of range, or not newer
+        self.stale_commands = 0      # of which not newer (replayed or reordered)
         self.mcu_ms = 0
         self.feedback_period_us = 1_000_000 // self.safety.config.feedback_rate_hz
         self.next_feedback_us = self.feedback_period_us
@@ -468,8 +503,11 @@ class McuEmulator:
         if self.powered:
             self.mcu_ms = (self.mcu_ms + 1) & _U32
             safety = self.safety
-            if self.mcu_ms % ADC_PERIOD_MS == 0:
+            phase = self.mcu_ms % ADC_PERIOD_MS
+            if phase == 0:
                 safety.pot_sample(self._pot_counts())
+            elif phase == ADC_PERIOD_MS // 2:
+                safety.supply_sample(self._supply_counts())   # the ADC alternates channels
             safety.tick(self.mcu_ms)
             duty = safety.output()
             mcu_us = (self.mcu_ms * 1000) & _U32
@@ -566,6 +604,7 @@ class McuEmulator:
         if isinstance(frame, Hello):
             self.connected = frame.protocol_version == PROTOCOL_VERSION
             s.set_enabled(False, now)
+            self.last_duty_seq = frame.seq   # only SET_DUTY sent after this HELLO counts
             self._send(HelloAck, protocol_version=PROTOCOL_VERSION,
                        firmware_version=FIRMWARE_VERSION, firmware_name=FIRMWARE_NAME,
                        reset_cause=int(self.reset_cause), pwm_frequency_hz=PWM_FREQUENCY_HZ,
@@ -576,7 +615,11 @@ class McuEmulator:
                 self._ack(frame, AckResult.NOT_CONNECTED)
             return
         if isinstance(frame, SetDuty):
-            if s.command(frame.duty_counts, now):
+            # A replayed or reordered command neither heats nor feeds the watchdog.
+            if not _seq_newer(frame.seq, self.last_duty_seq):
+                self.stale_commands += 1
+                self.invalid_commands += 1
+            elif s.command(frame.duty_counts, now):
                 self.last_duty_seq = frame.seq
             else:
                 self.invalid_commands += 1

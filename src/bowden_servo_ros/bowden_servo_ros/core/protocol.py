@@ -16,6 +16,12 @@ a 24-byte frame arrives whole 79 % of the time, three copies 99 %.
 
 Units on the wire are integers: duty in 1/10000 of full on (`DUTY_FULL_SCALE`), ADC readings in
 12-bit counts (`ADC_FULL_SCALE`), times in ms or us as the field names say.
+
+Version 3 makes the MCU's protection a last line the host cannot loosen: compiled ceilings
+(`WATCHDOG_CEILING_MS`, `THERMAL_LIMIT_CEILING_DK`, `POWER_CEILING_MW`) that a SET_CONFIG
+asking for more is refused against (`AckResult.ABOVE_CEILING`), a thermal budget that counts
+heating energy (duty x V^2 / R from the measured supply) against what the device sheds, and
+SET_DUTY frames that must be newer than the last one taken.
 """
 
 from dataclasses import astuple, dataclass, fields
@@ -27,13 +33,13 @@ from typing import ClassVar
 from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError, ProtocolError
 from bowden_servo_ros.core.framing import cobs_decode, cobs_encode, crc16, FramingError
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 BAUD_RATE = 250000                # bit/s, 8N1; exact on a 16 MHz AVR (UBRR 7 with U2X)
 FEEDBACK_COPIES = 3               # each FEEDBACK frame is sent this many times (version 2)
 BITS_PER_BYTE = 10                # 8N1: start + 8 data + stop
 FRAME_DELIMITER = 0x00
 DUTY_FULL_SCALE = 10000           # duty counts at 100 % on
-THERMAL_FULL_SCALE = 10000        # thermal_load counts with the budget spent
+THERMAL_FULL_SCALE = 10000        # thermal_load counts with the stored heat at its limit
 ADC_FULL_SCALE = 4095             # 10-bit ADC oversampled 16x, decimated to 12 bits
 DEFAULT_FEEDBACK_RATE_HZ = 200
 FEEDBACK_RATE_MIN_HZ = 10
@@ -43,6 +49,15 @@ HEADER_SIZE = 3                   # opcode u8 + seq u16
 CRC_SIZE = 2
 MAX_RAW_FRAME = 32                # bytes before COBS; every frame is smaller
 MAX_ENCODED_FRAME = MAX_RAW_FRAME + 1  # COBS adds one byte per 254
+
+# Compiled ceilings of the firmware (firmware/src/device.h): no SET_CONFIG can raise them.
+WATCHDOG_CEILING_MS = 250         # longest link watchdog
+THERMAL_LIMIT_CEILING_DK = 1150   # stored heat limit as a rise above ambient, 0.1 K (115 K)
+POWER_CEILING_MW = 51840          # heating power: full duty up to 13 V on R_M
+# The device the firmware budgets (device.h; firmware/PROTOCOL.md, "Thermal budget").
+DEVICE_HEAT_CAPACITY_UJ_PER_K = 703000  # C = m_tube c_tube + m_wire c_wire, 0.65 + 0.053 J/K
+DEVICE_TAU_MS = 5810                    # C / G, G = h A_s = 0.121 W/K
+DEVICE_RESISTANCE_MOHM = 3260           # R_M: the lower resistance, the larger power
 
 
 class Opcode(enum.IntEnum):
@@ -110,6 +125,7 @@ class AckResult(enum.IntEnum):
     NOT_CONNECTED = 2    # no HELLO with a matching version since boot; nothing changed
     FAULT_ACTIVE = 3     # SET_ENABLE refused: a latched fault is present
     FAULT_PERSISTS = 4   # CLEAR_FAULT: some requested faults still have their cause
+    ABOVE_CEILING = 5    # SET_CONFIG asks for more than a compiled ceiling; nothing changed
 
 
 # --------------------------------------------------------------------------------------------
@@ -344,12 +360,11 @@ class SetConfig(Frame):
     """Host -> MCU: safety limits and feedback rate; the MCU answers with `Ack`."""
 
     OPCODE: ClassVar[Opcode] = Opcode.SET_CONFIG
-    BODY: ClassVar[struct.Struct] = struct.Struct('<7H')
+    BODY: ClassVar[struct.Struct] = struct.Struct('<6H')
 
     watchdog_timeout_ms: int = 100    # longest gap between SET_DUTY frames while enabled
-    duty_cap_counts: int = 5000       # largest duty applied, 1/10000
-    thermal_budget_ms: int = 2000     # trip level of the duty-time integral, full-on ms
-    thermal_tau_ms: int = 6000        # leak time constant of that integral, ms
+    duty_cap_counts: int = DUTY_FULL_SCALE  # largest duty applied, 1/10000
+    thermal_limit_dk: int = THERMAL_LIMIT_CEILING_DK  # stored heat limit, rise in 0.1 K
     feedback_rate_hz: int = DEFAULT_FEEDBACK_RATE_HZ
     pot_open_below: int = 16          # pot counts below this read as POT_OPEN
     pot_shorted_above: int = 4079     # pot counts above this read as POT_SHORTED
@@ -398,8 +413,8 @@ class Feedback(Frame):
     duty_counts: int = 0      # duty applied to the heater now, 1/10000
     status: int = 0           # StatusFlags
     faults: int = 0           # FaultFlags (bits 0-5)
-    last_duty_seq: int = 0    # seq of the last SET_DUTY processed (round-trip latency)
-    thermal_load: int = 0     # duty-time integral, 1/10000 of the budget
+    last_duty_seq: int = 0    # seq of the newest SET_DUTY taken, or of the session's HELLO
+    thermal_load: int = 0     # stored heat, 1/10000 of the limit in force
     rx_errors: int = 0        # bad frames the MCU received, wraps at 256
 
     @property
@@ -417,7 +432,7 @@ class Feedback(Frame):
 
     @property
     def thermal_fraction(self):
-        """Thermal budget used, 1 = spent."""
+        """Thermal budget used (stored heat over its limit), 1 = spent."""
         return self.thermal_load / THERMAL_FULL_SCALE
 
 
@@ -455,9 +470,8 @@ class McuConfig:
     """The MCU's configuration in wire units; the defaults are the firmware's boot values."""
 
     watchdog_timeout_ms: int = 100
-    duty_cap_counts: int = 5000
-    thermal_budget_ms: int = 2000
-    thermal_tau_ms: int = 6000
+    duty_cap_counts: int = DUTY_FULL_SCALE
+    thermal_limit_dk: int = THERMAL_LIMIT_CEILING_DK
     feedback_rate_hz: int = DEFAULT_FEEDBACK_RATE_HZ
     pot_open_below: int = 16
     pot_shorted_above: int = 4079
@@ -468,52 +482,63 @@ class McuConfig:
                 raise ParameterError(name, value, 'must be an integer')
         problem = config_problem(self)
         if problem is not None:
-            raise ParameterError(*problem)
+            raise ParameterError(*problem[:3])
 
     @classmethod
     def _names(cls):
         return tuple(f.name for f in fields(cls))
 
     @classmethod
-    def from_si(cls, watchdog_timeout=0.1, duty_cap=0.5, thermal_budget=2.0, thermal_tau=6.0,
+    def from_si(cls, watchdog_timeout=0.1, duty_cap=1.0,
+                thermal_limit=THERMAL_LIMIT_CEILING_DK / 10.0,
                 feedback_rate=DEFAULT_FEEDBACK_RATE_HZ, pot_open_below=16, pot_shorted_above=4079):
-        """Build from seconds, a duty fraction and Hz (rounded to the wire's units).
+        """Build from seconds, a duty fraction, kelvin and Hz (rounded to the wire's units).
 
-        ``thermal_budget`` is in seconds at full duty: with leak time constant ``thermal_tau``
-        (s) the heater is cut once the leaky integral of duty reaches it, so a sustained duty
-        above ``thermal_budget / thermal_tau`` trips eventually and full duty trips after
-        about ``-thermal_tau ln(1 - thermal_budget / thermal_tau)`` seconds from cold.
+        ``thermal_limit`` (K) is the heat the MCU lets the device store, as a rise above
+        ambient: it integrates dE/dt = d V^2 / R_M - E / tau and cuts the heater at
+        E = C x ``thermal_limit`` (firmware/PROTOCOL.md, "Thermal budget").
         """
         return cls(watchdog_timeout_ms=int(round(watchdog_timeout * 1000.0)),
                    duty_cap_counts=duty_to_counts(duty_cap),
-                   thermal_budget_ms=int(round(thermal_budget * 1000.0)),
-                   thermal_tau_ms=int(round(thermal_tau * 1000.0)),
+                   thermal_limit_dk=int(round(thermal_limit * 10.0)),
                    feedback_rate_hz=int(round(feedback_rate)),
                    pot_open_below=int(pot_open_below),
                    pot_shorted_above=int(pot_shorted_above))
 
 
-# Ranges shared with the firmware (firmware/src/safety.c: safety_config_valid).
+# Ranges shared with the firmware (firmware/src/safety.c: safety_config_valid); the upper
+# ends of the first and the third are the compiled ceilings.
 CONFIG_LIMITS = {
-    'watchdog_timeout_ms': (10, 5000),
+    'watchdog_timeout_ms': (10, WATCHDOG_CEILING_MS),
     'duty_cap_counts': (0, DUTY_FULL_SCALE),
-    'thermal_budget_ms': (1, 65535),
-    'thermal_tau_ms': (100, 65535),
+    'thermal_limit_dk': (10, THERMAL_LIMIT_CEILING_DK),
     'feedback_rate_hz': (FEEDBACK_RATE_MIN_HZ, FEEDBACK_RATE_MAX_HZ),
     'pot_open_below': (0, ADC_FULL_SCALE),
     'pot_shorted_above': (0, ADC_FULL_SCALE),
 }
+CEILINGS = {'watchdog_timeout_ms': WATCHDOG_CEILING_MS,
+            'thermal_limit_dk': THERMAL_LIMIT_CEILING_DK}
 
 
 def config_problem(config):
-    """Return ``(name, value, reason)`` for the first invalid field of a config, or None."""
+    """Return ``(name, value, reason, AckResult)`` for a config the MCU refuses, or None.
+
+    As the firmware: a field above its compiled ceiling is ``ABOVE_CEILING`` whatever the
+    others hold; otherwise the first field out of range is ``INVALID_VALUE``.
+    """
+    for name, ceiling in CEILINGS.items():
+        value = getattr(config, name)
+        if value > ceiling:
+            return (name, value, f'must not exceed the firmware ceiling {ceiling}',
+                    AckResult.ABOVE_CEILING)
     for name in McuConfig._names():
         value = getattr(config, name)
         low, high = CONFIG_LIMITS[name]
         if not low <= value <= high:
-            return name, value, f'must be in [{low}, {high}]'
+            return name, value, f'must be in [{low}, {high}]', AckResult.INVALID_VALUE
     if config.pot_open_below >= config.pot_shorted_above:
-        return 'pot_open_below', config.pot_open_below, 'must be below pot_shorted_above'
+        return ('pot_open_below', config.pot_open_below, 'must be below pot_shorted_above',
+                AckResult.INVALID_VALUE)
     return None
 
 
