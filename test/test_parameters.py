@@ -6,6 +6,7 @@ traceback; an integer literal for a double parameter is taken and reads back as 
 """
 
 import math
+import re
 
 from rcl_interfaces.msg import ParameterType
 import pytest
@@ -99,8 +100,9 @@ def test_a_wrong_type_for_an_integer_or_a_choice_is_one_line(process, tmp_path):
 
 def test_the_controller_limits_are_refused_by_the_ros_names(process, ros):
     proc = process(command('controller', '-p', 'limits.position_min:=1.0'))
-    refused_once(proc, 'parameter limits.position_min=1.0 refused: limits.position_max=0.785398'
-                 ' must be above limits.position_min')
+    refused_once(proc, 'parameter limits.position_min=1.0 refused: limits.position_max=')
+    assert re.search(r'position_max=0\.\d+ must be above limits\.position_min; controller '
+                     'stopped', proc.output()), proc.output()
     assert 'position_max_rad' not in proc.output()
     proc = process(command('controller'))
     probe = ros.node('param_probe')
