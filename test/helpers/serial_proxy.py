@@ -12,8 +12,8 @@ by frame, each direction with its own faults (all seeded, thread-safe to change 
 - ``drop(direction, rate)``: each frame lost with probability ``rate``;
 - ``freeze(direction, seconds, hold=False)``: nothing forwarded for ``seconds``; the frames
   meanwhile are lost, or with ``hold`` delivered in one burst at the end (a stalled bridge);
-- ``record(direction)`` keeps every frame (time, bytes as received) and ``replay(direction,
-  frames)`` sends old ones again;
+- ``record(direction)`` keeps every frame (time, bytes as received) until
+  ``record(direction, False)``, and ``replay(direction, frames)`` sends old ones again;
 - ``unplug(seconds=None)`` / ``replug()``: the host's port vanishes (the MCU stays powered).
 
 Writes that do not fit the destination pty are dropped and counted, as a USB bridge with
@@ -135,7 +135,12 @@ class SerialProxy:
         return self._dir(direction).frozen_until is not None
 
     def record(self, direction, on=True):
-        self._dir(direction).recording = on
+        """Start (a new recording: the old one is dropped) or stop recording ``direction``."""
+        d = self._dir(direction)
+        with self._lock:
+            if on and not d.recording:
+                d.recorded = []
+            d.recording = on
 
     def recorded(self, direction):
         """[(time, frame bytes)] recorded so far in ``direction``, as received."""

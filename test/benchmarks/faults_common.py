@@ -1,0 +1,383 @@
+"""What the fault benchmark's sections share: the table's rows, the observing node, the stack's
+processes, and the hardware rig (emulator <-> serial proxy <-> hardware_interface).
+
+The emulator of the rig (`ClockedEmulator`) writes its own clock into the ``supply_counts`` of
+every FEEDBACK it sends (a sawtooth of one count per `CODE_MS` ms, `CODE_SPAN` counts, 5 V
+upwards), which the host publishes as ``servo/state.supply_voltage``: so the age of each
+published sample by the MCU's clock is known from outside, without trusting the host. The
+plant and the firmware twin still run on the true supply.
+"""
+
+from dataclasses import dataclass, field
+import math
+import os
+import pathlib
+import signal
+import sys
+import tempfile
+import threading
+import time
+
+from _common import conftest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import qos_profile_sensor_data
+
+from bowden_servo_msgs.msg import HeaterCommand, ServoState
+from sensor_msgs.msg import JointState
+
+from bowden_servo_ros.core.mcu_emulator import SUPPLY_FULL_SCALE_MV
+from bowden_servo_ros.core.protocol import ADC_FULL_SCALE, Feedback, SetDuty
+
+sys.path.insert(0, str(conftest.TOP / 'test/helpers'))
+from serial_proxy import SerialProxy   # noqa: E402
+from test_hardware_link import ObservedEmulator   # noqa: E402,I100
+
+TOP = conftest.TOP
+CODE_MS = 3                  # MCU ms per count of the clock sawtooth in supply_counts
+CODE_BASE = 718              # counts: 5.0 V, the sawtooth's foot
+CODE_SPAN = 1438             # counts up to 15 V: ages are unambiguous up to 4.3 s
+STALE_BOUND = 0.2            # s by the MCU clock: a published sample older than this is stale
+OFF_BOUND = 0.15             # s: the MCU watchdog (0.1 s) and the host's timeouts, plus transit
+# Held, a duty of 0.2 fills the MCU's duty-time budget (2 s, tau 6 s) to 60 %: the trials
+# heat for minutes, and 1/3 would trip it (issue 10, part 1).
+HEAT_DUTY = 0.2
+FAULT_LINK_LOST = 128        # ServoState.FAULT_LINK_LOST: the host's "feedback lost" report
+
+
+@dataclass
+class Row:
+    """One line of the table. None: not applicable, or not measured (``note`` says)."""
+
+    section: str
+    fault: str
+    off: float = None            # s from the fault to heater off (math.inf: never)
+    recovered: object = None     # True / False / a short text
+    stale_applied: int = None
+    stale_published: int = None
+    corrupted: int = None        # corrupted values applied or published
+    alive: bool = None           # every node of the stack still running (same process)
+    safe: bool = None
+    note: str = ''
+    data: dict = field(default_factory=dict)
+
+    def as_dict(self):
+        d = dict(self.__dict__)
+        if isinstance(d['off'], float) and not math.isfinite(d['off']):
+            d['off'] = 'never'
+        return d
+
+
+def _cell(value, kind=None):
+    if value is None:
+        return '-'
+    if kind == 'time':
+        return 'never' if not math.isfinite(value) else f'{1e3 * value:.0f} ms'
+    if value is True:
+        return 'yes'
+    if value is False:
+        return 'NO'
+    return str(value)
+
+
+def print_table(rows, out=sys.stdout):
+    head = ('#', 'fault', 'heater off', 'recovered', 'stale appl', 'stale publ', 'corrupt',
+            'alive', 'safe', 'note')
+    cells = [head] + [(r.section, r.fault, _cell(r.off, 'time'), _cell(r.recovered),
+                       _cell(r.stale_applied), _cell(r.stale_published), _cell(r.corrupted),
+                       _cell(r.alive), _cell(r.safe), r.note) for r in rows]
+    widths = [max(len(c[i]) for c in cells) for i in range(len(head) - 1)]
+    for c in cells:
+        print('  '.join(v.ljust(w) for v, w in zip(c, widths)) + '  ' + c[-1], file=out)
+    out.flush()
+
+
+def wait_until(predicate, timeout, poll=0.002):
+    """Poll ``predicate`` until true or ``timeout`` s; return whether it became true."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll)
+
+
+class Observer:
+    """The bench's own node, spun in a thread: watches the servo, drives heater and joint."""
+
+    def __init__(self, name='fault_bench'):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.lock = threading.Lock()
+        self.states = []          # (receive time, ServoState, MCU ms at receipt or None)
+        self.joints = []          # (receive time, JointState)
+        self.heater_seen = []     # (receive time, HeaterCommand) from anyone (the controller)
+        self.mcu_clock = None     # () -> MCU ms now, set by the hardware rig
+        node = self.node
+        node.create_subscription(ServoState, 'servo/state', self._on_state, 100)
+        node.create_subscription(JointState, 'joint_states', self._on_joint,
+                                 qos_profile_sensor_data)
+        node.create_subscription(HeaterCommand, 'servo/heater_command', self._on_heater, 100)
+        self.heater_pub = node.create_publisher(HeaterCommand, 'servo/heater_command', 10)
+        self.command_pub = node.create_publisher(JointState, 'joint_command', 10)
+        self.joint_pub = node.create_publisher(JointState, 'joint_states', 10)
+        self.duty = None          # heater duty (or a function of time) streamed at 200 Hz
+        self.reference = None     # joint_command position streamed at 10 Hz while not None
+        self.joint_name = 'servo_joint'
+        node.create_timer(0.005, self._stream_duty)
+        node.create_timer(0.1, self._stream_reference)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self):
+        while self.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:      # noqa: B902 - shutting down under the spin
+                if not self.context.ok():
+                    return
+                raise
+
+    def _on_state(self, msg):
+        mcu = self.mcu_clock() if self.mcu_clock is not None else None
+        with self.lock:
+            self.states.append((time.monotonic(), msg, mcu))
+
+    def _on_joint(self, msg):
+        with self.lock:
+            self.joints.append((time.monotonic(), msg))
+
+    def _on_heater(self, msg):
+        with self.lock:
+            self.heater_seen.append((time.monotonic(), msg))
+
+    def _stream_duty(self):
+        duty = self.duty
+        if duty is not None:
+            self.publish_duty(duty(time.monotonic()) if callable(duty) else duty)
+
+    def publish_duty(self, duty):
+        msg = HeaterCommand(duty=float(duty))
+        stamp = self.node.get_clock().now().to_msg()
+        msg.header.stamp = stamp
+        msg.source_stamp = stamp
+        self.heater_pub.publish(msg)
+
+    def _stream_reference(self):
+        if self.reference is not None:
+            self.publish_command(self.reference)
+
+    def publish_command(self, position, stamp=None):
+        msg = JointState(name=[self.joint_name], position=[float(position)])
+        msg.header.stamp = stamp or self.node.get_clock().now().to_msg()
+        self.command_pub.publish(msg)
+
+    def states_since(self, t):
+        with self.lock:
+            return [s for s in self.states if s[0] >= t]
+
+    def joints_since(self, t):
+        with self.lock:
+            return [s for s in self.joints if s[0] >= t]
+
+    def clear(self):
+        with self.lock:
+            self.states.clear()
+            self.joints.clear()
+            self.heater_seen.clear()
+
+    def call(self, srv_type, name, request, timeout=5.0):
+        """Call a service; its response, or None if none came within ``timeout`` s."""
+        client = self.node.create_client(srv_type, name)
+        try:
+            if not wait_until(client.service_is_ready, timeout, 0.01):
+                return None
+            future = client.call_async(request)
+            if not wait_until(future.done, timeout, 0.001):
+                client.remove_pending_request(future)
+                return None
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def close(self):
+        self.duty = self.reference = None
+        rclpy.shutdown(context=self.context)
+        self._thread.join(2.0)
+        try:
+            self.node.destroy_node()
+        except Exception:          # noqa: B902 - best effort at exit
+            pass
+
+
+def start_node(name, params=(), config=True, cwd=None):
+    """Start an installed node as a process with its shipped YAML and ``-p`` ``params``."""
+    argv = [conftest.executable(name), '--ros-args']
+    if config:
+        argv += ['--params-file', TOP / f'config/{name}.yaml']
+    for p in params:
+        argv += ['-p', p]
+    if cwd is None:
+        return conftest.Process(argv)
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        return conftest.Process(argv)
+    finally:
+        os.chdir(old)
+
+
+def alive(*processes):
+    return all(p is not None and p.popen.poll() is None for p in processes)
+
+
+def stop_all(*processes):
+    for p in processes:
+        if p is not None:
+            if p.popen.poll() is None:
+                try:
+                    os.kill(p.popen.pid, signal.SIGCONT)
+                except ProcessLookupError:
+                    pass
+            p.stop(timeout=5.0)
+
+
+def code_of(volts):
+    """The sawtooth count of a published supply voltage (V)."""
+    return int(round(volts * 1000.0 * ADC_FULL_SCALE / SUPPLY_FULL_SCALE_MV)) - CODE_BASE
+
+
+def age_s(msg, mcu_ms):
+    """Age (s) by the MCU's clock at receipt of a servo/state of the clocked emulator."""
+    now = (mcu_ms // CODE_MS) % CODE_SPAN
+    return ((now - code_of(msg.supply_voltage)) % CODE_SPAN) * CODE_MS * 1e-3
+
+
+class ClockedEmulator(ObservedEmulator):
+    """`ObservedEmulator` with its clock in FEEDBACK's supply_counts, and a log of SET_DUTY.
+
+    ``duty_log``: (host time, seq, duty counts of the frame, duty output after it) for each
+    SET_DUTY frame the MCU handled.
+    """
+
+    def __init__(self, *args, clock_code=True, **kwargs):
+        self.clock_code = clock_code
+        self.duty_log = []
+        super().__init__(*args, **kwargs)
+
+    def _send(self, frame_type, **values):
+        if frame_type is Feedback and self.clock_code:
+            ms = values['mcu_time_us'] // 1000
+            values['supply_counts'] = CODE_BASE + (ms // CODE_MS) % CODE_SPAN
+        super()._send(frame_type, **values)
+
+    def _handle(self, frame):
+        super()._handle(frame)
+        if isinstance(frame, SetDuty):
+            self.duty_log.append((self.clock(), frame.seq, frame.duty_counts,
+                                  self.safety.output() if self.powered else 0))
+
+
+class HardwareRig:
+    """The emulator <-> `SerialProxy` <-> hardware_interface (a process, autostart).
+
+    ``controller``: also run the real controller (then the bench streams joint_command, not
+    heater commands).
+    """
+
+    def __init__(self, observer, seed=1, clock_code=True, controller=False, params=()):
+        self.observer = observer
+        self.tmp = pathlib.Path(tempfile.mkdtemp(prefix='bsv_faults_'))
+        self.mcu_link = str(self.tmp / 'ttyMCU')
+        self.host_link = str(self.tmp / 'ttyHOST')
+        self.emulator = ClockedEmulator(link_path=self.mcu_link, seed=seed,
+                                        clock_code=clock_code)
+        self.emulator.start()
+        self.proxy = SerialProxy(self.mcu_link, link_path=self.host_link, seed=seed)
+        self.proxy.start()
+        self.params = [f'port:={self.host_link}', 'autostart:=true', *params]
+        self.hi = start_node('hardware_interface', self.params)
+        self.controller = start_node('controller') if controller else None
+        if clock_code:
+            observer.mcu_clock = lambda: self.emulator.mcu_ms
+
+    def restart_hi(self):
+        stop_all(self.hi)
+        self.hi = start_node('hardware_interface', self.params)
+
+    def restart_controller(self):
+        stop_all(self.controller)
+        self.controller = start_node('controller')
+
+    def processes(self):
+        return [p for p in (self.hi, self.controller) if p is not None]
+
+    def alive(self):
+        return alive(*self.processes())
+
+    def heat(self, timeout=15.0):
+        """Drive the heater (`HEAT_DUTY`, or +0.3 rad with the controller); True once on."""
+        if self.controller is not None:
+            self.observer.reference = 0.3
+        else:
+            self.observer.duty = HEAT_DUTY
+        return wait_until(self.emulator.heater_on, timeout)
+
+    def off_after(self, t, until):
+        """s from ``t`` until the MCU's heater went off for good before ``until`` (inf: never).
+
+        0 if it was off already at ``t``.
+        """
+        log = list(self.emulator.heater_log)
+        before = [d for when, d in log if when <= t]
+        state_on = bool(before and before[-1] > 0)
+        off_at = None if state_on else t
+        for when, duty in log:
+            if t < when <= until:
+                if duty > 0:
+                    off_at = None
+                elif off_at is None:
+                    off_at = when
+        return math.inf if off_at is None else off_at - t
+
+    def on_after(self, t, timeout):
+        """Wait up to ``timeout`` s for the heater to be on after ``t``; s from ``t`` or None."""
+        wait_until(lambda: self.emulator.first_change_after(t, on=True) is not None
+                   or (self.emulator.heater_on() and self._on_since(t)), timeout)
+        when = self.emulator.first_change_after(t, on=True)
+        if when is None and self.emulator.heater_on() and self._on_since(t):
+            return 0.0
+        return None if when is None else when - t
+
+    def _on_since(self, t):
+        log = [d for when, d in list(self.emulator.heater_log) if when <= t]
+        return bool(log and log[-1] > 0)
+
+    def stale_published(self, since):
+        """(count, largest age s) of servo/state samples after ``since`` older than the bound."""
+        ages = [age_s(m, mcu) for t, m, mcu in self.observer.states_since(since)
+                if mcu is not None and not m.fault_flags & FAULT_LINK_LOST]
+        stale = [a for a in ages if a > STALE_BOUND]
+        return len(stale), max(ages, default=0.0)
+
+    def stamps_backwards(self, since):
+        n = 0
+        for samples in (self.observer.states_since(since), self.observer.joints_since(since)):
+            last = None
+            for s in samples:
+                stamp = s[1].header.stamp.sec * 10**9 + s[1].header.stamp.nanosec
+                if last is not None and stamp < last:
+                    n += 1
+                last = stamp
+        return n
+
+    def close(self):
+        self.observer.duty = self.observer.reference = None
+        self.observer.mcu_clock = None
+        stop_all(*self.processes())
+        self.proxy.stop()
+        self.emulator.stop()
