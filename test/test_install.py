@@ -2,6 +2,7 @@
 
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -72,3 +73,43 @@ def test_the_core_imports_with_rclpy_unavailable():
     result = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                             timeout=60)
     assert result.returncode == 0 and result.stdout.strip() == 'ok', result.stderr
+
+
+def exec_depends():
+    import xml.etree.ElementTree as ET
+    root = ET.parse(TOP / 'src/bowden_servo_ros/package.xml').getroot()
+    return {e.text for e in root.iter('exec_depend')} | {e.text for e in root.iter('depend')}
+
+
+# Python imports that are not ROS packages, and the rosdep key that provides each (None: no
+# key, pip; package.xml says so in a comment).
+PYTHON_KEYS = {'numpy': 'python3-numpy', 'yaml': 'python3-yaml', 'serial': 'python3-serial',
+               'matplotlib': 'python3-matplotlib', 'tqdm': 'python3-tqdm', 'mcap': None,
+               'zstandard': None, 'lz4': None}
+
+
+def test_package_xml_declares_what_the_package_imports_and_launches():
+    import ast
+    from ament_index_python.packages import get_packages_with_prefixes
+    ros_packages = set(get_packages_with_prefixes())
+    declared = exec_depends()
+    imported = set()
+    for path in (TOP / 'src/bowden_servo_ros/bowden_servo_ros').rglob('*.py'):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split('.')[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                imported.add(node.module.split('.')[0])
+    for name in sorted(imported - {'bowden_servo_ros'}):
+        if name in ros_packages:
+            assert name in declared, f'exec_depend {name}: the package imports it'
+        elif name in PYTHON_KEYS and PYTHON_KEYS[name]:
+            assert PYTHON_KEYS[name] in declared, f'exec_depend {PYTHON_KEYS[name]} ({name})'
+    # The launch files: ros2 launch with the XML front end, <node> of launch_ros, and every
+    # package whose share or executables they name.
+    assert {'ros2launch', 'launch', 'launch_xml', 'launch_ros'} <= declared
+    for path in (TOP / 'src/bowden_servo_ros/launch').glob('*.launch.xml'):
+        text = path.read_text()
+        for pkg in set(re.findall(r'find-pkg-share (\w+)', text)
+                       + re.findall(r'pkg="(\w+)"', text)) - {'bowden_servo_ros'}:
+            assert pkg in declared, f'{path.name} uses {pkg}'

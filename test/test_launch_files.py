@@ -73,3 +73,16 @@ def test_launch_file_matches_the_package(path):
     assert 'controller' in executables
     for arg_name in ('namespace', 'joint_name', 'record', 'use_sim_time'):
         assert root.find(f"arg[@name='{arg_name}']") is not None, f'no {arg_name} argument'
+
+
+@pytest.mark.parametrize('path', LAUNCH_FILES, ids=lambda p: p.name)
+def test_every_argument_is_described_and_recording_is_opt_in(path):
+    """ros2 launch --show-args prints each description; a launch writes no bag unasked."""
+    root = ET.parse(path).getroot()
+    for arg in root.iter('arg'):
+        assert (arg.get('description') or '').strip(), f'{path.name}: {arg.get("name")}'
+    record = root.find("arg[@name='record']")
+    assert record is not None and record.get('default') == 'false', path.name
+    for node in root.iter('node'):
+        if node.get('exec') == 'bag_recorder':
+            assert node.get('if') == '$(var record)', f'{path.name}: the recorder is opt-in'

@@ -1,17 +1,17 @@
 <launch>
   <!-- The real servo: hardware_interface (managed; autostart configures and activates it)
-       + controller (+ bag recorder).
+       + controller (+ bag recorder with record:=true).
        ros2 launch bowden_servo_ros real_servo.launch.xml port:=/dev/serial/by-id/usb-...
        With the emulator instead of hardware: run mcu_emulator with its link option set to /tmp/bowden_servo_tty
        and pass port:=/tmp/bowden_servo_tty. -->
   <arg name="namespace" default="/" description="Namespace of this servo's topics and nodes"/>
   <arg name="joint_name" default="servo_joint" description="Joint name in joint_command and joint_states"/>
   <arg name="port" default="/dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00" description="Serial port of the servo's microcontroller"/>
-  <arg name="record" default="true" description="Record the run with bag_recorder"/>
+  <arg name="record" default="false" description="Record the run with bag_recorder (opt-in): a bag rosbag2_YYYY_MM_DD-HH_MM_SS in the working directory, or as the recorder file's output says"/>
   <arg name="use_sim_time" default="false" description="Run the nodes on /clock (only with a bag or simulator publishing it)"/>
-  <arg name="hardware_params" default="$(find-pkg-share bowden_servo_ros)/config/hardware_interface.yaml"/>
-  <arg name="controller_params" default="$(find-pkg-share bowden_servo_ros)/config/controller.yaml"/>
-  <arg name="recorder_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_recorder.yaml"/>
+  <arg name="hardware_params" default="$(find-pkg-share bowden_servo_ros)/config/hardware_interface.yaml" description="Parameter file of hardware_interface (keyed /**/hardware_interface, so it applies in any namespace)"/>
+  <arg name="controller_params" default="$(find-pkg-share bowden_servo_ros)/config/controller.yaml" description="Parameter file of the controller (keyed /**/controller, so it applies in any namespace)"/>
+  <arg name="recorder_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_recorder.yaml" description="Parameter file of bag_recorder, used with record:=true"/>
   <group>
     <push-ros-namespace namespace="$(var namespace)"/>
     <node pkg="bowden_servo_ros" exec="hardware_interface" name="hardware_interface" output="screen">

@@ -1,14 +1,14 @@
 <launch>
-  <!-- The simulated servo: simulator + controller (+ bag recorder), in one namespace.
+  <!-- The simulated servo: simulator + controller (+ bag recorder with record:=true), in one namespace.
        ros2 launch bowden_servo_ros sim_servo.launch.xml namespace:=/left joint_name:=left_joint -->
   <arg name="namespace" default="/" description="Namespace of this servo's topics and nodes"/>
   <arg name="joint_name" default="servo_joint" description="Joint name in joint_command and joint_states"/>
-  <arg name="record" default="true" description="Record the run with bag_recorder"/>
+  <arg name="record" default="false" description="Record the run with bag_recorder (opt-in): a bag rosbag2_YYYY_MM_DD-HH_MM_SS in the working directory, or as the recorder file's output says"/>
   <arg name="use_sim_time" default="false" description="Run the controller and recorder on /clock (set time_scale too)"/>
   <arg name="time_scale" default="1.0" description="Simulator sim seconds per wall second; not 1 publishes /clock"/>
-  <arg name="simulator_params" default="$(find-pkg-share bowden_servo_ros)/config/simulator.yaml"/>
-  <arg name="controller_params" default="$(find-pkg-share bowden_servo_ros)/config/controller.yaml"/>
-  <arg name="recorder_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_recorder.yaml"/>
+  <arg name="simulator_params" default="$(find-pkg-share bowden_servo_ros)/config/simulator.yaml" description="Parameter file of the simulator (keyed /**/simulator, so it applies in any namespace)"/>
+  <arg name="controller_params" default="$(find-pkg-share bowden_servo_ros)/config/controller.yaml" description="Parameter file of the controller (keyed /**/controller, so it applies in any namespace)"/>
+  <arg name="recorder_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_recorder.yaml" description="Parameter file of bag_recorder, used with record:=true"/>
   <group>
     <push-ros-namespace namespace="$(var namespace)"/>
     <node pkg="bowden_servo_ros" exec="simulator" name="simulator" output="screen">
