@@ -9,9 +9,11 @@
     control_rate: 200.0              # Hz, rate of joint_states the design assumes
     duty_max: 1.0                    # ceiling of the duty the law asks for (the hardware
                                      # and the firmware cap it again)
-    limits:
-      position_min: -0.7853981633974483  # rad, -45 deg: the paper's swing
-      position_max: 0.7853981633974483   # rad, +45 deg
+    limits:                          # inside the model's reachable stroke, -48.3..43.9 deg
+      position_min: -0.7853981633974483  # rad, -45 deg: the paper's swing, 3.3 deg above rest
+      position_max: 0.6981317007977318   # rad, +40 deg: 3.9 deg short of the stroke's end
+    stall_timeout: 10.0              # s of full duty without progress -> duty 0 (stalled)
+    stall_progress: 0.008726646259971648  # rad (0.5 deg): what counts as progress
     command_timeout: 1.0             # s without a joint_command -> command_timeout_action
     command_timeout_action: relax    # relax: heater off; hold: keep the last reference
     feedback_timeout: 0.1            # s without joint_states -> heater off

@@ -62,3 +62,37 @@ def test_heater_command_round_trips(duty, ns, source_ns):
 def test_heater_duty_outside_the_unit_interval_is_refused(duty):
     with pytest.raises(CommandError, match=r'not in \[0, 1\]'):
         conversions.heater_duty_from_ros(conversions.heater_command_to_ros(0, duty))
+
+
+@pytest.mark.parametrize('topic', ['joint_command', 'joint_states'])
+def test_a_refusal_names_the_topic_it_came_on(topic):
+    with pytest.raises(CommandError, match=f'^{topic} refused: .*not finite'):
+        conversions.joint_position_from_ros(JointState(name=['j'], position=[math.nan]), 'j',
+                                            topic)
+
+
+@pytest.mark.parametrize('topic', ['joint_command', 'joint_states'])
+def test_a_joint_named_twice_is_refused(topic):
+    # Before, the first entry won silently.
+    msg = JointState(name=['j', 'k', 'j'], position=[0.1, 0.2, 0.3])
+    with pytest.raises(CommandError, match=f"^{topic} refused: names 'j' 2 times"):
+        conversions.joint_position_from_ros(msg, 'j', topic)
+    # A duplicate of another joint is that joint's sender's business.
+    msg = JointState(name=['k', 'j', 'k'], position=[0.1, 0.2, 0.3])
+    assert conversions.joint_position_from_ros(msg, 'j', topic) == 0.2
+
+
+def stamp(sec, nanosec):
+    msg = JointState()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+    return msg.header.stamp
+
+
+def test_a_stamp_is_a_time_or_refused():
+    assert conversions.stamp_to_ns(stamp(3, 999_999_999), 'joint_command') == 3_999_999_999
+    with pytest.raises(CommandError, match='joint_command refused: .*nanosec 1000000000'):
+        conversions.stamp_to_ns(stamp(3, 1_000_000_000), 'joint_command')
+    with pytest.raises(CommandError, match='joint_states refused: .*nanosec 4294967295'):
+        conversions.stamp_to_ns(stamp(0, 2 ** 32 - 1), 'joint_states')
+    with pytest.raises(CommandError, match='sec -1 is negative'):
+        conversions.stamp_to_ns(stamp(-1, 0), 'joint_command')

@@ -291,6 +291,8 @@ class _Controller:
         self.latency = LatencyEstimate(c.assumed_latency_s)
         self._time = None
         self._last = None
+        self._good_position = None   # rad: the measurement of the last step that ended sound
+        self.law_resets = 0          # steps whose state came out non-finite (see `update`)
 
     # -- interface ---------------------------------------------------------------------------
 
@@ -320,7 +322,41 @@ class _Controller:
         """The PID's SIMC tuning carries its own delay margin: nothing to reschedule."""
 
     def update(self, time_s, position_rad, reference_rad, supply_voltage_v):
-        """One control step; returns a `ControlOutput`. A backwards time resets first."""
+        """One control step; returns a `ControlOutput`. A backwards time resets first.
+
+        Should any internal state come out non-finite (an absurd but finite input overflows
+        the observers), the step sends duty 0, counts itself in ``law_resets`` and the law
+        restarts from the last measurement that ended a step sound: a NaN never outlives the
+        step that made it.
+        """
+        out = self._step(time_s, position_rad, reference_rad, supply_voltage_v)
+        if self._time is None or self._sound(out):
+            if math.isfinite(out.error):    # the law ran on this measurement
+                self._good_position = float(position_rad)
+            return out
+        self.law_resets += 1
+        if self._good_position is None:
+            self._time = None     # nothing sound yet: the next step starts from its measurement
+        else:
+            self.reset(self._good_position, float(time_s))
+        self._last = None
+        return self._off(float(reference_rad), self._good_position
+                         if self._good_position is not None else math.nan)
+
+    def _sound(self, out):
+        """Whether the state after a step is finite (an `_off` step leaves it untouched)."""
+        if out.duty != out.duty:
+            return False
+        values = (self.observer.angle, self.observer.rate, self.fast_observer.angle,
+                  self.fast_observer.rate, self._slow_rate, self._error_rate,
+                  self._error_acceleration, self._reference_rate,
+                  self._reference_acceleration) + self._law_state()
+        return all(map(math.isfinite, values))
+
+    def _law_state(self):
+        raise NotImplementedError
+
+    def _step(self, time_s, position_rad, reference_rad, supply_voltage_v):
         t = float(time_s)
         position = float(position_rad)
         reference = float(reference_rad)
@@ -433,6 +469,9 @@ class SlidingModeController(_Controller):
         return (f'alpha {self.alpha:.3g} 1/s, reaching {self.reaching:.3g} 1/s beyond '
                 f'{math.degrees(self.knee):.2g} deg, gamma {self.gamma:.3g} 1/s, rate gain '
                 f'{self.gain:.3g} W s/rad, observer {self.observer_bandwidth:.3g} rad/s')
+
+    def _law_state(self):
+        return (self._equivalent,)
 
     def _reset_law(self, position):
         self._equivalent = self.hold.hold_power(position)
@@ -566,6 +605,9 @@ class PidController(_Controller):
     def describe(self):
         return (f'kp {self.kp:.4g} W/rad, ti {self.ti:.3g} s, td {self.td:.3g} s, observer '
                 f'{self.observer_bandwidth:.3g} rad/s')
+
+    def _law_state(self):
+        return (self._integral,)
 
     def _reset_law(self, position):
         self._integral = self.hold.hold_power(position)   # W, includes the bias

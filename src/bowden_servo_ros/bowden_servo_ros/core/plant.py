@@ -71,6 +71,52 @@ _TRBDF2_C1 = 1.0 / (_TRBDF2_GAMMA * (2.0 - _TRBDF2_GAMMA))
 _TRBDF2_C0 = (1.0 - _TRBDF2_GAMMA) ** 2 / (_TRBDF2_GAMMA * (2.0 - _TRBDF2_GAMMA))
 
 
+# Physical range of each parameter (inclusive): a value outside it is not a device this model
+# describes, so it is refused (and a live change cannot ruin a run). Where the facts give the
+# value, the range is the fact's spread widened to other builds of the same kind; the rest are
+# stated reasons. Tuples: (low, high, reason).
+PLANT_BOUNDS = {
+    'wire_diameter': (25e-6, 1e-3, 'SMA actuator wire, 0.025 to 1 mm (0.25 mm [paper])'),
+    'wire_length': (0.01, 2.0, 'a Bowden tube of 1 cm to 2 m (200 mm [paper])'),
+    'wire_density': (5000.0, 8000.0, 'NiTi, 6450 kg/m^3 [datasheet], within 25 %'),
+    'wire_specific_heat': (300.0, 1500.0, 'NiTi, 837 J/(kg K) [datasheet], within 2x'),
+    'latent_heat': (0.0, 50e3, 'NiTi, 12 to 24.2 J/g [datasheet] [lit], within 2x; 0: none'),
+    'resistivity_martensite': (40e-8, 200e-8, 'NiTi, 80 uohm cm [datasheet], within 2x'),
+    'resistivity_austenite': (40e-8, 200e-8, 'NiTi, 100 uohm cm [datasheet], within 2x'),
+    'youngs_modulus_martensite': (10e9, 100e9, 'NiTi martensite, 28-40 GPa [lit]'),
+    'youngs_modulus_austenite': (20e9, 150e9, 'NiTi austenite, 75-83 GPa [lit]'),
+    'recoverable_strain': (1e-3, 0.08, 'NiTi recovers up to about 8 %; 4 % reliable [paper]'),
+    'austenite_centre_temperature': (-50.0, 150.0, 'alloys from below ambient to 150 degC '
+                                     '(the 70 and 90 degC Flexinol [lit])'),
+    'martensite_centre_temperature': (-50.0, 150.0, 'as austenite_centre_temperature'),
+    'transformation_steepness': (0.05, 5.0, 'a 5-95 % span of 120 K to 1.2 K (10 K [lit])'),
+    'tube_outer_diameter': (0.2e-3, 10e-3, 'a Bowden tube of 0.2 to 10 mm (1/16 in [paper])'),
+    'tube_inner_diameter': (0.1e-3, 8e-3, 'a Bowden tube bore of 0.1 to 8 mm (1/32 in '
+                            '[paper])'),
+    'tube_density': (500.0, 3000.0, 'polymers; PTFE 2130-2230 kg/m^3 [datasheet]'),
+    'tube_specific_heat': (500.0, 2500.0, 'polymers; PTFE about 1000 J/(kg K) [datasheet]'),
+    'heat_transfer_coefficient': (1.0, 1000.0, 'still air to forced liquid (121 W/(m^2 K) '
+                                  'measured [paper])'),
+    'bare_wire_heat_transfer_coefficient': (1.0, 1000.0, 'still air to forced liquid'),
+    'ambient_temperature': (-40.0, 85.0, 'the operating range of the electronics (the '
+                            "firmware's ATmega328P, -40 to 85 degC)"),
+    'supply_voltage': (0.0, 28.488, "what the MCU can measure: the 47k/10k divider's full "
+                       'scale, 28488 mV (firmware/PROTOCOL.md)'),
+    'effective_mass': (1e-4, 1.0, 'at the wire end: 0.1 g to 1 kg (9.2 g servo [paper])'),
+    'damping': (0.01, 1e4, 'N s/m at the wire end, a factor 500 around the 20 N s/m calibrated'),
+    'antagonist_preload': (0.0, 20.0, 'a band pulls (>= 0); 20 N is 2.4x the force of this '
+                           'wire at its safe stress'),
+    'antagonist_stiffness': (-1000.0, 1000.0, 'a band of +-1 N/mm (slightly negative [paper])'),
+    'load_torque': (-1.0, 1.0, 'and at most the torque of the wire at its safe stress '
+                    '(`safe_load_torque`)'),
+    'angle_at_rest': (-math.pi, math.pi, 'an angle of the rocker, rad'),
+    'stroke_angle': (0.01, 2.0 * math.pi, 'a rocker swing of 0.6 deg to a full turn (90 deg '
+                     '[paper])'),
+}
+# Stress the wire may carry in service: the safe cyclic stress [datasheet] (Dynalloy Flexinol).
+SAFE_STRESS = 172e6   # Pa
+
+
 @dataclass(frozen=True)
 class PlantParameters:
     """Every physical parameter of the device; defaults from sma-device-facts.md."""
@@ -127,6 +173,11 @@ class PlantParameters:
             value = getattr(self, f.name)
             if isinstance(value, float) and not math.isfinite(value):
                 raise ParameterError(f.name, value, 'must be finite')
+            if f.name in PLANT_BOUNDS:
+                low, high, reason = PLANT_BOUNDS[f.name]
+                if not (isinstance(value, (int, float)) and low <= value <= high):
+                    raise ParameterError(f.name, value, f'must be in [{low:g}, {high:g}]: '
+                                                        f'{reason}')
         if self.latent_heat < 0.0:
             raise ParameterError('latent_heat', self.latent_heat, 'must be >= 0')
         if self.supply_voltage < 0.0:
@@ -147,10 +198,41 @@ class PlantParameters:
                                              / self.wire_length):
             raise ParameterError('antagonist_stiffness', self.antagonist_stiffness,
                                  'so negative that the rocker has no stable position')
+        safe = safe_load_torque(self)
+        if abs(self.load_torque) > safe:
+            raise ParameterError('load_torque', self.load_torque,
+                                 f'must be within +-{safe:.4g} N m: the torque the wire gives '
+                                 f'at its safe stress, {SAFE_STRESS / 1e6:g} MPa [datasheet]')
 
     def with_values(self, **changes):
         """Return a copy with some values changed (validated again)."""
         return replace(self, **changes)
+
+
+def safe_load_torque(params):
+    """The largest external load torque (N m) the wire carries at its safe stress.
+
+    ``SAFE_STRESS`` times the wire's cross-section times the rocker arm; more strains the wire
+    past what it survives in cycles, and the model's stress-free transformation temperatures
+    no longer hold (they shift by 6-13 MPa/K [lit]).
+    """
+    area = math.pi / 4 * params.wire_diameter ** 2
+    arm = params.recoverable_strain * params.wire_length / params.stroke_angle
+    return SAFE_STRESS * area * arm
+
+
+def reachable_stroke(params):
+    """The angles (rad) the rocker can reach at rest: ``(low, high)``.
+
+    ``low``: the static angle fully martensite (heater off, cold); ``high``: fully austenite
+    (the most heat can do), both under the model's loads (antagonist and ``load_torque``). A
+    reference outside them is never reached: the law would hold full duty (or none) for good.
+    """
+    plant = SmaServoPlant(params)
+    c = plant.constants
+    low, high = (params.angle_at_rest + plant.equilibrium_contraction(xi) / c.rocker_arm_radius
+                 for xi in (1.0, 0.0))
+    return min(low, high), max(low, high)
 
 
 @dataclass(frozen=True)
@@ -437,8 +519,15 @@ class PotentiometerParameters:
                                  'must be in (0, 2 pi] rad')
         if self.direction not in (1, -1):
             raise ParameterError('direction', self.direction, 'must be +1 or -1')
-        if not (math.isfinite(self.noise_counts) and self.noise_counts >= 0.0):
-            raise ParameterError('noise_counts', self.noise_counts, 'must be >= 0')
+        if not (math.isfinite(self.noise_counts) and 0.0 <= self.noise_counts <= 100.0):
+            raise ParameterError('noise_counts', self.noise_counts,
+                                 'must be in [0, 100] counts: more is not a reading')
+        if not (math.isfinite(self.counts_at_zero)
+                and 0.0 <= self.counts_at_zero <= self.full_scale):
+            raise ParameterError('counts_at_zero', self.counts_at_zero,
+                                 f'must be in [0, {self.full_scale}]: a reading of the ADC')
+        if not (math.isfinite(self.gain_error) and abs(self.gain_error) <= 0.5):
+            raise ParameterError('gain_error', self.gain_error, 'must be within +-0.5')
 
     @property
     def full_scale(self):
@@ -448,6 +537,12 @@ class PotentiometerParameters:
     @property
     def nominal_counts_per_radian(self):
         return self.full_scale / self.electrical_travel
+
+    @property
+    def angle_range(self):
+        """``(low, high)`` rad: the angles the ADC's range spans (nominal calibration)."""
+        ends = self.angle_of(0), self.angle_of(self.full_scale)
+        return min(ends), max(ends)
 
     def angle_of(self, counts):
         """Joint angle (rad) from ADC counts with the nominal calibration (no gain error)."""

@@ -12,12 +12,23 @@ Modes:
 * ``TRACKING``: following a fresh command;
 * ``HOLDING``: the command timed out with action ``'hold'``: the last reference is kept;
 * ``RELAXED``: the command timed out with action ``'relax'``: duty 0 until a new command;
-* ``FAULT``: feedback timed out (cleared by fresh feedback, then ``IDLE``) or `fault` was
-  called (latched until `clear_fault`): duty 0.
+* ``FAULT``: feedback timed out (cleared by fresh feedback, then ``IDLE``), `fault` was
+  called (latched until `clear_fault`), or the servo stalled (below; cleared by a new
+  command): duty 0.
 
 A reference that is not finite or lies outside the position limits raises `CommandError` and
-changes nothing. A time earlier than the last one seen (a bag replayed in a loop) restarts the
-supervisor's clock: command and feedback are forgotten and an enabled supervisor is ``IDLE``.
+changes nothing; so does a measurement (`check_feedback`) outside what the sensor can read. A
+time earlier than the last one seen (a bag replayed in a loop) restarts the supervisor's clock:
+command and feedback are forgotten and an enabled supervisor is ``IDLE``.
+
+Stall guard (`StallGuard`): the node reports each step the law ran (`observe`). Full duty
+(``FULL_DUTY`` of the law's ceiling or more) with the error not shrinking by
+``stall_progress_rad`` for ``stall_timeout_s`` means the target is out of reach (a load, a low
+supply, a stroke shorter than the model's): the heater would stay at full power for good. The
+guard then backs off to duty 0, not to a hold power: a stall says the model does not describe
+the device, so its hold power cannot be trusted to hold without overheating, and heater off is
+the state every other guard of the stack falls back to. It re-arms on a new command (a
+reference moved by more than ``stall_progress_rad``) or on enabling.
 """
 
 from dataclasses import dataclass
@@ -25,8 +36,12 @@ import enum
 import math
 
 from bowden_servo_ros.core.errors import CommandError, ParameterError
+from bowden_servo_ros.core.plant import PotentiometerParameters
 
 TIMEOUT_ACTIONS = ('relax', 'hold')
+FULL_DUTY = 0.95   # of the law's duty ceiling: at or above it the law is asking for all it has
+# What the default potentiometer can read at all, rad (beyond it a reading is not a reading).
+_SENSOR_MIN, _SENSOR_MAX = PotentiometerParameters().angle_range
 
 
 class Mode(enum.Enum):
@@ -45,18 +60,27 @@ _RUNNING = (Mode.TRACKING, Mode.HOLDING)
 
 @dataclass(frozen=True)
 class SupervisorConfig:
-    """Limits (rad) and timeouts (s); ``command_timeout_s = 0`` disables the command timeout."""
+    """Limits (rad) and timeouts (s); ``command_timeout_s = 0`` disables the command timeout.
 
-    position_min_rad: float = -math.pi / 4
-    position_max_rad: float = math.pi / 4
+    ``position_*_rad``: accepted references; ``feedback_*_rad``: accepted measurements (what
+    the sensor can read); ``stall_timeout_s`` and ``stall_progress_rad``: the stall guard.
+    """
+
+    position_min_rad: float = math.radians(-45.0)
+    position_max_rad: float = math.radians(40.0)
     command_timeout_s: float = 1.0
     command_timeout_action: str = 'relax'
     feedback_timeout_s: float = 0.1
     start_enabled: bool = True
+    feedback_min_rad: float = _SENSOR_MIN
+    feedback_max_rad: float = _SENSOR_MAX
+    stall_timeout_s: float = 10.0
+    stall_progress_rad: float = math.radians(0.5)
 
     def __post_init__(self):
         for name in ('position_min_rad', 'position_max_rad', 'command_timeout_s',
-                     'feedback_timeout_s'):
+                     'feedback_timeout_s', 'feedback_min_rad', 'feedback_max_rad',
+                     'stall_timeout_s', 'stall_progress_rad'):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value)):
                 raise ParameterError(name, value, 'must be a finite number')
@@ -68,6 +92,14 @@ class SupervisorConfig:
                                  'must be >= 0 s (0: no timeout)')
         if not self.feedback_timeout_s > 0.0:
             raise ParameterError('feedback_timeout_s', self.feedback_timeout_s, 'must be > 0 s')
+        if not self.feedback_min_rad < self.feedback_max_rad:
+            raise ParameterError('feedback_max_rad', self.feedback_max_rad,
+                                 'must be above feedback_min_rad')
+        if not self.stall_timeout_s > 0.0:
+            raise ParameterError('stall_timeout_s', self.stall_timeout_s, 'must be > 0 s')
+        if not self.stall_progress_rad > 0.0:
+            raise ParameterError('stall_progress_rad', self.stall_progress_rad,
+                                 'must be > 0 rad')
         if self.command_timeout_action not in TIMEOUT_ACTIONS:
             raise ParameterError('command_timeout_action', self.command_timeout_action,
                                  f'must be one of {", ".join(TIMEOUT_ACTIONS)}')
@@ -91,16 +123,71 @@ class Decision:
     reason: str
 
 
+class StallGuard:
+    """Full duty without progress towards the target for a set time: a stall (see module doc).
+
+    Times in s, errors in rad. `update` once per step the law ran; `stalled` latches until
+    `rearm`. ``count`` counts the stalls.
+    """
+
+    def __init__(self, timeout_s, progress_rad):
+        self.timeout_s = timeout_s
+        self.progress_rad = progress_rad
+        self.count = 0
+        self.rearm()
+
+    def rearm(self):
+        self.stalled = False
+        self.reference = None     # rad: the reference it stalled on
+        self._since = None        # s: start of the full-duty stretch, or of its last progress
+        self._best = math.inf     # rad: the smallest |error| of that stretch
+
+    def update(self, time_s, reference_rad, error_rad, full_duty):
+        """Fold in one step; True once stalled (send duty 0)."""
+        if self.stalled:
+            return True
+        size = abs(error_rad)
+        if not full_duty or not math.isfinite(size):
+            self._since = None
+            return False
+        if self._since is None or size < self._best - self.progress_rad or time_s < self._since:
+            self._since, self._best = time_s, size
+            return False
+        if time_s - self._since >= self.timeout_s:
+            self.stalled = True
+            self.reference = reference_rad
+            self.count += 1
+        return self.stalled
+
+    def reason(self):
+        return (f'stalled: full duty for {self.timeout_s:g} s without '
+                f'{math.degrees(self.progress_rad):.2g} deg of progress towards '
+                f'{self.reference:.4f} rad; heater off until a new command')
+
+
 class Supervisor:
     """Turns commands, feedback and enable requests into a `Decision` per control step."""
 
     def __init__(self, config=None):
-        self.config = config or SupervisorConfig()
-        self._enabled = self.config.start_enabled
+        self._config = config or SupervisorConfig()
+        self.stall = StallGuard(self._config.stall_timeout_s, self._config.stall_progress_rad)
+        self._enabled = self._config.start_enabled
         self._latched_fault = None
         self._forget()
         self._mode = Mode.IDLE if self._enabled else Mode.DISABLED
+        self._reason = self._mode.name.lower()
         self._was_running = False
+        self._waits_for_command = False   # back from a fault that needs a new command
+
+    @property
+    def config(self):
+        return self._config
+
+    @config.setter
+    def config(self, config):
+        self._config = config
+        self.stall.timeout_s = config.stall_timeout_s
+        self.stall.progress_rad = config.stall_progress_rad
 
     def _forget(self):
         self._reference = None
@@ -108,10 +195,16 @@ class Supervisor:
         self._feedback_time = None
         self._enable_time = None
         self._last_time = None
+        self.stall.rearm()
 
     @property
     def mode(self):
         return self._mode
+
+    @property
+    def reason(self):
+        """Why the last step's mode (e.g. 'feedback timeout', a stall's reason)."""
+        return self._reason
 
     @property
     def reference(self):
@@ -133,6 +226,16 @@ class Supervisor:
                                             f'{c.position_max_rad:.4f}] rad')
         return value
 
+    def check_feedback(self, position_rad):
+        """Raise `CommandError` unless a measured position (rad) is one the sensor can read."""
+        c = self.config
+        value = float(position_rad)
+        if not (math.isfinite(value) and c.feedback_min_rad <= value <= c.feedback_max_rad):
+            raise CommandError('joint_states', f'position {value:.6g} rad is outside what the '
+                                               f'sensor reads, [{c.feedback_min_rad:.4f}, '
+                                               f'{c.feedback_max_rad:.4f}] rad')
+        return value
+
     def _clock(self, time_s):
         t = float(time_s)
         if not math.isfinite(t):
@@ -150,6 +253,14 @@ class Supervisor:
         t = self._clock(time_s)
         self._reference = value
         self._command_time = t
+        stall = self.stall
+        if stall.stalled and abs(value - stall.reference) > stall.progress_rad:
+            stall.rearm()
+
+    def observe(self, time_s, error_rad, duty, duty_max):
+        """Report a step the law ran: its error (rad) and duty; True if it stalls (duty 0)."""
+        return self.stall.update(float(time_s), self._reference, error_rad,
+                                 duty >= FULL_DUTY * duty_max)
 
     def feedback(self, time_s):
         """Note that a position measurement arrived at ``time_s``."""
@@ -161,6 +272,7 @@ class Supervisor:
         if not self._enabled:
             self._enabled = True
             self._enable_time = t
+            self.stall.rearm()
 
     def disable(self, time_s):
         """Switch off: duty 0 until enabled again."""
@@ -189,20 +301,23 @@ class Supervisor:
             else:
                 mode, reason = (self._mode if self._mode != Mode.DISABLED else Mode.IDLE,
                                 'no feedback')
+        elif self.stall.stalled:
+            mode, reason = Mode.FAULT, self.stall.reason()
         else:
             mode = self._command_mode(t)
-        if self._mode == Mode.FAULT and mode not in (Mode.FAULT, Mode.DISABLED) \
-                and self._latched_fault is None:
-            # back from a feedback loss: wait for a new command
+        if self._waits_for_command and mode not in (Mode.FAULT, Mode.DISABLED):
+            # back from a feedback loss or a latched fault: wait for a new command
             self._enable_time = t
             mode = self._command_mode(t)
+        # A stall is cleared by the new command itself, so it is not waited out again.
+        self._waits_for_command = mode == Mode.FAULT and not self.stall.stalled
         running = mode in _RUNNING
         reset = running and not self._was_running
         self._mode = mode
+        self._reason = reason or mode.name.lower()
         self._was_running = running
         return Decision(mode=mode, reference=self._reference if running else math.nan,
-                        run_controller=running, reset_controller=reset,
-                        reason=reason or mode.name.lower())
+                        run_controller=running, reset_controller=reset, reason=self._reason)
 
     def _command_mode(self, t):
         c = self.config

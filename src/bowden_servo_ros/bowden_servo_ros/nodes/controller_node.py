@@ -5,7 +5,10 @@ Subscribes ``joint_command`` (sensor_msgs/JointState; the entry named ``joint_na
 ``servo/heater_command``, ``controller/state`` and ``/diagnostics``; serves ``~/enable``
 (std_srvs/SetBool). The law runs once per ``joint_states`` message, so the heater command
 follows the measurement it answers with the least delay. A command stamped ahead of the latest
-joint_states takes effect at its stamp (core.command_schedule).
+joint_states takes effect at its stamp (core.command_schedule, which also says what a newer
+command does to held ones). A joint_states position the sensor cannot read is refused; a law
+whose state turns non-finite is restarted and reported (ERROR); full duty without progress
+stalls the servo to duty 0 (core.supervisor).
 """
 
 from dataclasses import dataclass
@@ -24,7 +27,8 @@ from bowden_servo_msgs.msg import ControllerState, HeaterCommand, ServoState
 from bowden_servo_ros.core.command_schedule import CommandSchedule
 from bowden_servo_ros.core.control import ALGORITHMS, ControllerConfig, make_controller
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
-from bowden_servo_ros.core.plant import PlantParameters, PotentiometerParameters
+from bowden_servo_ros.core.plant import PlantParameters, PotentiometerParameters, \
+    reachable_stroke
 from bowden_servo_ros.core.supervisor import Mode, Supervisor, SupervisorConfig, \
     TIMEOUT_ACTIONS
 from bowden_servo_ros.ros import conversions
@@ -37,6 +41,9 @@ from bowden_servo_ros.ros.spinning import spin_ticked
 
 # How long the last heater command of duty 0 waits for its subscribers' acknowledgement, s.
 HEATER_OFF_ACK_TIMEOUT = 0.5
+# servo/state's supply above it is not a reading: the MCU's divider reads at most 28.5 V
+# (firmware/PROTOCOL.md); the margin is for other hardware.
+MAX_SUPPLY_VOLTAGE = 60.0
 
 SPECS = [
     joint_name_spec(),
@@ -45,10 +52,14 @@ SPECS = [
                   'Hz', 1.0, 1000.0, read_only=True),
     ParameterSpec('duty_max', 1.0, 'Ceiling of the heater duty the law may ask for', '1',
                   0.01, 1.0),
-    ParameterSpec('limits.position_min', -math.pi / 4, 'Lowest accepted reference', 'rad',
-                  -math.pi, math.pi),
-    ParameterSpec('limits.position_max', math.pi / 4, 'Highest accepted reference', 'rad',
-                  -math.pi, math.pi),
+    ParameterSpec('limits.position_min', math.radians(-45.0), 'Lowest accepted reference; '
+                  'within the reachable stroke of model.*', 'rad', -math.pi, math.pi),
+    ParameterSpec('limits.position_max', math.radians(40.0), 'Highest accepted reference; '
+                  'within the reachable stroke of model.*', 'rad', -math.pi, math.pi),
+    ParameterSpec('stall_timeout', 10.0, 'Full duty without progress towards the target for '
+                  'this long stalls the servo: duty 0 until a new command', 's', 1.0, 60.0),
+    ParameterSpec('stall_progress', math.radians(0.5), 'Decrease of the error that counts as '
+                  'progress for the stall guard', 'rad', 0.001, 0.2),
     ParameterSpec('command_timeout', 1.0, 'Age of the last joint_command after which the '
                   'timeout action applies; 0 = never', 's', 0.0, 3600.0),
     ParameterSpec('command_timeout_action', 'relax', 'On command timeout: relax = duty 0, '
@@ -118,11 +129,26 @@ class ControllerNodeConfig:
             max_update_gap_s=v['max_update_gap'], min_supply_voltage_v=v['min_supply_voltage'],
             assumed_latency_s=v['assumed_latency'],
             pid_kp_w_per_rad=gains['pid_kp'], pid_ti_s=gains['pid_ti'], pid_td_s=gains['pid_td'])
+        low, high = reachable_stroke(control.plant)
+        for name, value in (('limits.position_min', v['limits.position_min']),
+                            ('limits.position_max', v['limits.position_max'])):
+            if not low <= value <= high:
+                raise ParameterError(name, value, f'outside the reachable stroke of the model, '
+                                     f'[{low:.4f}, {high:.4f}] rad ([{math.degrees(low):.1f}, '
+                                     f'{math.degrees(high):.1f}] deg): the law would hold full '
+                                     'duty (or none) for good')
+        if not v['limits.position_min'] < v['limits.position_max']:
+            raise ParameterError('limits.position_max', v['limits.position_max'],
+                                 f'must be above limits.position_min '
+                                 f'({v["limits.position_min"]!r})')
+        sensor_min, sensor_max = control.potentiometer.angle_range
         supervisor = SupervisorConfig(
             position_min_rad=v['limits.position_min'], position_max_rad=v['limits.position_max'],
             command_timeout_s=v['command_timeout'],
             command_timeout_action=v['command_timeout_action'],
-            feedback_timeout_s=v['feedback_timeout'], start_enabled=v['start_enabled'])
+            feedback_timeout_s=v['feedback_timeout'], start_enabled=v['start_enabled'],
+            feedback_min_rad=sensor_min, feedback_max_rad=sensor_max,
+            stall_timeout_s=v['stall_timeout'], stall_progress_rad=v['stall_progress'])
         return cls(joint_name=v['joint_name'], algorithm=v['algorithm'],
                    diagnostics_period=v['diagnostics_period'], control=control,
                    supervisor=supervisor)
@@ -144,6 +170,9 @@ class ControllerNode(Node):
         self.supply_voltage = cfg.control.plant.supply_voltage  # until servo/state tells
         self.position = math.nan
         self.refused = 0
+        self.feedback_refused = 0
+        self.law_resets = 0          # of every law this node ran
+        self.reported_resets = 0     # law_resets at the last /diagnostics
         self.last_state = None
         self.schedule = CommandSchedule()
         self.feedback_ns = None     # stamp of the latest joint_states
@@ -187,8 +216,8 @@ class ControllerNode(Node):
         try:
             position = self.supervisor.validate(
                 conversions.joint_position_from_ros(msg, cfg.joint_name))
-            if not self.schedule.hold(conversions.time_to_ns(msg.header.stamp), position,
-                                      self.feedback_ns):
+            stamp_ns = conversions.stamp_to_ns(msg.header.stamp, 'joint_command')
+            if not self.schedule.hold(stamp_ns, position, self.feedback_ns):
                 self.supervisor.command(position, self._now())
         except BowdenServoError as error:
             self.refused += 1
@@ -196,21 +225,36 @@ class ControllerNode(Node):
                                    throttle_duration_sec=1.0)
 
     def _on_servo_state(self, msg):
-        self.supply_voltage = msg.supply_voltage
+        voltage = msg.supply_voltage
+        if not (math.isfinite(voltage) and 0.0 <= voltage <= MAX_SUPPLY_VOLTAGE):
+            self.get_logger().warn(f'servo/state refused: supply_voltage {voltage} V is not in '
+                                   f'[0, {MAX_SUPPLY_VOLTAGE:g}] V; keeping '
+                                   f'{self.supply_voltage:.3g} V', throttle_duration_sec=1.0)
+            return
+        self.supply_voltage = voltage
         self.controller.observe_latency(msg.command_latency, self._now())
 
     def _on_joint_states(self, msg):
         cfg = self.parameters.config
         try:
-            position = conversions.joint_position_from_ros(msg, cfg.joint_name)
+            position = self.supervisor.check_feedback(
+                conversions.joint_position_from_ros(msg, cfg.joint_name, 'joint_states'))
+            stamp_ns = conversions.stamp_to_ns(msg.header.stamp, 'joint_states')
         except BowdenServoError as error:
-            self.get_logger().warn(f'joint_states: {error}', throttle_duration_sec=1.0)
+            # Nothing of it is used: without sound feedback the feedback timeout turns it off.
+            self.feedback_refused += 1
+            self.get_logger().warn(f'{error}; measurement ignored', throttle_duration_sec=1.0)
             return
-        self.feedback_ns = conversions.time_to_ns(msg.header.stamp)
+        self.feedback_ns = stamp_ns
         now = self._now()
         self.position = position
         for reference in self.schedule.due(self.feedback_ns):
-            self.supervisor.command(reference, now)
+            try:   # checked again: the limits may have changed while it was held
+                self.supervisor.command(reference, now)
+            except BowdenServoError as error:
+                self.refused += 1
+                self.get_logger().warn(f'held {error}; keeping the previous command',
+                                       throttle_duration_sec=1.0)
         self.supervisor.feedback(now)
         self._control(now, position, self.feedback_ns)
 
@@ -221,8 +265,21 @@ class ControllerNode(Node):
         if decision.run_controller:
             if decision.reset_controller:
                 self.controller.reset(position, source_ns * 1e-9)
+            resets = self.controller.law_resets
             out = self.controller.update(source_ns * 1e-9, position, decision.reference,
                                          self.supply_voltage)
+            if self.controller.law_resets != resets:
+                self.law_resets += 1
+                self.get_logger().error(
+                    f'the {self.parameters.config.algorithm} law\'s state became non-finite at '
+                    f'position {position:.6g} rad: duty 0, law restarted from the last sound '
+                    f'measurement ({self.law_resets} so far)', throttle_duration_sec=1.0)
+            stalls = self.supervisor.stall.count
+            if self.supervisor.observe(now, out.error, out.duty,
+                                       self.parameters.config.control.duty_max):
+                out = None
+                if self.supervisor.stall.count != stalls:
+                    self.get_logger().error(self.supervisor.stall.reason())
         duty = out.duty if out is not None else 0.0
         stamp_ns = self._now_ns()
         self.heater_pub.publish(conversions.heater_command_to_ros(stamp_ns, duty, source_ns))
@@ -254,13 +311,20 @@ class ControllerNode(Node):
     def _publish_diagnostics(self):
         cfg = self.parameters.config
         mode = self.supervisor.mode
+        message = mode.name.lower() if mode != Mode.FAULT else self.supervisor.reason
         level = DiagnosticStatus.ERROR if mode == Mode.FAULT else DiagnosticStatus.OK
+        new_resets = self.law_resets - self.reported_resets
+        self.reported_resets = self.law_resets
+        if new_resets:
+            level = DiagnosticStatus.ERROR
+            message = (f'law restarted: its state became non-finite ({new_resets} times since '
+                       f'the last report); {message}')
         s = self.last_state
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [conversions.diagnostic_status(
             f'{self.get_fully_qualified_name()}: position control', cfg.joint_name, level,
-            mode.name.lower(), {
+            message, {
                 'algorithm': cfg.algorithm,
                 'reference (rad)': s.reference if s else math.nan,
                 'position (rad)': self.position,
@@ -270,6 +334,12 @@ class ControllerNode(Node):
                 'supply voltage (V)': self.supply_voltage,
                 'loop latency (s)': self.controller.latency.value,
                 'commands refused': self.refused,
+                'joint_states refused': self.feedback_refused,
+                'commands held': len(self.schedule),
+                'commands dropped (schedule full)': self.schedule.dropped,
+                'held commands replaced': self.schedule.replaced,
+                'law resets (non-finite state)': self.law_resets,
+                'stalls': self.supervisor.stall.count,
             })]
         self.diagnostics_pub.publish(array)
 

@@ -32,8 +32,10 @@ from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, group
     joint_name_spec
 from bowden_servo_ros.ros.plant_parameters import plant_specs, potentiometer_specs
 
-# These can change while running: disturbance experiments.
+# These can change while running: disturbance experiments. Their physical ranges (and every
+# other plant parameter's) are in the descriptors and the core's validation (PLANT_BOUNDS).
 PLANT_LIVE = ('ambient_temperature', 'supply_voltage', 'load_torque')
+INITIAL_TEMPERATURE_RANGE = (-40.0, 200.0)   # degC
 
 SPECS = [
     joint_name_spec(),
@@ -107,6 +109,12 @@ class SimulatorConfig:
         if plain['lockstep'] and not cls.owns_clock(plain['publish_clock'], plain['time_scale']):
             raise ParameterError('lockstep', True, 'needs sim time: set publish_clock, or a '
                                  'time_scale other than 1')
+        start = plain['initial_temperature']
+        if not (math.isnan(start) or INITIAL_TEMPERATURE_RANGE[0] <= start
+                <= INITIAL_TEMPERATURE_RANGE[1]):
+            raise ParameterError('initial_temperature', start, 'must be NaN (ambient) or in '
+                                 '[{:g}, {:g}] degC: from the coldest ambient to the top of '
+                                 'safety.temperature_limit'.format(*INITIAL_TEMPERATURE_RANGE))
         return cls(safety=HeaterSafetyConfig(**grouped(values, 'safety')),
                    plant=PlantParameters(**grouped(values, 'plant')),
                    potentiometer=PotentiometerParameters(**grouped(values, 'potentiometer')),

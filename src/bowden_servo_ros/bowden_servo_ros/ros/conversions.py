@@ -16,6 +16,16 @@ def time_to_ns(stamp):
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
+def stamp_to_ns(stamp, topic):
+    """A message's header stamp -> int nanoseconds; CommandError naming ``topic`` unless it is a
+    time (sec >= 0, nanosec < 1e9, as builtin_interfaces/Time documents)."""
+    if stamp.sec < 0:
+        raise CommandError(topic, f'header.stamp.sec {stamp.sec} is negative')
+    if not stamp.nanosec < 1_000_000_000:
+        raise CommandError(topic, f'header.stamp.nanosec {stamp.nanosec} is not below 1e9')
+    return time_to_ns(stamp)
+
+
 def time_from_ns(nanoseconds):
     """int nanoseconds -> builtin_interfaces/Time (negative times clamp to 0)."""
     nanoseconds = max(0, int(nanoseconds))
@@ -38,26 +48,28 @@ def joint_state_to_ros(joint_name, stamp_ns, position, velocity, effort=None):
     return msg
 
 
-def joint_position_from_ros(msg, joint_name):
-    """The position (rad) of ``joint_name`` in a JointState; CommandError if it has none.
+def joint_position_from_ros(msg, joint_name, topic='joint_command'):
+    """The position (rad) of ``joint_name`` in a JointState; CommandError naming ``topic``
+    (the topic it came on) if it has none, names the joint twice, or is malformed.
 
     The arrays must be as long as ``name`` (position) or empty (velocity, effort), as
     sensor_msgs/JointState documents.
     """
-    if joint_name not in msg.name:
-        raise CommandError('joint_command', f'has no entry named {joint_name!r} '
-                           f'(names: {list(msg.name)})')
-    if len(msg.position) != len(msg.name):
-        raise CommandError('joint_command', f'has {len(msg.name)} names but '
-                           f'{len(msg.position)} positions')
+    names = list(msg.name)
+    count = names.count(joint_name)
+    if not count:
+        raise CommandError(topic, f'has no entry named {joint_name!r} (names: {names})')
+    if count > 1:
+        raise CommandError(topic, f'names {joint_name!r} {count} times: which is meant?')
+    if len(msg.position) != len(names):
+        raise CommandError(topic, f'has {len(names)} names but {len(msg.position)} positions')
     for field in ('velocity', 'effort'):
         n = len(getattr(msg, field))
-        if n not in (0, len(msg.name)):
-            raise CommandError('joint_command', f'has {len(msg.name)} names but {n} {field} '
-                               'values')
-    position = float(msg.position[list(msg.name).index(joint_name)])
+        if n not in (0, len(names)):
+            raise CommandError(topic, f'has {len(names)} names but {n} {field} values')
+    position = float(msg.position[names.index(joint_name)])
     if not math.isfinite(position):
-        raise CommandError('joint_command', f'position {position} is not finite')
+        raise CommandError(topic, f'position {position} is not finite')
     return position
 
 

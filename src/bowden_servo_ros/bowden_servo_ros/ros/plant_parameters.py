@@ -1,12 +1,16 @@
 """Parameter specs of the plant model and the potentiometer, shared by the nodes that hold them.
 
 The simulator declares them as ``plant.*`` (the device it simulates), the controller as
-``model.*`` (the device its design assumes); the defaults are the core dataclasses' own.
+``model.*`` (the device its design assumes); the defaults are the core dataclasses' own. Each
+numeric one carries its physical range in the descriptor, the core's `PLANT_BOUNDS` (with the
+reason for each), so rclpy refuses a value outside it before the node sees it; the core's
+validation refuses what depends on other values (the load the wire carries, the tube's bore).
 """
 
 from dataclasses import fields
+import math
 
-from bowden_servo_ros.core.plant import PlantParameters, PotentiometerParameters
+from bowden_servo_ros.core.plant import PLANT_BOUNDS, PlantParameters, PotentiometerParameters
 from bowden_servo_ros.ros.parameters import ParameterSpec
 
 # Unit and meaning of each plant parameter; the defaults are PlantParameters'.
@@ -49,20 +53,32 @@ POTENTIOMETER_DOCS = {
     'noise_counts': ('counts', 'Standard deviation of the reading noise'),
     'direction': ('', 'Wiring of the track ends: +1 or -1'),
 }
+# The potentiometer's ranges; the core checks counts_at_zero against the ADC's full scale.
+POTENTIOMETER_BOUNDS = {
+    'resolution_bits': (4, 24),               # ADCs as built
+    'electrical_travel': (0.01, 2 * math.pi),  # rad: at most one turn
+    'counts_at_zero': (0.0, float((1 << 24) - 1)),
+    'gain_error': (-0.5, 0.5),
+    'noise_counts': (0.0, 100.0),
+    'direction': (-1, 1),
+}
 
 
-def _group_specs(prefix, dataclass_type, docs, live):
+def _group_specs(prefix, dataclass_type, docs, bounds, live):
     defaults = dataclass_type()
     return [ParameterSpec(f'{prefix}.{f.name}', getattr(defaults, f.name), docs[f.name][1],
-                          unit=docs[f.name][0], read_only=f.name not in live)
+                          unit=docs[f.name][0], minimum=bounds.get(f.name, (None,))[0],
+                          maximum=bounds.get(f.name, (None, None))[1],
+                          read_only=f.name not in live)
             for f in fields(dataclass_type)]
 
 
 def plant_specs(prefix, live=()):
     """Specs of every `PlantParameters` field as ``<prefix>.<field>``; ``live`` ones writable."""
-    return _group_specs(prefix, PlantParameters, PLANT_DOCS, live)
+    return _group_specs(prefix, PlantParameters, PLANT_DOCS, PLANT_BOUNDS, live)
 
 
 def potentiometer_specs(prefix):
     """Specs of every `PotentiometerParameters` field as ``<prefix>.<field>``, read-only."""
-    return _group_specs(prefix, PotentiometerParameters, POTENTIOMETER_DOCS, ())
+    return _group_specs(prefix, PotentiometerParameters, POTENTIOMETER_DOCS,
+                        POTENTIOMETER_BOUNDS, ())
