@@ -124,8 +124,10 @@ def test_only_each_servos_controller_may_publish_its_heater_command():
 
 
 def test_each_enclave_grants_only_its_own_namespace_and_the_shared_topics():
-    text = security_policy.policy_text(['/left', '/right'])
-    for path, (ns, node, names) in parse_policy(text).items():
+    enclaves = {**parse_policy(security_policy.policy_text(['/left', '/right'])),
+                **parse_policy(security_policy.policy_text(['/left', '/right'], replay=True))}
+    assert len(enclaves) == 2 * len(contract.NODES)
+    for path, (ns, node, names) in enclaves.items():
         assert path == f'/bowden_servo{ns}/{node}'
         for qualifier, found in names.items():
             for name in found - SHARED:
