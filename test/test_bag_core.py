@@ -361,6 +361,90 @@ def test_a_torn_end_is_read_to_the_last_whole_chunk_and_repaired(tmp_path):
         assert [t for _, t, _ in reader.messages()] == times
 
 
+def metadata_counts(path):
+    """(total, {topic: count}, [per file]) that a bag's metadata.yaml claims."""
+    info = yaml.safe_load((path / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    return (info['message_count'],
+            {t['topic_metadata']['name']: t['message_count']
+             for t in info['topics_with_message_count']},
+            [f['message_count'] for f in info['files']])
+
+
+def test_metadata_counts_only_what_is_committed_to_the_file(tmp_path):
+    path = tmp_path / 'bag'
+    writer = bag.BagWriter(path, bag.BagWriterConfig(chunk_interval=10.0))
+    a = writer.add_topic(bag.TopicInfo('/a', 'sensor_msgs/msg/JointState'))
+    for i in range(10):
+        writer.write(a, T0 + i, cdr(JointState()))
+    writer.flush()
+    for i in range(5):   # in the open chunk: in memory only
+        writer.write(a, T0 + 10 + i, cdr(JointState()))
+    writer.add_topic(bag.TopicInfo('/b', 'sensor_msgs/msg/JointState'))  # rewrites metadata
+    assert metadata_counts(path) == (10, {'/a': 10, '/b': 0}, [10])
+    with bag.BagReader(path) as reader:
+        assert reader.message_count == 10
+    writer.split()
+    assert metadata_counts(path) == (15, {'/a': 15, '/b': 0}, [15, 0])
+    writer.close()
+    with bag.BagReader(path) as reader:
+        assert reader.message_count == 15
+
+
+def tear(file):
+    """Cut a finished file inside its last chunk but one, with junk after, as a crash may."""
+    data = file.read_bytes()
+    with open(file, 'rb') as f:
+        chunks = sorted(c.chunk_start_offset for c in make_reader(f).get_summary().chunk_indexes)
+    file.write_bytes(data[:chunks[-2] + 100] + b'\x07junk')
+
+
+def test_reindex_rewrites_torn_files_indexed_with_a_true_metadata(tmp_path):
+    path = tmp_path / 'bag'
+    writer = bag.BagWriter(path, bag.BagWriterConfig(chunk_size=4096, compression='none'))
+    topics = {}
+    samples = sample_messages(600)
+    for k, (topic, t, msg) in enumerate(samples):
+        if k == 300:
+            writer.split()
+        if topic not in topics:
+            topics[topic] = writer.add_topic(bag.TopicInfo(
+                topic, type_name(msg), (bag.QosProfile(),), '',
+                bag.message_definition(type_name(msg), READ_MSG)))
+        writer.write(topics[topic], t, cdr(msg))
+    writer.close()
+    tear(path / 'bag_1.mcap')
+    with bag.BagReader(path) as reader:
+        kept = [(m.topic, m.log_time, m.data) for m in reader.messages()]
+    assert 300 < len(kept) < 600
+    done = bag.reindex(path)
+    assert [(f.name, f.was_indexed) for f in done] == [('bag_0.mcap', True),
+                                                        ('bag_1.mcap', False)]
+    assert sum(f.message_count for f in done) == len(kept)
+    assert sorted(p.name for p in path.iterdir()) == ['bag_0.mcap', 'bag_1.mcap',
+                                                      'metadata.yaml']
+    with bag.BagReader(path) as reader:
+        assert reader.complete
+        assert [(m.topic, m.log_time, m.data) for m in reader.messages()] == kept
+        by_topic = {t.name: t.message_count for t in reader.topics}
+    assert metadata_counts(path) == (len(kept), by_topic, [300, len(kept) - 300])
+    for file in path.glob('*.mcap'):
+        with open(file, 'rb') as f:
+            assert make_reader(f).get_summary().chunk_indexes, 'indexed'
+    assert [t for _, t, _ in rosbags_read(path)] == [t for _, t, _ in kept]
+
+
+def test_reindex_refuses_what_is_not_a_bag_and_changes_nothing(tmp_path):
+    path = tmp_path / 'bag'
+    write_bag(path, sample_messages(50))
+    (path / 'bag_1.mcap').write_bytes(b'not an mcap file at all')
+    before = {p.name: p.read_bytes() for p in path.iterdir()}
+    with pytest.raises(BagError, match='bag_1.mcap is not an MCAP file'):
+        bag.reindex(path)
+    assert {p.name: p.read_bytes() for p in path.iterdir()} == before
+    with pytest.raises(BagError, match='no .mcap file'):
+        bag.reindex(tmp_path)
+
+
 def test_bags_of_other_writers_are_read(tmp_path):
     from mcap_ros2.writer import Writer as McapRos2Writer
     from rosbags.interfaces import Qos, QosHistory, QosLiveliness, QosTime

@@ -1,7 +1,9 @@
 """The bag recorder and player as processes: round trip, other readers, kills, disk errors."""
 
+import random
 import signal
 import statistics
+import subprocess
 import time
 
 from mcap.reader import make_reader
@@ -16,8 +18,8 @@ from sensor_msgs.msg import JointState
 from bowden_servo_msgs.msg import ServoState
 from bowden_servo_ros.core import bag
 from conftest import executable, Process, RosHarness, TOP, trigger
-from test_bag_core import (_Fields, cdr, decode, READ_MSG, rosbags_read, sample_messages, T0,
-                           type_name, write_bag)
+from test_bag_core import (_Fields, cdr, decode, metadata_counts, READ_MSG, rosbags_read,
+                           sample_messages, T0, type_name, write_bag)
 
 RECORDER_PARAMS = TOP / 'config/bag_recorder.yaml'
 PLAYER_PARAMS = TOP / 'config/bag_player.yaml'
@@ -217,6 +219,56 @@ def test_sigkill_loses_at_most_the_last_second(process, tmp_path):
     assert truth and all(20.0 < m.wire_temperature < 30.0 for m in truth)
     file = next((tmp_path / 'bag').glob('*.mcap'))
     assert len(list(read_ros2_messages(str(file)))) == len(got)
+
+
+def test_after_sigkill_metadata_never_claims_more_than_the_file_holds(process, tmp_path):
+    """Killed at seeded random moments with chunk_interval 0.7 s (1039 claimed, 739 held, once);
+    then bag_reindex makes the last of them indexed, read by rosbags and mcap alike."""
+    start_simulator(process, '/k')
+    moments = random.Random(20261216)
+    claims = []
+    for run in range(4):
+        path = tmp_path / f'bag{run}'
+        rec = recorder(process, path, '-p', 'chunk_interval:=0.7', ns='/k')
+        wait_recording(rec, SIM_TOPICS)
+        time.sleep(moments.uniform(1.0, 3.5))
+        assert rec.stop(signal.SIGKILL) == -signal.SIGKILL
+        claimed, by_topic, per_file = metadata_counts(path)
+        with bag.BagReader(path) as reader:
+            held = {t.name: t.message_count for t in reader.topics}
+            assert not reader.complete
+        assert claimed <= sum(held.values()) and per_file[0] == claimed, (run, claimed, held)
+        assert all(n <= held.get(t, 0) for t, n in by_topic.items()), (run, by_topic, held)
+        claims.append((claimed, sum(held.values())))
+    assert sum(c > 0 for c, _ in claims) >= 2, f'too few commits before the kills: {claims}'
+    reindex = subprocess.run([executable('bag_reindex'), path], capture_output=True, text=True,
+                             timeout=120)
+    assert reindex.returncode == 0, reindex.stderr
+    assert 'had no index (a crash): rewritten' in reindex.stdout, reindex.stdout
+    with bag.BagReader(path) as reader:
+        assert reader.complete
+        got = [(m.topic, m.log_time) for m in reader.messages()]
+    assert len(got) == sum(held.values())
+    assert metadata_counts(path)[:2] == (len(got), held)
+    assert [(t, s) for t, s, _ in rosbags_read(path)] == got
+    file = next(path.glob('*.mcap'))
+    with open(file, 'rb') as f:
+        indexed = make_reader(f)
+        assert indexed.get_summary().statistics.message_count == len(got)
+        assert [(c.topic, m.log_time) for _, c, m in indexed.iter_messages(log_time_order=True)] \
+            == got
+
+
+def test_bag_reindex_says_why_it_cannot_repair_a_bag(tmp_path):
+    (tmp_path / 'bad').mkdir()
+    (tmp_path / 'bad' / 'bad_0.mcap').write_bytes(b'torn beyond repair')
+    result = subprocess.run([executable('bag_reindex'), tmp_path / 'bad', tmp_path / 'none'],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1
+    assert result.stderr.splitlines() == [
+        f'bag_reindex: {tmp_path}/bad/bad_0.mcap is not an MCAP file',
+        f'bag_reindex: no bag at {tmp_path}/none: not a directory or an .mcap file'], \
+        result.stderr
 
 
 def test_on_sim_time_messages_are_stamped_with_the_clock(process, tmp_path):

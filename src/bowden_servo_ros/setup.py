@@ -41,6 +41,7 @@ setup(
             'hardware_interface = bowden_servo_ros.nodes.hardware_interface_node:main',
             'bag_recorder = bowden_servo_ros.nodes.bag_recorder_node:main',
             'bag_player = bowden_servo_ros.nodes.bag_player_node:main',
+            'bag_reindex = bowden_servo_ros.tools.bag_reindex:main',
             'security_policy = bowden_servo_ros.tools.security_policy:main',
         ],
     },

@@ -20,10 +20,12 @@ from bowden_servo_ros.core.bag_format import (  # noqa: F401
 from bowden_servo_ros.core.bag_reader import (  # noqa: F401
     BagMessage, BagReader, BagTopic, PlaybackTimeline, repair,
 )
-from bowden_servo_ros.core.bag_writer import BagWriter, BagWriterConfig, TopicInfo  # noqa: F401
+from bowden_servo_ros.core.bag_writer import (  # noqa: F401
+    BagWriter, BagWriterConfig, reindex, ReindexedFile, TopicInfo,
+)
 
 __all__ = ['BagMessage', 'BagReader', 'BagTopic', 'BagWriter', 'BagWriterConfig',
            'PlaybackTimeline', 'QosProfile', 'TopicInfo', 'TopicSelection',
            'message_definition', 'msg_file_reader', 'normalize_type_name',
            'parse_qos_overrides', 'parse_remaps', 'playback_qos', 'qos_profiles_from_yaml',
-           'qos_profiles_to_yaml', 'recording_qos', 'repair']
+           'qos_profiles_to_yaml', 'recording_qos', 'reindex', 'ReindexedFile', 'repair']

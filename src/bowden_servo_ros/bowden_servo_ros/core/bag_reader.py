@@ -224,7 +224,9 @@ def _index_by_scan(path, f):
     return index
 
 
-def _bag_files(path):
+def bag_files(path, metadata=True):
+    """The .mcap files of a bag: those metadata.yaml lists (unless ``metadata`` is False or it
+    lists none on disk), else every .mcap file of the directory in split order."""
     path = pathlib.Path(path)
     if path.is_file():
         return [path]
@@ -232,7 +234,7 @@ def _bag_files(path):
         raise BagError(f'no bag at {path}: not a directory or an .mcap file')
     files = []
     meta = path / 'metadata.yaml'
-    if meta.is_file():
+    if metadata and meta.is_file():
         try:
             info = yaml.safe_load(meta.read_text())['rosbag2_bagfile_information']
             files = [path / pathlib.PurePath(p).name for p in info['relative_file_paths']]
@@ -249,7 +251,7 @@ def _bag_files(path):
     return files
 
 
-def _metadata_qos(path):
+def metadata_qos(path):
     """Offered QoS per topic from a directory's metadata.yaml, for channels without any."""
     meta = pathlib.Path(path) / 'metadata.yaml'
     if not meta.is_file():
@@ -275,7 +277,7 @@ class BagReader:
         self._files = []
         self._indexes = []
         try:
-            for p in _bag_files(self.path):
+            for p in bag_files(self.path):
                 f = open(p, 'rb')
                 self._files.append(f)
                 self._indexes.append(_index_from_summary(p, f) or _index_by_scan(p, f))
@@ -285,7 +287,7 @@ class BagReader:
         except OSError as error:
             self.close()
             raise bag_os_error('read', self.path, error) from None
-        fallback = _metadata_qos(self.path) if self.path.is_dir() else {}
+        fallback = metadata_qos(self.path) if self.path.is_dir() else {}
         topics = {}
         for index in self._indexes:
             for c in index.channels.values():

@@ -6,13 +6,16 @@ overwrites. After a SIGKILL the file therefore ends like a complete, unindexed M
 reader gets every committed chunk; a chunk is committed when it reaches ``chunk_size`` or
 when its first message is ``chunk_interval`` old, so a crash loses at most that much.
 ``metadata.yaml`` is rewritten (atomically) when a topic or a file is added and after commits,
-so rosbags can open the directory of a killed recorder too.
+so rosbags can open the directory of a killed recorder too; it counts only what has been
+committed to the file (`_Committed`), never the open chunk, so after a SIGKILL it claims no
+more messages than a reader finds.
 """
 
 from dataclasses import dataclass
 import math
 import os
 import pathlib
+import shutil
 import time
 
 from mcap.exceptions import McapError
@@ -139,6 +142,18 @@ class _CommittedFile:
             pass
 
 
+class _Committed:
+    """Counts and time span of the messages committed to a file (or a bag), as on disk."""
+
+    def __init__(self):
+        self.message_count = 0
+        self.start_ns = None
+        self.end_ns = None
+
+    def take(self, count, start_ns, end_ns):
+        self.message_count, self.start_ns, self.end_ns = count, start_ns, end_ns
+
+
 class _BagFile:
     """One MCAP file of a bag with its schemas, channels and counts."""
 
@@ -155,6 +170,7 @@ class _BagFile:
         self.message_count = 0
         self.start_ns = None
         self.end_ns = None
+        self.committed = _Committed()
         self.stream.commit()
 
     def add_topic(self, index, topic):
@@ -194,6 +210,8 @@ class BagWriter:
             raise BagError(f'cannot create bag {self.directory}: it exists and is not empty')
         self.topics = []
         self.counts = []
+        self.committed_counts = []   # per topic, of the committed chunks
+        self.committed = _Committed()
         self.files = []
         self.message_count = 0
         self.start_ns = None
@@ -227,6 +245,7 @@ class BagWriter:
         index = len(self.topics)
         self.topics.append(topic)
         self.counts.append(0)
+        self.committed_counts.append(0)
         self._guard(self._file.add_topic, index, topic)
         self._write_metadata()
         return index
@@ -325,6 +344,7 @@ class BagWriter:
         f = self._file
         self._guard(f.writer.flush)
         self._guard(f.stream.commit)
+        self._take_committed(f)
         self._pending_bytes = 0
         self._chunk_started = None
         self._metadata_due = True
@@ -350,16 +370,25 @@ class BagWriter:
 
     def _finish_file(self):
         f = self._file
+        if self._chunk_started is not None:
+            self._commit_chunk()   # so the summary's metadata record counts the last chunk
         self._guard(f.writer.add_metadata, 'rosbag2',
                     {'serialized_metadata': yaml.safe_dump(
                         self._metadata()['rosbag2_bagfile_information'], sort_keys=False)})
         self._guard(f.writer.finish)
         self._guard(f.stream.commit, True)
+        self._take_committed(f)
         f.stream.close()
         self._file = None
         self._pending_bytes = 0
         self._chunk_started = None
         self._write_metadata()
+
+    def _take_committed(self, f):
+        # Everything written so far is in the file now.
+        f.committed.take(f.message_count, f.start_ns, f.end_ns)
+        self.committed.take(self.message_count, self.start_ns, self.end_ns)
+        self.committed_counts = list(self.counts)
 
     def _metadata(self):
         def span(start, end):
@@ -367,23 +396,25 @@ class BagWriter:
                 return {'nanoseconds_since_epoch': 0}, {'nanoseconds': 0}
             return {'nanoseconds_since_epoch': start}, {'nanoseconds': end - start}
 
-        start, duration = span(self.start_ns, self.end_ns)
+        # Only what is committed: the open chunk is in memory and a crash would lose it.
+        start, duration = span(self.committed.start_ns, self.committed.end_ns)
         files = []
         for f in self.files:
-            f_start, f_duration = span(f.start_ns, f.end_ns)
+            c = f.committed
+            f_start, f_duration = span(c.start_ns, c.end_ns)
             files.append({'path': f.path.name, 'starting_time': f_start,
-                          'duration': f_duration, 'message_count': f.message_count})
+                          'duration': f_duration, 'message_count': c.message_count})
         topics = [{'topic_metadata': {
             'name': t.name, 'type': t.type, 'serialization_format': MESSAGE_ENCODING,
             'offered_qos_profiles': [p.to_dict() for p in t.offered_qos_profiles],
             'type_description_hash': t.type_hash}, 'message_count': count}
-            for t, count in zip(self.topics, self.counts)]
+            for t, count in zip(self.topics, self.committed_counts)]
         return {'rosbag2_bagfile_information': {
             'version': ROSBAG2_VERSION,
             'storage_identifier': 'mcap',
             'duration': duration,
             'starting_time': start,
-            'message_count': self.message_count,
+            'message_count': self.committed.message_count,
             'topics_with_message_count': topics,
             'compression_format': '',
             'compression_mode': '',
@@ -404,3 +435,85 @@ class BagWriter:
             raise self._failed from None
         self._metadata_due = False
         self._metadata_time = self._clock()
+
+
+# -- Reindexing a bag torn by a crash ---------------------------------------------------------
+
+@dataclass(frozen=True)
+class ReindexedFile:
+    """What `reindex` did to one file: its name, the messages kept, whether it was indexed."""
+
+    name: str
+    message_count: int
+    was_indexed: bool
+
+
+def reindex(path, config=None):
+    """Rewrite a bag (a directory or one .mcap file) as indexed files and a true metadata.yaml.
+
+    The counterpart of ``ros2 bag reindex`` for a file a crash left without its summary (or
+    with a torn end): every whole chunk is read (`BagReader`, by a scan where there is no
+    index), written anew by a `BagWriter` beside the bag, and the new files then replace the
+    old ones, split as they were, with metadata.yaml written from what the new files hold.
+    The directory's .mcap files are taken as they are on disk, whatever the old metadata.yaml
+    lists. Returns a `ReindexedFile` per file; raises `BagError` (nothing changed) if a file
+    cannot be read at all, e.g. one that is not MCAP.
+    """
+    # Imported here: the reader does not need the writer, and this keeps the import one way.
+    from bowden_servo_ros.core.bag_reader import bag_files, BagReader, metadata_qos
+
+    path = pathlib.Path(path)
+    sources = bag_files(path, metadata=False)
+    fallback_qos = metadata_qos(path) if path.is_dir() else {}
+    work = (path if path.is_dir() else path.parent) / f'.{path.name}.reindex'
+    if work.exists():
+        raise BagError(f'cannot reindex {path}: {work} is left from an earlier run; remove it')
+    done = []
+    readers = []
+    try:
+        try:
+            for p in sources:
+                readers.append(BagReader(p))
+            writer = BagWriter(work / (path.name if path.is_dir() else path.stem), config)
+            index = {}
+            for reader in readers:
+                for t in reader.topics:
+                    if t.name not in index:
+                        index[t.name] = writer.add_topic(TopicInfo(
+                            t.name, t.type, tuple(t.offered_qos_profiles)
+                            or tuple(fallback_qos.get(t.name, ())), t.type_hash,
+                            t.definition))
+            for k, (source, reader) in enumerate(zip(sources, readers)):
+                if k:
+                    writer.split()
+                before = writer.message_count
+                for m in reader.messages():
+                    writer.write(index[m.topic], m.log_time, m.data, m.publish_time)
+                done.append(ReindexedFile(source.name, writer.message_count - before,
+                                          reader.complete))
+            writer.close()
+        finally:
+            for reader in readers:
+                reader.close()
+        _swap_in(path, sources, writer)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return done
+
+
+def _swap_in(path, sources, writer):
+    """Put the rewritten files in place of ``sources``, then metadata.yaml (os.replace)."""
+    try:
+        if path.is_file():
+            os.replace(writer.files[0].path, path)
+            return
+        new = [f.path for f in writer.files]
+        for f in new:
+            os.replace(f, path / f.name)
+        names = {f.name for f in new}
+        for old in sources:
+            if old.name not in names:
+                old.unlink()
+        os.replace(writer.directory / 'metadata.yaml', path / 'metadata.yaml')
+    except OSError as error:
+        raise bag_os_error('reindex', path, error) from None
