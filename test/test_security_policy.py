@@ -13,6 +13,7 @@ import signal
 import xml.etree.ElementTree as ET
 
 import pytest
+from sensor_msgs.msg import JointState
 
 from bowden_servo_ros.core import contract
 from bowden_servo_ros.core.errors import ParameterError
@@ -214,12 +215,7 @@ def wait_graph(ros, probe, expected, timeout=60.0):
     return seen
 
 
-def enclave_args(path):
-    return ['--enclave', path]
-
-
 def test_the_running_nodes_use_exactly_what_the_policy_grants(ros, process, tmp_path):
-    from sensor_msgs.msg import JointState
     servo = by_node(parse_policy(security_policy.policy_text([NS])))
     replay = by_node(parse_policy(security_policy.policy_text([NS], replay=True)))
 
@@ -227,7 +223,7 @@ def test_the_running_nodes_use_exactly_what_the_policy_grants(ros, process, tmp_
         path = servo[(NS, node)][0] if (NS, node) in servo else replay[(NS, node)][0]
         return process([executable(node), '--ros-args', '--params-file',
                         TOP / f'config/{node}.yaml', '-r', f'__ns:={NS}',
-                        *enclave_args(path), *args])
+                        '--enclave', path, *args])
 
     # Every optional endpoint on: /clock published and followed, truth published, the
     # hardware interface configured (autostart) so that its data publishers exist.

@@ -92,7 +92,7 @@ _TOPIC = re.compile(r'^(~/|/)?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$'
 def check_namespace(namespace, what='namespace'):
     """Return ``namespace`` if it is an absolute ROS namespace, else raise ParameterError."""
     if not isinstance(namespace, str) or not _NAMESPACE.match(namespace):
-        raise ParameterError(what, namespace, "must be an absolute ROS namespace such as "
+        raise ParameterError(what, namespace, 'must be an absolute ROS namespace such as '
                              "'/' or '/left_gripper' (letters, digits, _, no trailing /)")
     return namespace
 
