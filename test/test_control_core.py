@@ -360,3 +360,31 @@ def test_a_slower_loop_costs_time_not_stability(delay):
     for row in step_metrics(move, trace):
         assert math.isfinite(row['settling']) and row['settling'] <= 2.0 * row['limit']
         assert row['overshoot'] < math.radians(1.0)
+
+
+@pytest.mark.filterwarnings('ignore::RuntimeWarning')   # the overflow is the point
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+@pytest.mark.parametrize('absurd', [1e308, -1e308])
+def test_a_non_finite_state_restarts_the_law_from_the_last_sound_measurement(algorithm, absurd):
+    """One absurd (finite) measurement used to leave the observers at NaN for good: duty 0
+    and no recovery. Now that step sends duty 0, is counted, and the next one is sound."""
+    ctl = make_controller(algorithm)
+    ctl.reset(0.0, 0.0)
+    before = run(ctl, 20, 0.0, math.radians(10.0))
+    assert before.duty > 0.0 and ctl.law_resets == 0
+    out = ctl.update(21 * DT, absurd, math.radians(10.0), V)
+    assert out.duty == 0.0 and ctl.law_resets == 1
+    assert out.position == 0.0, 'reported at the last sound measurement'
+    after = run(ctl, 20, 0.0, math.radians(10.0), t0=21 * DT)
+    assert ctl.law_resets == 1
+    for name in ('duty', 'position', 'error', 'error_rate', 'sliding_variable'):
+        assert math.isfinite(getattr(after, name)), name
+    assert after.duty > 0.0 and after.position == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.filterwarnings('ignore::RuntimeWarning')
+def test_a_non_finite_state_on_the_first_step_starts_from_the_next_measurement():
+    ctl = make_controller('smc')
+    assert ctl.update(0.0, 1e308, 0.1, V).duty == 0.0 and ctl.law_resets == 1
+    out = ctl.update(DT, 0.0, 0.1, V)
+    assert math.isfinite(out.duty) and out.position == 0.0 and ctl.law_resets == 1

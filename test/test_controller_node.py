@@ -3,7 +3,7 @@
 import math
 import signal
 
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import pytest
 
 from rcl_interfaces.srv import SetParameters
@@ -12,7 +12,7 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 
-from bowden_servo_msgs.msg import ControllerState, HeaterCommand
+from bowden_servo_msgs.msg import ControllerState, HeaterCommand, PlantTruth
 
 from conftest import executable, TOP
 
@@ -170,3 +170,117 @@ def test_disable_sends_duty_zero_and_gains_are_validated(ros, process):
     assert not refused.successful and 'smc' in refused.reason
     assert set_values(gains__sliding_bandwidth=8.0).successful
     assert ctl.wait_for_line(lambda line: 'alpha 8 1/s' in line, 10), ctl.output()
+
+
+def controller_status(diagnostics):
+    """The controller's latest DiagnosticStatus (level, message, {key: value}), or None."""
+    for array in reversed(diagnostics):
+        for status in array.status:
+            if status.name.endswith('controller: position control'):
+                return status.level, status.message, {kv.key: kv.value for kv in status.values}
+    return None
+
+
+def stamped_now(loop, msg, ahead_ns=0):
+    ns = loop.node.get_clock().now().nanoseconds + ahead_ns
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 10 ** 9)
+    return msg
+
+
+def test_absurd_joint_states_are_refused_and_the_servo_keeps_tracking(ros, process):
+    """One joint_states at 1e308 used to leave the observers at NaN for good (duty 0, mode
+    still TRACKING, no warning). Now it is refused, named for its topic, and counted."""
+    sim, ctl = start_pair(process, '-p', 'command_timeout:=0.0')
+    loop = Loop(ros)
+    diagnostics = []
+    loop.node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
+    spoof = loop.node.create_publisher(JointState, f'{NS}/joint_states', 10)
+    loop.target = 0.0
+    assert ros.spin_until(lambda: abs(loop.angle()) < math.radians(0.5), 60), ctl.output()
+    assert ros.spin_until(lambda: spoof.get_subscription_count() >= 2, 10)  # ours, the ctl's
+    bad = [JointState(name=['servo_joint'], position=[1e308]),
+           JointState(name=['servo_joint'], position=[math.radians(200.0)]),
+           JointState(name=['servo_joint', 'servo_joint'], position=[0.1, 0.2])]
+    for msg in bad:
+        spoof.publish(stamped_now(loop, msg))
+    # The first is logged (the warning is throttled), with its topic's name.
+    assert ctl.wait_for_line(lambda line: 'WARN' in line and 'joint_states refused' in line
+                             and 'outside what the sensor reads' in line, 10), ctl.output()
+    assert 'joint_command refused' not in ctl.output()
+
+    def refused():   # the subscription is best effort: a spoof may be lost, so count to 1+
+        status = controller_status(diagnostics)
+        return status and int(status[2]['joint_states refused']) >= 1
+    assert ros.spin_until(refused, 20), controller_status(diagnostics)
+    # Still tracking, with sound numbers (the hold's figures are the first test's).
+    mark = len(loop.state)
+    assert ros.spin_until(lambda: len(loop.state) > mark + 100, 20)
+    recent = loop.state[-50:]
+    assert all(s.mode == ControllerState.MODE_TRACKING and 0.0 <= s.duty <= 1.0
+               and math.isfinite(s.error) and math.isfinite(s.sliding_variable)
+               for s in recent), recent[-1]
+    level, _, values = controller_status(diagnostics)
+    assert level == DiagnosticStatus.OK and values['law resets (non-finite state)'] == '0'
+
+
+def test_limits_beyond_the_reachable_stroke_are_refused(ros, process):
+    ctl = process([executable('controller'), '--ros-args', '--params-file',
+                   TOP / 'config/controller.yaml', '-r', f'__ns:={NS}',
+                   '-p', 'limits.position_max:=0.7853981633974483'])
+    assert ctl.popen.wait(30) == 1, ctl.output()
+    assert 'limits.position_max' in ctl.output() and 'reachable stroke' in ctl.output()
+    assert '[-48.3, 43.9] deg' in ctl.output(), ctl.output()
+    sim, ctl = start_pair(process)
+    loop = Loop(ros)
+    params = loop.node.create_client(SetParameters, f'{NS}/controller/set_parameters')
+    assert ros.spin_until(params.service_is_ready, 10)
+    for name, value in (('limits.position_max', math.radians(45.0)),
+                        ('limits.position_min', math.radians(-50.0))):
+        future = params.call_async(SetParameters.Request(parameters=[
+            Parameter(name, value=value).to_parameter_msg()]))
+        assert ros.spin_until(future.done, 10)
+        result = future.result().results[0]
+        assert not result.successful and name in result.reason, result.reason
+        assert 'reachable stroke' in result.reason
+    future = params.call_async(SetParameters.Request(parameters=[
+        Parameter('limits.position_max', value=math.radians(43.0)).to_parameter_msg()]))
+    assert ros.spin_until(future.done, 10) and future.result().results[0].successful
+
+
+def test_a_target_beyond_a_load_stalls_to_heater_off(ros, process):
+    """With 40 N mm of load the stroke ends at 39.1 deg: the default limit, 40 deg, is beyond
+    it. Without the guard both controllers held full duty for good."""
+    stall_timeout = 4.0
+    sim = process([executable('simulator'), '--ros-args', '--params-file',
+                   TOP / 'config/simulator.yaml', '-r', f'__ns:={NS}', '-p',
+                   f'time_scale:={TIME_SCALE}', '-p', 'plant.load_torque:=0.04'])
+    ctl = process([executable('controller'), '--ros-args', '--params-file',
+                   TOP / 'config/controller.yaml', '-r', f'__ns:={NS}', '-p',
+                   'use_sim_time:=true', '-p', 'command_timeout:=0.0', '-p',
+                   f'stall_timeout:={stall_timeout}'])
+    loop = Loop(ros)
+    truth, diagnostics = [], []
+    loop.node.create_subscription(PlantTruth, f'{NS}/simulator/truth', truth.append, 10)
+    loop.node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
+    loop.target = math.radians(40.0)
+    assert ros.spin_until(lambda: loop.angle() > math.radians(38.5), 60), ctl.output()
+    arrived = loop.sim_time()   # about where progress ends
+    assert ros.spin_until(lambda: loop.state[-1].mode == ControllerState.MODE_FAULT, 60)
+    stalled = loop.sim_time()
+    assert stalled - arrived < stall_timeout + 2.0, (arrived, stalled)
+    assert ctl.wait_for_line(lambda line: 'ERROR' in line and 'stalled' in line, 5)
+    assert ros.spin_until(lambda: (controller_status(diagnostics) or (0, '', {}))[1]
+                          .startswith('stalled'), 20), controller_status(diagnostics)
+    level, _, values = controller_status(diagnostics)
+    assert level == DiagnosticStatus.ERROR and values['stalls'] == '1'
+    # Heater off for good (the target is streamed on: the same target is no new command).
+    mark = len(loop.heater)
+    ros.spin_until(lambda: loop.sim_time() > stalled + 3.0, 30)
+    assert len(loop.heater) > mark + 100 and all(h.duty == 0.0 for h in loop.heater[mark:])
+    assert max(t.wire_temperature for t in truth) < 135.0    # the simulator's own cut: 130
+    assert truth[-1].wire_temperature < max(t.wire_temperature for t in truth) - 10.0
+    # A reachable target re-arms it.
+    loop.target = math.radians(20.0)
+    assert ros.spin_until(lambda: loop.state[-1].mode == ControllerState.MODE_TRACKING, 20)
+    assert ros.spin_until(lambda: abs(loop.angle() - math.radians(20.0)) < math.radians(1.0),
+                          60), ctl.output()

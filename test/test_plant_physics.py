@@ -268,3 +268,54 @@ def test_states_stay_within_physical_bounds(has_tube, voltage, dt, program):
             assert 0.0 <= s.heating_power <= voltage ** 2 / r_min * (1.0 + 1e-12)
             assert rest - margin <= plant.angle <= full + margin
             assert math.isfinite(plant.angular_velocity)
+
+
+def test_the_reachable_stroke_of_the_shipped_device():
+    """Rest (fully martensite, heater off) -48.3 deg, fully austenite +43.9 deg: a +45 deg
+    reference is never reached. A load torque shifts both ends down."""
+    from bowden_servo_ros.core.plant import reachable_stroke
+    low, high = reachable_stroke(PlantParameters())
+    assert math.degrees(low) == pytest.approx(-48.28, abs=0.01)
+    assert math.degrees(high) == pytest.approx(43.87, abs=0.01)
+    loaded = reachable_stroke(PlantParameters(load_torque=0.04))
+    assert loaded[0] < low and loaded[1] < high
+    # They are where the plant comes to rest: cold and heater off, then at full heat.
+    plant = SmaServoPlant(PlantParameters())
+    assert plant.angle == pytest.approx(low, abs=1e-9)
+    for _ in range(30_000):
+        plant.step(1.0, 1e-3)
+    assert plant.angle == pytest.approx(high, abs=math.radians(0.01))
+
+
+@pytest.mark.parametrize('name, value', [
+    ('ambient_temperature', -300.0), ('ambient_temperature', 1e6), ('ambient_temperature', 86.0),
+    ('supply_voltage', 1e6), ('supply_voltage', 30.0), ('supply_voltage', -1.0),
+    ('load_torque', 1e9), ('load_torque', -0.05), ('load_torque', 0.044),
+    ('wire_diameter', 1.0), ('heat_transfer_coefficient', 1e5), ('stroke_angle', 10.0),
+    ('recoverable_strain', 0.5), ('antagonist_preload', -1.0), ('effective_mass', 1e3),
+])
+def test_values_outside_the_physical_range_are_refused_with_the_reason(name, value):
+    from bowden_servo_ros.core.errors import ParameterError
+    with pytest.raises(ParameterError, match=f'^parameter {name}=.* refused: must be'):
+        PlantParameters(**{name: value})
+
+
+def test_the_load_is_bounded_by_the_wire_at_its_safe_stress():
+    from bowden_servo_ros.core.plant import SAFE_STRESS, safe_load_torque
+    p = PlantParameters()
+    # 172 MPa on 0.0491 mm^2 is 8.44 N, on the model's 5.09 mm arm 43 N mm; at the paper's
+    # 180 MPa 45 N mm (the paper's 49 N mm implies a 5.5 mm arm [derived]).
+    assert safe_load_torque(p) == pytest.approx(0.0430, abs=1e-4)
+    assert safe_load_torque(p) * 180e6 / SAFE_STRESS == pytest.approx(0.045, abs=1e-3)
+    assert PlantParameters(load_torque=0.043).load_torque == 0.043
+    thick = PlantParameters(wire_diameter=0.5e-3, load_torque=0.1)   # a thicker wire carries more
+    assert thick.load_torque == 0.1
+
+
+@pytest.mark.parametrize('changes', [{'counts_at_zero': 5000.0}, {'counts_at_zero': -1.0},
+                                     {'gain_error': 0.9}, {'noise_counts': 1e9}])
+def test_potentiometer_values_outside_its_range_are_refused(changes):
+    from bowden_servo_ros.core.errors import ParameterError
+    from bowden_servo_ros.core.plant import PotentiometerParameters
+    with pytest.raises(ParameterError):
+        PotentiometerParameters(**changes)

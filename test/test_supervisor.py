@@ -131,3 +131,58 @@ def test_time_going_backwards_restarts():
 def test_bad_configuration_is_refused(changes):
     with pytest.raises(ParameterError):
         SupervisorConfig(**changes)
+
+
+def test_defaults_lie_inside_the_reachable_stroke():
+    from bowden_servo_ros.core.plant import PlantParameters, reachable_stroke
+    low, high = reachable_stroke(PlantParameters())
+    c = SupervisorConfig()
+    assert low < c.position_min_rad < c.position_max_rad < high
+
+
+@pytest.mark.parametrize('position', [1e308, -1e308, math.radians(171.0), math.nan, math.inf])
+def test_a_measurement_the_sensor_cannot_read_is_refused(position):
+    sup = Supervisor()
+    with pytest.raises(CommandError, match='^joint_states refused: '):
+        sup.check_feedback(position)
+    assert sup.check_feedback(math.radians(-60.0)) == math.radians(-60.0)  # a loaded rest
+
+
+def stalled_supervisor(reference=0.5):
+    sup = Supervisor(SupervisorConfig(command_timeout_s=0.0, stall_timeout_s=2.0,
+                                      position_max_rad=0.6))
+    sup.command(reference, 0.0)
+    t = 0.0
+    while not sup.observe(t, 0.1, 1.0, 1.0):
+        assert running(sup, t).mode == Mode.TRACKING
+        t += 0.1
+    assert 1.9 < t < 2.1
+    return sup, t
+
+
+def test_a_stall_turns_the_heater_off_until_a_new_command():
+    sup, t = stalled_supervisor()
+    d = running(sup, t + 0.1)
+    assert d.mode == Mode.FAULT and not d.run_controller and d.reason.startswith('stalled')
+    # The same reference again (a sender that streams its target) is not a new command.
+    sup.command(0.5, t + 0.2)
+    assert running(sup, t + 0.3).mode == Mode.FAULT
+    sup.command(0.3, t + 0.4)
+    d = running(sup, t + 0.5)
+    assert d.mode == Mode.TRACKING and d.reset_controller and d.reference == 0.3
+
+
+def test_enabling_re_arms_the_stall_guard():
+    sup, t = stalled_supervisor()
+    sup.disable(t)
+    sup.enable(t + 0.1)
+    assert running(sup, t + 0.2).mode == Mode.IDLE
+    sup.command(0.5, t + 0.3)
+    assert running(sup, t + 0.4).mode == Mode.TRACKING
+
+
+@pytest.mark.parametrize('changes', [{'stall_timeout_s': 0.0}, {'stall_progress_rad': -1.0},
+                                     {'feedback_min_rad': 1.0, 'feedback_max_rad': 0.0}])
+def test_bad_stall_or_sensor_configuration_is_refused(changes):
+    with pytest.raises(ParameterError):
+        SupervisorConfig(**changes)

@@ -329,10 +329,13 @@ class _Controller:
         restarts from the last measurement that ended a step sound: a NaN never outlives the
         step that made it.
         """
-        out = self._step(time_s, position_rad, reference_rad, supply_voltage_v)
-        if self._time is None or self._sound(out):
-            if math.isfinite(out.error):    # the law ran on this measurement
-                self._good_position = float(position_rad)
+        position, reference = float(position_rad), float(reference_rad)
+        if not (math.isfinite(position) and math.isfinite(reference)
+                and math.isfinite(float(time_s))):
+            return self._off(reference, position)
+        out = self._step(time_s, position, reference, supply_voltage_v)
+        if self._sound(out):
+            self._good_position = position
             return out
         self.law_resets += 1
         if self._good_position is None:
@@ -344,10 +347,9 @@ class _Controller:
                          if self._good_position is not None else math.nan)
 
     def _sound(self, out):
-        """Whether the state after a step is finite (an `_off` step leaves it untouched)."""
-        if out.duty != out.duty:
-            return False
-        values = (self.observer.angle, self.observer.rate, self.fast_observer.angle,
+        """Whether the output and the state after a step are finite."""
+        values = (out.duty, out.error, out.error_rate, out.error_acceleration,
+                  out.sliding_variable, self.observer.angle, self.observer.rate, self.fast_observer.angle,
                   self.fast_observer.rate, self._slow_rate, self._error_rate,
                   self._error_acceleration, self._reference_rate,
                   self._reference_acceleration) + self._law_state()
