@@ -3,7 +3,8 @@
 #   ros2 run bowden_servo_ros hardware_interface --ros-args \
 #     --params-file config/hardware_interface.yaml -p port:=/dev/serial/by-id/usb-...
 # Units are SI, angles in rad. Every value here is the declared default; "live" ones can be
-# set while the node runs, the others are read-only.
+# set while the node runs, the others are read-only. The safety ones ("safety") are bounded by
+# the firmware's compiled ceilings and can be set only while the node is not active.
 /**/hardware_interface:  # any namespace: /hardware_interface, /left/hardware_interface, ...
   ros__parameters:
     joint_name: servo_joint          # shared by every node of one servo
@@ -20,25 +21,30 @@
     timeouts:
       handshake: 3.0                 # s of HELLOs: opening an Uno's port resets it and its
                                      # bootloader takes 1-2 s before the firmware answers
-      feedback: 0.05                 # s, live: 10 missed frames at 200 Hz = link lost, heater
-                                     # off, new handshake (>= 2 feedback periods)
-      heater_command: 0.1            # s, live: an older servo/heater_command means duty 0;
-                                     # as the simulator's safety.command_timeout
+      feedback: 0.05                 # s, safety: 10 periods at 200 Hz without fresh feedback =
+                                     # link lost, heater off, new handshake (2 periods-0.25 s)
+      feedback_age: 0.025            # s, safety: a FEEDBACK older than this by the MCU's clock
+                                     # (5 periods at 200 Hz) is stale: dropped, counted on
+                                     # /diagnostics, never published (2 periods-timeouts.feedback)
+      heater_command: 0.1            # s, safety: an older servo/heater_command means duty 0;
+                                     # as the simulator's safety.command_timeout (<= 0.25)
     reconnect:                       # reopening a failed (unplugged) port
       backoff_min: 0.05              # s, first wait; it doubles after each failure ...
       backoff_max: 0.5               # s, ... up to this, so a port that returns is back
                                      # within ~0.5 s
     mcu:                             # sent in SET_CONFIG at every handshake, and when changed
-      watchdog_timeout: 0.1          # s, live: the MCU cuts the heater when SET_DUTY stops
-                                     # this long (the host sends one at least every 25 ms)
-      duty_max: 1.0                  # live: duty cap; 1 as the controller and simulator
-                                     # assume, the thermal budget below guards the wire
-      thermal_budget: 2.0            # s at full duty, live: trip level of the MCU's leaky
-                                     # duty-time integral; counts duty, not power, so scale
-                                     # it with the supply (P = d V^2 / R): 2 s/6 s trips full
-                                     # duty after 2.4 s and allows 33 % sustained
-      thermal_tau: 6.0               # s, live: leak time constant, about the tube's thermal
-                                     # time constant (sma-device-facts: ~6 s)
+      watchdog_timeout: 0.1          # s, safety: the MCU cuts the heater when SET_DUTY stops
+                                     # this long (the host sends one at least every 25 ms);
+                                     # firmware ceiling 0.25 s
+      duty_max: 1.0                  # safety: duty cap; 1 as the controller and simulator
+                                     # assume, the thermal budget below guards the wire (the
+                                     # MCU lowers the duty itself above 13 V: 51.8 W at most)
+      thermal_limit: 115.0           # K, safety: heat the device may store, as a rise above
+                                     # ambient, before the MCU cuts the heater; it counts
+                                     # d V^2 / R_M from the supply it measures, shed with the
+                                     # device's 5.81 s (firmware/PROTOCOL.md). 115 K is the
+                                     # firmware ceiling: full power held trips above 6.7 V,
+                                     # the controller's moves peak at 87 K; lower is stricter
       pot_open_below: 16             # counts, live: below = POT_OPEN (wiper or track open)
       pot_shorted_above: 4079        # counts, live: above = POT_SHORTED
     limits:                          # live

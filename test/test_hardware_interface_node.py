@@ -212,6 +212,64 @@ def values_of(status):
     return {kv.key: kv.value for kv in status.values}
 
 
+def test_safety_parameters_are_bounded_and_read_only_while_active(ros, process, tmp_path):
+    port = str(tmp_path / 'ttyBSV')
+    node_proc = start_node(process, port)
+    start_emulator(process, port)
+    g = Graph(ros)
+    g.ready(node_proc)
+    # Looser than the firmware's ceilings: refused in any state.
+    for name, value in (('timeouts.heater_command', 10.0), ('mcu.watchdog_timeout', 5.0),
+                        ('mcu.thermal_limit', 200.0), ('timeouts.feedback', 1.0)):
+        result = g.set_parameter(name, value)
+        assert not result.successful, (name, value)
+    assert g.transition(Transition.TRANSITION_CONFIGURE), node_proc.output()
+    # Inactive: stricter values are taken (and sent to the MCU).
+    assert g.set_parameter('mcu.thermal_limit', 100.0).successful
+    assert g.transition(Transition.TRANSITION_ACTIVATE), node_proc.output()
+    g.heat()
+    # Active: every safety parameter is read-only, and the refusal names it.
+    for name, value in (('timeouts.heater_command', 0.05), ('mcu.watchdog_timeout', 0.05),
+                        ('mcu.duty_max', 0.5), ('mcu.thermal_limit', 90.0),
+                        ('timeouts.feedback', 0.1), ('timeouts.feedback_age', 0.02)):
+        result = g.set_parameter(name, value)
+        assert not result.successful and name in result.reason, (name, result.reason)
+        assert 'read-only while active' in result.reason
+    _, values = g.diagnostic(lambda s: values_of(s)['lifecycle state'] == 'active')
+    assert float(values['thermal limit (K above ambient)']) == 100.0
+    assert g.set_parameter('velocity_filter', 0.05).successful, 'other parameters stay live'
+    assert g.transition(Transition.TRANSITION_DEACTIVATE)
+    assert g.set_parameter('timeouts.heater_command', 0.05).successful
+    g.duty = None
+    assert node_proc.stop() == 0, node_proc.output()
+
+
+def test_an_impossible_lifecycle_transition_is_refused_and_the_node_lives(ros, process,
+                                                                         tmp_path):
+    port = str(tmp_path / 'ttyBSV')
+    node_proc = start_node(process, port)
+    start_emulator(process, port)
+    g = Graph(ros)
+    g.ready(node_proc)
+    assert g.transition(Transition.TRANSITION_CONFIGURE), node_proc.output()
+    assert g.transition(Transition.TRANSITION_ACTIVATE), node_proc.output()
+    g.heat()
+    # configure while active, activate again, an unknown id, and an unknown label.
+    for transition_id in (Transition.TRANSITION_CONFIGURE, Transition.TRANSITION_ACTIVATE, 99):
+        assert not g.transition(transition_id), transition_id
+    request = ChangeState.Request(transition=Transition(label='explode'))
+    assert not g.call(g.change, request).success
+    assert node_proc.popen.poll() is None, node_proc.output()
+    assert g.lifecycle() == State.PRIMARY_STATE_ACTIVE
+    g.heat()                                   # still serving, still heating
+    _, values = g.diagnostic(lambda s: values_of(s)['lifecycle state'] == 'active')
+    assert values['lifecycle transitions refused'] == '3'
+    assert 'lifecycle transition id 99 refused' in node_proc.output()
+    assert g.transition(Transition.TRANSITION_DEACTIVATE)
+    g.duty = None
+    assert node_proc.stop() == 0, node_proc.output()
+
+
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_turns_the_heater_off_first(ros, process, tmp_path, sig):
     port = str(tmp_path / 'ttyBSV')

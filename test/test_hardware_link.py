@@ -278,9 +278,17 @@ def test_uncalibrated_reads_nan_and_bad_values_are_refused():
     ({'feedback_timeout': 0.005}, 'two feedback periods'),
     ({'backoff_max': 0.01}, 'backoff_max'),
     ({'position_min': 1.0}, 'position_max'),
-    ({'watchdog_timeout': 6.0}, 'watchdog_timeout_ms'),
+    ({'watchdog_timeout': 6.0}, 'watchdog ceiling'),
+    ({'watchdog_timeout': 0.005}, 'watchdog_timeout'),
     ({'pot_open_below': 4080}, 'pot_open_below'),
     ({'command_timeout': 0.0}, 'command_timeout'),
+    # Safety settings looser than the firmware's ceilings are refused on the host too.
+    ({'command_timeout': 10.0}, 'command_timeout.*ceiling'),
+    ({'feedback_timeout': 1.0}, 'feedback_timeout.*ceiling'),
+    ({'feedback_age': 0.06}, 'feedback_age'),
+    ({'feedback_age': 0.005}, 'feedback_age'),
+    ({'thermal_limit': 116.0}, 'thermal_limit.*stricter'),
+    ({'duty_max': 1.5}, 'duty_max'),
 ])
 def test_config_is_validated(changes, match):
     with pytest.raises(ParameterError, match=match):
@@ -294,11 +302,16 @@ def test_open_streams_calibrated_samples_at_the_feedback_rate(rig):
     emu = rig.start()
     hardware = rig.link()
     assert hardware.state == LinkState.CONNECTED
-    assert hardware.hello.firmware == 'bsv-emu 2.0'
+    assert hardware.hello.firmware == 'bsv-emu 3.0'
     first = rig.recorder.wait(lambda s: True)
+    before = hardware.health()
     time.sleep(1.0)
     health = hardware.health()
-    assert health.frame_rate == pytest.approx(200.0, abs=10.0)
+    # Every frame arrives; on a loaded machine a few wait too long in the reader's queue and
+    # are dropped as stale (older than feedback_age by the MCU clock).
+    arrived = health.feedback_frames - before.feedback_frames   # stale ones included
+    assert arrived == pytest.approx(200.0, abs=12.0)
+    assert health.frame_rate > 150.0
     assert health.lost_frames == 0 and health.crc_errors == 0
     s = rig.recorder.samples[-1]
     true_angle = emu.call(lambda: emu.plant.angle)
@@ -326,8 +339,8 @@ def test_no_heat_before_fresh_feedback_and_a_command_after_it(rig):
     emu = rig.start()
     hardware = rig.link()
     hardware.command(0.4)          # before enable: must never heat
-    hardware.enable()
     enabled_at = time.monotonic()
+    hardware.enable()
     rig.recorder.wait(lambda s: s.heater_enabled)
     time.sleep(0.05)
     assert not emu.heater_log, 'a command older than the fresh feedback heated'
@@ -403,7 +416,43 @@ def test_frozen_mcu_is_cut_by_its_watchdog_and_the_link_recovers(rig):
     rig.recorder.wait(lambda s: s.fault_flags & FaultFlags.LINK_LOST, since=t)
     assert wait_until(emu.heater_on), rig.recorder.events
     assert emu.first_change_after(t, on=True) > emu.ready_after(t)
-    assert hardware.health().watchdog_trips == 0, 'the new session cleared the trip first'
+    # The trip latched while the link was down; the reconnect clears it, but says so first.
+    health = hardware.health()
+    assert health.watchdog_trips == 1 and health.outage_watchdog_trips == 1
+    assert any('watchdog tripped during the link outage' in text
+               for _, text in rig.recorder.events), rig.recorder.events
+    heater.stop()
+
+
+def test_a_host_stall_publishes_no_stale_sample_and_heats_only_after_fresh_feedback(rig):
+    emu = rig.start()
+    hardware = rig.link()
+    ages = []                  # ms: MCU clock now - the MCU time of each sample published
+
+    def publish(sample):
+        if sample.feedback is not None:
+            ages.append(emu.mcu_ms - sample.feedback.mcu_time_us // 1000)
+        rig.recorder.sample(sample)
+
+    hardware._on_sample = publish
+    heater = heating(rig, hardware)
+    # The reader thread stalls for 3 s (the lock it needs is held), as a host does under a
+    # debugger or a swap storm; the MCU keeps streaming into the port's buffer meanwhile.
+    with hardware._lock:
+        assert wait_until(lambda: not emu.heater_on(), 0.3)   # its watchdog cuts the heater
+        stalled = len(ages)
+        time.sleep(3.0)
+        resumed = time.monotonic()
+    assert wait_until(emu.heater_on, WAIT), rig.recorder.events
+    after = ages[stalled:]
+    assert after and max(after) <= 40, f'stale samples published: {sorted(after)[-5:]} ms'
+    health = hardware.health()
+    assert health.stale_feedback > 0 and health.link_losses == 1
+    assert health.outage_watchdog_trips == 1
+    # Heat again only after a fresh FEEDBACK showed the heater ready, with a command after it.
+    first_on = emu.first_change_after(resumed, on=True)
+    ready = emu.ready_after(resumed)
+    assert ready is not None and first_on > ready
     heater.stop()
 
 
@@ -466,6 +515,9 @@ def test_corrupted_bytes_never_reach_the_samples(rig):
     time.sleep(2.0)
     heater.stop()
     samples = [s for s in rig.recorder.samples if s.feedback is not None]
+    # Frames sent over the stretch the samples cover (the emulator goes on sending after).
+    first, last = samples[0].feedback.seq, samples[-1].feedback.seq
+    sent = [seq for seq in list(emu.sent) if first <= seq <= last]
     assert emu.bytes_corrupted > 50
     assert all(emu.sent[s.feedback.seq] == s.feedback for s in samples)
     health = hardware.health()
@@ -473,7 +525,7 @@ def test_corrupted_bytes_never_reach_the_samples(rig):
     assert health.link_losses == 0 and health.sessions == 1, rig.recorder.events
     # Three copies of each 24-byte frame, 1 % of bytes hit: 1 - (1 - 0.99 ** 24) ** 3 = 99 %
     # arrive (one copy: 79 %); the issue's floor is 95 %.
-    assert len(samples) / len(emu.sent) >= 0.95, (len(samples), len(emu.sent))
+    assert len(samples) / len(sent) >= 0.95, (len(samples), len(sent))
 
 
 def test_position_limit_and_live_config(rig):

@@ -9,15 +9,16 @@ import subprocess
 import sys
 
 from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError, ProtocolError
-from bowden_servo_ros.core.mcu_link import McuLink
+from bowden_servo_ros.core.mcu_link import FeedbackClock, McuLink
 from bowden_servo_ros.core.protocol import (
     Ack, AckResult, BAUD_RATE, ClearFault, cobs_decode, cobs_encode, CommandRefusedError,
-    CONFIG_LIMITS, config_problem, crc16, CrcError, decode_payload, DEFAULT_CONFIG, DUTY_FULL_SCALE, FaultFlags,
-    Feedback, FEEDBACK_COPIES, FEEDBACK_RATE_MAX_HZ, Frame, FrameDecoder, FrameFormatError,
-    FramingError, Hello, HelloAck, HOST_TO_MCU, iter_frames, LATCHED_FAULTS, link_budget,
-    LinkDownError, LinkTimeoutError, MAX_ENCODED_FRAME, MAX_LINK_UTILISATION, MCU_TO_HOST,
-    McuConfig, Opcode, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable,
-    THERMAL_LIMIT_CEILING_DK, VersionMismatchError, WATCHDOG_CEILING_MS,
+    CONFIG_LIMITS, config_problem, crc16, CrcError, decode_payload, DEFAULT_CONFIG,
+    DUTY_FULL_SCALE, FaultFlags, Feedback, FEEDBACK_COPIES, FEEDBACK_RATE_MAX_HZ, Frame,
+    FrameDecoder, FrameFormatError, FramingError, Hello, HelloAck, HOST_TO_MCU, iter_frames,
+    LATCHED_FAULTS, link_budget, LinkDownError, LinkTimeoutError, MAX_ENCODED_FRAME,
+    MAX_LINK_UTILISATION, MCU_TO_HOST, McuConfig, Opcode, PROTOCOL_VERSION, SetConfig, SetDuty,
+    SetEnable, StatusFlags, THERMAL_LIMIT_CEILING_DK, VersionMismatchError,
+    WATCHDOG_CEILING_MS,
 )
 from hypothesis import given, settings, strategies as st
 import pytest
@@ -391,9 +392,63 @@ def test_link_unwraps_the_mcu_clock():
     assert link.stats.mcu_resets == 0
 
 
+def test_a_frame_not_newer_than_the_last_is_dropped_and_counted():
+    mcu = FakeMcu()
+    link = McuLink(mcu, clock=FakeClock())
+    mcu.seq = 10
+    mcu.emit(Feedback, mcu_time_us=50_000)
+    connected = int(StatusFlags.CONNECTED)
+    mcu.out += Feedback(5, mcu_time_us=20_000, status=connected).encode()  # replayed
+    mcu.out += Ack(9, acked_opcode=3, acked_seq=1).encode()     # overtaken
+    mcu.out += Feedback(10 + 0x8000, mcu_time_us=60_000).encode()  # half a turn on: not newer
+    assert [f.seq for f in link.poll(timeout=0.1)] == [10]
+    assert link.stats.stale_frames == 3 and link.latest_feedback.seq == 10
+    # A reboot numbers from 0 again, with its clock restarted and RESET_BROWN_OUT: taken.
+    mcu.out += Feedback(0, mcu_time_us=900, faults=int(FaultFlags.RESET_BROWN_OUT)).encode()
+    assert [f.seq for f in link.poll(timeout=0.1)] == [0]
+    assert link.stats.mcu_resets == 1 and link.stats.stale_frames == 3
+
+
+def test_feedback_age_is_judged_by_the_mcu_clock():
+    clock = FeedbackClock(drift=0.005)
+    # 200 Hz with 1-3 ms of transit: ages stay within the jitter.
+    ages = [clock.age(5e-3 * k + 1e-3 * (1 + k % 3), 5e-3 * k) for k in range(200)]
+    assert max(ages) == pytest.approx(2e-3, abs=1e-4)
+    # An MCU clock 0.4 % slow (within the drift) is followed: no sample looks stale.
+    slow = FeedbackClock(drift=0.005)
+    ages = [slow.age(5e-3 * k + 1e-3, 5e-3 * k * 0.996) for k in range(20000)]
+    assert max(ages) < 1e-3
+    # A host that stalled 3 s reads the samples buffered meanwhile all at once: their age is
+    # the time they waited, less the drift allowed over the gap (15 ms).
+    t = 1.0 + 3.0
+    ages = [clock.age(t, 1.0 + 5e-3 * k) for k in range(601)]
+    assert ages[0] == pytest.approx(3.0 - 1e-3 - 0.015, abs=1e-3)
+    assert sum(a > 0.025 for a in ages) == 592 and ages[-1] == 0.0
+    clock.reset()
+    assert clock.age(10.0, 2.0) == 0.0
+
+
+def test_the_link_drops_feedback_older_than_its_bound():
+    mcu = FakeMcu()
+    now = [0.0]
+    link = McuLink(mcu, clock=lambda: now[0], max_feedback_age=0.025)
+    for k in range(10):                  # fresh, 1 ms of transit
+        mcu.emit(Feedback, mcu_time_us=5000 * k)
+        now[0] = 5e-3 * k + 1e-3
+        assert len(link.poll()) == 1
+    now[0] += 3.0                        # the host stalls; 600 samples wait in the buffer
+    for k in range(10, 610):
+        mcu.emit(Feedback, mcu_time_us=5000 * k)
+    taken = link.poll()
+    # Judged against the freshest of the burst: those that waited 0-25 ms are taken.
+    assert [now[0] - 1e-3 - f.mcu_time_us * 1e-6 for f in taken] == pytest.approx(
+        [0.025, 0.02, 0.015, 0.01, 0.005, 0.0], abs=1e-6)
+    assert link.stats.stale_feedback == 594 and link.feedback_age == pytest.approx(0.0)
+
+
 def test_link_version_mismatch_and_timeouts():
     link = McuLink(FakeMcu(version=1), clock=FakeClock())
-    with pytest.raises(VersionMismatchError, match='host speaks 2'):
+    with pytest.raises(VersionMismatchError, match=f'host speaks {PROTOCOL_VERSION}'):
         link.handshake(timeout=1.0)
     silent = McuLink(FakeMcu(answer=False), clock=FakeClock())
     with pytest.raises(LinkTimeoutError, match='HELLO_ACK'):

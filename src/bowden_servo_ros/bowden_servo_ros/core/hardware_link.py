@@ -16,11 +16,20 @@ The heater rules, on top of the MCU's own:
   enabled and free of latched faults, and until a heater command arrives after that frame;
 - a heater command older than ``command_timeout`` becomes duty 0 (host side); SET_DUTY keeps
   flowing all the same (keepalive), so the MCU's watchdog trips only if the host goes silent;
+- stale feedback is never published: a FEEDBACK frame older than ``feedback_age`` by the MCU's
+  own clock (one that waited in a buffer while the host stalled) or whose sequence number is
+  not newer is dropped and counted (`McuLink`), and does not count as the MCU being heard, so
+  a stalled host loses the session (heater off) and heats again only after fresh feedback and
+  a command that arrived after it;
 - no heat above ``position_max``: heating drives the rocker towards +45 deg, and heating
   beyond the limit only strains the wire against the stop;
 - latched faults that heal by themselves (WATCHDOG_TRIPPED, THERMAL_BUDGET_SPENT) are cleared
   once a second while the MCU finds their cause gone; a potentiometer fault stays until the
-  heater is enabled again (`enable`, the node's activate).
+  heater is enabled again (`enable`, the node's activate). An MCU watchdog trip during a link
+  outage, which the reconnect's CLEAR_FAULT clears, is counted and said first.
+
+The safety settings are bounded by the firmware's ceilings (protocol.WATCHDOG_CEILING_MS,
+THERMAL_LIMIT_CEILING_DK): no value here can make the MCU looser than its compiled limits.
 
 Times are float seconds of ``clock`` (time.monotonic by default); duties are fractions.
 """
@@ -37,11 +46,12 @@ import time
 from bowden_servo_ros.core.calibration import Calibration, NotCalibratedError
 from bowden_servo_ros.core.errors import LinkError, ParameterError, ProtocolError
 from bowden_servo_ros.core.link_health import fault_names, LinkHealth, LinkState
-from bowden_servo_ros.core.mcu_link import McuLink
+from bowden_servo_ros.core.mcu_link import McuLink, seq_newer
 from bowden_servo_ros.core.protocol import (
     ADC_FULL_SCALE, AckResult, BAUD_RATE, BITS_PER_BYTE, DEFAULT_FEEDBACK_RATE_HZ,
     duty_to_counts, FaultFlags, Feedback, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ,
     LATCHED_FAULTS, LinkDownError, LinkTimeoutError, McuConfig, SetDuty, SetEnable, StatusFlags,
+    THERMAL_LIMIT_CEILING_DK, WATCHDOG_CEILING_MS,
 )
 
 HANDSHAKE_SLICE = 0.3       # s: one reconnect attempt holds the port this long at most
@@ -52,6 +62,12 @@ LOCK_TIMEOUT = 3.0          # s a lifecycle call waits for the reader thread to 
 LATENCY_WINDOW = 2000       # round-trip samples kept for the median and p99
 RATE_WINDOW = 1.0           # s over which the feedback rate is counted
 VELOCITY_GAP = 0.1          # s: a longer gap between frames restarts the velocity estimate
+OUTAGE_LOOK = 0.1           # s a reconnect waits for the MCU's first FEEDBACK, at most
+WATCHDOG_CEILING = WATCHDOG_CEILING_MS / 1000.0        # s, the firmware's longest watchdog
+THERMAL_LIMIT_CEILING = THERMAL_LIMIT_CEILING_DK / 10.0  # K, the firmware's largest heat limit
+# Host-side timeouts are no longer than the MCU's watchdog ceiling: a host that waits longer
+# before cutting the heater than the MCU would is no protection.
+HOST_TIMEOUT_CEILING = WATCHDOG_CEILING
 
 _LATCHED = int(LATCHED_FAULTS)
 _SELF_HEALING = int(FaultFlags.WATCHDOG_TRIPPED | FaultFlags.THERMAL_BUDGET_SPENT)
@@ -78,14 +94,14 @@ class HardwareLinkConfig:
     baud: int = BAUD_RATE                # bit/s
     feedback_rate: float = float(DEFAULT_FEEDBACK_RATE_HZ)  # Hz, a whole number
     handshake_timeout: float = 3.0       # s of HELLOs before giving up (or reopening)
-    feedback_timeout: float = 0.05       # s without FEEDBACK: link lost, heater off
+    feedback_timeout: float = 0.05       # s without fresh FEEDBACK: link lost, heater off
+    feedback_age: float = 0.025          # s: an older FEEDBACK (MCU clock) is dropped, stale
     command_timeout: float = 0.1         # s: an older heater command becomes duty 0
     backoff_min: float = 0.05            # s, first wait before reopening a failed port
     backoff_max: float = 0.5             # s, the wait doubles up to this
     watchdog_timeout: float = 0.1        # s, MCU: longest gap between SET_DUTY frames
     duty_max: float = 1.0                # MCU: largest duty applied
-    thermal_budget: float = 2.0          # MCU: s at full duty of the leaky integral
-    thermal_tau: float = 6.0             # MCU: s, leak time constant of that integral
+    thermal_limit: float = THERMAL_LIMIT_CEILING  # K, MCU: stored heat limit, rise above ambient
     pot_open_below: int = 16             # MCU: counts, POT_OPEN below
     pot_shorted_above: int = 4079        # MCU: counts, POT_SHORTED above
     position_min: float = -0.87          # rad, plausible range (diagnostics) ...
@@ -105,9 +121,27 @@ class HardwareLinkConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ParameterError(name, value, 'must be > 0 s')
+        for name in ('command_timeout', 'feedback_timeout', 'watchdog_timeout'):
+            value = getattr(self, name)
+            if not value <= HOST_TIMEOUT_CEILING:
+                raise ParameterError(name, value, f'must be at most {HOST_TIMEOUT_CEILING:g} s, '
+                                     "the firmware's watchdog ceiling: a longer wait is no "
+                                     'protection')
+        if not self.watchdog_timeout >= 0.01:
+            raise ParameterError('watchdog_timeout', self.watchdog_timeout, 'must be >= 0.01 s')
         if not self.feedback_timeout >= 2.0 / rate:
             raise ParameterError('feedback_timeout', self.feedback_timeout,
                                  f'must be at least two feedback periods ({2.0 / rate:g} s)')
+        if not 2.0 / rate <= self.feedback_age <= self.feedback_timeout:
+            raise ParameterError('feedback_age', self.feedback_age,
+                                 f'must be at least two feedback periods ({2.0 / rate:g} s) '
+                                 'and at most the feedback timeout')
+        if not (math.isfinite(self.duty_max) and 0.0 <= self.duty_max <= 1.0):
+            raise ParameterError('duty_max', self.duty_max, 'must be in [0, 1]')
+        if not 1.0 <= self.thermal_limit <= THERMAL_LIMIT_CEILING:
+            raise ParameterError('thermal_limit', self.thermal_limit,
+                                 f'must be in [1, {THERMAL_LIMIT_CEILING:g}] K: the firmware '
+                                 'ceiling, which the host can only make stricter')
         if not (math.isfinite(self.backoff_max) and self.backoff_max >= self.backoff_min):
             raise ParameterError('backoff_max', self.backoff_max, 'must be >= backoff_min')
         if not (math.isfinite(self.position_min) and math.isfinite(self.position_max)
@@ -124,8 +158,8 @@ class HardwareLinkConfig:
         """The `McuConfig` that SET_CONFIG sends."""
         return McuConfig.from_si(
             watchdog_timeout=self.watchdog_timeout, duty_cap=self.duty_max,
-            thermal_budget=self.thermal_budget, thermal_tau=self.thermal_tau,
-            feedback_rate=self.feedback_rate, pot_open_below=self.pot_open_below,
+            thermal_limit=self.thermal_limit, feedback_rate=self.feedback_rate,
+            pot_open_below=self.pot_open_below,
             pot_shorted_above=self.pot_shorted_above)
 
 
@@ -368,6 +402,9 @@ class HardwareLink:
             sessions=self._sessions, reconnects=max(0, self._sessions - 1),
             link_losses=self._counts['link_losses'], port_failures=self._counts['port_failures'],
             mcu_resets=self._counts['mcu_resets'], watchdog_trips=self._counts['watchdog_trips'],
+            outage_watchdog_trips=self._counts['outage_watchdog_trips'],
+            stale_frames=counts['stale_frames'], stale_feedback=counts['stale_feedback'],
+            feedback_age=link.feedback_age if link is not None else math.nan,
             command_timeouts=self._counts['command_timeouts'], commands=self._commands,
             command_age=now - t if t is not None else math.inf,
             latency_last=latencies[-1] if latencies else math.nan,
@@ -386,7 +423,8 @@ class HardwareLink:
     def _link_counts(link):
         d = link.stats.decoder
         return {'feedback_frames': link.stats.feedback_frames,
-                'lost_frames': link.stats.lost_frames, 'crc_errors': d.crc_errors,
+                'lost_frames': link.stats.lost_frames, 'stale_frames': link.stats.stale_frames,
+                'stale_feedback': link.stats.stale_feedback, 'crc_errors': d.crc_errors,
                 'framing_errors': d.framing_errors, 'format_errors': d.format_errors}
 
     # ---- the reader thread
@@ -514,6 +552,7 @@ class HardwareLink:
 
     def _attach(self, link):
         self._link = link
+        link.max_feedback_age = self.config.feedback_age
         try:
             self._fd = link.stream.fileno()
         except (AttributeError, OSError, ValueError):
@@ -535,6 +574,7 @@ class HardwareLink:
         hello = link.handshake(timeout=handshake_timeout, retry_interval=HELLO_INTERVAL)
         config = self.config
         self._ask(link, link.configure, config.mcu, check=True)
+        self._note_outage_trip(link, hello)
         ack = self._ask(link, link.clear_fault)
         self._reset_session()
         self._hello = hello
@@ -553,6 +593,24 @@ class HardwareLink:
         if self._allowed:
             self._enable(link, now, check=False)
         return hello
+
+    def _note_outage_trip(self, link, hello):
+        """Count and say a watchdog trip that the MCU latched while the link was down.
+
+        The CLEAR_FAULT that follows clears it, so this is the one look at it: the MCU's first
+        FEEDBACK after the HELLO_ACK (waiting up to OUTAGE_LOOK s for it). Not at the first
+        session: there was no outage of ours before it.
+        """
+        if self._sessions == 0:
+            return
+        frame = link.latest_feedback
+        if frame is None or not seq_newer(frame.seq, hello.seq):
+            frame = link.read_feedback(timeout=OUTAGE_LOOK)
+        if frame is not None and frame.faults & _WATCHDOG and not self._faults & _WATCHDOG:
+            self._counts['watchdog_trips'] += 1
+            self._counts['outage_watchdog_trips'] += 1
+            self._event('warn', 'MCU watchdog tripped during the link outage (heater cut by the '
+                                'MCU); cleared at the reconnect')
 
     def _enable(self, link, now, check):
         ack = self._ask(link, link.set_enabled, True, check=check)
@@ -637,6 +695,7 @@ class HardwareLink:
         config = self.config
         if config is not self._config_seen:
             self._config_seen = config
+            link.max_feedback_age = config.feedback_age
             if config.mcu != self._mcu_sent:
                 self._ask(link, link.configure, config.mcu, check=True)
                 self._mcu_sent = config.mcu

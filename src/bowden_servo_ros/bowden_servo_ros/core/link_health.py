@@ -44,7 +44,11 @@ class LinkHealth:
     link_losses: int         # feedback timeouts
     port_failures: int       # the port failed (unplugged) and was reopened later
     mcu_resets: int
-    watchdog_trips: int      # WATCHDOG_TRIPPED seen latched
+    watchdog_trips: int      # WATCHDOG_TRIPPED seen latched (during outages included)
+    outage_watchdog_trips: int  # of which latched while the link was down (reconnect clears)
+    stale_frames: int        # MCU frames whose sequence number was not newer: dropped
+    stale_feedback: int      # FEEDBACK older than feedback_age by the MCU clock: dropped
+    feedback_age: float      # s, age of the latest FEEDBACK taken (MCU clock)
     command_timeouts: int    # heater commands went stale while heating was allowed
     commands: int            # heater commands received
     command_age: float       # s since the last heater command (inf: none yet)

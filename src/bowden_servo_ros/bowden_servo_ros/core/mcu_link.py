@@ -3,6 +3,12 @@
 `McuLink` puts the codec of `protocol` on a byte stream (a pyserial port or anything with
 ``read``/``write``/``in_waiting``): handshake, ACKed requests, the duty stream, and feedback
 with its statistics (lost and duplicate frames, MCU resets, round-trip latency).
+
+Freshness: a frame whose sequence number is not newer than the last one taken (a replay, or
+one reordered) is dropped and counted, unless it shows the MCU rebooted; and, given
+``max_feedback_age``, a FEEDBACK frame older than that by the MCU's own clock (`FeedbackClock`)
+is dropped and counted, so that samples which waited in a buffer (a host that stalled) are
+never taken as current.
 """
 
 from collections import deque
@@ -14,7 +20,7 @@ import time
 from bowden_servo_ros.core.protocol import (
     Ack, BAUD_RATE, ClearFault, CommandRefusedError, DecoderStats, duty_to_counts, FaultFlags,
     Feedback, FrameDecoder, Hello, HelloAck, LATCHED_FAULTS, LinkDownError, LinkTimeoutError,
-    MCU_TO_HOST, McuConfig, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable,
+    MCU_TO_HOST, McuConfig, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable, StatusFlags,
     VersionMismatchError,
 )
 
@@ -34,11 +40,60 @@ class LinkStats:
     latency_max: float = 0.0       # s
     latency_sum: float = 0.0       # s
     latency_samples: int = 0
+    stale_frames: int = 0          # sequence number not newer than the last taken: dropped
+    stale_feedback: int = 0        # FEEDBACK older than max_feedback_age by the MCU clock
 
     @property
     def latency_mean(self):
         """Mean round-trip latency in s (NaN before the first sample)."""
         return self.latency_sum / self.latency_samples if self.latency_samples else math.nan
+
+
+CLOCK_DRIFT = 0.005   # host-MCU clock rate difference allowed: a ceramic-resonator Uno, 0.5 %
+
+
+def seq_newer(seq, reference):
+    """Whether 16-bit sequence number ``seq`` comes after ``reference`` (modular)."""
+    return 0 < ((seq - reference) & 0xFFFF) < 0x8000
+
+
+class FeedbackClock:
+    """The age of a FEEDBACK sample judged by the MCU's clock, not by when the host read it.
+
+    Each sample gives an offset o = host receive time - MCU time; its smallest value is the
+    sample that waited least (transit only). The estimate is the running minimum of o, which
+    may relax upward by at most ``drift`` s per s of host time, so that an MCU clock running
+    slow (o growing) is followed. A sample's age is then o minus the estimate: 0 for one as
+    fresh as the freshest seen, its wait in some buffer otherwise. Times in s; `reset` at
+    every handshake and MCU reboot.
+    """
+
+    def __init__(self, drift=CLOCK_DRIFT):
+        self.drift = drift
+        self.reset()
+
+    def reset(self):
+        self.offset = None      # s, host time - MCU time of the freshest sample
+        self._at = None         # host time of the latest sample
+
+    def floor(self, host_time, observed):
+        """Lower the estimate to ``observed`` (s) if smaller, relaxing it to ``host_time`` first.
+
+        A batch of samples read at once is judged against the freshest of them: call this
+        with their smallest offset before asking `age` of each.
+        """
+        if self.offset is None:
+            self.offset = observed
+        else:
+            relaxed = self.offset + self.drift * max(0.0, host_time - self._at)
+            self.offset = min(observed, relaxed)
+        self._at = host_time
+
+    def age(self, host_time, mcu_time):
+        """Take one sample (host receive time, MCU time, s); return its age in s (>= 0)."""
+        observed = host_time - mcu_time
+        self.floor(host_time, observed)
+        return observed - self.offset
 
 
 def _clock_wrapped(before_us, after_us):
@@ -54,7 +109,9 @@ class McuLink:
     raises `LinkDownError` if the port fails; the link is then dead and must be reopened.
     """
 
-    def __init__(self, stream, port='stream', clock=time.monotonic):
+    def __init__(self, stream, port='stream', clock=time.monotonic, max_feedback_age=None):
+        """``max_feedback_age`` (s): drop FEEDBACK older than this by the MCU clock (None: keep).
+        """
         self.stream = stream
         self.port = port
         self.clock = clock
@@ -71,6 +128,10 @@ class McuLink:
         self._mcu_time_last = None
         self._mcu_time_base = 0       # us added to unwrap the MCU's 32-bit clock
         self.mcu_time = math.nan      # s since the MCU booted, of the latest feedback
+        self.max_feedback_age = max_feedback_age
+        self.feedback_clock = FeedbackClock()
+        self.feedback_age = math.nan  # s, age of the latest feedback taken
+        self._handshaking = False
         try:
             self._fd = stream.fileno()
         except (AttributeError, OSError, ValueError):
@@ -140,14 +201,19 @@ class McuLink:
         deadline = self.clock() + timeout
         # An answer to an earlier HELLO may predate a reset of the MCU: only fresh ones count.
         self._inbox = deque(f for f in self._inbox if not isinstance(f, HelloAck))
-        while True:
-            sent = self.send(Hello, protocol_version=PROTOCOL_VERSION)
-            ack = self._take(lambda f: isinstance(f, HelloAck),
-                             min(deadline, self.clock() + retry_interval))
-            if ack is not None:
-                break
-            if self.clock() >= deadline:
-                raise LinkTimeoutError(self.port, f'HELLO_ACK to HELLO seq {sent.seq}', timeout)
+        self._handshaking = True      # a rebooted MCU numbers its frames from 0 again
+        try:
+            while True:
+                sent = self.send(Hello, protocol_version=PROTOCOL_VERSION)
+                ack = self._take(lambda f: isinstance(f, HelloAck),
+                                 min(deadline, self.clock() + retry_interval))
+                if ack is not None:
+                    break
+                if self.clock() >= deadline:
+                    raise LinkTimeoutError(self.port, f'HELLO_ACK to HELLO seq {sent.seq}',
+                                           timeout)
+        finally:
+            self._handshaking = False
         if ack.protocol_version != PROTOCOL_VERSION:
             raise VersionMismatchError(PROTOCOL_VERSION, ack.protocol_version, ack.firmware)
         self.hello = ack
@@ -233,7 +299,9 @@ class McuLink:
             raise LinkDownError(self.port, str(exc)) from exc
         if data:
             now = self.clock()
-            for frame in self.decoder.feed(data):
+            frames = self.decoder.feed(data)
+            self._floor_feedback_clock(frames, now)
+            for frame in frames:
                 if self._account(frame, now):
                     self._inbox.append(frame)
             # Bound the inbox: a caller that never polls must not grow memory without limit.
@@ -241,29 +309,47 @@ class McuLink:
                 self._inbox.popleft()
 
     def _account(self, frame, now):
-        """Count ``frame``; False for a further copy of the frame received last."""
+        """Count ``frame``; False for a copy, a stale frame or a stale sample (all dropped)."""
         if frame.seq == self._rx_seq and isinstance(frame, Feedback):
             self.stats.duplicate_frames += 1
+            return False
+        prev = self.latest_feedback
+        rebooted = isinstance(frame, Feedback) and prev is not None and (
+            (frame.faults & FaultFlags.RESET_BROWN_OUT
+             and not prev.faults & FaultFlags.RESET_BROWN_OUT)
+            or (frame.mcu_time_us < prev.mcu_time_us
+                and not _clock_wrapped(prev.mcu_time_us, frame.mcu_time_us)))
+        restarted = rebooted and frame.mcu_time_us < prev.mcu_time_us and (
+            frame.faults & FaultFlags.RESET_BROWN_OUT
+            or not frame.status & StatusFlags.CONNECTED)
+        if (self._rx_seq is not None and not seq_newer(frame.seq, self._rx_seq)
+                and not restarted
+                and not (self._handshaking and isinstance(frame, HelloAck))):
+            # A replay, or a frame overtaken by a newer one. A reboot numbers from 0 again and
+            # its clock restarts; a replay of such a frame ends the session all the same.
+            self.stats.stale_frames += 1
             return False
         if self._rx_seq is not None and frame.seq != (self._rx_seq + 1) & 0xFFFF:
             gap = (frame.seq - self._rx_seq - 1) & 0xFFFF
             if gap < 0x8000:
                 self.stats.lost_frames += gap
         self._rx_seq = frame.seq
+        if isinstance(frame, HelloAck):
+            self.feedback_clock.reset()    # a new session: judge ages afresh
         if not isinstance(frame, Feedback):
             return True
         self.stats.feedback_frames += 1
-        prev = self.latest_feedback
-        rebooted = prev is not None and (
-            (frame.faults & FaultFlags.RESET_BROWN_OUT
-             and not prev.faults & FaultFlags.RESET_BROWN_OUT)
-            or (frame.mcu_time_us < prev.mcu_time_us
-                and not _clock_wrapped(prev.mcu_time_us, frame.mcu_time_us)))
         if rebooted:
             self.stats.mcu_resets += 1
             self._mcu_time_base = 0
             self._mcu_time_last = None
+            self.feedback_clock.reset()
         self._unwrap(frame.mcu_time_us)
+        age = self.feedback_clock.age(now, self.mcu_time)
+        if self.max_feedback_age is not None and age > self.max_feedback_age:
+            self.stats.stale_feedback += 1
+            return False
+        self.feedback_age = age
         if frame.last_duty_seq != self._last_echo:
             self._last_echo = frame.last_duty_seq
             sent = self._duty_sent.pop(frame.last_duty_seq, None)
@@ -276,6 +362,25 @@ class McuLink:
         self.latest_feedback = frame
         self.feedback_time = now
         return True
+
+    def _floor_feedback_clock(self, frames, now):
+        """Judge the FEEDBACK frames of one read against the freshest among them.
+
+        Read one by one, the old samples of a burst (a host that stalled) would be judged
+        before the fresh one behind them, against an estimate relaxed over the whole gap.
+        """
+        base, last, freshest = self._mcu_time_base, self._mcu_time_last, None
+        for frame in frames:
+            if not isinstance(frame, Feedback):
+                continue
+            if last is not None and _clock_wrapped(last, frame.mcu_time_us):
+                base += 1 << 32
+            elif last is not None and frame.mcu_time_us < last:
+                continue      # older, or a reboot: not the freshest
+            last = frame.mcu_time_us
+            freshest = (base + last) * 1e-6
+        if freshest is not None and self.feedback_clock.offset is not None:
+            self.feedback_clock.floor(now, now - freshest)
 
     def _unwrap(self, mcu_time_us):
         if self._mcu_time_last is not None and _clock_wrapped(self._mcu_time_last, mcu_time_us):

@@ -12,12 +12,18 @@ heater, and a command older than ``timeouts.heater_command`` turns it off. ``/di
 carries the link's health, the thermal budget, the calibration and the faults. The link
 reconnects by itself; the rules are in core/hardware_link.py, with the calibration procedure
 (`Calibration`).
+
+The safety parameters (`SAFETY_PARAMETERS`) are bounded by the firmware's compiled ceilings
+and read-only while the node is active. No request ends the node: a lifecycle transition that
+is not possible from the current state is refused (ChangeState answers success false) and
+logged, where rclpy would let its RCLError escape the spin.
 """
 
 from dataclasses import dataclass
 import math
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 
@@ -25,7 +31,9 @@ from bowden_servo_msgs.msg import HeaterCommand, ServoState
 
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
 from bowden_servo_ros.core.calibration import Calibration
-from bowden_servo_ros.core.hardware_link import HardwareLink, HardwareLinkConfig
+from bowden_servo_ros.core.hardware_link import (
+    HardwareLink, HardwareLinkConfig, HOST_TIMEOUT_CEILING, THERMAL_LIMIT_CEILING,
+    WATCHDOG_CEILING)
 from bowden_servo_ros.core.link_health import assess, fault_names
 from bowden_servo_ros.core.plant import PotentiometerParameters
 from bowden_servo_ros.core.protocol import (
@@ -61,22 +69,31 @@ SPECS = [
     ParameterSpec('timeouts.handshake', LINK.handshake_timeout, 'HELLO retries before '
                   'configure fails, or before a reconnect reopens the port', 's', 0.1, 30.0,
                   read_only=True),
-    ParameterSpec('timeouts.feedback', LINK.feedback_timeout, 'Feedback gap that counts as a '
-                  'lost link: heater off, new handshake', 's', 0.01, 1.0),
+    ParameterSpec('timeouts.feedback', LINK.feedback_timeout, 'Gap in fresh feedback that '
+                  'counts as a lost link: heater off, new handshake; read-only while active',
+                  's', 0.01, HOST_TIMEOUT_CEILING),
+    ParameterSpec('timeouts.feedback_age', LINK.feedback_age, 'Age by the MCU clock beyond '
+                  'which a FEEDBACK sample is stale: dropped, counted, never published; at '
+                  'least two feedback periods, at most timeouts.feedback; read-only while '
+                  'active', 's', 0.01, HOST_TIMEOUT_CEILING),
     ParameterSpec('timeouts.heater_command', LINK.command_timeout, 'Age of the last heater '
-                  'command after which the duty is 0 (host side)', 's', 0.001, 10.0),
+                  'command after which the duty is 0 (host side); read-only while active', 's',
+                  0.001, HOST_TIMEOUT_CEILING),
     ParameterSpec('reconnect.backoff_min', LINK.backoff_min, 'First wait before reopening a '
                   'failed port', 's', 0.01, 10.0, read_only=True),
     ParameterSpec('reconnect.backoff_max', LINK.backoff_max, 'Longest wait between attempts '
                   '(the wait doubles)', 's', 0.01, 60.0, read_only=True),
     ParameterSpec('mcu.watchdog_timeout', LINK.watchdog_timeout, 'MCU watchdog: longest gap '
-                  'between SET_DUTY frames before the MCU cuts the heater', 's', 0.01, 5.0),
-    ParameterSpec('mcu.duty_max', LINK.duty_max, 'Largest duty the MCU applies', '1', 0.0, 1.0),
-    ParameterSpec('mcu.thermal_budget', LINK.thermal_budget, 'MCU thermal budget: trip level '
-                  'of the leaky duty-time integral, in seconds at full duty', 's', 0.001,
-                  65.535),
-    ParameterSpec('mcu.thermal_tau', LINK.thermal_tau, 'Leak time constant of that integral',
-                  's', 0.1, 65.535),
+                  'between SET_DUTY frames before the MCU cuts the heater (firmware ceiling '
+                  f'{WATCHDOG_CEILING:g} s); read-only while active', 's', 0.01,
+                  WATCHDOG_CEILING),
+    ParameterSpec('mcu.duty_max', LINK.duty_max, 'Largest duty the MCU applies (it lowers it '
+                  'further above 13 V); read-only while active', '1', 0.0, 1.0),
+    ParameterSpec('mcu.thermal_limit', LINK.thermal_limit, 'MCU thermal budget: the heat the '
+                  'device may store, as a rise above ambient, before the MCU cuts the heater '
+                  '(firmware/PROTOCOL.md, "Thermal budget"); the firmware ceiling '
+                  f'{THERMAL_LIMIT_CEILING:g} K can only be made stricter; read-only while '
+                  'active', 'K', 1.0, THERMAL_LIMIT_CEILING),
     ParameterSpec('mcu.pot_open_below', LINK.pot_open_below, 'Potentiometer reading below '
                   'which the MCU latches POT_OPEN', 'counts', 0, ADC_FULL_SCALE),
     ParameterSpec('mcu.pot_shorted_above', LINK.pot_shorted_above, 'Potentiometer reading '
@@ -94,6 +111,14 @@ SPECS = [
     ParameterSpec('calibration.direction', EMULATOR_CALIBRATION.direction, '+1 if the counts '
                   'rise with the angle, -1 if they fall', choices=(1, -1)),
 ]
+
+# Bounded by the firmware's ceilings, and read-only while active (a change needs deactivate).
+SAFETY_PARAMETERS = ('timeouts.heater_command', 'timeouts.feedback', 'timeouts.feedback_age',
+                     'mcu.watchdog_timeout', 'mcu.duty_max', 'mcu.thermal_limit')
+# Core fields that the parameter table cannot match to a parameter by name.
+FIELD_NAMES = {'command_timeout': 'timeouts.heater_command',
+               'feedback_timeout': 'timeouts.feedback', 'feedback_age': 'timeouts.feedback_age',
+               'handshake_timeout': 'timeouts.handshake'}
 
 
 @dataclass(frozen=True)
@@ -113,7 +138,7 @@ class HardwareInterfaceConfig:
             port=values['port'], baud=values['baud'], feedback_rate=values['feedback_rate'],
             velocity_filter=values['velocity_filter'],
             handshake_timeout=timeouts['handshake'], feedback_timeout=timeouts['feedback'],
-            command_timeout=timeouts['heater_command'],
+            feedback_age=timeouts['feedback_age'], command_timeout=timeouts['heater_command'],
             backoff_min=reconnect['backoff_min'], backoff_max=reconnect['backoff_max'],
             calibration=Calibration(**grouped(values, 'calibration')),
             **grouped(values, 'mcu'), **grouped(values, 'limits'))
@@ -127,7 +152,10 @@ class HardwareInterfaceNode(LifecycleNode):
         super().__init__('hardware_interface')
         self.hardware = None
         self.lifecycle_state = 'unconfigured'
-        self.parameters = ParameterTable(self, SPECS, self._build_config, self._apply_config)
+        self.transitions_refused = 0
+        self._guard_change_state()
+        self.parameters = ParameterTable(self, SPECS, self._build_config, self._apply_config,
+                                         names=FIELD_NAMES)
         cfg = self.parameters.config
         self.joint_pub = self.state_pub = None
         self.diagnostics_pub = publisher(self, DiagnosticArray, '/diagnostics', 10)
@@ -140,7 +168,32 @@ class HardwareInterfaceNode(LifecycleNode):
         self.get_logger().info(f'hardware interface for joint {cfg.joint_name!r} on '
                                f'{cfg.link.port}: configure to connect')
 
+    def _guard_change_state(self):
+        """Refuse an impossible transition (wrong state, unknown id) instead of dying of it."""
+        service = self._service_change_state
+        handle = service.callback
+
+        def guarded(request, response):
+            try:
+                return handle(request, response)
+            except _rclpy.RCLError as error:
+                self.transitions_refused += 1
+                what = request.transition.label or f'id {request.transition.id}'
+                self.get_logger().error(
+                    f'lifecycle transition {what} refused in state {self.lifecycle_state}: '
+                    f'{str(error).splitlines()[0]}')
+                response.success = False
+                return response
+
+        service.callback = guarded
+
     def _build_config(self, values):
+        parameters = getattr(self, 'parameters', None)
+        if parameters is not None and self.lifecycle_state == 'active':
+            for name in SAFETY_PARAMETERS:
+                if values[name] != parameters.values[name]:
+                    raise ParameterError(name, values[name], 'read-only while active: '
+                                         'deactivate first (a safety limit)')
         cfg = HardwareInterfaceConfig.from_values(values)
         hardware = getattr(self, 'hardware', None)
         if (hardware is not None and hardware.heating_allowed
@@ -284,14 +337,19 @@ class HardwareInterfaceNode(LifecycleNode):
                   'calibration zero (counts)': cfg.link.calibration.zero_counts,
                   'calibration gain (counts/rad)': cfg.link.calibration.counts_per_radian,
                   'calibration direction': cfg.link.calibration.direction,
-                  'thermal budget (s at full duty)': cfg.link.thermal_budget,
-                  'thermal tau (s)': cfg.link.thermal_tau,
+                  'thermal limit (K above ambient)': cfg.link.thermal_limit,
                   'duty max': cfg.link.duty_max,
-                  'heater commands refused': self.commands_refused}
+                  'heater commands refused': self.commands_refused,
+                  'lifecycle transitions refused': self.transitions_refused}
         level, message = 'ok', 'port closed'
         if hardware is not None:
             health = hardware.health()
             values.update(conversions.link_health_values(health))
+            values.update({
+                'stale feedback dropped (MCU clock)': health.stale_feedback,
+                'stale frames dropped (sequence)': health.stale_frames,
+                'feedback age (ms)': 1e3 * health.feedback_age,
+                'MCU watchdog trips during link outages': health.outage_watchdog_trips})
             level, message = assess(health, cfg.link)
         if level == 'ok' and not cfg.link.calibration.is_calibrated:
             level, message = 'warn', 'not calibrated'
