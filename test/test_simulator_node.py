@@ -2,6 +2,8 @@
 
 import math
 
+import pytest
+
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -135,4 +137,46 @@ def test_servo_state_reports_the_latency_of_the_command_in_effect(ros, process):
     lag['s'] = 0.1
     assert ros.spin_until(lambda: seen.state[-1].command_latency >= 0.1, 10), \
         [m.command_latency for m in seen.state[-5:]]
+    assert sim.stop() == 0, sim.output()
+
+
+def test_impossible_live_plant_values_are_refused_and_the_run_survives(ros, process):
+    """Ambient -300 and 1e6 degC, supply 1e6 V and load 1e9 N m were accepted; one of them
+    ruined a run for good. Each is refused with a reason naming it, the run goes on."""
+    sim = start_simulator(process)
+    node = ros.node('bounds_client')
+    seen = Recorder(node, '/sim_test')
+    client = node.create_client(SetParameters, '/sim_test/simulator/set_parameters')
+    assert ros.spin_until(lambda: client.service_is_ready() and seen.truth, 30), sim.output()
+
+    def set_one(name, value):
+        future = client.call_async(SetParameters.Request(
+            parameters=[Parameter(name, value=value).to_parameter_msg()]))
+        assert ros.spin_until(future.done, 10), name
+        return future.result().results[0]
+
+    bad = [('plant.ambient_temperature', -300.0), ('plant.ambient_temperature', 1e6),
+           ('plant.ambient_temperature', 90.0), ('plant.supply_voltage', 1e6),
+           ('plant.supply_voltage', 29.0), ('plant.load_torque', 1e9),
+           ('plant.load_torque', -1e9), ('plant.load_torque', 0.05),
+           ('plant.ambient_temperature', math.nan), ('plant.supply_voltage', math.inf)]
+    for name, value in bad:
+        result = set_one(name, value)
+        assert not result.successful, (name, value)
+        assert name.split('.')[-1] in result.reason or 'range' in result.reason.lower(), \
+            (name, value, result.reason)
+    # The load beyond the wire's safe stress needs the device's other values: the core says why.
+    assert 'safe stress' in set_one('plant.load_torque', 0.05).reason
+    # Nothing of it reached the plant: it runs on at the defaults, finite.
+    count = len(seen.truth)
+    assert ros.spin_until(lambda: len(seen.truth) > count + 50, 20)
+    last = seen.truth[-1]
+    assert last.wire_temperature == pytest.approx(22.0, abs=0.5)
+    assert last.load_torque == 0.0 and seen.state[-1].supply_voltage == 10.0
+    assert all(math.isfinite(m.position[0]) for m in seen.joint[-50:])
+    # Values inside the ranges are taken.
+    assert set_one('plant.ambient_temperature', 40.0).successful
+    assert set_one('plant.supply_voltage', 24.0).successful
+    assert set_one('plant.load_torque', -0.04).successful
+    assert ros.spin_until(lambda: seen.truth[-1].load_torque == -0.04, 10)
     assert sim.stop() == 0, sim.output()

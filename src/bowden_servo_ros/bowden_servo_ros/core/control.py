@@ -349,9 +349,9 @@ class _Controller:
     def _sound(self, out):
         """Whether the output and the state after a step are finite."""
         values = (out.duty, out.error, out.error_rate, out.error_acceleration,
-                  out.sliding_variable, self.observer.angle, self.observer.rate, self.fast_observer.angle,
-                  self.fast_observer.rate, self._slow_rate, self._error_rate,
-                  self._error_acceleration, self._reference_rate,
+                  out.sliding_variable, self.observer.angle, self.observer.rate,
+                  self.fast_observer.angle, self.fast_observer.rate, self._slow_rate,
+                  self._error_rate, self._error_acceleration, self._reference_rate,
                   self._reference_acceleration) + self._law_state()
         return all(map(math.isfinite, values))
 
