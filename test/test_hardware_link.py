@@ -37,6 +37,8 @@ class ObservedEmulator(McuEmulator):
     no latched fault) after one that did not: "fresh feedback" for the host.
     ``byte_error_rate``: each byte either way is replaced with this probability.
     ``protocol_version``: what HELLO_ACK announces (another one: the MCU stays unconnected).
+    `stamp_pot` makes the potentiometer read a ramp that names the MCU millisecond of each
+    sample, so that a published servo/state tells how old it is (`pot_stamp_age_ms`).
     """
 
     def __init__(self, *args, byte_error_rate=0.0, protocol_version=PROTOCOL_VERSION,
@@ -49,6 +51,7 @@ class ObservedEmulator(McuEmulator):
         self.protocol_version = protocol_version
         self.record = record
         self.bytes_corrupted = 0
+        self._stamp_from = None        # MCU ms at which the pot ramp started
         self._output = 0
         self._corrupter = random.Random(7)
         super().__init__(*args, **kwargs)
@@ -62,6 +65,24 @@ class ObservedEmulator(McuEmulator):
             if when > t and (on is None or (duty > 0) == on):
                 return when
         return None
+
+    # Counts: above POT_OPEN, and 12 s of ramp before the hardware link's position_max.
+    STAMP_BASE, STAMP_SPAN, STAMP_MS = 100, 2400, 5
+
+    def stamp_pot(self, on=True):
+        """Read the pot as a ramp of one count per 5 ms from now (``on``), or as the plant."""
+        self._stamp_from = self.mcu_ms if on else None
+
+    def _pot_counts(self):
+        if self._stamp_from is not None:
+            step = (self.mcu_ms - self._stamp_from) // self.STAMP_MS
+            return self.STAMP_BASE + step % self.STAMP_SPAN
+        return super()._pot_counts()
+
+    def pot_stamp_age_ms(self, counts):
+        """ms since the MCU sampled a stamped pot reading (`stamp_pot`), within 12 s."""
+        sampled = self._stamp_from + self.STAMP_MS * (counts - self.STAMP_BASE)
+        return (self.mcu_ms - sampled) % (self.STAMP_MS * self.STAMP_SPAN)
 
     def ready_after(self, t):
         """Host time of the first "fresh" FEEDBACK sent after ``t`` (None if none)."""

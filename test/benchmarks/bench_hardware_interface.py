@@ -6,7 +6,8 @@ The emulator runs in this process (`ObservedEmulator` of test_hardware_link.py, 
 heater at the MCU itself), the installed ``hardware_interface`` node as a process of its own,
 both on a real pty. Printed: round-trip latency of a heater command to the servo/state that
 shows it, the node's CPU share at 200 Hz, the time from each fault to heater off at the MCU
-and back to heating, and, on the core over the same pty, what byte corruption does.
+and back to heating, what a 3 s stop of the node (SIGSTOP) leaves published (stale samples,
+judged by the MCU's clock), and, on the core over the same pty, what byte corruption does.
 """
 
 import argparse
@@ -32,6 +33,9 @@ from bowden_servo_ros.core.hardware_link import HardwareLink, HardwareLinkConfig
 from bowden_servo_ros.core.mcu_emulator import EmulatorFaults
 from bowden_servo_ros.core.protocol import FEEDBACK_COPIES
 from test_hardware_link import EMULATOR_CALIBRATION, ObservedEmulator   # noqa: I100
+
+
+STALE_MS = 50   # a servo/state older than this by the MCU clock is stale (DDS transit included)
 
 
 def ms(seconds):
@@ -165,6 +169,8 @@ def fault_trial(bench, emulator, fault):
         emulator.unplug()
     bench.pump(lambda: not emulator.heater_on(), 2.0)
     off = emulator.first_change_after(t, on=False)
+    if off is None:          # already off at t (a link loss of a loaded machine just before)
+        off = t
     if fault == 'feedback stops':
         bench.pump(timeout=0.3)
         emulator.set_faults(drop_rate=0.0)
@@ -176,10 +182,49 @@ def fault_trial(bench, emulator, fault):
     back = t + 0.3 if fault == 'frozen MCU' else time.monotonic()   # the fault is over
     heat(bench, emulator)
     on = emulator.first_change_after(off, on=True)
+    if on is None:
+        on = math.nan
     ready = emulator.ready_after(t)
     fresh_first = fault == 'command stream stops' or (ready is not None and on > ready)
     link_back = (ready - back) if ready is not None and fault == 'unplug' else math.nan
     return off - t, on - back, fresh_first, link_back
+
+
+def stall_trial(bench, emulator, node_proc, seconds=3.0):
+    """Stop the node (SIGSTOP) for ``seconds`` while heating; return what it did after.
+
+    The emulator stamps each sample in its potentiometer reading, so that every servo/state
+    received after the node resumes tells its age by the MCU's clock. Returned: (servo/state
+    received after the resume, how many of them older than STALE_MS, the oldest in ms,
+    heater off at the MCU after the stop in s, heating again only after fresh feedback).
+    """
+    heat(bench, emulator)
+    emulator.call(emulator.stamp_pot)
+    bench.pump(timeout=0.3)
+    pid = node_proc.popen.pid
+    stopped = time.monotonic()
+    os.kill(pid, signal.SIGSTOP)
+    bench.pump(timeout=seconds)       # the commands go on, as a controller's would
+    os.kill(pid, signal.SIGCONT)
+    resumed = time.monotonic()
+    seen = len(bench.states)
+    ages = []
+
+    def note():
+        for _, m in bench.states[seen + len(ages):]:
+            ages.append(emulator.pot_stamp_age_ms(m.potentiometer_counts))
+        return False
+
+    bench.pump(lambda: note() or emulator.first_change_after(resumed, on=True) is not None, 5.0)
+    bench.pump(lambda: note(), 0.5)
+    emulator.call(lambda: emulator.stamp_pot(False))
+    off = emulator.first_change_after(stopped, on=False)
+    on = emulator.first_change_after(resumed, on=True)
+    ready = emulator.ready_after(resumed)
+    fresh_first = on is not None and ready is not None and on > ready
+    stale = sum(1 for a in ages if a > STALE_MS)
+    return len(ages), stale, max(ages) if ages else math.nan, off - stopped, fresh_first
+
 
 
 def corruption(seconds, byte_error_rate=0.0, corrupt_rate=0.0):
@@ -285,6 +330,16 @@ def main():
               f"{values.get('reconnects')}, link losses "
               f"{values.get('link losses (feedback timeouts)')}, port failures "
               f"{values.get('port failures')}, MCU resets {values.get('MCU resets')}")
+
+        received, stale, oldest, off, fresh_first = stall_trial(bench, emulator, node_proc)
+        values = bench.diagnostic_values()
+        print(f'  node stopped 3 s (SIGSTOP), then resumed: heater off at the MCU after '
+              f'{ms(off)} [goal: mcu.watchdog_timeout 100 ms]; {received} servo/state after the '
+              f'resume, {stale} older than {STALE_MS} ms by the MCU clock (oldest '
+              f'{oldest:.0f} ms) [goal 0 stale]; first heat after fresh feedback: '
+              f'{"yes" if fresh_first else "NO"}; stale feedback dropped '
+              f"{values.get('stale feedback dropped (MCU clock)')}, MCU watchdog trips during "
+              f"outages {values.get('MCU watchdog trips during link outages')}")
 
         heat(bench, emulator)
         bench.pump(timeout=0.2)
