@@ -284,3 +284,54 @@ def test_a_target_beyond_a_load_stalls_to_heater_off(ros, process):
     assert ros.spin_until(lambda: loop.state[-1].mode == ControllerState.MODE_TRACKING, 20)
     assert ros.spin_until(lambda: abs(loop.angle() - math.radians(20.0)) < math.radians(1.0),
                           60), ctl.output()
+
+
+def test_a_flood_of_future_stamped_commands_is_bounded_and_the_servo_stays_responsive(
+        ros, process):
+    """100 k joint_commands stamped ahead used to grow the held schedule without bound, and a
+    held one overrode a newer command when it came due. (The schedule's own rules and its
+    100 k bound are test_command_schedule's; the latency under a flood is bench_command_flood's.)
+    """
+    sim, ctl = start_pair(process, '-p', 'command_timeout:=0.0')
+    loop = Loop(ros)
+    diagnostics = []
+    loop.node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 100)
+    loop.target = 0.0
+    assert ros.spin_until(lambda: loop.state[-1].mode == ControllerState.MODE_TRACKING, 30)
+    loop.target = None
+    # Depth 10 as a sender would have it: a deeper reliable queue backs up in the sender.
+    flood = loop.node.create_publisher(JointState, f'{NS}/joint_command', 10)
+    heater_before = len(loop.heater)
+    stamp = 0
+    for k in range(100_000):
+        # 9 s ahead of the feedback, rising, so that as many as can be are held at once.
+        stamp = max(stamp + 1, loop.node.get_clock().now().nanoseconds + 9 * 10 ** 9)
+        msg = JointState(name=['servo_joint'], position=[0.0])
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 10 ** 9)
+        flood.publish(msg)
+        if k % 200 == 0:
+            loop.ros.executor.spin_once(timeout_sec=0.0)   # sim time and our subscriptions
+    assert ctl.popen.poll() is None, ctl.output()
+    # The heater kept being commanded while the flood went on.
+    assert len(loop.heater) > heater_before + 20, len(loop.heater) - heater_before
+    # Bounded: never more held than the capacity.
+    ros.spin_until(lambda: False, 2.0)
+    held = [int(v['commands held']) for v in
+            (controller_status([d])[2] for d in diagnostics if controller_status([d]))]
+    assert held and max(held) <= 10_000, held
+    # Responsive: a command that takes effect at once ends the flood's schedule ...
+    target = math.radians(10.0)
+    loop.pub.publish(JointState(name=['servo_joint'], position=[target]))
+    assert ros.spin_until(lambda: math.isclose(loop.state[-1].reference, target), 10)
+    assert loop.state[-1].mode == ControllerState.MODE_TRACKING
+    assert ros.spin_until(lambda: controller_status(diagnostics)[2]['commands held'] == '0', 10)
+    # ... and no held one overrides it when its stamp comes (up to 9 s later).
+    start = loop.sim_time()
+    mark = len(loop.state)
+    ros.spin_until(lambda: loop.sim_time() > start + 10.0, 60)
+    # (NaN while the law does not run: a busy machine can starve the loop into a feedback
+    # timeout, heater off, and that is the safe answer; the flood's references were 0.)
+    assert all(math.isclose(s.reference, target) or math.isnan(s.reference)
+               for s in loop.state[mark:]), [s.reference for s in loop.state[mark:]
+                                             if not math.isclose(s.reference, target)][:5]
+    assert ctl.popen.poll() is None and 'Traceback' not in ctl.output()
