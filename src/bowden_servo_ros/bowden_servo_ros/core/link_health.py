@@ -31,7 +31,7 @@ class LinkHealth:
 
     state: LinkState
     port: str
-    firmware: str            # e.g. 'bsv-fw 2.0'; '' before the first handshake
+    firmware: str            # e.g. 'bsv-fw 3.0'; '' before the first handshake
     frame_rate: float        # Hz, FEEDBACK frames received over the last second
     feedback_frames: int
     lost_frames: int         # gaps in the MCU's sequence numbers

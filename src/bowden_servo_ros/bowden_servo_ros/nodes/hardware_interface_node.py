@@ -20,7 +20,9 @@ logged, where rclpy would let its RCLError escape the spin.
 """
 
 from dataclasses import dataclass
+import functools
 import math
+import traceback
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -121,6 +123,23 @@ FIELD_NAMES = {'command_timeout': 'timeouts.heater_command',
                'handshake_timeout': 'timeouts.handshake'}
 
 
+def _said(callback):
+    """A transition callback whose unexpected error is logged before rclpy takes it.
+
+    rclpy turns an exception in a transition callback into ERROR without a word (the node goes
+    to errorprocessing, then on_error turns the heater off); this says what it was.
+    """
+    @functools.wraps(callback)
+    def wrapper(self, state):
+        try:
+            return callback(self, state)
+        except Exception as error:
+            self.get_logger().error(f'{callback.__name__} failed: {error!r}\n'
+                                    + traceback.format_exc())
+            raise
+    return wrapper
+
+
 @dataclass(frozen=True)
 class HardwareInterfaceConfig:
     """The node's parameters, validated."""
@@ -214,6 +233,7 @@ class HardwareInterfaceNode(LifecycleNode):
         if self.lifecycle_state == 'inactive':
             self.trigger_activate()
 
+    @_said
     def on_configure(self, state):
         """Open the port and shake hands: SUCCESS -> inactive, FAILURE -> unconfigured."""
         cfg = self.parameters.config
@@ -233,6 +253,7 @@ class HardwareInterfaceNode(LifecycleNode):
         self.lifecycle_state = 'inactive'
         return TransitionCallbackReturn.SUCCESS
 
+    @_said
     def on_activate(self, state):
         """Enable the heater: SUCCESS -> active, FAILURE (uncalibrated, faults) -> inactive."""
         try:
@@ -246,6 +267,7 @@ class HardwareInterfaceNode(LifecycleNode):
         self.lifecycle_state = 'active'
         return TransitionCallbackReturn.SUCCESS
 
+    @_said
     def on_deactivate(self, state):
         """Heater off, then SUCCESS -> inactive."""
         self._heater_off('deactivate')
@@ -253,17 +275,20 @@ class HardwareInterfaceNode(LifecycleNode):
         self.lifecycle_state = 'inactive'
         return TransitionCallbackReturn.SUCCESS
 
+    @_said
     def on_cleanup(self, state):
         """Heater off, close the port: SUCCESS -> unconfigured."""
         self._release('cleanup')
         return TransitionCallbackReturn.SUCCESS
 
+    @_said
     def on_shutdown(self, state):
         """Heater off, close the port: SUCCESS -> finalized."""
         self._release('shutdown')
         self.lifecycle_state = 'finalized'
         return TransitionCallbackReturn.SUCCESS
 
+    @_said
     def on_error(self, state):
         """Heater off, close the port: SUCCESS -> unconfigured (configure may be retried)."""
         self._release('error')
