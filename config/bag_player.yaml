@@ -20,3 +20,5 @@
                                #  durability=volatile|transient_local,depth=N'
     start_paused: false        # true: nothing is played until ~/resume
     delay: 0.0                 # s to wait before the first message (for subscribers)
+    realtime_priority: 0       # SCHED_FIFO 1-99 for exact timing on a busy machine (needs
+                               # root, CAP_SYS_NICE or ulimit -r); 0 = normal scheduling

@@ -20,3 +20,5 @@
     discovery_period: 1.0      # s between searches for new topics
     queue_depth: 1000          # messages held per subscription while the recorder is busy
     start_paused: false        # true: nothing is recorded until ~/resume
+    realtime_priority: 0       # SCHED_FIFO 1-99 for exact timing on a busy machine (needs
+                               # root, CAP_SYS_NICE or ulimit -r); 0 = normal scheduling

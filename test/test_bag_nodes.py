@@ -18,6 +18,7 @@ from sensor_msgs.msg import JointState
 from bowden_servo_msgs.msg import ServoState
 from bowden_servo_ros.core import bag
 from conftest import executable, Process, RosHarness, TOP, trigger
+from helpers.ros_params import set_parameters
 from test_bag_core import (_Fields, cdr, decode, metadata_counts, READ_MSG, rosbags_read,
                            sample_messages, T0, type_name, write_bag)
 
@@ -135,11 +136,40 @@ def test_recorded_bags_decode_in_rosbags_and_mcap_ros2_with_the_msg_files(stack_
         assert schema.data.decode() == bag.message_definition(schema.name, READ_MSG)
 
 
+def shift_errors(times_a, times_b):
+    """|shift - median shift| (ms) of each message between two recordings of one stream, ns."""
+    shifts = [b - a for a, b in zip(times_a, times_b)]
+    shift = statistics.median(shifts)
+    return [abs(s - shift) / 1e6 for s in shifts]
+
+
+def clock_offset():
+    """System (receive times) minus monotonic (the player's timeline) clock, s."""
+    return time.clock_gettime(time.CLOCK_REALTIME) - time.clock_gettime(time.CLOCK_MONOTONIC)
+
+
+def late_side(first, second_path):
+    """Where a replay's timing error arose: the player's sends, or the delivery after them."""
+    def q(values, p):
+        return values[int(p * (len(values) - 1))]
+    with bag.BagReader(second_path) as reader:
+        sent = [(m.publish_time, m.log_time) for m in reader.messages()]
+    send = sorted(shift_errors([a[1] for a in first], [p for p, _ in sent]))
+    delivery = sorted((log - p) / 1e6 for p, log in sent)
+    return (f'player send error p50 {q(send, 0.5):.3f} p95 {q(send, 0.95):.3f} max '
+            f'{send[-1]:.3f} ms, delivery p50 {q(delivery, 0.5):.3f} p95 '
+            f'{q(delivery, 0.95):.3f} max {delivery[-1]:.3f} ms')
+
+
 def test_record_play_record_gives_the_same_messages_at_the_same_times(stack_bag, process,
                                                                       ros, tmp_path):
     path, samples, _ = stack_bag
-    second = recorder(process, tmp_path / 'b')
-    play = player(process, path, '-p', 'start_paused:=true')
+    offset_before = clock_offset()
+    # On a busy machine an ordinary process woke up to 195 ms late from its sleeps (the
+    # player's messages went out that late: p95 152 ms once, 170 ms in an earlier session);
+    # under SCHED_FIFO the player's sends and the recorder's receive times keep to the ms.
+    second = recorder(process, tmp_path / 'b', '-p', 'realtime_priority:=20')
+    play = player(process, path, '-p', 'start_paused:=true', '-p', 'realtime_priority:=20')
     assert play.wait_for_line(lambda line: 'playing ' in line and 'topic(s)' in line, 30), \
         play.output()
     wait_recording(second, STACK)
@@ -155,17 +185,19 @@ def test_record_play_record_gives_the_same_messages_at_the_same_times(stack_bag,
     assert [(t, m) for t, _, m in again] == [(t, m) for t, _, m in first]
     # The second recording is the first shifted in time: compare each message's shift with
     # the median shift, ms.
-    shifts = [b[1] - a[1] for a, b in zip(first, again)]
-    shift = statistics.median(shifts)
-    errors = [abs(s - shift) / 1e6 for s in shifts]
+    errors = sorted(shift_errors([a[1] for a in first], [b[1] for b in again]))
+    p95 = errors[int(0.95 * (len(errors) - 1))]
     # On a shared 2-core machine a busy moment now and then delays the player's (or the
     # recorder's) wake-up by a few ms, and the messages due meanwhile with it: bound the bulk
-    # tightly and those outliers loosely (bench_bags.py measures the distribution).
-    errors.sort()
-    p95 = errors[int(0.95 * (len(errors) - 1))]
+    # tightly and those outliers loosely (bench_bags.py measures the distribution). A failure
+    # says which side was late: the player's sends (the publish times the recorder keeps) or
+    # the delivery to the recorder (receive - send), and whether the system clock that the
+    # receive times are taken on moved against the monotonic one the player runs on.
     assert errors[len(errors) // 2] < 1.0 and p95 < 3.0 and errors[-1] < 30.0, \
         f'timing error median {errors[len(errors) // 2]:.3f} ms, p95 {p95:.3f} ms, max ' \
-        f'{errors[-1]:.3f} ms\n{play.output()}'
+        f'{errors[-1]:.3f} ms; {late_side(first, tmp_path / "b")}; system clock moved ' \
+        f'{(clock_offset() - offset_before) * 1e3:+.3f} ms against the monotonic one\n' \
+        f'{play.output()}'
     qos = {t.name: t.offered_qos_profiles[0] for t in reader.topics}
     assert qos['/rt/joint_states'].reliability == 'best_effort', 'the player kept the QoS'
     assert qos['/rt/servo/state'].reliability == 'reliable'
@@ -345,6 +377,38 @@ def test_pause_resume_and_split_services(process, ros, tmp_path):
     assert len(rosbags_read(tmp_path / 'bag')) == len(got)
 
 
+def test_no_request_on_a_service_ends_the_bag_nodes(process, ros, tmp_path):
+    start_simulator(process, '/k')
+    rec = recorder(process, tmp_path / 'bag', '-p', "topics:=['joint_states']", ns='/k')
+    wait_recording(rec, ['/k/joint_states'])
+    simple_bag(tmp_path / 'loop', ['/p/x'], n=20)
+    play = player(process, tmp_path / 'loop', '-p', 'loop:=true', '-r', '__ns:=/p')
+    assert play.wait_for_line(lambda line: 'playing ' in line and 'topic(s)' in line, 30)
+    node = ros.node('service_client')
+    for service in ('pause', 'pause', 'resume', 'resume', 'split', 'split', 'split'):
+        assert trigger(ros, node, f'/k/bag_recorder/{service}').success, service
+    for service in ('pause', 'pause', 'resume', 'resume'):
+        assert trigger(ros, node, f'/p/bag_player/{service}').success, service
+    bad = [{'chunk_size': 'big'}, {'output': '/elsewhere'}, {'nope': 1.0},
+           {'use_sim_time': 'yes'}, {'queue_depth': -5}, {'topics': [1, 2]}]
+    for values in bad:
+        result = set_parameters(ros, node, '/k/bag_recorder', **values)[0]
+        assert not result.successful, values
+    bad = [{'rate': 0.0}, {'rate': 'fast'}, {'rate': 20}, {'loop': 1}, {'bag': '/other'},
+           {'start_offset': -1.0}, {'remap': ['x:=y']}]
+    for values in bad:
+        result = set_parameters(ros, node, '/p/bag_player', **values)[0]
+        assert not result.successful, values
+    assert set_parameters(ros, node, '/p/bag_player', rate=2)[0].successful
+    assert play.wait_for_line(lambda line: 'played 20 messages' in line, 30), play.output()
+    assert rec.popen.poll() is None and play.popen.poll() is None
+    assert play.stop() == 0, play.output()
+    assert rec.stop() == 0, rec.output()
+    reader, got = read_all(tmp_path / 'bag')
+    assert reader.complete and len(list((tmp_path / 'bag').glob('*.mcap'))) == 4
+    assert got, 'recording went on after the requests'
+
+
 # -- the player -----------------------------------------------------------------------------
 
 def simple_bag(path, topics, n=10, period_ns=50_000_000, qos=None):
@@ -429,6 +493,27 @@ def test_relative_names_of_the_player_are_in_its_namespace(process, ros, tmp_pat
     assert 'playing /f/a as /f/renamed' in out and 'playing /f/c (' in out
     assert 'playing /c (' not in out and '2 topic(s)' in out
     assert play.stop() == 0
+
+
+def test_a_player_with_nothing_in_its_namespace_names_the_bags_namespaces(process, tmp_path):
+    simple_bag(tmp_path / 'two', ['/right/joint_command', '/right/joint_states',
+                                  '/up/joint_command', '/diagnostics'])
+    play = player(process, tmp_path / 'two', '-r', '__ns:=/left', '-p',
+                  'topics:=[joint_command]')
+    assert play.popen.wait(30) == 0, play.output()
+    assert ('no topic of {} selected in namespace /left; the bag holds joint_command in '
+            'namespace(s) /right, /up'.format(tmp_path / 'two')) in play.output(), play.output()
+
+
+def test_the_bag_nodes_log_under_their_namespace(process, tmp_path):
+    simple_bag(tmp_path / 'one', ['/left/x'])
+    play = player(process, tmp_path / 'one', '-r', '__ns:=/left')
+    assert play.popen.wait(30) == 0, play.output()
+    assert '[left.bag_player.bag]: played 10 messages' in play.output(), play.output()
+    rec = recorder(process, tmp_path / 'rec', ns='/left')
+    assert rec.wait_for_line(lambda line: 'recording to' in line, 30), rec.output()
+    assert rec.stop() == 0
+    assert '[left.bag_recorder.bag]: wrote 0 messages' in rec.output(), rec.output()
 
 
 def test_the_player_keeps_the_timing_at_a_rate_and_pauses(process, ros, tmp_path):

@@ -101,3 +101,39 @@ def test_a_replay_of_the_recorded_commands_reproduces_the_run(process, ros, tmp_
     for name, a, b in zip(('RMS error', 'max error', 'duty TV', 'heating energy'), run_a,
                           run_b):
         assert abs(b - a) <= 0.05 * abs(a), (name, a, b)
+
+
+def test_the_main_job_on_the_emulator_reports_the_heating_energy(tmp_path):
+    """No ground truth on the hardware path: the energy comes from servo/state (duty, supply)
+    and the wire's resistance, not NaN."""
+    demo = subprocess.run([executable('servo_demo'), '--emulator', '--output',
+                           str(tmp_path / 'emu'), '--no-progress'], capture_output=True,
+                          text=True, timeout=300)
+    assert demo.returncode == 0, demo.stdout + demo.stderr
+    rows, run = figures(demo.stdout)
+    energy = run[3]
+    assert 'energy estimated from servo/state' in demo.stdout, demo.stdout
+    # Heating the emulated 0.25 mm wire through a 44 s run: tens of joules, not NaN.
+    assert 5.0 < energy < 500.0, demo.stdout
+    steps = re.findall(r'^\s*[+-]\d+ -> [+-]\d+ deg.*\s(\S+)$', demo.stdout, re.M)
+    assert steps and all(float(e) == float(e) for e in steps), demo.stdout
+
+
+def test_the_estimated_heating_power_is_duty_times_v_squared_over_r():
+    from bowden_servo_msgs.msg import ServoState
+    from bowden_servo_ros.core import metrics
+    from bowden_servo_ros.core.lpv import HoldCurve
+    from bowden_servo_ros.core.plant import PlantParameters
+    from bowden_servo_ros.tools.analysis import estimated_power
+    assert metrics.heater_power(0.5, 10.0, 4.0) == 12.5
+    states = [ServoState(duty_applied=d, supply_voltage=10.0, position=a)
+              for d, a in ((0.0, -0.5), (0.5, 0.0), (1.0, 0.5), (1.0, float('nan')))]
+    for k, state in enumerate(states):
+        state.header.stamp.sec = k
+    t, power = estimated_power(states)
+    curve = HoldCurve.of(PlantParameters())
+    assert list(t) == [0.0, 1.0, 2.0, 3.0]
+    assert power[0] == 0.0
+    assert abs(power[1] - 0.5 * 100.0 / curve.resistance_at(0.0)) < 1e-12
+    assert abs(power[2] - 100.0 / curve.resistance_at(0.5)) < 1e-12
+    assert abs(power[3] - 100.0 / curve.resistance_at(0.0)) < 1e-12, 'unknown angle: mid'

@@ -315,6 +315,21 @@ class TopicSelection:
                 or any(p.fullmatch(topic) for p in self.include_patterns))
 
 
+def namespaces_holding(topics, relative_names=()):
+    """The namespaces in which fully qualified ``topics`` hold any of ``relative_names``.
+
+    E.g. ('/left/joint_command', '/right/joint_command'), ('joint_command',) ->
+    ['/left', '/right']; with no relative names, the namespace of every topic. For a player
+    that finds nothing to play in its own namespace, to say where the bag's topics are.
+    """
+    found = set()
+    for topic in topics:
+        for name in relative_names or (topic.rsplit('/', 1)[-1],):
+            if topic.endswith('/' + name.strip('/')):
+                found.add(topic[:-len(name.strip('/')) - 1] or '/')
+    return sorted(found)
+
+
 def parse_remaps(entries, resolve=None):
     """``{from: to}`` from 'from:=to' entries; ParameterError for a malformed one.
 

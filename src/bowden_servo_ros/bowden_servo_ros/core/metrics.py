@@ -69,6 +69,16 @@ def heating_energy(times, power):
     return float(np.sum(p[:-1] * np.diff(t)))
 
 
+def heater_power(duty, supply_voltage, resistance):
+    """Electrical power into the wire (W): duty x V^2 / R, the plant's heating law.
+
+    For a run without the simulator's ground truth (hardware, the emulator): ``duty`` and
+    ``supply_voltage`` (V) as servo/state reports them, ``resistance`` (ohm) the wire's.
+    """
+    d, v, r = (np.asarray(x, dtype=float) for x in (duty, supply_voltage, resistance))
+    return d * v * v / r
+
+
 def swing_ratio(angle, reference):
     """Peak-to-peak of ``angle`` over peak-to-peak of ``reference`` (the paper's 70 % measure)."""
     a, r = _arrays(angle, reference)

@@ -21,7 +21,6 @@ import gc
 import math
 import time
 
-import rclpy
 from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
@@ -36,7 +35,8 @@ from bowden_servo_ros.nodes.bag_recorder_node import message_class, string_list,
     StringArraySpec
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.endpoints import subscription
-from bowden_servo_ros.ros.node_main import run_node, running, stop_requested
+from bowden_servo_ros.ros.node_main import run_node, running, stop_requested, \
+    use_realtime_scheduling
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
 from bowden_servo_ros.ros.spinning import FastLane
 
@@ -79,6 +79,9 @@ SPECS = [
                   read_only=True),
     ParameterSpec('delay', 0.0, 'Wait before the first message, for subscribers to connect',
                   's', 0.0, 3600.0, read_only=True),
+    ParameterSpec('realtime_priority', 0, 'SCHED_FIFO priority of the process, for exact '
+                  'timing on a busy machine; 0 = normal scheduling (needs root, CAP_SYS_NICE '
+                  'or ulimit -r)', '', 0, 99, read_only=True),
 ]
 
 
@@ -99,6 +102,7 @@ class PlayerConfig:
     qos_overrides: dict
     start_paused: bool
     delay: float
+    realtime_priority: int
 
     @classmethod
     def from_values(cls, values):
@@ -136,6 +140,7 @@ class BagPlayerNode(Node):
         self.parameters = ParameterTable(self, SPECS, PlayerConfig.from_values,
                                          self._apply_config)
         cfg = self.parameters.config
+        use_realtime_scheduling(cfg.realtime_priority)
         self.reader = bag.BagReader(cfg.bag)
         if not self.reader.complete:
             self.get_logger().warn(f'{cfg.bag} was not closed (a crash?): playing what it '
@@ -170,6 +175,8 @@ class BagPlayerNode(Node):
                 f'playing {topic.name}' + (f' as {name}' if name != topic.name else '')
                 + f' ({topic.type}, {topic.message_count} messages, '
                 f'{qos.reliability.name.lower()}, {qos.durability.name.lower()})')
+        if not self.publishers_by_topic:
+            self._say_where_the_topics_are(cfg)
         self.clock_pub = self.create_publisher(ClockMsg, '/clock', 10) if cfg.clock else None
         self.graph_clock_s = None
         self.graph_clock_sub = subscription(
@@ -191,6 +198,20 @@ class BagPlayerNode(Node):
             f'playing {cfg.bag}: {len(self.publishers_by_topic)} topic(s) at rate {cfg.rate}'
             f'{", looping" if cfg.loop else ""}{", paused" if cfg.start_paused else ""}'
             f'{", on the /clock" if cfg.follow_clock else ""}')
+
+    def _say_where_the_topics_are(self, cfg):
+        """Nothing selected: name the namespaces the bag holds the wanted topics in."""
+        relative = [t for t in cfg.topics if not t.startswith('/')]
+        names = [t.name for t in self.reader.topics]
+        spaces = bag.namespaces_holding(names, relative)
+        if not spaces:
+            self.get_logger().warn(f'no topic of {cfg.bag} selected; the bag holds only '
+                                   + ', '.join(names))
+            return
+        self.get_logger().warn(
+            f'no topic of {cfg.bag} selected in namespace {self.get_namespace()}; the bag '
+            f'holds {", ".join(relative) or "its topics"} in namespace(s) {", ".join(spaces)}: '
+            'play it in one (-r __ns:=NS, or namespace:=NS of replay.launch.xml)')
 
     def _now(self):
         """The time the timeline runs on, s: monotonic, or the graph's /clock when followed."""
@@ -278,6 +299,9 @@ class BagPlayerNode(Node):
         cpu0 = time.process_time()
         count = 0
         worst = 0.0
+        # Where lateness can come from, s: inside publish() (a reliable writer may block),
+        # serving the services, waking up late from a sleep (the CPU busy elsewhere).
+        longest_publish = longest_spin = longest_oversleep = 0.0
         lateness_bins = [0] * LATENESS_BINS
         now = self._now()
         started = None
@@ -287,7 +311,11 @@ class BagPlayerNode(Node):
             now = self._now()
             due = timeline.due(msg.log_time)
             if now >= due:
+                before = time.monotonic()
                 publishers[msg.topic].publish(msg.data)
+                took = time.monotonic() - before
+                if took > longest_publish:
+                    longest_publish = took
                 lateness = now - due
                 if started is None:
                     started = now
@@ -306,16 +334,23 @@ class BagPlayerNode(Node):
             if wall >= next_service and (due - now > SERVICE_GUARD
                                          or wall >= next_service + SERVICE_MAX_DELAY):
                 executor.spin_once(timeout_sec=0.0)
-                next_service = time.monotonic() + SERVICE_PERIOD
+                next_service = time.monotonic()
+                longest_spin = max(longest_spin, next_service - wall)
+                next_service += SERVICE_PERIOD
                 continue
             wake = min(due, next_clock,
                        now + next_service - wall if due - now > SERVICE_GUARD else due)
-            self._wait(lane, min(wake, now + SERVICE_PERIOD) - now)
+            asleep = min(wake, now + SERVICE_PERIOD) - now
+            before = time.monotonic()
+            self._wait(lane, asleep)
+            longest_oversleep = max(longest_oversleep, time.monotonic() - before - asleep)
         self.played += count
-        rclpy.logging.get_logger(f'{self.get_name()}.bag').info(
+        self.get_logger().get_child('bag').info(
             f'played {count} messages in {self._now() - (started or now):.3f} s; '
             f'lateness p50 <= {_quantile(lateness_bins, 0.5):.1f} ms, p99 <= '
-            f'{_quantile(lateness_bins, 0.99):.1f} ms, worst {worst * 1e3:.2f} ms; CPU '
+            f'{_quantile(lateness_bins, 0.99):.1f} ms, worst {worst * 1e3:.2f} ms (longest '
+            f'publish {longest_publish * 1e3:.2f} ms, service spin {longest_spin * 1e3:.2f} ms, '
+            f'oversleep {longest_oversleep * 1e3:.2f} ms); CPU '
             f'{time.process_time() - cpu0:.2f} s')
         return True
 

@@ -23,7 +23,6 @@ import pathlib
 import time
 
 from ament_index_python.packages import get_package_share_directory, PackageNotFoundError
-import rclpy
 from rclpy.callback_groups import CallbackGroup
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
@@ -38,7 +37,7 @@ from std_srvs.srv import Trigger
 from bowden_servo_ros.core import bag
 from bowden_servo_ros.core.errors import BagError, ParameterError
 from bowden_servo_ros.ros import conversions
-from bowden_servo_ros.ros.node_main import run_node, running
+from bowden_servo_ros.ros.node_main import run_node, running, use_realtime_scheduling
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
 
 # The stack's topics (README, topic contract); relative ones are resolved in the namespace.
@@ -103,6 +102,9 @@ SPECS = [
                   'holds while the recorder is busy', 'messages', 1, 100000, read_only=True),
     ParameterSpec('start_paused', False, 'Start paused (~/resume starts recording)',
                   read_only=True),
+    ParameterSpec('realtime_priority', 0, 'SCHED_FIFO priority of the process, for exact '
+                  'timing on a busy machine; 0 = normal scheduling (needs root, CAP_SYS_NICE '
+                  'or ulimit -r)', '', 0, 99, read_only=True),
 ]
 
 
@@ -117,6 +119,7 @@ class RecorderConfig:
     discovery_period: float
     queue_depth: int
     start_paused: bool
+    realtime_priority: int
 
     @classmethod
     def from_values(cls, values):
@@ -131,7 +134,8 @@ class RecorderConfig:
                        max_file_size=values['max_file_size'],
                        max_file_duration=values['max_file_duration']),
                    discovery_period=values['discovery_period'],
-                   queue_depth=values['queue_depth'], start_paused=values['start_paused'])
+                   queue_depth=values['queue_depth'], start_paused=values['start_paused'],
+                   realtime_priority=values['realtime_priority'])
 
 
 def default_output():
@@ -198,6 +202,7 @@ class BagRecorderNode(Node):
         super().__init__('bag_recorder')
         self.parameters = ParameterTable(self, SPECS, RecorderConfig.from_values)
         cfg = self.parameters.config
+        use_realtime_scheduling(cfg.realtime_priority)
         self.selection = bag.TopicSelection(cfg.topics or STACK_TOPICS, cfg.exclude_topics,
                                             resolve=self.resolve_topic_name)
         self.read_msg = bag.msg_file_reader(get_package_share_directory)
@@ -335,18 +340,20 @@ class BagRecorderNode(Node):
                 self.clock_updates.append((info.get('received_timestamp') or time.time_ns(),
                                            conversions.time_to_ns(msg.clock)))
 
-    def write(self, batch):
+    def write(self, batch, taken_from=None):
         """Write messages taken together, in receive order.
 
         The file stays in log-time order, so that even a file cut short by a crash reads
         without its index (rosbags insists): a message stamped a little earlier than one
         already written (a race between two subscriptions, microseconds) gets that later time.
+        On sim time each message takes the last /clock received before it; ``taken_from``
+        (system ns) is when this round's takes began: a /clock received earlier can precede no
+        message still to come.
         """
         batch.sort(key=lambda m: m[0])
         writer = self.writer
         last = self.last_time
         clock = sorted(self.clock_updates)
-        self.clock_updates = []
         k = 0
         for received, sent, index, data in batch:
             if self.sim_time:
@@ -361,8 +368,14 @@ class BagRecorderNode(Node):
                 received = last
             writer.write(index, received, data, sent)
             last = received
-        for _, sim in clock[k:]:
-            self.sim_now = sim
+        # A /clock received after the takes began waits for the next messages: one of them
+        # may have been received before it, and taken only in the next round.
+        if taken_from is None:
+            taken_from = clock[-1][0] + 1 if clock else 0
+        while k < len(clock) and clock[k][0] < taken_from:
+            self.sim_now = clock[k][1]
+            k += 1
+        self.clock_updates = clock[k:]
         self.last_time = last
 
     def spin(self):
@@ -400,13 +413,17 @@ class BagRecorderNode(Node):
                 wait_set.wait(max(0, int(1e9 * (wake - time.monotonic()))))
                 ready = wait_set.get_ready_entities('subscription')
                 if ready:
-                    if self.clock_sub is not None and self.clock_sub.handle.pointer in ready:
-                        self.take_clock()
                     batch = []
+                    taken_from = time.time_ns()   # the receive times' clock
                     for sub, index in entries:
                         if sub.handle.pointer in ready:
                             self.take(sub, index, batch)
-                    self.write(batch)
+                    # /clock after the messages: every /clock received before a message
+                    # taken is then in hand (taken first, a /clock that came in meanwhile
+                    # was missed and the message stamped up to 25 ms of sim time early).
+                    if self.clock_sub is not None:
+                        self.take_clock()
+                    self.write(batch, taken_from)
                     rest = last_take + BATCH_PERIOD - time.monotonic()
                     if rest > 0:
                         time.sleep(rest)
@@ -426,7 +443,7 @@ class BagRecorderNode(Node):
                            for name, (_, i) in sorted(self.recorded.items()))
         skipped = f'; {self.dropped_before_clock} before the first /clock not written' \
             if self.dropped_before_clock else ''
-        rclpy.logging.get_logger(f'{self.get_name()}.bag').info(
+        self.get_logger().get_child('bag').info(
             f'wrote {self.writer.message_count} messages to {self.output} '
             f'({len(self.writer.files)} file(s)): {counts or "no topics"}{skipped}')
 

@@ -1,5 +1,6 @@
 """The one ``main()`` of the stack's nodes: init, spin, log typed errors, exit safe."""
 
+import os
 import signal
 import threading
 
@@ -8,7 +9,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.executors import ExternalShutdownException
 from rclpy.signals import SignalHandlerOptions
 
-from bowden_servo_ros.core.errors import BowdenServoError
+from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
 
 
 _stop = threading.Event()
@@ -22,6 +23,27 @@ def stop_requested():
 def running(context):
     """Whether a spin loop on ``context`` goes on: the context is up and no stop was asked."""
     return context.ok() and not _stop.is_set()
+
+
+def use_realtime_scheduling(priority, name='realtime_priority'):
+    """Run every thread of this process (the middleware's too) under SCHED_FIFO ``priority``.
+
+    0 leaves the scheduling as it is. On a busy machine an ordinary thread woke up to 195 ms
+    late from a 50 ms sleep (a 2-core machine at load 6-9: a bag player's messages went out
+    that late); under SCHED_FIFO the worst was 3.5 ms. Threads started later inherit it.
+    Raises `ParameterError` if the process may not (it needs root, CAP_SYS_NICE or an rtprio
+    limit, ulimit -r).
+    """
+    if not priority:
+        return
+    try:
+        for tid in os.listdir('/proc/self/task'):
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        raise ParameterError(name, priority, 'SCHED_FIFO is not permitted: run as root, with '
+                             'CAP_SYS_NICE or an rtprio limit (ulimit -r)') from None
+    except ProcessLookupError:
+        pass   # a thread that ended meanwhile
 
 
 def _on_signal(signum, frame):

@@ -16,7 +16,7 @@ import sys
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 
-from bowden_servo_msgs.msg import ControllerState, PlantTruth
+from bowden_servo_msgs.msg import ControllerState, PlantTruth, ServoState
 
 from bowden_servo_ros.core import metrics
 from bowden_servo_ros.core.bag import BagReader
@@ -26,7 +26,7 @@ from bowden_servo_ros.tools.analysis import format_figures, run_figures, step_fi
 
 
 def read_run(bag, namespace='', progress=False):
-    """ControllerState and PlantTruth messages of ``namespace`` in the bag, in time order.
+    """ControllerState, PlantTruth and ServoState messages of ``namespace``, in time order.
 
     When the bag holds ``<ns>/joint_command``, only the commanded stretch counts
     (`metrics.commanded`), judged by the commands' stamps, or their times in the bag when
@@ -34,8 +34,10 @@ def read_run(bag, namespace='', progress=False):
     """
     ns = namespace.rstrip('/')
     command_topic = f'{ns}/joint_command'
-    wanted = {f'{ns}/controller/state': ControllerState, f'{ns}/simulator/truth': PlantTruth}
-    control, truth, command_stamps = [], [], []
+    wanted = {f'{ns}/controller/state': ControllerState, f'{ns}/simulator/truth': PlantTruth,
+              f'{ns}/servo/state': ServoState}
+    taken = {ControllerState: [], PlantTruth: [], ServoState: []}
+    command_stamps = []
     with BagReader(bag) as reader:
         total = sum(t.message_count for t in reader.topics if t.name in wanted)
         bar = None
@@ -48,7 +50,7 @@ def read_run(bag, namespace='', progress=False):
                     deserialize_message(m.data, JointState).header.stamp) or m.log_time)
                 continue
             msg = deserialize_message(m.data, wanted[m.topic])
-            (control if wanted[m.topic] is ControllerState else truth).append(msg)
+            taken[wanted[m.topic]].append(msg)
             if bar is not None:
                 bar.update(1)
         if bar is not None:
@@ -57,7 +59,7 @@ def read_run(bag, namespace='', progress=False):
     def in_stretch(messages):
         keep = metrics.commanded([time_to_ns(m.header.stamp) for m in messages], command_stamps)
         return [m for m, k in zip(messages, keep) if k]
-    return in_stretch(control), in_stretch(truth)
+    return tuple(in_stretch(taken[t]) for t in (ControllerState, PlantTruth, ServoState))
 
 
 def main(argv=None):
@@ -68,7 +70,7 @@ def main(argv=None):
     parser.add_argument('--no-progress', action='store_true')
     args = parser.parse_args(argv)
     try:
-        control, truth = read_run(args.bag, args.namespace,
+        control, truth, servo = read_run(args.bag, args.namespace,
                                   progress=not args.no_progress and sys.stderr.isatty())
     except BowdenServoError as error:
         print(f'analyse_bag: {error}', file=sys.stderr)
@@ -77,8 +79,8 @@ def main(argv=None):
         print(f'analyse_bag: {args.bag} holds {len(control)} controller/state messages under '
               f'namespace {args.namespace!r}: nothing to analyse', file=sys.stderr)
         return 1
-    trace = Trace.of(control, truth)
-    print(format_figures(step_figures(trace), run_figures(trace)))
+    trace = Trace.of(control, truth, servo_states=servo)
+    print(format_figures(step_figures(trace), run_figures(trace), trace.power_estimated))
     from bowden_servo_ros.tools.plots import plot_run
     output = pathlib.Path(args.output)
     output.mkdir(parents=True, exist_ok=True)

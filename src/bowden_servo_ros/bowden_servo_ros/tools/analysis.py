@@ -20,7 +20,12 @@ MIN_STEP_S = 1.0
 
 @dataclass
 class Trace:
-    """A run as arrays: times in s from the first sample, angles in rad."""
+    """A run as arrays: times in s from the first sample, angles in rad.
+
+    ``power_t`` / ``power`` (W) are the heating power the energy figures integrate: the
+    simulator's truth when the run has it, else estimated from servo/state (duty, supply) and
+    the model wire's resistance (`estimated_power`); empty if neither.
+    """
 
     t: np.ndarray
     reference: np.ndarray
@@ -28,19 +33,45 @@ class Trace:
     duty: np.ndarray
     truth_t: np.ndarray
     truth_position: np.ndarray
-    truth_power: np.ndarray   # W
+    power_t: np.ndarray
+    power: np.ndarray         # W
+    power_estimated: bool = False
 
     @classmethod
-    def of(cls, control_states, truths, t0=None):
+    def of(cls, control_states, truths, t0=None, servo_states=(), params=None):
         t = np.array([time_to_seconds(c.header.stamp) for c in control_states])
         tt = np.array([time_to_seconds(m.header.stamp) for m in truths])
         if t0 is None:
             t0 = t[0] if t.size else 0.0
+        if truths:
+            power_t, power = tt, np.array([m.heating_power for m in truths])
+        else:
+            power_t, power = estimated_power(servo_states, params)
         return cls(t=t - t0, reference=np.array([c.reference for c in control_states]),
                    position=np.array([c.position for c in control_states]),
                    duty=np.array([c.duty for c in control_states]),
                    truth_t=tt - t0, truth_position=np.array([m.position for m in truths]),
-                   truth_power=np.array([m.heating_power for m in truths]))
+                   power_t=power_t - t0 if power_t.size else power_t, power=power,
+                   power_estimated=not truths and bool(power.size))
+
+
+def estimated_power(servo_states, params=None):
+    """(times s, W) of the heating power from servo/state: duty_applied x V^2 / R.
+
+    R is the model wire's resistance at the static martensite fraction of the measured angle
+    (`lpv.HoldCurve`, of ``params``, default the stack's `PlantParameters`: those the emulator
+    runs); where the angle is unknown, at mid-stroke.
+    """
+    if not servo_states:
+        return np.array([]), np.array([])
+    from bowden_servo_ros.core.lpv import HoldCurve
+    from bowden_servo_ros.core.plant import PlantParameters
+    curve = HoldCurve.of(params or PlantParameters())
+    t = np.array([time_to_seconds(m.header.stamp) for m in servo_states])
+    angle = np.array([m.position for m in servo_states])
+    resistance = np.array([curve.resistance_at(a if math.isfinite(a) else 0.0) for a in angle])
+    return t, metrics.heater_power([m.duty_applied for m in servo_states],
+                                   [m.supply_voltage for m in servo_states], resistance)
 
 
 def steps(trace):
@@ -82,8 +113,7 @@ def step_figures(trace):
             'overshoot_deg': math.degrees(metrics.overshoot(angle, target, previous)),
             'steady_error_deg': math.degrees(metrics.steady_state_error(t, angle, target)),
             'duty_tv_per_s': metrics.duty_variation_rate(trace.t[c], trace.duty[c]),
-            'energy_j': (metrics.heating_energy(t, trace.truth_power[s]) if truth
-                         else math.nan),
+            'energy_j': _energy(trace, begin, end),
         })
     return rows
 
@@ -99,12 +129,19 @@ def run_figures(trace):
         'max_error_deg': math.degrees(metrics.max_error(trace.reference[ok],
                                                         trace.position[ok])),
         'duty_tv_per_s': metrics.duty_variation_rate(trace.t, trace.duty),
-        'energy_j': (metrics.heating_energy(trace.truth_t, trace.truth_power)
-                     if trace.truth_t.size else math.nan),
+        'energy_j': _energy(trace),
     }
 
 
-def format_figures(rows, run):
+def _energy(trace, begin=-math.inf, end=math.inf):
+    """Heating energy (J) between ``begin`` and ``end`` s; NaN without a power trace."""
+    if not trace.power.size:
+        return math.nan
+    s = (trace.power_t >= begin) & (trace.power_t <= end)
+    return metrics.heating_energy(trace.power_t[s], trace.power[s])
+
+
+def format_figures(rows, run, estimated=False):
     """The figures as the text table both commands print."""
     lines = [f'{"move":>18} {"settle 2% s":>12} {"overshoot":>10} {"ss error":>9} '
              f'{"duty TV/s":>10} {"energy J":>9}']
@@ -116,4 +153,7 @@ def format_figures(rows, run):
         lines.append(f'whole run: RMS error {run["rms_error_deg"]:.2f} deg, max '
                      f'{run["max_error_deg"]:.2f} deg, duty TV {run["duty_tv_per_s"]:.2f} /s, '
                      f'heating energy {run["energy_j"]:.1f} J')
+    if estimated:
+        lines.append('energy estimated from servo/state: duty x V^2 / R of the model wire '
+                     '(no ground truth in this run)')
     return '\n'.join(lines)

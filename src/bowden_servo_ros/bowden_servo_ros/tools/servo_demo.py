@@ -149,12 +149,14 @@ def main(argv=None):
         print(f'servo_demo: the bag recorder failed (exit {codes[0]})', file=sys.stderr)
         return 1
     # The figures come from the bag, as anyone analysing the run later would get them.
-    control, truth = read_run(bag, args.namespace)
-    trace = Trace.of(control, truth)
+    control, truth, servo = read_run(bag, args.namespace)
+    # With the emulator there is no ground truth: the energy comes from servo/state and the
+    # wire of the emulator's plant (the default PlantParameters, as mcu_emulator runs it).
+    trace = Trace.of(control, truth, servo_states=servo)
     servo = 'emulated hardware' if args.emulator else 'simulated'
     print(f'fig. 12 sequence: {servo} Bowden-tube servo, '
           f'{control[-1].algorithm if control else "?"} control (from the bag)')
-    print(format_figures(step_figures(trace), run_figures(trace)))
+    print(format_figures(step_figures(trace), run_figures(trace), trace.power_estimated))
     png = plot_run(output / 'run.png', control, truth, trace_start(control))
     print(f'bag: {bag}')
     print(f'plot: {png}')
