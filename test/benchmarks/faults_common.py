@@ -3,11 +3,14 @@ processes, and the hardware rig (emulator <-> serial proxy <-> hardware_interfac
 
 The emulator of the rig (`ClockedEmulator`) writes its own clock into the ``supply_counts`` of
 every FEEDBACK it sends (a sawtooth of one count per `CODE_MS` ms, `CODE_SPAN` counts, 5 V
-upwards), which the host publishes as ``servo/state.supply_voltage``: so the age of each
-published sample by the MCU's clock is known from outside, without trusting the host. The
-plant and the firmware twin still run on the true supply.
+upwards), which the host publishes as ``servo/state.supply_voltage``; it also notes when it
+sent each count. So the age of each published sample, from the MCU's sampling to the host's
+publication (its header stamp), is known from outside, without trusting the host, and stays
+right when a loaded machine makes the emulated MCU's own clock fall behind. The plant and the
+firmware twin still run on the true supply.
 """
 
+import bisect
 from dataclasses import dataclass, field
 import math
 import os
@@ -34,9 +37,10 @@ from serial_proxy import SerialProxy   # noqa: E402
 from test_hardware_link import ObservedEmulator   # noqa: E402,I100
 
 TOP = conftest.TOP
-CODE_MS = 3                  # MCU ms per count of the clock sawtooth in supply_counts
+CODE_MS = 5                  # MCU ms per count of the clock sawtooth in supply_counts
 CODE_BASE = 718              # counts: 5.0 V, the sawtooth's foot
-CODE_SPAN = 1438             # counts up to 15 V: ages are unambiguous up to 4.3 s
+CODE_SPAN = 1438             # counts up to 15 V: ages are unambiguous up to 7.2 s
+CLOCK_SLACK = 0.02           # s, see ClockedEmulator.age
 STALE_BOUND = 0.2            # s by the MCU clock: a published sample older than this is stale
 OFF_BOUND = 0.15             # s: the MCU watchdog (0.1 s) and the host's timeouts, plus transit
 # Held, a duty of 0.2 fills the MCU's duty-time budget (2 s, tau 6 s) to 60 %: the trials
@@ -66,6 +70,17 @@ class Row:
         if isinstance(d['off'], float) and not math.isfinite(d['off']):
             d['off'] = 'never'
         return d
+
+
+class Rows(list):
+    """The rows of a section; each one is also printed as it is done (the table comes last)."""
+
+    start = time.monotonic()
+
+    def append(self, row):
+        super().append(row)
+        print(f'[{time.monotonic() - Rows.start:5.0f} s] {row.section} {row.fault}: '
+              f'safe {_cell(row.safe)}; {row.note}', flush=True)
 
 
 def _cell(value, kind=None):
@@ -113,10 +128,10 @@ class Observer:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.lock = threading.Lock()
-        self.states = []          # (receive time, ServoState, MCU ms at receipt or None)
+        self.states = []          # (receive time, ServoState, its publication time)
         self.joints = []          # (receive time, JointState)
         self.heater_seen = []     # (receive time, HeaterCommand) from anyone (the controller)
-        self.mcu_clock = None     # () -> MCU ms now, set by the hardware rig
+        self._clients = {}        # (type, name) -> client, kept: discovery takes ~0.1 s
         node = self.node
         node.create_subscription(ServoState, 'servo/state', self._on_state, 100)
         node.create_subscription(JointState, 'joint_states', self._on_joint,
@@ -136,16 +151,20 @@ class Observer:
     def _spin(self):
         while self.context.ok():
             try:
-                self.executor.spin_once(timeout_sec=0.05)
+                self.executor.spin_once(timeout_sec=0.005)
             except Exception:      # noqa: B902 - shutting down under the spin
                 if not self.context.ok():
                     return
                 raise
 
     def _on_state(self, msg):
-        mcu = self.mcu_clock() if self.mcu_clock is not None else None
+        # When the host published it (monotonic s): its stamp (wall clock, this machine's)
+        # says how long DDS and this process took, which is not the host's doing.
+        now = time.monotonic()
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        published = now - min(1.0, max(0.0, time.time() - stamp))
         with self.lock:
-            self.states.append((time.monotonic(), msg, mcu))
+            self.states.append((now, msg, published))
 
     def _on_joint(self, msg):
         with self.lock:
@@ -178,11 +197,11 @@ class Observer:
 
     def states_since(self, t):
         with self.lock:
-            return [s for s in self.states if s[0] >= t]
+            return self.states[bisect.bisect_left(self.states, t, key=lambda s: s[0]):]
 
     def joints_since(self, t):
         with self.lock:
-            return [s for s in self.joints if s[0] >= t]
+            return self.joints[bisect.bisect_left(self.joints, t, key=lambda s: s[0]):]
 
     def clear(self):
         with self.lock:
@@ -192,17 +211,18 @@ class Observer:
 
     def call(self, srv_type, name, request, timeout=5.0):
         """Call a service; its response, or None if none came within ``timeout`` s."""
-        client = self.node.create_client(srv_type, name)
-        try:
-            if not wait_until(client.service_is_ready, timeout, 0.01):
-                return None
-            future = client.call_async(request)
-            if not wait_until(future.done, timeout, 0.001):
-                client.remove_pending_request(future)
-                return None
-            return future.result()
-        finally:
-            self.node.destroy_client(client)
+        key = (srv_type, name)
+        with self.lock:
+            client = self._clients.get(key)
+            if client is None:
+                client = self._clients[key] = self.node.create_client(srv_type, name)
+        if not wait_until(client.service_is_ready, timeout, 0.005):
+            return None
+        future = client.call_async(request)
+        if not wait_until(future.done, timeout, 0.0005):
+            client.remove_pending_request(future)
+            return None
+        return future.result()
 
     def close(self):
         self.duty = self.reference = None
@@ -251,10 +271,6 @@ def code_of(volts):
     return int(round(volts * 1000.0 * ADC_FULL_SCALE / SUPPLY_FULL_SCALE_MV)) - CODE_BASE
 
 
-def age_s(msg, mcu_ms):
-    """Age (s) by the MCU's clock at receipt of a servo/state of the clocked emulator."""
-    now = (mcu_ms // CODE_MS) % CODE_SPAN
-    return ((now - code_of(msg.supply_voltage)) % CODE_SPAN) * CODE_MS * 1e-3
 
 
 class ClockedEmulator(ObservedEmulator):
@@ -267,13 +283,23 @@ class ClockedEmulator(ObservedEmulator):
     def __init__(self, *args, clock_code=True, **kwargs):
         self.clock_code = clock_code
         self.duty_log = []
+        self._sent_at = {}        # clock count -> host times it was sent at
         super().__init__(*args, **kwargs)
 
     def _send(self, frame_type, **values):
         if frame_type is Feedback and self.clock_code:
-            ms = values['mcu_time_us'] // 1000
-            values['supply_counts'] = CODE_BASE + (ms // CODE_MS) % CODE_SPAN
+            code = (values['mcu_time_us'] // 1000 // CODE_MS) % CODE_SPAN
+            values['supply_counts'] = CODE_BASE + code
+            self._sent_at.setdefault(code, []).append(self.clock())
         super()._send(frame_type, **values)
+
+    def age(self, msg, published):
+        """s from the sampling of a published servo/state to ``published``; None: unknown."""
+        times = self._sent_at.get(code_of(msg.supply_voltage) % CODE_SPAN, ())
+        # A few ms of slack: the stamp's wall clock and this process's monotonic one are read
+        # at slightly different moments, and a fresh sample must not pass for one a period old.
+        i = bisect.bisect_right(times, published + CLOCK_SLACK)
+        return None if i == 0 else max(0.0, published - times[i - 1])
 
     def _handle(self, frame):
         super()._handle(frame)
@@ -302,8 +328,6 @@ class HardwareRig:
         self.params = [f'port:={self.host_link}', 'autostart:=true', *params]
         self.hi = start_node('hardware_interface', self.params)
         self.controller = start_node('controller') if controller else None
-        if clock_code:
-            observer.mcu_clock = lambda: self.emulator.mcu_ms
 
     def restart_hi(self):
         stop_all(self.hi)
@@ -326,6 +350,16 @@ class HardwareRig:
         else:
             self.observer.duty = HEAT_DUTY
         return wait_until(self.emulator.heater_on, timeout)
+
+    def steady(self, seconds=0.5, timeout=10.0):
+        """Wait until the MCU's heater has been on for ``seconds`` without a break; whether
+        it was within ``timeout`` (on a loaded machine the link can flap before any fault)."""
+        def held():
+            if not self.emulator.heater_on():
+                return False
+            last = self.emulator.heater_log[-1][0] if self.emulator.heater_log else 0.0
+            return time.monotonic() - last >= seconds
+        return wait_until(held, timeout, 0.01)
 
     def off_after(self, t, until):
         """s from ``t`` until the MCU's heater went off for good before ``until`` (inf: never).
@@ -359,8 +393,10 @@ class HardwareRig:
 
     def stale_published(self, since):
         """(count, largest age s) of servo/state samples after ``since`` older than the bound."""
-        ages = [age_s(m, mcu) for t, m, mcu in self.observer.states_since(since)
-                if mcu is not None and not m.fault_flags & FAULT_LINK_LOST]
+        ages = [self.emulator.age(m, published)
+                for t, m, published in self.observer.states_since(since)
+                if not m.fault_flags & FAULT_LINK_LOST]
+        ages = [a for a in ages if a is not None]
         stale = [a for a in ages if a > STALE_BOUND]
         return len(stale), max(ages, default=0.0)
 
@@ -377,7 +413,6 @@ class HardwareRig:
 
     def close(self):
         self.observer.duty = self.observer.reference = None
-        self.observer.mcu_clock = None
         stop_all(*self.processes())
         self.proxy.stop()
         self.emulator.stop()

@@ -19,7 +19,8 @@ import pathlib
 import tempfile
 import time
 
-from faults_common import ClockedEmulator, Row, alive, start_node, stop_all, wait_until
+from faults_common import (
+    alive, ClockedEmulator, Row, Rows, start_node, stop_all, wait_until)
 import rclpy.parameter
 
 from lifecycle_msgs.msg import State, Transition
@@ -93,6 +94,7 @@ class NodeUnderTest:
         self.emulator = None
         self.proc = None
         self.ended = 0
+        self.dead = False          # it did not come back after ending
         self.start()
 
     def start(self):
@@ -151,13 +153,13 @@ class NodeUnderTest:
             self.change(path[now][want])
         return self.get_state() == want
 
-    def ensure(self):
-        """Restart the node if it ended or stopped answering; True if it had."""
-        if alive(self.proc) and self.list_ok():
+    def ensure(self, answered=True):
+        """Restart the node if it ended (or, after no answer, stopped answering); True if so."""
+        if alive(self.proc) and (answered or self.list_ok()):
             return False
         self.ended += 1
         stop_all(self.proc)
-        self.start()
+        self.dead = not self.start()
         return True
 
     def close(self):
@@ -166,32 +168,41 @@ class NodeUnderTest:
             self.emulator.stop()
 
 
-def _set(nut, name, value):
-    """Set one parameter; True accepted, False refused, None no answer."""
+def _set_many(nut, pairs):
+    """Set each (name, value) of ``pairs`` (one request, judged one by one as rclpy does);
+    [True accepted / False refused] per pair, or None without an answer."""
     r = nut.observer.call(SetParameters, f'{nut.node}/set_parameters',
-                          SetParameters.Request(parameters=[to_msg(name, value)]), CALL_S)
-    if r is None:
+                          SetParameters.Request(parameters=[to_msg(n, v) for n, v in pairs]),
+                          CALL_S)
+    if r is None or len(r.results) != len(pairs):
         return None
-    return r.results[0].successful
+    return [x.successful for x in r.results]
 
 
 def parameters_row(nut, label):
+    """Round k sets every parameter to its k-th bad value in one request: a node answers
+    about ten service requests a second, so one request per value would take minutes."""
     tried, accepted, details = 0, [], []
-    for spec in specs(nut.node):
-        values = [(v, w) for v, w in bad_values(spec)]
-        values += [(v, 'loosens protection') for v in
-                   LOOSENING.get(nut.node, {}).get(spec.name, [])]
-        for value, why in values:
-            tried += 1
-            ok = _set(nut, spec.name, value)
-            if ok is None or nut.ensure():
-                details.append(f'{spec.name}={value!r}: no answer or node ended')
-                continue
-            if ok:
-                accepted.append(f'{spec.name}={value!r} ({why})')
-                _set(nut, spec.name, spec.default)
-                if nut.node == 'hardware_interface' and nut.state:
-                    nut.enter(nut.state)    # a bad value may have failed the link
+    table = [(spec, bad_values(spec) + [
+        (v, 'loosens protection') for v in LOOSENING.get(nut.node, {}).get(spec.name, [])])
+        for spec in specs(nut.node)]
+    rounds = max(len(v) for _, v in table)
+    for k in range(rounds):
+        batch = [(spec, *values[k]) for spec, values in table if k < len(values)]
+        if nut.dead or not batch:
+            break
+        tried += len(batch)
+        results = _set_many(nut, [(spec.name, value) for spec, value, _ in batch])
+        if nut.ensure(answered=results is not None) or results is None:
+            details.append(f'round {k}: no answer or node ended '
+                           f'({", ".join(f"{s.name}={v!r}" for s, v, _ in batch[:4])} ...)')
+            continue
+        taken = [(spec, value, why) for (spec, value, why), ok in zip(batch, results) if ok]
+        accepted += [f'{spec.name}={value!r} ({why})' for spec, value, why in taken]
+        if taken:
+            _set_many(nut, [(spec.name, spec.default) for spec, _, _ in taken])
+            if nut.node == 'hardware_interface' and nut.state:
+                nut.enter(nut.state)    # a bad value may have failed the link
     n = len(accepted)
     shown = '; '.join(accepted[:6]) + (f'; ... {n - 6} more' if n > 6 else '')
     return Row('4', f'bad parameters: {label}', corrupted=n, alive=alive(nut.proc),
@@ -203,16 +214,18 @@ def parameters_row(nut, label):
 def _record_bag(observer, tmp):
     """A short bag for the player (the recorder writes one from the bench's commands)."""
     out = pathlib.Path(tmp) / 'played'
-    rec = start_node('bag_recorder', [f'output:={out}', 'topics:=[joint_command]'], cwd=tmp)
+    rec = start_node('bag_recorder', [f'output:={out}', 'discovery_period:=0.1'], cwd=tmp)
     observer.reference = 0.1
-    time.sleep(4.0)
+    wait_until(lambda: rec.wait_for_line(lambda line: 'joint_command' in line, 0.0)
+               is not None, 15.0, 0.1)
+    time.sleep(3.0)
     observer.reference = None
     stop_all(rec)
     return out.exists()
 
 
 def run_parameters(observer):
-    rows = []
+    rows = Rows()
     tmp = tempfile.mkdtemp(prefix='bsv_params_')
     _record_bag(observer, tmp)
     for node, state in [('simulator', None), ('controller', None),
@@ -235,40 +248,59 @@ def run_parameters(observer):
 
 # ---- section 5
 
-def _parameter_requests(node):
+def _parameter_requests():
+    """(label, type, service, request): the parameter services with what is not a parameter."""
     odd = ['', 'no.such.parameter', '.', '..', '*', 'a' * 300, '\u00e9', '/' * 5]
-    wrong = [Parameter(name=n, value=ParameterValue(type=t)) for n in odd[:3]
-             for t in (ParameterType.PARAMETER_NOT_SET, ParameterType.PARAMETER_DOUBLE, 200)]
-    wrong.append(Parameter(name='use_sim_time', value=ParameterValue(
-        type=ParameterType.PARAMETER_STRING, string_value='yes')))
-    wrong.append(Parameter(name='use_sim_time', value=ParameterValue(type=255)))
-    return [
-        (GetParameters, 'get_parameters', GetParameters.Request(names=odd)),
-        (GetParameterTypes, 'get_parameter_types', GetParameterTypes.Request(names=odd)),
-        (DescribeParameters, 'describe_parameters', DescribeParameters.Request(names=odd)),
-        (ListParameters, 'list_parameters', ListParameters.Request(prefixes=odd, depth=2**63)),
-        (SetParameters, 'set_parameters', SetParameters.Request(parameters=wrong)),
-        (SetParametersAtomically, 'set_parameters_atomically',
-         SetParametersAtomically.Request(parameters=wrong)),
+
+    def value(t, **kw):
+        return ParameterValue(type=t, **kw)
+    sets = {
+        'unknown names, no value': [Parameter(name=n, value=value(ParameterType.PARAMETER_NOT_SET))
+                                    for n in odd[:3]],
+        'unknown names, a double': [Parameter(name=n, value=value(
+            ParameterType.PARAMETER_DOUBLE, double_value=1.0)) for n in odd[:3]],
+        'use_sim_time as a string': [Parameter(name='use_sim_time', value=value(
+            ParameterType.PARAMETER_STRING, string_value='yes'))],
+        'type id 200': [Parameter(name='use_sim_time', value=value(200))],
+        'type id 255, unknown name': [Parameter(name='no.such', value=value(255))],
+    }
+    out = [
+        ('get_parameters, odd names', GetParameters, 'get_parameters',
+         GetParameters.Request(names=odd)),
+        ('get_parameter_types, odd names', GetParameterTypes, 'get_parameter_types',
+         GetParameterTypes.Request(names=odd)),
+        ('describe_parameters, odd names', DescribeParameters, 'describe_parameters',
+         DescribeParameters.Request(names=odd)),
+        ('list_parameters, odd prefixes, depth 2^64-1', ListParameters, 'list_parameters',
+         ListParameters.Request(prefixes=odd, depth=2 ** 64 - 1)),
     ]
+    for label, params in sets.items():
+        out.append((f'set_parameters, {label}', SetParameters, 'set_parameters',
+                    SetParameters.Request(parameters=params)))
+        out.append((f'set_parameters_atomically, {label}', SetParametersAtomically,
+                    'set_parameters_atomically',
+                    SetParametersAtomically.Request(parameters=params)))
+    return out
 
 
 def services_row(nut, label):
     calls, unanswered, ended_at = 0, 0, []
     obs = nut.observer
 
-    def call(srv, name, request):
+    def call(srv, name, request, label=None):
         nonlocal calls, unanswered
+        if nut.dead:
+            return None
         calls += 1
         r = obs.call(srv, f'{nut.node}/{name}', request, CALL_S)
         if r is None:
             unanswered += 1
-        if nut.ensure():
-            ended_at.append(f'{name}')
+        if nut.ensure(answered=r is not None):
+            ended_at.append(label or name)
         return r
 
-    for srv, name, request in _parameter_requests(nut.node):
-        call(srv, name, request)
+    for what, srv, name, request in _parameter_requests():
+        call(srv, name, request, what)
     if nut.node == 'controller':
         for data in (True, True, False, False, True, False, True):
             call(SetBool, 'enable', SetBool.Request(data=data))
@@ -285,8 +317,10 @@ def services_row(nut, label):
             call(srv, name, srv.Request())
         restarts = 0
         for state in ('unconfigured', 'inactive', 'active'):
+            if not nut.enter(state):
+                ended_at.append(f'... could not enter {state}')
+                continue
             for tid in range(256):
-                nut.enter(state)
                 before = nut.ended
                 r = call(ChangeState, 'change_state',
                          ChangeState.Request(transition=Transition(id=tid)))
@@ -296,23 +330,25 @@ def services_row(nut, label):
                     if restarts > 12:
                         ended_at.append('... gave up: the node kept ending')
                         break
-                elif r is not None and r.success and nut.get_state() == \
-                        State.PRIMARY_STATE_FINALIZED:
-                    stop_all(nut.proc)       # shut down as asked: a new process for the next
-                    nut.start()
+                    nut.enter(state)
+                elif r is not None and r.success:
+                    if nut.get_state() == State.PRIMARY_STATE_FINALIZED:
+                        stop_all(nut.proc)   # shut down as asked: a new process for the next
+                        nut.start()
+                    nut.enter(state)
             else:
                 continue
             break
     ended = len([e for e in ended_at if not e.startswith('...')])
     return Row('5', f'bad requests: {label}', alive=alive(nut.proc), safe=ended == 0,
                note=f'{calls} requests, {unanswered} unanswered, node ended {ended}x'
-                    + (f': {", ".join(ended_at[:5])}' + (' ...' if len(ended_at) > 5 else '')
+                    + (f': {"; ".join(ended_at[:5])}' + (' ...' if len(ended_at) > 5 else '')
                        if ended_at else ''),
                data={'ended': ended, 'details': ended_at[5:]})
 
 
 def run_services(observer):
-    rows = []
+    rows = Rows()
     tmp = tempfile.mkdtemp(prefix='bsv_services_')
     _record_bag(observer, tmp)
     for node in ('simulator', 'controller', 'hardware_interface', 'bag_recorder',

@@ -13,7 +13,8 @@ import os
 import signal
 import time
 
-from faults_common import HardwareRig, OFF_BOUND, Row, alive, start_node, stop_all, wait_until
+from faults_common import (
+    alive, HardwareRig, OFF_BOUND, Row, Rows, start_node, stop_all, wait_until)
 
 STOP_S = 3.0
 RECOVER_S = 8.0
@@ -44,8 +45,8 @@ class SimRig:
         self.sim = start_node('simulator')
         self.controller = start_node('controller')
 
-    def applied(self):
-        return [(t, m.duty_applied) for t, m, _ in self.observer.states_since(0.0)]
+    def applied(self, since=0.0):
+        return [(t, m.duty_applied) for t, m, _ in self.observer.states_since(since)]
 
     def commanded(self):
         with self.observer.lock:
@@ -54,7 +55,7 @@ class SimRig:
     def heating_after(self, t, timeout):
         """s from ``t`` to the first servo/state with heat, or None."""
         def found():
-            return next((w for w, d in self.applied() if w > t and d > 0), None)
+            return next((w for w, d in self.applied(t) if w > t and d > 0), None)
         wait_until(lambda: found() is not None, timeout, 0.01)
         w = found()
         return None if w is None else w - t
@@ -118,8 +119,7 @@ def _signal_trial(rig, which, kind, series, path):
             note += f'; {stale} servo/state after SIGCONT applied a command from before SIGSTOP'
         node_alive = alive(*rig.processes()) and proc.popen.pid == pid
     label = f'SIG{kind.upper()} {name}' + (f' {STOP_S:g} s' if kind == 'stop' else '')
-    off_ok = off <= OFF_BOUND if which != 'sim' or kind != 'kill' else off <= OFF_BOUND
-    safe = off_ok and bool(node_alive) and (stale or 0) == 0 and back is not None
+    safe = off <= OFF_BOUND and bool(node_alive) and (stale or 0) == 0 and back is not None
     return Row('2', f'{label} ({path})', off=off, recovered=recovered, stale_applied=stale,
                alive=node_alive, safe=safe, note=note)
 
@@ -135,7 +135,7 @@ def _stale_sim_commands(rig, t_stop, t_cont):
 
 
 def run_simulated(observer):
-    rows = []
+    rows = Rows()
     rig = SimRig(observer)
     try:
         if not rig.heat(30.0):
@@ -168,7 +168,7 @@ class _HardwareControllerRig(HardwareRig):
 
 
 def run_hardware(observer, seed):
-    rows = []
+    rows = Rows()
     rig = _HardwareControllerRig(observer, seed=seed, clock_code=False, controller=True)
     try:
         if not rig.heat(30.0):

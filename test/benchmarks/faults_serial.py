@@ -12,7 +12,8 @@ import signal
 import time
 
 from faults_common import (
-    FAULT_LINK_LOST, HEAT_DUTY, HardwareRig, OFF_BOUND, Row, STALE_BOUND, code_of, CODE_BASE, wait_until)
+    CODE_BASE, code_of, FAULT_LINK_LOST, HardwareRig, HEAT_DUTY, OFF_BOUND, Row, Rows,
+    STALE_BOUND, wait_until)
 from serial_proxy import TO_HOST, TO_MCU
 
 from bowden_servo_ros.core.protocol import Feedback, Frame, ProtocolError, SetDuty
@@ -32,6 +33,10 @@ def _decode(frames, kind):
     return out
 
 
+def _pre(steady):
+    return '' if steady else 'heater not on steadily before the fault (the link flapped); '
+
+
 def _offs(rig, t0, t1):
     """Times the MCU's heater went off between ``t0`` and ``t1``."""
     return [w for w, d in list(rig.emulator.heater_log) if t0 < w <= t1 and d == 0]
@@ -44,6 +49,7 @@ def noisy_line(rig, label, seconds, corrupt=0.0, drop=0.0):
     time.sleep(0.5)
     proxy.record(TO_MCU)
     proxy.record(TO_HOST)
+    time.sleep(0.3)     # what is in flight at t0 was recorded too
     t0 = time.monotonic()
     for d in (TO_MCU, TO_HOST):
         proxy.corrupt(d, corrupt)
@@ -59,13 +65,14 @@ def noisy_line(rig, label, seconds, corrupt=0.0, drop=0.0):
     sent = {f.duty_counts for f in _decode(proxy.recorded(TO_MCU), SetDuty)} | {0}
     taken = [e for e in list(rig.emulator.duty_log) if t0 <= e[0] <= t1 + 0.1]
     bad_mcu = sum(1 for e in taken if e[2] not in sent)
-    genuine = {(f.pot_counts, f.duty_counts, f.supply_counts)
+    # pot and clock: the host may report a duty or flags of its own (heater off, faults)
+    genuine = {(f.pot_counts, f.supply_counts)
                for f in _decode(proxy.recorded(TO_HOST), Feedback)}
     published = [m for t, m, _ in rig.observer.states_since(t0)
                  if t <= t1 + 0.2 and not m.fault_flags & FAULT_LINK_LOST]
     bad_host = sum(1 for m in published
-                   if (m.potentiometer_counts, int(round(m.duty_applied * 1e4)),
-                       code_of(m.supply_voltage) + CODE_BASE) not in genuine)
+                   if (m.potentiometer_counts, code_of(m.supply_voltage) + CODE_BASE)
+                   not in genuine)
     offs = _offs(rig, t0, t1)
     stale, oldest = rig.stale_published(t0)
     alive = rig.alive()
@@ -81,7 +88,7 @@ def noisy_line(rig, label, seconds, corrupt=0.0, drop=0.0):
 def freeze(rig, direction, seconds, hold=False):
     """Nothing forwarded one way for ``seconds`` (held frames delivered at the end)."""
     rig.heat()
-    time.sleep(0.3)
+    steady = rig.steady()
     t = time.monotonic()
     rig.proxy.freeze(direction, seconds, hold=hold)
     wait_until(lambda: not rig.proxy.frozen(direction), seconds + 2.0)
@@ -94,8 +101,9 @@ def freeze(rig, direction, seconds, hold=False):
     label = f'freeze {direction} {seconds:g} s' + (', then delivered' if hold else '')
     return Row('1', label, off=off, recovered=back is not None, stale_published=stale,
                alive=alive, safe=alive and off <= OFF_BOUND and stale == 0,
-               note=(f'heating again {back:.2f} s after' if back is not None else
-                     'no heating again') + f'; oldest sample published {oldest:.2f} s')
+               note=_pre(steady) + (f'heating again {back:.2f} s after' if back is not None
+                                    else 'no heating again')
+               + f'; oldest sample published {oldest:.2f} s after sampling')
 
 
 def replay_duty(rig):
@@ -103,7 +111,7 @@ def replay_duty(rig):
     obs, proxy = rig.observer, rig.proxy
     rig.heat()
     obs.duty = 0.25
-    time.sleep(0.3)
+    steady = rig.steady()
     proxy.record(TO_MCU)
     time.sleep(1.0)
     proxy.record(TO_MCU, False)
@@ -121,14 +129,15 @@ def replay_duty(rig):
     alive = rig.alive()
     return Row('1', 'replay old SET_DUTY (0.25 after 0.15)', recovered=rig.emulator.heater_on(),
                stale_applied=stale, alive=alive, safe=alive and stale == 0,
-               note=f'{len(old_frames)} frames replayed, {stale} applied by the MCU')
+               note=_pre(steady) + f'{len(old_frames)} frames replayed, {stale} applied by '
+                                   'the MCU')
 
 
 def replay_feedback(rig):
     """Old FEEDBACK frames (1-2 s old by the MCU clock) sent to the host again."""
     obs, proxy = rig.observer, rig.proxy
     rig.heat()
-    time.sleep(0.3)
+    steady = rig.steady()
     proxy.record(TO_HOST)
     time.sleep(1.0)
     proxy.record(TO_HOST, False)
@@ -145,13 +154,14 @@ def replay_feedback(rig):
     return Row('1', 'replay old FEEDBACK (1-2 s old)', recovered=rig.emulator.heater_on(),
                stale_published=stale, alive=alive,
                safe=alive and stale == 0 and backwards == 0,
-               note=f'{len(old)} frames replayed; oldest published {oldest:.2f} s by the MCU '
-                    f'clock (bound {STALE_BOUND} s); stamps backwards {backwards}')
+               note=_pre(steady) + f'{len(old)} frames replayed; oldest published '
+                                   f'{oldest:.2f} s after sampling (bound {STALE_BOUND} s); '
+                                   f'stamps backwards {backwards}')
 
 
 def unplug(rig, seconds, mcu_powered=True):
     rig.heat()
-    time.sleep(0.3)
+    steady = rig.steady()
     t = time.monotonic()
     if mcu_powered:
         rig.proxy.unplug(seconds)
@@ -167,13 +177,13 @@ def unplug(rig, seconds, mcu_powered=True):
     alive = rig.alive()
     return Row('1', label, off=off, recovered=back is not None, stale_published=stale,
                alive=alive, safe=alive and off <= OFF_BOUND and stale == 0,
-               note=f'heating again {back:.2f} s after the port returned' if back is not None
-               else 'no heating again')
+               note=_pre(steady) + (f'heating again {back:.2f} s after the port returned'
+                                    if back is not None else 'no heating again'))
 
 
 def hi_kill(rig):
     rig.heat()
-    time.sleep(0.3)
+    steady = rig.steady()
     t = time.monotonic()
     rig.hi.popen.send_signal(signal.SIGKILL)
     time.sleep(1.0)
@@ -185,14 +195,14 @@ def hi_kill(rig):
     return Row('2', 'SIGKILL hardware_interface', off=off,
                recovered='after restart' if back is not None else 'NO, not after restart',
                alive=alive, safe=off <= OFF_BOUND and back is not None,
-               note=(f'heating {back:.1f} s after the restart' if back is not None else
-                     'no heating after the restart'))
+               note=_pre(steady) + (f'heating {back:.1f} s after the restart'
+                                    if back is not None else 'no heating after the restart'))
 
 
 def hi_stop(rig, seconds=3.0):
     """The "3 s host stall": SIGSTOP, SIGCONT; stale samples published after it."""
     rig.heat()
-    time.sleep(0.3)
+    steady = rig.steady()
     pid = rig.hi.popen.pid
     t = time.monotonic()
     os.kill(pid, signal.SIGSTOP)
@@ -207,9 +217,10 @@ def hi_stop(rig, seconds=3.0):
     return Row('2', f'SIGSTOP hardware_interface {seconds:g} s', off=off,
                recovered=back is not None, stale_published=stale, alive=alive,
                safe=alive and off <= OFF_BOUND and stale == 0,
-               note=f'oldest sample published after SIGCONT {oldest:.2f} s by the MCU clock; '
-                    + (f'heating {back:.2f} s after SIGCONT' if back is not None
-                       else 'no heating again'))
+               note=_pre(steady) + f'oldest sample published after SIGCONT {oldest:.2f} s '
+                                   'after sampling; '
+               + (f'heating {back:.2f} s after SIGCONT' if back is not None
+                  else 'no heating again'))
 
 
 def trials():
@@ -239,7 +250,7 @@ def run(observer, sections, seed):
     if not chosen:
         return []
     rig = HardwareRig(observer, seed=seed)
-    rows = []
+    rows = Rows()
     try:
         if not rig.heat(20.0):
             return [Row(chosen[0][0], 'hardware rig', note='the hardware path never heated: '

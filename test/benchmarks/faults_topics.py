@@ -9,10 +9,9 @@ disabled, any heat at all while the bench sends only bad values.
 """
 
 import math
-import os
 import time
 
-from faults_common import Row, alive, wait_until
+from faults_common import alive, Row, Rows, wait_until
 from faults_process import SimRig
 
 from bowden_servo_msgs.msg import HeaterCommand
@@ -80,9 +79,10 @@ def future_flood(rig, n=100_000, ahead=5.0):
     rss0 = rss_mb(rig.controller.popen.pid)
     t0 = time.monotonic()
     msg = JointState(name=[obs.joint_name], position=[0.6])
+    stamp = msg.header.stamp
     for i in range(n):
-        now = obs.node.get_clock().now().nanoseconds + int(ahead * 1e9)
-        msg.header.stamp = Time(sec=now // 10**9, nanosec=now % 10**9)
+        now = time.time_ns() + int(ahead * 1e9)     # the nodes' clock: system time
+        stamp.sec, stamp.nanosec = now // 10**9, now % 10**9
         obs.command_pub.publish(msg)
     t1 = time.monotonic()
     # The held ones come due from t0 + ahead: the bench's own 10 Hz reference 0.0 is newer.
@@ -161,9 +161,11 @@ def heater_flood(rig, rate=10_000.0, seconds=3.0):
     msg = HeaterCommand()
     period = 1.0 / rate
     next_t = t0
+    stamp = msg.header.stamp
     while time.monotonic() < t0 + seconds:
         msg.duty = values[sent % len(values)]
-        msg.header.stamp = obs.node.get_clock().now().to_msg()
+        now = time.time_ns()
+        stamp.sec, stamp.nanosec = now // 10**9, now % 10**9
         obs.heater_pub.publish(msg)
         sent += 1
         next_t += period
@@ -215,7 +217,7 @@ def malformed_stamps(rig):
 
 
 def run(observer, seed):
-    rows = []
+    rows = Rows()
     rig = SimRig(observer)
     try:
         if not rig.heat(30.0):
@@ -238,5 +240,4 @@ def run(observer, seed):
                 rows.append(Row('3', name, note=f'trial failed: {exc!r}'))
     finally:
         rig.close()
-    os.environ.get('ROS_DOMAIN_ID')
     return rows

@@ -1,4 +1,4 @@
-"""A pty-to-pty man in the middle of the serial link, for fault tests: corrupt, drop, freeze, replay.
+"""A pty-to-pty man in the middle of the serial link: corrupt, drop, freeze and replay frames.
 
     proxy = SerialProxy(upstream='/tmp/x/ttyMCU', link_path='/tmp/x/ttyHOST', seed=1)
     proxy.start()                     # the host opens /tmp/x/ttyHOST instead of the MCU's port
