@@ -5,11 +5,9 @@ exits with status 1 and one FATAL line naming the parameter, the value and the r
 traceback; an integer literal for a double parameter is taken and reads back as a double.
 """
 
-import math
-import re
-
 from rcl_interfaces.msg import ParameterType
 import pytest
+import yaml
 
 from bowden_servo_ros.ros.parameters import ParameterSpec, RefusalNames
 from conftest import executable, TOP
@@ -99,21 +97,25 @@ def test_a_wrong_type_for_an_integer_or_a_choice_is_one_line(process, tmp_path):
 
 
 def test_the_controller_limits_are_refused_by_the_ros_names(process, ros):
-    proc = process(command('controller', '-p', 'limits.position_min:=1.0'))
-    refused_once(proc, 'parameter limits.position_min=1.0 refused: limits.position_max=')
-    assert re.search(r'position_max=0\.\d+ must be above limits\.position_min; controller '
-                     'stopped', proc.output()), proc.output()
+    # Just above the shipped highest reference (still inside the reachable stroke).
+    shipped = yaml.safe_load((TOP / 'config/controller.yaml').read_text())
+    high = next(iter(shipped.values()))['ros__parameters']['limits']['position_max']
+    low = round(high + 0.02, 3)
+    proc = process(command('controller', '-p', f'limits.position_min:={low}'))
+    refused_once(proc, f'parameter limits.position_min={low} refused: limits.position_max='
+                 f'{high:.6g} must be above limits.position_min')
     assert 'position_max_rad' not in proc.output()
     proc = process(command('controller'))
     probe = ros.node('param_probe')
-    result = set_parameters(ros, probe, f'{NS}/controller', limits__position_max=-1.0)[0]
+    result = set_parameters(ros, probe, f'{NS}/controller', limits__position_max=-0.8)[0]
     assert not result.successful
-    assert result.reason == ('parameter limits.position_max=-1.0 refused: must be above '
-                             'limits.position_min'), result.reason
+    assert result.reason.startswith('parameter limits.position_max=-0.8 refused: must be '
+                                    'above limits.position_min'), result.reason
     result = set_parameters(ros, probe, f'{NS}/controller', limits__position_min=0.5,
                             limits__position_max=0.25)[1]
-    assert result.reason == ('parameter limits.position_max=0.25 refused: must be above '
-                             'limits.position_min'), result.reason
+    assert result.reason.startswith('parameter limits.position_max=0.25 refused: must be '
+                                    'above limits.position_min'), result.reason
+    assert '_rad' not in result.reason
     assert proc.popen.poll() is None, proc.output()
 
 
@@ -154,4 +156,5 @@ def test_core_field_names_map_to_the_ros_parameters():
     values = {s.name: s.default for s in SPECS}
     assert names.translate('must be above position_min_rad', values, set()) == \
         'must be above limits.position_min'
-    assert math.isnan(float('nan'))
+    assert names.translate('above limits.position_min (0.7), not position_max_rad.', values,
+                           set()) == 'above limits.position_min (0.7), not limits.position_max.'

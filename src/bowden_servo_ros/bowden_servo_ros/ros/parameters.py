@@ -227,7 +227,8 @@ def _short(value):
 # Unit words the core appends to field names (position_max_rad, watchdog_timeout_ms).
 _UNIT_WORDS = frozenset(('rad', 's', 'ms', 'hz', 'v', 'w', 'per', 'counts', 'c', 'k', 'm', 'n',
                          'j', 'kg', 'ohm', 'a', 'deg'))
-_FIELD = re.compile(r'\b[a-z][a-z0-9]*(?:_[a-z0-9]+)+\b')
+# A core field name: snake_case with an underscore, not part of a dotted (ROS) name.
+_FIELD = re.compile(r'(?<![\w.])[a-z][a-z0-9]*(?:_[a-z0-9]+)+(?!\w|\.\w)')
 
 
 class RefusalNames:
