@@ -9,6 +9,8 @@ import time
 from mcap.reader import make_reader
 from mcap_ros2.reader import read_ros2_messages
 import pytest
+from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterValue
+from rcl_interfaces.srv import SetParameters
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, qos_profile_sensor_data, ReliabilityPolicy
@@ -399,6 +401,14 @@ def test_no_request_on_a_service_ends_the_bag_nodes(process, ros, tmp_path):
     for values in bad:
         result = set_parameters(ros, node, '/p/bag_player', **values)[0]
         assert not result.successful, values
+    # A value of no known type: rclpy's own parameter service raised out of the spin.
+    for name in ('/k/bag_recorder', '/p/bag_player'):
+        client = node.create_client(SetParameters, f'{name}/set_parameters')
+        assert ros.spin_until(client.service_is_ready, 20)
+        future = client.call_async(SetParameters.Request(parameters=[ParameterMsg(
+            name='rate', value=ParameterValue(type=99))]))
+        assert ros.spin_until(future.done, 10), name
+        assert not future.result().results[0].successful
     assert set_parameters(ros, node, '/p/bag_player', rate=2)[0].successful
     assert play.wait_for_line(lambda line: 'played 20 messages' in line, 30), play.output()
     assert rec.popen.poll() is None and play.popen.poll() is None

@@ -38,7 +38,7 @@ from bowden_servo_ros.ros.endpoints import subscription
 from bowden_servo_ros.ros.node_main import run_node, running, stop_requested, \
     use_realtime_scheduling
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
-from bowden_servo_ros.ros.spinning import FastLane
+from bowden_servo_ros.ros.spinning import FastLane, guard_services
 
 # How often the executor serves services and parameters, s; and the gap before a message
 # deadline within which it does not, so as not to make that message late, s.
@@ -248,6 +248,7 @@ class BagPlayerNode(Node):
 
     def play(self):
         """Play the bag (again while ``loop``) until its end or shutdown."""
+        guard_services(self)
         executor = SingleThreadedExecutor(context=self.context)
         executor.add_node(self)
         # A full garbage collection over everything loaded so far (modules, rclpy, the bag's

@@ -39,6 +39,7 @@ from bowden_servo_ros.core.errors import BagError, ParameterError
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node, running, use_realtime_scheduling
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
+from bowden_servo_ros.ros.spinning import guard_services
 
 # The stack's topics (README, topic contract); relative ones are resolved in the namespace.
 STACK_TOPICS = ('joint_command', 'joint_states', 'servo/heater_command', 'servo/state',
@@ -381,6 +382,7 @@ class BagRecorderNode(Node):
     def spin(self):
         """Record until the context shuts down; BagError on a disk error."""
         context = self.context
+        guard_services(self)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(self)
         period = self.parameters.config.discovery_period

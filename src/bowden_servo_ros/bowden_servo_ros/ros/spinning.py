@@ -11,6 +11,7 @@ else (parameter services, slow timers) at ``service_period``.
 from contextlib import ExitStack
 import time
 
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import SingleThreadedExecutor
 # The wait set is rclpy's own (rclpy.wait_for_message uses it the same way).
@@ -76,6 +77,46 @@ class FastLane:
         self._wait_set.destroy_when_not_in_use()
 
 
+def guard_services(node):
+    """Wrap every service callback of ``node`` so that no request can end the node.
+
+    A callback that raises would end the spin: rclpy's own parameter service raises
+    ValueError for a ParameterValue of a type it does not know (``type: 99``). The request is
+    answered instead with the response refusing it (every parameter of a SetParameters
+    request refused with the reason; ``success`` false where the response has it), and the
+    error is logged. Call it once the node has created its services.
+    """
+    logger = node.get_logger()
+    for srv in node.services:
+        if not getattr(srv.callback, 'guarded', False):
+            srv.callback = _guarded(srv, srv.callback, logger)
+
+
+def _guarded(srv, callback, logger):
+    def guarded(request, response):
+        try:
+            return callback(request, response)
+        except Exception as error:  # noqa: B902 - a request must not end the node
+            reason = f'request refused: {type(error).__name__}: {error}'
+            logger.error(f'{srv.srv_name}: {reason}')
+            return _refusal(srv.srv_type.Response(), request, reason)
+    guarded.guarded = True
+    return guarded
+
+
+def _refusal(response, request, reason):
+    if hasattr(response, 'results') and hasattr(request, 'parameters'):
+        response.results = [SetParametersResult(successful=False, reason=reason)
+                            for _ in request.parameters]
+    elif isinstance(getattr(response, 'result', None), SetParametersResult):
+        response.result = SetParametersResult(successful=False, reason=reason)
+    if hasattr(response, 'success'):
+        response.success = False
+    if hasattr(response, 'message'):
+        response.message = reason
+    return response
+
+
 def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
                 statistics=None):
     """Spin ``node``, calling ``tick()`` every ``period`` s of the monotonic clock.
@@ -85,6 +126,7 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
     is exact; after an overrun of more than a whole period the missed ticks are skipped.
     """
     context = node.context
+    guard_services(node)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     statistics = statistics or TickStatistics()
