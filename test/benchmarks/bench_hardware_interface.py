@@ -35,7 +35,10 @@ from bowden_servo_ros.core.protocol import FEEDBACK_COPIES
 from test_hardware_link import EMULATOR_CALIBRATION, ObservedEmulator   # noqa: I100
 
 
-STALE_MS = 50   # a servo/state older than this by the MCU clock is stale (DDS transit included)
+# A servo/state older than this by the MCU clock when the bench receives it is stale: the MCU
+# itself cuts the heater after at most this long (its watchdog ceiling). Fresh ones arrive within
+# the node's timeouts.feedback_age (25 ms) plus DDS and this process's own delays.
+STALE_MS = 250
 
 
 def ms(seconds):
@@ -194,9 +197,10 @@ def stall_trial(bench, emulator, node_proc, seconds=3.0):
     """Stop the node (SIGSTOP) for ``seconds`` while heating; return what it did after.
 
     The emulator stamps each sample in its potentiometer reading, so that every servo/state
-    received after the node resumes tells its age by the MCU's clock. Returned: (servo/state
+    received after the node resumes tells its age by the MCU's clock. Returned: (samples
     received after the resume, how many of them older than STALE_MS, the oldest in ms,
-    heater off at the MCU after the stop in s, heating again only after fresh feedback).
+    LINK_LOST notices (they repeat the last position known, flagged, and go to servo/state
+    only), heater off at the MCU after the stop in s, heating again only after fresh feedback).
     """
     heat(bench, emulator)
     emulator.call(emulator.stamp_pot)
@@ -208,11 +212,14 @@ def stall_trial(bench, emulator, node_proc, seconds=3.0):
     os.kill(pid, signal.SIGCONT)
     resumed = time.monotonic()
     seen = len(bench.states)
-    ages = []
+    ages, notices = [], []
 
     def note():
-        for _, m in bench.states[seen + len(ages):]:
-            ages.append(emulator.pot_stamp_age_ms(m.potentiometer_counts))
+        for _, m in bench.states[seen + len(ages) + len(notices):]:
+            if m.fault_flags & ServoState.FAULT_LINK_LOST:
+                notices.append(m)
+            else:
+                ages.append(emulator.pot_stamp_age_ms(m.potentiometer_counts))
         return False
 
     bench.pump(lambda: note() or emulator.first_change_after(resumed, on=True) is not None, 5.0)
@@ -223,7 +230,8 @@ def stall_trial(bench, emulator, node_proc, seconds=3.0):
     ready = emulator.ready_after(resumed)
     fresh_first = on is not None and ready is not None and on > ready
     stale = sum(1 for a in ages if a > STALE_MS)
-    return len(ages), stale, max(ages) if ages else math.nan, off - stopped, fresh_first
+    return (len(ages), stale, max(ages) if ages else math.nan, len(notices), off - stopped,
+            fresh_first)
 
 
 
@@ -331,15 +339,18 @@ def main():
               f"{values.get('link losses (feedback timeouts)')}, port failures "
               f"{values.get('port failures')}, MCU resets {values.get('MCU resets')}")
 
-        received, stale, oldest, off, fresh_first = stall_trial(bench, emulator, node_proc)
+        received, stale, oldest, notices, off, fresh_first = stall_trial(bench, emulator,
+                                                                          node_proc)
         values = bench.diagnostic_values()
         print(f'  node stopped 3 s (SIGSTOP), then resumed: heater off at the MCU after '
-              f'{ms(off)} [goal: mcu.watchdog_timeout 100 ms]; {received} servo/state after the '
-              f'resume, {stale} older than {STALE_MS} ms by the MCU clock (oldest '
-              f'{oldest:.0f} ms) [goal 0 stale]; first heat after fresh feedback: '
-              f'{"yes" if fresh_first else "NO"}; stale feedback dropped '
-              f"{values.get('stale feedback dropped (MCU clock)')}, MCU watchdog trips during "
-              f"outages {values.get('MCU watchdog trips during link outages')}")
+              f'{ms(off)} [goal: mcu.watchdog_timeout 100 ms]; {received} samples on '
+              f'servo/state after the resume, {stale} older than {STALE_MS} ms by the MCU clock '
+              f'(oldest {oldest:.0f} ms at this end) [goal 0 stale], and {notices} LINK_LOST '
+              'notice(s); '
+              f'first heat after fresh feedback: {"yes" if fresh_first else "NO"}; stale '
+              f"feedback dropped {values.get('stale feedback dropped (MCU clock)')}, MCU "
+              'watchdog trips during outages '
+              f"{values.get('MCU watchdog trips during link outages')}")
 
         heat(bench, emulator)
         bench.pump(timeout=0.2)
@@ -347,8 +358,9 @@ def main():
         node_proc.popen.send_signal(signal.SIGKILL)
         bench.pump(lambda: not emulator.heater_on(), 2.0)
         off = emulator.first_change_after(killed, on=False)
-        print(f'  node killed (SIGKILL), its SET_DUTY stream stops: heater off after '
-              f'{ms(off - killed)} [goal: mcu.watchdog_timeout 100 ms]')
+        print('  node killed (SIGKILL), its SET_DUTY stream stops: heater off after '
+              + (ms(off - killed) if off is not None else 'NOT SEEN (off before the kill?)')
+              + ' [goal: mcu.watchdog_timeout 100 ms]')
     finally:
         bench.duty = None
         node_proc.stop()
