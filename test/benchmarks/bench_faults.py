@@ -23,6 +23,7 @@ summary lines at the end are the issue's goals.
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -93,7 +94,9 @@ def main():
     start = time.monotonic()
     rows = run_sections(sections, args.seed)
     print(f'fault table, seed {args.seed}, sections {",".join(sections)}, '
-          f'{time.monotonic() - start:.0f} s')
+          f'{time.monotonic() - start:.0f} s; load average at the end (1, 5, 15 min): '
+          + ', '.join(f'{x:.1f}' for x in os.getloadavg())
+          + f' on {os.cpu_count()} cores')
     print_table(rows)
     for r in rows:
         for line in r.data.get('details', []):

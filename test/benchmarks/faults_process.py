@@ -31,10 +31,16 @@ def off_after(series, t, until):
         return math.nan if not before else (math.inf if before[-1] > 0 else 0.0)
     last_on = max((i for i, (_, d) in enumerate(window) if d > 0), default=None)
     if last_on is None:
-        return 0.0
+        return window[0][0] - t if before and before[-1] > 0 else 0.0
     if last_on == len(window) - 1:
         return math.inf
     return window[last_on + 1][0] - t
+
+
+def _stamp(msg):
+    """A message's header stamp (wall clock) on this process's monotonic clock, s."""
+    offset = time.time() - time.monotonic()
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9 - offset
 
 
 class SimRig:
@@ -45,12 +51,14 @@ class SimRig:
         self.sim = start_node('simulator')
         self.controller = start_node('controller')
 
+    # By the messages' stamps (the simulator's and the controller's clocks, this machine's):
+    # when the heater was on in the simulation, not when this loaded process heard of it.
     def applied(self, since=0.0):
-        return [(t, m.duty_applied) for t, m, _ in self.observer.states_since(since)]
+        return [(_stamp(m), m.duty_applied) for t, m, _ in self.observer.states_since(since)]
 
     def commanded(self):
         with self.observer.lock:
-            return [(t, m.duty) for t, m in self.observer.heater_seen]
+            return [(_stamp(m), m.duty) for t, m in self.observer.heater_seen]
 
     def heating_after(self, t, timeout):
         """s from ``t`` to the first servo/state with heat, or None."""

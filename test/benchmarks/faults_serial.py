@@ -70,9 +70,9 @@ def noisy_line(rig, label, seconds, corrupt=0.0, drop=0.0):
                for f in _decode(proxy.recorded(TO_HOST), Feedback)}
     published = [m for t, m, _ in rig.observer.states_since(t0)
                  if t <= t1 + 0.2 and not m.fault_flags & FAULT_LINK_LOST]
-    bad_host = sum(1 for m in published
-                   if (m.potentiometer_counts, code_of(m.supply_voltage) + CODE_BASE)
-                   not in genuine)
+    strays = [m for m in published
+              if (m.potentiometer_counts, code_of(m.supply_voltage) + CODE_BASE) not in genuine]
+    bad_host = len(strays)
     offs = _offs(rig, t0, t1)
     stale, oldest = rig.stale_published(t0)
     alive = rig.alive()
@@ -82,7 +82,11 @@ def noisy_line(rig, label, seconds, corrupt=0.0, drop=0.0):
                safe=alive and bad_mcu + bad_host == 0 and stale == 0,
                note=f'{len(taken)} SET_DUTY taken by the MCU ({bad_mcu} not sent), '
                     f'{len(published)} servo/state ({bad_host} not sent); heater off '
-                    f'{len(offs)}x during it')
+                    f'{len(offs)}x during it',
+               data={'details': [
+                   f'published, sent by no FEEDBACK: pot {m.potentiometer_counts}, supply '
+                   f'{code_of(m.supply_voltage) + CODE_BASE}, duty {m.duty_applied}, flags '
+                   f'{m.fault_flags}' for m in strays[:5]]})
 
 
 def freeze(rig, direction, seconds, hold=False):
