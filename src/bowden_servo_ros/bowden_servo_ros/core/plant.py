@@ -78,11 +78,11 @@ _TRBDF2_C0 = (1.0 - _TRBDF2_GAMMA) ** 2 / (_TRBDF2_GAMMA * (2.0 - _TRBDF2_GAMMA)
 PLANT_BOUNDS = {
     'wire_diameter': (25e-6, 1e-3, 'SMA actuator wire, 0.025 to 1 mm (0.25 mm [paper])'),
     'wire_length': (0.01, 2.0, 'a Bowden tube of 1 cm to 2 m (200 mm [paper])'),
-    'wire_density': (5000.0, 8000.0, 'NiTi, 6450 kg/m^3 [datasheet], within 25 %'),
-    'wire_specific_heat': (300.0, 1500.0, 'NiTi, 837 J/(kg K) [datasheet], within 2x'),
+    'wire_density': (3000.0, 10000.0, 'NiTi, 6450 kg/m^3 [datasheet], within 50 %'),
+    'wire_specific_heat': (400.0, 1700.0, 'NiTi, 837 J/(kg K) [datasheet], within 2x'),
     'latent_heat': (0.0, 50e3, 'NiTi, 12 to 24.2 J/g [datasheet] [lit], within 2x; 0: none'),
-    'resistivity_martensite': (40e-8, 200e-8, 'NiTi, 80 uohm cm [datasheet], within 2x'),
-    'resistivity_austenite': (40e-8, 200e-8, 'NiTi, 100 uohm cm [datasheet], within 2x'),
+    'resistivity_martensite': (40e-8, 160e-8, 'NiTi, 80 uohm cm [datasheet], within 2x'),
+    'resistivity_austenite': (50e-8, 200e-8, 'NiTi, 100 uohm cm [datasheet], within 2x'),
     'youngs_modulus_martensite': (10e9, 100e9, 'NiTi martensite, 28-40 GPa [lit]'),
     'youngs_modulus_austenite': (20e9, 150e9, 'NiTi austenite, 75-83 GPa [lit]'),
     'recoverable_strain': (1e-3, 0.08, 'NiTi recovers up to about 8 %; 4 % reliable [paper]'),
@@ -102,7 +102,8 @@ PLANT_BOUNDS = {
                             "firmware's ATmega328P, -40 to 85 degC)"),
     'supply_voltage': (0.0, 28.488, "what the MCU can measure: the 47k/10k divider's full "
                        'scale, 28488 mV (firmware/PROTOCOL.md)'),
-    'effective_mass': (1e-4, 1.0, 'at the wire end: 0.1 g to 1 kg (9.2 g servo [paper])'),
+    'effective_mass': (1e-7, 1.0, 'at the wire end, up to 1 kg (9.2 g servo [paper]); down to '
+                       '0.1 mg, where the mechanics is stiff and must stay stable'),
     'damping': (0.01, 1e4, 'N s/m at the wire end, a factor 500 around the 20 N s/m calibrated'),
     'antagonist_preload': (0.0, 20.0, 'a band pulls (>= 0); 20 N is 2.4x the force of this '
                            'wire at its safe stress'),
