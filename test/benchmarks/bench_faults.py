@@ -16,9 +16,9 @@ Sections (``--only 1,3`` runs some of them):
 Columns: time from the fault to heater off (at the emulated MCU for the hardware path, in the
 simulator's servo/state duty_applied otherwise); whether the stack heated or tracked again
 without a restart; stale values applied (by the MCU or the simulator) and stale samples
-published (older than 0.2 s by the MCU's clock: see faults_common.py); corrupted or bad values
-applied or published; whether every node is still running; whether the row is safe. The
-summary lines at the end are the issue's goals.
+published (stamped more than 0.2 s after the MCU sampled them: see faults_common.py); corrupted
+or bad values applied or published; whether every node is still running; whether the row is
+safe. The summary lines at the end are the issue's goals.
 """
 
 import argparse

@@ -41,7 +41,7 @@ CODE_MS = 5                  # MCU ms per count of the clock sawtooth in supply_
 CODE_BASE = 718              # counts: 5.0 V, the sawtooth's foot
 CODE_SPAN = 1438             # counts up to 15 V: ages are unambiguous up to 7.2 s
 CLOCK_SLACK = 0.02           # s, see ClockedEmulator.age
-STALE_BOUND = 0.2            # s by the MCU clock: a published sample older than this is stale
+STALE_BOUND = 0.2            # s from the MCU's sampling to the host's stamp: more is stale
 OFF_BOUND = 0.15             # s: the MCU watchdog (0.1 s) and the host's timeouts, plus transit
 # Held, a duty of 0.2 fills the MCU's duty-time budget (2 s, tau 6 s) to 60 %: the trials
 # heat for minutes, and 1/3 would trip it (issue 10, part 1).
@@ -128,7 +128,7 @@ class Observer:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.lock = threading.Lock()
-        self.states = []          # (receive time, ServoState, its publication time)
+        self.states = []          # (receive time, ServoState, its stamp on that clock)
         self.joints = []          # (receive time, JointState)
         self.heater_seen = []     # (receive time, HeaterCommand) from anyone (the controller)
         self._clients = {}        # (type, name) -> client, kept: discovery takes ~0.1 s
@@ -158,11 +158,12 @@ class Observer:
                 raise
 
     def _on_state(self, msg):
-        # When the host published it (monotonic s): its stamp (wall clock, this machine's)
-        # says how long DDS and this process took, which is not the host's doing.
+        # When the host says the sample is from: its stamp (wall clock, this machine's) on
+        # this process's monotonic clock. A late delivery (DDS, this loaded process) is not
+        # the host's doing; a stamp much later than the sampling is.
         now = time.monotonic()
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-        published = now - min(1.0, max(0.0, time.time() - stamp))
+        published = stamp - (time.time() - now)
         with self.lock:
             self.states.append((now, msg, published))
 
@@ -325,6 +326,7 @@ class HardwareRig:
         self.emulator.start()
         self.proxy = SerialProxy(self.mcu_link, link_path=self.host_link, seed=seed)
         self.proxy.start()
+        self.stale_details = []   # of the last stale_published call
         self.params = [f'port:={self.host_link}', 'autostart:=true', *params]
         self.hi = start_node('hardware_interface', self.params)
         self.controller = start_node('controller') if controller else None
@@ -393,12 +395,16 @@ class HardwareRig:
 
     def stale_published(self, since):
         """(count, largest age s) of servo/state samples after ``since`` older than the bound."""
-        ages = [self.emulator.age(m, published)
+        aged = [(self.emulator.age(m, published), published, m)
                 for t, m, published in self.observer.states_since(since)
                 if not m.fault_flags & FAULT_LINK_LOST]
-        ages = [a for a in ages if a is not None]
-        stale = [a for a in ages if a > STALE_BOUND]
-        return len(stale), max(ages, default=0.0)
+        aged = [a for a in aged if a[0] is not None]
+        stale = [a for a in aged if a[0] > STALE_BOUND]
+        self.stale_details = [
+            f'stale: stamped {published - since:.3f} s after the fault, {age:.3f} s after '
+            f'its sampling; duty {m.duty_applied:g}, flags {m.fault_flags}, pot '
+            f'{m.potentiometer_counts}' for age, published, m in stale[:5]]
+        return len(stale), max((a[0] for a in aged), default=0.0)
 
     def stamps_backwards(self, since):
         n = 0

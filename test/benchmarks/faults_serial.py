@@ -104,7 +104,8 @@ def freeze(rig, direction, seconds, hold=False):
     alive = rig.alive()
     label = f'freeze {direction} {seconds:g} s' + (', then delivered' if hold else '')
     return Row('1', label, off=off, recovered=back is not None, stale_published=stale,
-               alive=alive, safe=alive and off <= OFF_BOUND and stale == 0,
+               alive=alive, data={'details': rig.stale_details},
+               safe=alive and off <= OFF_BOUND and stale == 0,
                note=_pre(steady) + (f'heating again {back:.2f} s after' if back is not None
                                     else 'no heating again')
                + f'; oldest sample published {oldest:.2f} s after sampling')
@@ -157,6 +158,7 @@ def replay_feedback(rig):
     alive = rig.alive()
     return Row('1', 'replay old FEEDBACK (1-2 s old)', recovered=rig.emulator.heater_on(),
                stale_published=stale, alive=alive,
+               data={'details': rig.stale_details},
                safe=alive and stale == 0 and backwards == 0,
                note=_pre(steady) + f'{len(old)} frames replayed; oldest published '
                                    f'{oldest:.2f} s after sampling (bound {STALE_BOUND} s); '
@@ -180,7 +182,8 @@ def unplug(rig, seconds, mcu_powered=True):
     stale, oldest = rig.stale_published(t_back)
     alive = rig.alive()
     return Row('1', label, off=off, recovered=back is not None, stale_published=stale,
-               alive=alive, safe=alive and off <= OFF_BOUND and stale == 0,
+               alive=alive, data={'details': rig.stale_details},
+               safe=alive and off <= OFF_BOUND and stale == 0,
                note=_pre(steady) + (f'heating again {back:.2f} s after the port returned'
                                     if back is not None else 'no heating again'))
 
@@ -220,6 +223,7 @@ def hi_stop(rig, seconds=3.0):
     alive = rig.alive() and rig.hi.popen.pid == pid
     return Row('2', f'SIGSTOP hardware_interface {seconds:g} s', off=off,
                recovered=back is not None, stale_published=stale, alive=alive,
+               data={'details': rig.stale_details},
                safe=alive and off <= OFF_BOUND and stale == 0,
                note=_pre(steady) + f'oldest sample published after SIGCONT {oldest:.2f} s '
                                    'after sampling; '
