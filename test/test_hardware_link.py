@@ -329,9 +329,10 @@ def test_open_streams_calibrated_samples_at_the_feedback_rate(rig):
     time.sleep(1.0)
     health = hardware.health()
     # Every frame arrives; on a loaded machine a few wait too long in the reader's queue and
-    # are dropped as stale (older than feedback_age by the MCU clock).
+    # are dropped as stale (older than feedback_age by the MCU clock), and an emulator thread
+    # that ran late skips a sample as the firmware's loop would.
     arrived = health.feedback_frames - before.feedback_frames   # stale ones included
-    assert arrived == pytest.approx(200.0, abs=12.0)
+    assert arrived == pytest.approx(200.0, rel=0.1)
     assert health.frame_rate > 150.0
     assert health.lost_frames == 0 and health.crc_errors == 0
     s = rig.recorder.samples[-1]

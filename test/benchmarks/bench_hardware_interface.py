@@ -373,8 +373,11 @@ def main():
                           ('1 % of FEEDBACK frames, one byte each', {'corrupt_rate': 0.01})):
         r = corruption(2 * args.seconds, **kwargs)
         h = r['health']
+        intact = r['accepted'] + h.stale_feedback
         print(f'  {label}: {r["accepted"]} of {r["sent"]} FEEDBACK frames delivered '
-              f'({100.0 * r["accepted"] / r["sent"]:.1f} %), corrupted frames accepted: '
+              f'({100.0 * r["accepted"] / r["sent"]:.1f} %), {h.stale_feedback} more arrived '
+              f'intact but older than timeouts.feedback_age (the reader thread was late), '
+              f'intact in all {100.0 * intact / r["sent"]:.1f} %; corrupted frames accepted: '
               f'{r["wrong"]}; CRC errors {h.crc_errors}, framing errors {h.framing_errors}; '
               f'link losses {h.link_losses}, reconnects {h.reconnects}, MCU watchdog trips '
               f'{h.watchdog_trips}')

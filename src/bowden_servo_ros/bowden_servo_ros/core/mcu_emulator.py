@@ -430,6 +430,8 @@ class McuEmulator:
         self.invalid_commands = 0    # refused SET_DUTY: out of range, or not newer
         self.stale_commands = 0      # of which not newer (replayed or reordered)
         self.mcu_ms = 0
+        self.adc_pot = self._pot_counts()
+        self.adc_supply = self._supply_counts()
         self.feedback_period_us = 1_000_000 // self.safety.config.feedback_rate_hz
         self.next_feedback_us = self.feedback_period_us
         self.stats.boots += 1
@@ -462,6 +464,7 @@ class McuEmulator:
                     self.sim_ms += 1
                     scheduled = self._run_schedule(scheduled)
                     self._tick()
+                self._send_due_feedback()
                 self._receive()
                 wait = start + (self.sim_ms + 1) / 1000.0 - self.clock()
                 if wait > 0.0:
@@ -503,19 +506,34 @@ class McuEmulator:
         if self.powered:
             self.mcu_ms = (self.mcu_ms + 1) & _U32
             safety = self.safety
+            # The ADC alternates channels; FEEDBACK reports the latest reading of each, the one
+            # the safety logic saw (main.c: adc_pot, adc_supply).
             phase = self.mcu_ms % ADC_PERIOD_MS
             if phase == 0:
-                safety.pot_sample(self._pot_counts())
+                self.adc_pot = self._pot_counts()
+                safety.pot_sample(self.adc_pot)
             elif phase == ADC_PERIOD_MS // 2:
-                safety.supply_sample(self._supply_counts())   # the ADC alternates channels
+                self.adc_supply = self._supply_counts()
+                safety.supply_sample(self.adc_supply)
             safety.tick(self.mcu_ms)
             duty = safety.output()
-            mcu_us = (self.mcu_ms * 1000) & _U32
-            if ((mcu_us - self.next_feedback_us) & _U32) < 0x80000000:
-                self.next_feedback_us = (self.next_feedback_us + self.feedback_period_us) & _U32
-                if not self.frozen:
-                    self._send_feedback(mcu_us, duty)
         self.plant.step(duty / DUTY_FULL_SCALE, TICK_S)
+
+    def _send_due_feedback(self):
+        """As main.c, once per pass of the loop: at most one FEEDBACK, stamped now.
+
+        A loop that fell behind (here: a thread the OS did not run for a while) skips the
+        samples it missed rather than sending a burst of old ones, as the firmware does.
+        """
+        if not self.powered:
+            return
+        mcu_us = (self.mcu_ms * 1000) & _U32
+        if ((mcu_us - self.next_feedback_us) & _U32) < 0x80000000:
+            self.next_feedback_us = (self.next_feedback_us + self.feedback_period_us) & _U32
+            if ((mcu_us - self.next_feedback_us) & _U32) < 0x80000000:
+                self.next_feedback_us = (mcu_us + self.feedback_period_us) & _U32
+            if not self.frozen:
+                self._send_feedback(mcu_us, self.safety.output())
 
     def _pot_counts(self):
         if self.pot_fault == 'open':
@@ -537,8 +555,8 @@ class McuEmulator:
                   | (StatusFlags.ENABLED if s.enabled else 0)
                   | (StatusFlags.HEATER_ON if duty else 0))
         errors = self.decoder.stats.errors + self.invalid_commands
-        self._send(Feedback, mcu_time_us=mcu_us, pot_counts=self._pot_counts(),
-                   supply_counts=self._supply_counts(), duty_counts=duty, status=int(status),
+        self._send(Feedback, mcu_time_us=mcu_us, pot_counts=self.adc_pot,
+                   supply_counts=self.adc_supply, duty_counts=duty, status=int(status),
                    faults=s.faults, last_duty_seq=self.last_duty_seq,
                    thermal_load=s.thermal_load(), rx_errors=errors & 0xFF)
 
