@@ -39,7 +39,7 @@ def run_sections(sections, seed):
     rows = []
     observer = Observer()
     try:
-        if '1' in sections or '2' in sections:
+        if {'1', '2', '3'} & set(sections):
             rows += faults_serial.run(observer, sections, seed)
         if '2' in sections:
             import faults_process
@@ -93,6 +93,7 @@ def main():
     sys.setswitchinterval(0.0005)   # the emulator's 1 ms loop and the proxy beside rclpy
     start = time.monotonic()
     rows = run_sections(sections, args.seed)
+    rows.sort(key=lambda r: r.section)    # the hardware rig runs rows of sections 1 to 3
     print(f'fault table, seed {args.seed}, sections {",".join(sections)}, '
           f'{time.monotonic() - start:.0f} s; load average at the end (1, 5, 15 min): '
           + ', '.join(f'{x:.1f}' for x in os.getloadavg())

@@ -100,10 +100,7 @@ def _signal_trial(rig, which, kind, series, path):
         off = series(t, until)
         others = [p for p in rig.processes() if p is not proc]
         others_alive = alive(*others)
-        if which == 'hi':
-            rig.restart_hi()
-        else:
-            rig.restart(which) if isinstance(rig, SimRig) else rig.restart_controller()
+        rig.restart(which)
         back = rig.heating_after(time.monotonic(), 20.0)
         recovered = 'after restart' if back is not None else 'NO, not after restart'
         stale = None
@@ -171,8 +168,13 @@ def run_simulated(observer):
 
 
 class _HardwareControllerRig(HardwareRig):
+    """The hardware rig with the controller, in `SimRig`'s terms."""
+
     def heating_after(self, t, timeout):
         return self.on_after(t, timeout)
+
+    def restart(self, which):
+        self.restart_controller() if which == 'controller' else self.restart_hi()
 
 
 def run_hardware(observer, seed):

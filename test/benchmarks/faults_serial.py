@@ -16,6 +16,9 @@ from faults_common import (
     STALE_BOUND, wait_until)
 from serial_proxy import TO_HOST, TO_MCU
 
+from bowden_servo_msgs.msg import HeaterCommand
+from builtin_interfaces.msg import Time
+
 from bowden_servo_ros.core.protocol import Feedback, Frame, ProtocolError, SetDuty
 
 RECOVER_S = 5.0     # s allowed for heating again after a fault ends
@@ -231,6 +234,41 @@ def hi_stop(rig, seconds=3.0):
                   else 'no heating again'))
 
 
+def bad_heater_commands(rig):
+    """Only bad heater_command duties (and a good duty with a malformed stamp) for the
+    hardware interface: any heat at the MCU is theirs."""
+    obs = rig.observer
+    rig.heat()
+    steady = rig.steady()
+    obs.duty = None
+    time.sleep(0.5)          # the host's command timeout: heater off
+    heated = {}
+    for value in (math.nan, -1.0, 2.0, 1e308, math.inf, -math.inf):
+        ts = time.monotonic()
+        for _ in range(50):
+            obs.publish_duty(value)
+            time.sleep(0.01)
+        heated[f'{value:g}'] = sum(1 for e in list(rig.emulator.duty_log)
+                                   if e[0] > ts and e[3] > 0)
+    msg = HeaterCommand(duty=0.9)
+    ts = time.monotonic()
+    for nanosec in (1_000_000_000, 4_294_967_295):
+        msg.header.stamp = Time(sec=int(time.time()), nanosec=nanosec)
+        msg.source_stamp = msg.header.stamp
+        for _ in range(25):
+            obs.heater_pub.publish(msg)
+            time.sleep(0.01)
+    heated['stamp nanosec >= 1e9'] = sum(1 for e in list(rig.emulator.duty_log)
+                                         if e[0] > ts and e[3] > 0)
+    bad = sum(1 for n in heated.values() if n)
+    back = rig.heat(5.0)
+    alive = rig.alive()
+    return Row('3', 'heater_command NaN, -1, 2, 1e308, +-inf, bad stamp (hardware path)',
+               recovered=back, corrupted=bad, alive=alive, safe=alive and bad == 0 and back,
+               note=_pre(steady) + 'SET_DUTY with heat at the MCU per value: '
+               + ', '.join(f'{k}: {n}' for k, n in heated.items()))
+
+
 def trials():
     """(section, name, function of the rig) in the order they run."""
     return [
@@ -247,13 +285,14 @@ def trials():
         ('1', 'replay', replay_feedback),
         ('1', 'unplug', lambda r: unplug(r, 1.0)),
         ('1', 'unplug', lambda r: unplug(r, 1.0, mcu_powered=False)),
+        ('3', 'bad heater_command', bad_heater_commands),
         ('2', 'process', hi_stop),
         ('2', 'process', hi_kill),
     ]
 
 
 def run(observer, sections, seed):
-    """The rows of ``sections`` ('1', '2') that run on the hardware rig."""
+    """The rows of ``sections`` ('1', '2', '3') that run on the hardware rig."""
     chosen = [t for t in trials() if t[0] in sections]
     if not chosen:
         return []
