@@ -195,6 +195,11 @@ def test_recorded_frames_are_replayed_to_the_other_side_as_recorded(rig):
     rig.proxy.replay(TO_HOST, [old_down[7]])
     assert rig.mcu.wait_for(n_up + sum(map(len, old_up[2:5])))[n_up:] == b''.join(old_up[2:5])
     assert rig.host.wait_for(n_down + len(old_down[7]))[n_down:] == old_down[7]
+    # Replayed frames are not recorded again; a new recording starts empty.
+    assert len(rig.proxy.recorded(TO_HOST)) == len(old_down)
+    rig.proxy.record(TO_HOST, False)
+    rig.proxy.record(TO_HOST)
+    assert rig.proxy.recorded(TO_HOST) == []
 
 
 def test_unplug_removes_the_hosts_port_and_replug_brings_a_working_one_back(rig):
