@@ -1,9 +1,12 @@
 """Declaring a node's parameters once, from a table of specs, with descriptors.
 
-Each node lists its parameters as `ParameterSpec` rows. `declare_parameters` declares them all
-with a descriptor (description with the unit, range, read-only) and returns their values;
-`ParameterTable` then validates run-time changes through a function of the node's that builds
-its frozen core config and raises `ParameterError` with the reason when a value is bad.
+Each node lists its parameters as `ParameterSpec` rows. `ParameterTable` declares them all
+with a descriptor (description with the unit, range, read-only), checks the start-up values
+(files, -p) itself so that a refusal is one `ParameterError` line rather than rclpy's
+traceback (an integer given for a double is taken as that double), builds the node's frozen
+core config from them, and validates run-time changes through the same build. Every refusal
+names the ROS parameter the user set, with the user's value (`RefusalNames`), however the core
+config names its fields.
 """
 
 import array
