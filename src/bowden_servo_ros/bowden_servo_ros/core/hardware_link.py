@@ -403,7 +403,8 @@ class HardwareLink:
             link_losses=self._counts['link_losses'], port_failures=self._counts['port_failures'],
             mcu_resets=self._counts['mcu_resets'], watchdog_trips=self._counts['watchdog_trips'],
             outage_watchdog_trips=self._counts['outage_watchdog_trips'],
-            stale_frames=counts['stale_frames'], stale_feedback=counts['stale_feedback'],
+            stale_frames=counts['stale_frames'],
+            stale_feedback=counts['stale_feedback'] + self._counts['stale_feedback'],
             feedback_age=link.feedback_age if link is not None else math.nan,
             command_timeouts=self._counts['command_timeouts'], commands=self._commands,
             command_age=now - t if t is not None else math.inf,
@@ -836,9 +837,16 @@ class HardwareLink:
 
     def _flush(self):
         samples, self._outbox = self._outbox, []
-        if self._on_sample is not None:
-            for sample in samples:
-                self._on_sample(sample)
+        if self._on_sample is None:
+            return
+        for sample in samples:
+            # Judged fresh when it arrived; a host that stalled since (between the read and
+            # here) would hand it over old: look again.
+            if (sample.feedback is not None
+                    and self.clock() - sample.time > self.config.feedback_age):
+                self._counts['stale_feedback'] += 1
+                continue
+            self._on_sample(sample)
 
     def _event(self, level, text):
         if self._on_event is not None:
