@@ -149,11 +149,6 @@ def test_the_generator_refuses_what_is_not_a_namespace_or_a_topic(capsys):
         security_policy.main(['--player-topics', 'joint_command'])
 
 
-def test_the_recorder_records_the_topics_the_contract_names():
-    from bowden_servo_ros.nodes.bag_recorder_node import STACK_TOPICS
-    assert tuple(STACK_TOPICS) == contract.STACK_TOPICS
-
-
 LAUNCH_FILES = sorted((TOP / 'src/bowden_servo_ros/launch').glob('*.launch.xml'))
 
 

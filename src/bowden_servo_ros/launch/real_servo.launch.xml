@@ -5,6 +5,7 @@
        With the emulator instead of hardware: run mcu_emulator with its link option set to /tmp/bowden_servo_tty
        and pass port:=/tmp/bowden_servo_tty. -->
   <arg name="namespace" default="/" description="Namespace of this servo's topics and nodes"/>
+  <arg name="enclave" default="/bowden_servo" description="SROS2 enclave prefix: each node runs in ENCLAVE/NODE (used only with ROS_SECURITY_ENABLE=true); with namespace:=/x give /bowden_servo/x"/>
   <arg name="joint_name" default="servo_joint" description="Joint name in joint_command and joint_states"/>
   <arg name="port" default="/dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00" description="Serial port of the servo's microcontroller"/>
   <arg name="record" default="false" description="Record the run with bag_recorder (opt-in): a bag rosbag2_YYYY_MM_DD-HH_MM_SS in the working directory, or as the recorder file's output says"/>
@@ -14,19 +15,19 @@
   <arg name="recorder_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_recorder.yaml" description="Parameter file of bag_recorder, used with record:=true"/>
   <group>
     <push-ros-namespace namespace="$(var namespace)"/>
-    <node pkg="bowden_servo_ros" exec="hardware_interface" name="hardware_interface" output="screen">
+    <node pkg="bowden_servo_ros" exec="hardware_interface" name="hardware_interface" ros_args="--enclave $(var enclave)/hardware_interface" output="screen">
       <param from="$(var hardware_params)"/>
       <param name="joint_name" value="$(var joint_name)"/>
       <param name="port" value="$(var port)"/>
       <param name="autostart" value="true"/>
       <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>
-    <node pkg="bowden_servo_ros" exec="controller" name="controller" output="screen">
+    <node pkg="bowden_servo_ros" exec="controller" name="controller" ros_args="--enclave $(var enclave)/controller" output="screen">
       <param from="$(var controller_params)"/>
       <param name="joint_name" value="$(var joint_name)"/>
       <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>
-    <node pkg="bowden_servo_ros" exec="bag_recorder" name="bag_recorder" output="screen" if="$(var record)">
+    <node pkg="bowden_servo_ros" exec="bag_recorder" name="bag_recorder" ros_args="--enclave $(var enclave)/bag_recorder" output="screen" if="$(var record)">
       <param from="$(var recorder_params)"/>
       <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>

@@ -5,6 +5,7 @@
        ros2 launch bowden_servo_ros replay.launch.xml bag:=runs/step_test record:=true -->
   <arg name="bag" description="Bag directory or .mcap file to replay"/>
   <arg name="namespace" default="/" description="Namespace of the servo the bag drives"/>
+  <arg name="enclave" default="/bowden_servo" description="SROS2 enclave prefix: each node runs in ENCLAVE/NODE (used only with ROS_SECURITY_ENABLE=true); with namespace:=/x give /bowden_servo/x"/>
   <arg name="joint_name" default="servo_joint" description="Joint name in joint_command and joint_states"/>
   <arg name="record" default="false" description="Record the replayed run (opt-in): a new bag in the working directory"/>
   <arg name="rate" default="1.0" description="Playback rate, 0.1 .. 10"/>
@@ -17,7 +18,7 @@
   <arg name="recorder_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_recorder.yaml" description="Parameter file of bag_recorder, used with record:=true"/>
   <group>
     <push-ros-namespace namespace="$(var namespace)"/>
-    <node pkg="bowden_servo_ros" exec="bag_player" name="bag_player" output="screen">
+    <node pkg="bowden_servo_ros" exec="bag_player" name="bag_player" ros_args="--enclave $(var enclave)/bag_player" output="screen">
       <param from="$(var player_params)"/>
       <param name="bag" value="$(var bag)"/>
       <param name="rate" value="$(var rate)"/>
@@ -25,16 +26,16 @@
       <param name="topics" value="[joint_command]"/>
       <param name="clock" value="$(var clock)"/>
     </node>
-    <node pkg="bowden_servo_ros" exec="simulator" name="simulator" output="screen">
+    <node pkg="bowden_servo_ros" exec="simulator" name="simulator" ros_args="--enclave $(var enclave)/simulator" output="screen">
       <param from="$(var simulator_params)"/>
       <param name="joint_name" value="$(var joint_name)"/>
     </node>
-    <node pkg="bowden_servo_ros" exec="controller" name="controller" output="screen">
+    <node pkg="bowden_servo_ros" exec="controller" name="controller" ros_args="--enclave $(var enclave)/controller" output="screen">
       <param from="$(var controller_params)"/>
       <param name="joint_name" value="$(var joint_name)"/>
       <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>
-    <node pkg="bowden_servo_ros" exec="bag_recorder" name="bag_recorder" output="screen" if="$(var record)">
+    <node pkg="bowden_servo_ros" exec="bag_recorder" name="bag_recorder" ros_args="--enclave $(var enclave)/bag_recorder" output="screen" if="$(var record)">
       <param from="$(var recorder_params)"/>
       <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>

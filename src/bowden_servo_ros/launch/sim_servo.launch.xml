@@ -2,6 +2,7 @@
   <!-- The simulated servo: simulator + controller (+ bag recorder with record:=true), in one namespace.
        ros2 launch bowden_servo_ros sim_servo.launch.xml namespace:=/left joint_name:=left_joint -->
   <arg name="namespace" default="/" description="Namespace of this servo's topics and nodes"/>
+  <arg name="enclave" default="/bowden_servo" description="SROS2 enclave prefix: each node runs in ENCLAVE/NODE (used only with ROS_SECURITY_ENABLE=true); with namespace:=/x give /bowden_servo/x"/>
   <arg name="joint_name" default="servo_joint" description="Joint name in joint_command and joint_states"/>
   <arg name="record" default="false" description="Record the run with bag_recorder (opt-in): a bag rosbag2_YYYY_MM_DD-HH_MM_SS in the working directory, or as the recorder file's output says"/>
   <arg name="use_sim_time" default="false" description="Run the controller and recorder on /clock (set time_scale too)"/>
@@ -11,17 +12,17 @@
   <arg name="recorder_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_recorder.yaml" description="Parameter file of bag_recorder, used with record:=true"/>
   <group>
     <push-ros-namespace namespace="$(var namespace)"/>
-    <node pkg="bowden_servo_ros" exec="simulator" name="simulator" output="screen">
+    <node pkg="bowden_servo_ros" exec="simulator" name="simulator" ros_args="--enclave $(var enclave)/simulator" output="screen">
       <param from="$(var simulator_params)"/>
       <param name="joint_name" value="$(var joint_name)"/>
       <param name="time_scale" value="$(var time_scale)"/>
     </node>
-    <node pkg="bowden_servo_ros" exec="controller" name="controller" output="screen">
+    <node pkg="bowden_servo_ros" exec="controller" name="controller" ros_args="--enclave $(var enclave)/controller" output="screen">
       <param from="$(var controller_params)"/>
       <param name="joint_name" value="$(var joint_name)"/>
       <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>
-    <node pkg="bowden_servo_ros" exec="bag_recorder" name="bag_recorder" output="screen" if="$(var record)">
+    <node pkg="bowden_servo_ros" exec="bag_recorder" name="bag_recorder" ros_args="--enclave $(var enclave)/bag_recorder" output="screen" if="$(var record)">
       <param from="$(var recorder_params)"/>
       <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>

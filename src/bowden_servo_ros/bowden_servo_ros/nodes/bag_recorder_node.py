@@ -35,15 +35,13 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_srvs.srv import Trigger
 
 from bowden_servo_ros.core import bag
+from bowden_servo_ros.core.contract import STACK_TOPICS
 from bowden_servo_ros.core.errors import BagError, ParameterError
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node, running, use_realtime_scheduling
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
 from bowden_servo_ros.ros.spinning import guard_services
 
-# The stack's topics (README, topic contract); relative ones are resolved in the namespace.
-STACK_TOPICS = ('joint_command', 'joint_states', 'servo/heater_command', 'servo/state',
-                'controller/state', 'simulator/truth', '/diagnostics')
 # How often the executor serves services and parameters between messages, s.
 SERVICE_PERIOD = 0.05
 # Shortest time between two takes, s: messages that arrive meanwhile are taken together, so
