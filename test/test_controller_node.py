@@ -251,24 +251,33 @@ def test_a_target_beyond_a_load_stalls_to_heater_off(ros, process):
     """With 40 N mm of load the stroke ends at 39.1 deg: the default limit, 40 deg, is beyond
     it. Without the guard both controllers held full duty for good."""
     stall_timeout = 4.0
+    # In real time (sim time from /clock all the same): at 4x a busy machine starves the loop
+    # into the simulator's command timeout, and the heater cuts out under the guard's feet.
     sim = process([executable('simulator'), '--ros-args', '--params-file',
                    TOP / 'config/simulator.yaml', '-r', f'__ns:={NS}', '-p',
-                   f'time_scale:={TIME_SCALE}', '-p', 'plant.load_torque:=0.04'])
+                   'publish_clock:=true', '-p', 'plant.load_torque:=0.04'])
     ctl = process([executable('controller'), '--ros-args', '--params-file',
                    TOP / 'config/controller.yaml', '-r', f'__ns:={NS}', '-p',
                    'use_sim_time:=true', '-p', 'command_timeout:=0.0', '-p',
                    f'stall_timeout:={stall_timeout}'])
     loop = Loop(ros)
     truth, diagnostics = [], []
-    loop.node.create_subscription(PlantTruth, f'{NS}/simulator/truth', truth.append, 10)
+    loop.node.create_subscription(PlantTruth, f'{NS}/simulator/truth', truth.append, 1000)
     loop.node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
     loop.target = math.radians(40.0)
     assert ros.spin_until(lambda: loop.angle() > math.radians(38.5), 60), ctl.output()
-    arrived = loop.sim_time()   # about where progress ends
-    assert ros.spin_until(lambda: loop.state[-1].mode == ControllerState.MODE_FAULT, 60)
+    # (A FAULT alone could be a feedback timeout on a busy machine: the log says which.)
+    assert ros.spin_until(lambda: any('ERROR' in line and 'stalled' in line
+                                      for line in ctl.lines), 60), ctl.output()
     stalled = loop.sim_time()
-    assert stalled - arrived < stall_timeout + 2.0, (arrived, stalled)
-    assert ctl.wait_for_line(lambda line: 'ERROR' in line and 'stalled' in line, 5)
+    # Progress ends where the loaded stroke does: the angle within 0.1 deg of its highest.
+    stamped = [(m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec, m.position[0])
+               for m in loop.joint if len(m.position) == 1]
+    top = max(a for t, a in stamped if t < stalled)
+    arrived = next(t for t, a in stamped if a > top - math.radians(0.1))
+    # Within the stall time plus a margin (the law's restart on reaching its surface, 1-2 s).
+    assert stall_timeout - 1.0 < stalled - arrived < stall_timeout + 3.0, (arrived, stalled)
+    assert ros.spin_until(lambda: loop.state[-1].mode == ControllerState.MODE_FAULT, 5)
     assert ros.spin_until(lambda: (controller_status(diagnostics) or (0, '', {}))[1]
                           .startswith('stalled'), 20), controller_status(diagnostics)
     level, _, values = controller_status(diagnostics)

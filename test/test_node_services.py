@@ -120,11 +120,9 @@ def test_enable_requests_over_and_over_leave_the_controller_running(ros, process
     assert ctl.stop() == 0, ctl.output()
 
 
-@pytest.mark.xfail(strict=True, reason='rclpy\'s parameter service raises ValueError out of the '
-                   'spin for an unknown ParameterValue type; the fix belongs in the spin loop '
-                   '(ros/spinning.py) or a guarded parameter service, not in the node files')
 @pytest.mark.parametrize('node', ['controller', 'simulator'])
 def test_a_parameter_value_of_no_known_type_does_not_end_the_node(ros, process, node):
+    # rclpy's parameter service raises ValueError for it out of the spin; ros.spinning guards.
     proc = process([executable(node), '--ros-args', '--params-file',
                     TOP / f'config/{node}.yaml', '-r', f'__ns:={NS}'])
     client = Client(ros, ros.node(f'{node}_type_probe'), node)

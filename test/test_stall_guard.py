@@ -15,26 +15,51 @@ PLANT_STEPS = 5    # 1 kHz plant
 TIMEOUT = SupervisorConfig().stall_timeout_s
 
 
+def feed(guard, t0, t1, error, duty, dt=0.1):
+    """Steps every ``dt`` from t0 to t1 (s) at ``error`` (rad) and ``duty`` (fraction)."""
+    stalled = False
+    for k in range(int(round((t1 - t0) / dt)) + 1):
+        stalled = guard.update(t0 + k * dt, 0.5, error, duty)
+    return stalled
+
+
 def test_full_duty_without_progress_stalls_after_the_timeout():
     guard = StallGuard(timeout_s=2.0, progress_rad=0.01)
-    assert not guard.update(0.0, 0.5, 0.30, True)
-    assert not guard.update(1.9, 0.5, 0.295, True)      # 5 mrad: not progress
-    assert guard.update(2.0, 0.5, 0.295, True) and guard.count == 1
-    assert guard.update(2.1, 0.5, 0.0, False), 'latched until re-armed'
+    assert not feed(guard, 0.0, 1.9, 0.30, 1.0)
+    assert not guard.update(1.95, 0.5, 0.295, 1.0)      # 5 mrad: not progress
+    assert guard.update(2.0, 0.5, 0.295, 1.0) and guard.count == 1
+    assert guard.update(2.1, 0.5, 0.0, 0.0), 'latched until re-armed'
     assert 'stalled: full duty for 2 s' in guard.reason()
     guard.rearm()
     assert not guard.stalled
 
 
-def test_progress_or_less_than_full_duty_restarts_the_clock():
+def test_progress_restarts_the_clock():
     guard = StallGuard(timeout_s=2.0, progress_rad=0.01)
-    guard.update(0.0, 0.5, 0.30, True)
-    assert not guard.update(1.5, 0.5, 0.28, True)       # 20 mrad of progress
-    assert not guard.update(3.0, 0.5, 0.28, True)       # 1.5 s since
-    assert not guard.update(3.1, 0.5, 0.28, False)      # the law eased off
-    assert not guard.update(4.0, 0.5, 0.28, True)
-    assert not guard.update(5.9, 0.5, 0.28, True)
-    assert guard.update(6.0, 0.5, 0.28, True)
+    assert not feed(guard, 0.0, 1.5, 0.30, 1.0)
+    assert not guard.update(1.6, 0.5, 0.28, 1.0)        # 20 mrad of progress
+    assert not feed(guard, 1.7, 3.5, 0.28, 1.0)
+    assert feed(guard, 3.6, 3.7, 0.28, 1.0)
+
+
+def test_brief_dips_do_not_hide_a_stall():
+    # A temperature guard cuts the heater now and then; the law restarts on the sag.
+    guard = StallGuard(timeout_s=2.0, progress_rad=0.01)
+    t, stalled = 0.0, False
+    while not stalled and t < 5.0:
+        stalled = feed(guard, t, t + 0.9, 0.30, 1.0) or feed(guard, t + 1.0, t + 1.0, 0.30, 0.3)
+        t += 1.1
+    assert stalled and t < 3.5, t
+
+
+def test_a_law_that_eased_off_on_the_whole_is_no_stall():
+    # Tracking a slow sine: full heat before each bottom, little in between, and no progress
+    # past the smallest error of the stretch.
+    guard = StallGuard(timeout_s=2.0, progress_rad=0.01)
+    for cycle in range(20):
+        t = cycle * 1.0
+        assert not feed(guard, t, t + 0.3, 0.02, 1.0)
+        assert not feed(guard, t + 0.4, t + 0.9, 0.03, 0.2)
 
 
 class Loop:

@@ -22,7 +22,7 @@ time earlier than the last one seen (a bag replayed in a loop) restarts the supe
 command and feedback are forgotten and an enabled supervisor is ``IDLE``.
 
 Stall guard (`StallGuard`): the node reports each step the law ran (`observe`). Full duty
-(``FULL_DUTY`` of the law's ceiling or more) with the error not shrinking by
+(``FULL_DUTY`` of the law's ceiling or more, in the mean) with the error not shrinking by
 ``stall_progress_rad`` for ``stall_timeout_s`` means the target is out of reach (a load, a low
 supply, a stroke shorter than the model's): the heater would stay at full power for good. The
 guard then backs off to duty 0, not to a hold power: a stall says the model does not describe
@@ -39,7 +39,7 @@ from bowden_servo_ros.core.errors import CommandError, ParameterError
 from bowden_servo_ros.core.plant import PotentiometerParameters
 
 TIMEOUT_ACTIONS = ('relax', 'hold')
-FULL_DUTY = 0.95   # of the law's duty ceiling: at or above it the law is asking for all it has
+FULL_DUTY = 0.9   # of the law's duty ceiling: at or above it the law is asking for all it has
 # What the default potentiometer can read at all, rad (beyond it a reading is not a reading).
 _SENSOR_MIN, _SENSOR_MAX = PotentiometerParameters().angle_range
 
@@ -126,8 +126,13 @@ class Decision:
 class StallGuard:
     """Full duty without progress towards the target for a set time: a stall (see module doc).
 
-    Times in s, errors in rad. `update` once per step the law ran; `stalled` latches until
-    `rearm`. ``count`` counts the stalls.
+    Times in s, errors in rad, duties as fractions of the law's ceiling. A stretch starts at a
+    step at full duty; progress (the error below its smallest of the stretch by
+    ``progress_rad``) starts it afresh. After ``timeout_s`` the stretch is a stall if the mean
+    duty over it was full too: brief dips (a heater cut by a temperature guard, the law
+    restarting its equivalent control as the angle sags and recovers) do not hide a stall, and
+    a law that eased off on the whole (tracking a sine, holding) ends the stretch. `update`
+    once per step the law ran; `stalled` latches until `rearm`; ``count`` counts the stalls.
     """
 
     def __init__(self, timeout_s, progress_rad):
@@ -139,24 +144,43 @@ class StallGuard:
     def rearm(self):
         self.stalled = False
         self.reference = None     # rad: the reference it stalled on
-        self._since = None        # s: start of the full-duty stretch, or of its last progress
-        self._best = math.inf     # rad: the smallest |error| of that stretch
+        self._since = None        # s: start of the stretch
+        self._last = None         # s: the stretch's latest step
+        self._heat = 0.0          # s: duty fraction integrated over the stretch
+        self._best = math.inf     # rad: the smallest |error| of the stretch
 
-    def update(self, time_s, reference_rad, error_rad, full_duty):
+    def _start(self, time_s, size):
+        self._since = self._last = time_s
+        self._heat = 0.0
+        self._best = size
+
+    def update(self, time_s, reference_rad, error_rad, duty_fraction):
         """Fold in one step; True once stalled (send duty 0)."""
         if self.stalled:
             return True
         size = abs(error_rad)
-        if not full_duty or not math.isfinite(size):
+        full = duty_fraction >= FULL_DUTY
+        if not math.isfinite(size) or (self._since is not None and time_s < self._last):
             self._since = None
             return False
-        if self._since is None or size < self._best - self.progress_rad or time_s < self._since:
-            self._since, self._best = time_s, size
+        if self._since is None or size < self._best - self.progress_rad:
+            if full:
+                self._start(time_s, size)
+            else:
+                self._since = None
             return False
-        if time_s - self._since >= self.timeout_s:
-            self.stalled = True
-            self.reference = reference_rad
-            self.count += 1
+        self._heat += min(1.0, max(0.0, duty_fraction)) * (time_s - self._last)
+        self._last = time_s
+        elapsed = time_s - self._since
+        if elapsed >= self.timeout_s:
+            if self._heat >= FULL_DUTY * elapsed:
+                self.stalled = True
+                self.reference = reference_rad
+                self.count += 1
+            elif full:
+                self._start(time_s, size)
+            else:
+                self._since = None
         return self.stalled
 
     def reason(self):
@@ -259,8 +283,7 @@ class Supervisor:
 
     def observe(self, time_s, error_rad, duty, duty_max):
         """Report a step the law ran: its error (rad) and duty; True if it stalls (duty 0)."""
-        return self.stall.update(float(time_s), self._reference, error_rad,
-                                 duty >= FULL_DUTY * duty_max)
+        return self.stall.update(float(time_s), self._reference, error_rad, duty / duty_max)
 
     def feedback(self, time_s):
         """Note that a position measurement arrived at ``time_s``."""
