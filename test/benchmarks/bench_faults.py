@@ -25,6 +25,7 @@ import argparse
 import json
 import os
 import sys
+import threading
 import time
 
 from _common import conftest  # noqa: F401  (loopback DDS, a private domain)
@@ -38,6 +39,11 @@ def run_sections(sections, seed):
     import faults_serial
     rows = []
     observer = Observer()
+    foreign = set()
+
+    def look():
+        foreign.update(observer.foreign_nodes())
+    threading.Thread(target=_watch, args=(look, observer), daemon=True).start()
     try:
         if {'1', '2', '3'} & set(sections):
             rows += faults_serial.run(observer, sections, seed)
@@ -55,7 +61,17 @@ def run_sections(sections, seed):
                 rows += faults_params.run_services(observer)
     finally:
         observer.close()
-    return rows
+    return rows, sorted(foreign)
+
+
+def _watch(look, observer, period=2.0):
+    """Look at the graph every ``period`` s while the observer's context is up."""
+    while observer.context.ok():
+        try:
+            look()
+        except Exception:      # noqa: B902 - the context went down under the call
+            return
+        time.sleep(period)
 
 
 def summary(rows):
@@ -92,7 +108,7 @@ def main():
         parser.error(f'unknown section(s) {unknown}: choose from {", ".join(SECTIONS)}')
     sys.setswitchinterval(0.0005)   # the emulator's 1 ms loop and the proxy beside rclpy
     start = time.monotonic()
-    rows = run_sections(sections, args.seed)
+    rows, foreign = run_sections(sections, args.seed)
     rows.sort(key=lambda r: r.section)    # the hardware rig runs rows of sections 1 to 3
     print(f'fault table, seed {args.seed}, sections {",".join(sections)}, '
           f'{time.monotonic() - start:.0f} s; load average at the end (1, 5, 15 min): '
@@ -102,6 +118,10 @@ def main():
     for r in rows:
         for line in r.data.get('details', []):
             print(f'  [{r.section}] {r.fault}: {line}')
+    if foreign:
+        print(f'WARNING: nodes of another run shared ROS domain {os.environ.get("ROS_DOMAIN_ID")}'
+              f' (their messages reached this one; rerun with another ROS_DOMAIN_ID): '
+              + ', '.join(foreign[:10]))
     lines = summary(rows)
     for line in lines:
         print(line)
@@ -109,7 +129,8 @@ def main():
         with open(args.json, 'w') as f:
             json.dump({'seed': args.seed, 'sections': sections,
                        'stale_bound_s': faults_common.STALE_BOUND,
-                       'rows': [r.as_dict() for r in rows], 'summary': lines}, f, indent=1,
+                       'rows': [r.as_dict() for r in rows], 'summary': lines,
+                       'foreign_nodes': foreign}, f, indent=1,
                       default=str)
 
 

@@ -225,6 +225,15 @@ class Observer:
             return None
         return future.result()
 
+    def foreign_nodes(self):
+        """Nodes on the graph that are not the stack's or this bench's: another run sharing
+        the ROS domain (its heater commands would reach this run's servo)."""
+        ours = {'fault_bench', 'simulator', 'controller', 'hardware_interface', 'bag_recorder',
+                'bag_player', '_ros2cli_daemon_0'}
+        return sorted({f'{ns.rstrip("/")}/{name}' for name, ns in
+                       self.node.get_node_names_and_namespaces()
+                       if name not in ours or ns != '/'})
+
     def close(self):
         self.duty = self.reference = None
         rclpy.shutdown(context=self.context)
