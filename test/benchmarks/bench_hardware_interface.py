@@ -32,6 +32,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from bowden_servo_ros.core.hardware_link import HardwareLink, HardwareLinkConfig
 from bowden_servo_ros.core.mcu_emulator import EmulatorFaults
 from bowden_servo_ros.core.protocol import FEEDBACK_COPIES
+from bowden_servo_ros.ros import conversions
 from test_hardware_link import EMULATOR_CALIBRATION, ObservedEmulator   # noqa: I100
 
 
@@ -200,7 +201,8 @@ def stall_trial(bench, emulator, node_proc, seconds=3.0):
     received after the node resumes tells its age by the MCU's clock. Returned: (samples
     received after the resume, how many of them older than STALE_MS, the oldest in ms,
     LINK_LOST notices (they repeat the last position known, flagged, and go to servo/state
-    only), heater off at the MCU after the stop in s, heating again only after fresh feedback).
+    only), messages published before the stop and delivered after it (by their header stamp),
+    heater off at the MCU after the stop in s, heating again only after fresh feedback).
     """
     heat(bench, emulator)
     emulator.call(emulator.stamp_pot)
@@ -209,15 +211,18 @@ def stall_trial(bench, emulator, node_proc, seconds=3.0):
     stopped = time.monotonic()
     os.kill(pid, signal.SIGSTOP)
     bench.pump(timeout=seconds)       # the commands go on, as a controller's would
+    resumed_ns = bench.node.get_clock().now().nanoseconds
     os.kill(pid, signal.SIGCONT)
     resumed = time.monotonic()
     seen = len(bench.states)
-    ages, notices = [], []
+    ages, notices, in_flight = [], [], []
 
     def note():
-        for _, m in bench.states[seen + len(ages) + len(notices):]:
+        for _, m in bench.states[seen + len(ages) + len(notices) + len(in_flight):]:
             if m.fault_flags & ServoState.FAULT_LINK_LOST:
                 notices.append(m)
+            elif conversions.time_to_ns(m.header.stamp) < resumed_ns:
+                in_flight.append(m)   # published before the stop, delivered after it
             else:
                 ages.append(emulator.pot_stamp_age_ms(m.potentiometer_counts))
         return False
@@ -230,8 +235,8 @@ def stall_trial(bench, emulator, node_proc, seconds=3.0):
     ready = emulator.ready_after(resumed)
     fresh_first = on is not None and ready is not None and on > ready
     stale = sum(1 for a in ages if a > STALE_MS)
-    return (len(ages), stale, max(ages) if ages else math.nan, len(notices), off - stopped,
-            fresh_first)
+    return (len(ages), stale, max(ages) if ages else math.nan, len(notices), len(in_flight),
+            off - stopped, fresh_first)
 
 
 
@@ -339,14 +344,14 @@ def main():
               f"{values.get('link losses (feedback timeouts)')}, port failures "
               f"{values.get('port failures')}, MCU resets {values.get('MCU resets')}")
 
-        received, stale, oldest, notices, off, fresh_first = stall_trial(bench, emulator,
-                                                                          node_proc)
+        received, stale, oldest, notices, in_flight, off, fresh_first = stall_trial(
+            bench, emulator, node_proc)
         values = bench.diagnostic_values()
         print(f'  node stopped 3 s (SIGSTOP), then resumed: heater off at the MCU after '
               f'{ms(off)} [goal: mcu.watchdog_timeout 100 ms]; {received} samples on '
               f'servo/state after the resume, {stale} older than {STALE_MS} ms by the MCU clock '
-              f'(oldest {oldest:.0f} ms at this end) [goal 0 stale], and {notices} LINK_LOST '
-              'notice(s); '
+              f'(oldest {oldest:.0f} ms at this end) [goal 0 stale], {notices} LINK_LOST '
+              f'notice(s), and {in_flight} published before the stop but delivered after it; '
               f'first heat after fresh feedback: {"yes" if fresh_first else "NO"}; stale '
               f"feedback dropped {values.get('stale feedback dropped (MCU clock)')}, MCU "
               'watchdog trips during outages '
