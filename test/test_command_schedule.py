@@ -43,14 +43,15 @@ def test_a_newer_stamped_command_replaces_the_held_ones_from_its_stamp_on():
     s = CommandSchedule()
     for k, position in enumerate([0.1, 0.2, 0.3, 0.4]):
         s.hold((20 + 10 * k) * MS, position, 10 * MS)          # stamps 20, 30, 40, 50 ms
-    assert s.hold(30 * MS, -0.2, 10 * MS)                      # replaces 30, 40, 50
+    assert s.hold(25 * MS, -0.2, 10 * MS)                      # replaces 30, 40, 50
     assert s.replaced == 3
-    assert s.due(25 * MS) == [0.1]      # the one before its stamp still runs until it
+    assert s.due(22 * MS) == [0.1]      # the one before its stamp still runs until it
     assert s.due(100 * MS) == [-0.2]    # then the newer one, and nothing after it
-    # A re-sent copy with the same stamp (servo_demo's first command) is not doubled.
-    s.hold(200 * MS, 0.5, 100 * MS)
-    s.hold(200 * MS, 0.5, 100 * MS)
-    assert s.due(200 * MS) == [0.5]
+    # Copies with one stamp (servo_demo re-sends its first command) come due together, in
+    # the order they came: the last one wins at that tick.
+    for position in (0.5, 0.5, 0.7):
+        s.hold(200 * MS, position, 100 * MS)
+    assert s.due(200 * MS) == [0.5, 0.5, 0.7]
 
 
 def test_a_negative_stamp_is_refused():
@@ -66,7 +67,7 @@ def test_a_full_schedule_drops_the_latest_command_and_counts_it():
         s.hold(30 * MS, 0.9, 10 * MS)
     assert s.dropped == 1 and len(s) == 3
     # An earlier stamp still gets in: it replaces the later ones first.
-    assert s.hold(21 * MS, 0.5, 10 * MS) and len(s) == 2
+    assert s.hold(20 * MS, 0.5, 10 * MS) and len(s) == 2
     assert s.due(100 * MS) == [0.0, 0.5]
 
 

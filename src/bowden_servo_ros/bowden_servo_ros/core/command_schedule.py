@@ -10,8 +10,9 @@ unscheduled (a skewed clock), and take effect at once.
 What a newer command does to the held ones (the replace-from-start rule of
 joint_trajectory_controller, with arrival order as the authority):
 
-* a command held for stamp ``s`` discards every held command stamped at or after ``s``: the
-  new schedule replaces the old one from its start; those before ``s`` still run until ``s``;
+* a command held for stamp ``s`` discards every held command stamped after ``s``: the new
+  schedule replaces the old one from its start; those before ``s`` still run until ``s``, and
+  copies stamped ``s`` itself are kept in the order they came (the last wins at that tick);
 * a command that takes effect at once (unstamped, stamped at or behind the feedback, or beyond
   the horizon) discards every held command: the ones stamped before its arrival have not come
   due only because the feedback lags, the later ones belong to the schedule it replaces, and
@@ -63,7 +64,7 @@ class CommandSchedule:
             self.replaced += len(self._stamps)
             self.clear()
             return False
-        i = bisect.bisect_left(self._stamps, stamp_ns)
+        i = bisect.bisect_right(self._stamps, stamp_ns)
         if i < len(self._stamps):
             self.replaced += len(self._stamps) - i
             del self._stamps[i:], self._positions[i:]
