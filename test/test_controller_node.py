@@ -22,10 +22,10 @@ TIME_SCALE = 4.0   # the simulator publishes /clock; the controller runs on sim 
 MOVE_TIME = 2.4
 
 
-def start_pair(process, *controller_args):
+def start_pair(process, *controller_args, time_scale=TIME_SCALE):
     sim = process([executable('simulator'), '--ros-args', '--params-file',
                    TOP / 'config/simulator.yaml', '-r', f'__ns:={NS}', '-p',
-                   f'time_scale:={TIME_SCALE}'])
+                   f'time_scale:={time_scale}', '-p', 'publish_clock:=true'])
     ctl = process([executable('controller'), '--ros-args', '--params-file',
                    TOP / 'config/controller.yaml', '-r', f'__ns:={NS}', '-p',
                    'use_sim_time:=true', *controller_args])
@@ -190,7 +190,8 @@ def stamped_now(loop, msg, ahead_ns=0):
 def test_absurd_joint_states_are_refused_and_the_servo_keeps_tracking(ros, process):
     """One joint_states at 1e308 used to leave the observers at NaN for good (duty 0, mode
     still TRACKING, no warning). Now it is refused, named for its topic, and counted."""
-    sim, ctl = start_pair(process, '-p', 'command_timeout:=0.0')
+    # In real time: at 4x a busy machine can starve the loop into a feedback timeout.
+    sim, ctl = start_pair(process, '-p', 'command_timeout:=0.0', time_scale=1.0)
     loop = Loop(ros)
     diagnostics = []
     loop.node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
