@@ -44,11 +44,20 @@ def test_a_bad_timeout_is_refused():
 
 def test_a_command_stamped_ahead_takes_effect_at_its_stamp():
     schedule = CommandSchedule()
+    assert schedule.hold(20 * MS, 0.1, feedback_ns=10 * MS)
     assert schedule.hold(30 * MS, 0.2, feedback_ns=10 * MS)
-    assert schedule.hold(20 * MS, 0.1, feedback_ns=10 * MS), 'out of order'
     assert schedule.due(15 * MS) == []
     assert schedule.due(20 * MS) == [0.1], 'at the feedback of its stamp'
     assert schedule.due(35 * MS) == [0.2]
+    assert len(schedule) == 0
+
+
+def test_a_newer_command_stamped_earlier_replaces_the_held_ones_after_it():
+    # The newer command replaces what was held from its own stamp on (README, joint_command).
+    schedule = CommandSchedule()
+    assert schedule.hold(30 * MS, 0.2, feedback_ns=10 * MS)
+    assert schedule.hold(20 * MS, 0.1, feedback_ns=10 * MS)
+    assert schedule.due(35 * MS) == [0.1], 'the older +30 ms command must not override it'
     assert len(schedule) == 0
 
 
