@@ -64,7 +64,10 @@ class Loop:
 
 
 def test_a_joint_command_moves_the_servo_to_the_target(ros, process):
-    sim, ctl = start_pair(process, '-p', 'command_timeout:=1.0')
+    # In real time (still on sim time from /clock): at 4x, 1 ms of graph transport is 4 ms of
+    # plant time, and on a machine with half the speed of the one the design was measured on
+    # the loop's latency alone slowed the move past its bound (old code too).
+    sim, ctl = start_pair(process, '-p', 'command_timeout:=1.0', time_scale=1.0)
     loop = Loop(ros)
     assert loop.state[-1].mode == ControllerState.MODE_IDLE
     assert loop.heater[-1].duty == 0.0, 'no command yet: heater off'
