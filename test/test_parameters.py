@@ -158,3 +158,25 @@ def test_core_field_names_map_to_the_ros_parameters():
         'must be above limits.position_min'
     assert names.translate('above limits.position_min (0.7), not position_max_rad.', values,
                            set()) == 'above limits.position_min (0.7), not limits.position_max.'
+
+
+# Values that would switch a protection off (each was once accepted): node, parameter, value.
+PROTECTION_OFF = [
+    ('simulator', 'safety.command_timeout', 10.0),
+    ('controller', 'feedback_timeout', 10.0),
+    ('hardware_interface', 'mcu.pot_open_below', 0),
+    ('hardware_interface', 'mcu.pot_shorted_above', 4095),
+    ('hardware_interface', 'limits.position_max', 3.2),
+]
+
+
+@pytest.mark.parametrize('node', sorted({c[0] for c in PROTECTION_OFF}))
+def test_a_value_that_switches_a_protection_off_is_refused(node, process, ros, tmp_path):
+    proc = process(command(node, tmp_path=tmp_path))
+    probe = ros.node('param_probe')
+    for _, name, value in (c for c in PROTECTION_OFF if c[0] == node):
+        before = get_parameters(ros, probe, f'{NS}/{node}', [name])[name]
+        result = set_parameters(ros, probe, f'{NS}/{node}', **{name.replace('.', '__'): value})
+        assert not result[0].successful, f'{name}={value} accepted'
+        assert get_parameters(ros, probe, f'{NS}/{node}', [name])[name] == before
+    assert proc.popen.poll() is None, proc.output()

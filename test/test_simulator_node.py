@@ -37,7 +37,7 @@ def start_simulator(process, *ros_args):
 def test_heating_raises_the_angle_and_the_command_timeout_turns_it_off(ros, process):
     # Five times real time: the simulator publishes /clock and its timeout is in sim time.
     sim = start_simulator(process, '-p', 'time_scale:=5.0', '-p',
-                          'safety.command_timeout:=0.5')
+                          'safety.command_timeout:=0.25')
     node = ros.node('heater_driver')
     seen = Recorder(node, '/sim_test')
     pub = node.create_publisher(HeaterCommand, '/sim_test/servo/heater_command', 10)
@@ -51,7 +51,7 @@ def test_heating_raises_the_angle_and_the_command_timeout_turns_it_off(ros, proc
         pub.publish(HeaterCommand(duty=heating['duty']))
         return True
 
-    driver = node.create_timer(0.02, drive)
+    driver = node.create_timer(0.01, drive)   # 0.05 s of sim time: 5 within the timeout
     # Heated: the angle rises by more than 30 degrees, the state reports the applied duty.
     assert ros.spin_until(lambda: seen.joint[-1].position[0] > start + math.radians(30), 60)
     assert seen.state[-1].duty_applied == 0.6

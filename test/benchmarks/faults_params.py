@@ -34,8 +34,8 @@ CALL_S = 3.0      # s a service may take to answer before the node counts as not
 # Values that switch a protection off, though inside today's declared ranges (issue 10).
 LOOSENING = {
     'hardware_interface': {'timeouts.heater_command': [10.0, 1.0],
-                           'mcu.watchdog_timeout': [5.0, 1.0], 'mcu.thermal_budget': [65.535],
-                           'mcu.thermal_tau': [0.1], 'mcu.pot_open_below': [0],
+                           'mcu.watchdog_timeout': [5.0, 1.0], 'mcu.thermal_limit': [200.0, 116.0],
+                           'timeouts.feedback_age': [10.0], 'mcu.pot_open_below': [0],
                            'mcu.pot_shorted_above': [4095], 'limits.position_max': [3.2]},
     'simulator': {'safety.command_timeout': [10.0], 'plant.ambient_temperature': [-300.0, 1e6],
                   'plant.supply_voltage': [1e6], 'plant.load_torque': [1e9]},

@@ -64,8 +64,9 @@ SPECS = [
                   'timeout action applies; 0 = never', 's', 0.0, 3600.0),
     ParameterSpec('command_timeout_action', 'relax', 'On command timeout: relax = duty 0, '
                   'hold = keep the last reference', choices=TIMEOUT_ACTIONS),
+    # Five periods of the slowest feedback rate (10 Hz): longer only delays the safe state.
     ParameterSpec('feedback_timeout', 0.1, 'Age of the last joint_states after which the '
-                  'heater is turned off', 's', 0.001, 10.0),
+                  'heater is turned off', 's', 0.001, 0.5),
     ParameterSpec('start_enabled', True, 'Enabled at start (else wait for ~/enable)',
                   read_only=True),
     ParameterSpec('gains.rate_loop_gain', 1.0, 'Gamma: loop gain of the rate feedback on the '

@@ -51,6 +51,8 @@ from bowden_servo_ros.ros.spinning import spin_ticked
 EMULATOR_CALIBRATION = Calibration.from_potentiometer(PotentiometerParameters())
 LINK = HardwareLinkConfig()
 PORT_EXAMPLE = '/dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00'
+POT_RAIL_MARGIN = 4          # counts between a pot fault threshold and its ADC rail
+POSITION_GUARD_RAD = 1.2     # rad, the widest angle guard (about 69 deg)
 
 SPECS = [
     joint_name_spec(),
@@ -96,14 +98,21 @@ SPECS = [
                   '(firmware/PROTOCOL.md, "Thermal budget"); the firmware ceiling '
                   f'{THERMAL_LIMIT_CEILING:g} K can only be made stricter; read-only while '
                   'active', 'K', 1.0, THERMAL_LIMIT_CEILING),
+    # An open or shorted wiper reads its rail; a threshold at the rail (0, 4095) never trips.
     ParameterSpec('mcu.pot_open_below', LINK.pot_open_below, 'Potentiometer reading below '
-                  'which the MCU latches POT_OPEN', 'counts', 0, ADC_FULL_SCALE),
+                  'which the MCU latches POT_OPEN', 'counts', POT_RAIL_MARGIN,
+                  ADC_FULL_SCALE // 2),
     ParameterSpec('mcu.pot_shorted_above', LINK.pot_shorted_above, 'Potentiometer reading '
-                  'above which the MCU latches POT_SHORTED', 'counts', 0, ADC_FULL_SCALE),
+                  'above which the MCU latches POT_SHORTED', 'counts', ADC_FULL_SCALE // 2 + 1,
+                  ADC_FULL_SCALE - POT_RAIL_MARGIN),
+    # Within POSITION_GUARD_RAD of mid-stroke: past it the rocker is beyond any stop of a
+    # +-45 deg servo [paper], and a guard set there would never hold the heater off.
     ParameterSpec('limits.position_min', LINK.position_min, 'Lowest plausible joint angle; '
-                  'below it diagnostics warn (check the calibration)', 'rad', -3.2, 3.2),
+                  'below it diagnostics warn (check the calibration)', 'rad',
+                  -POSITION_GUARD_RAD, POSITION_GUARD_RAD),
     ParameterSpec('limits.position_max', LINK.position_max, 'Joint angle above which the '
-                  'heater is held off (heating raises the angle)', 'rad', -3.2, 3.2),
+                  'heater is held off (heating raises the angle)', 'rad',
+                  -POSITION_GUARD_RAD, POSITION_GUARD_RAD),
     ParameterSpec('calibration.zero_counts', EMULATOR_CALIBRATION.zero_counts,
                   'Potentiometer reading at joint angle 0 (mid-stroke)', 'counts', 0.0,
                   float(ADC_FULL_SCALE)),

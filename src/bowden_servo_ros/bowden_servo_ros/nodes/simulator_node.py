@@ -57,8 +57,9 @@ SPECS = [
                   'martensite', 'degC', read_only=True),
     ParameterSpec('seed', 0, 'Seed of the potentiometer noise', '', 0, 2 ** 31 - 1,
                   read_only=True),
+    # At most the firmware's compiled watchdog ceiling (firmware/PROTOCOL.md), which it mirrors.
     ParameterSpec('safety.command_timeout', 0.1, 'Heater command age that turns the heater '
-                  'off', 's', 0.001, 10.0),
+                  'off', 's', 0.001, 0.25),
     ParameterSpec('safety.duty_max', 1.0, 'Cap on the applied duty', '1', 0.0, 1.0),
     ParameterSpec('safety.temperature_limit', 130.0, 'Wire temperature that cuts the heater',
                   'degC', 0.0, 200.0),

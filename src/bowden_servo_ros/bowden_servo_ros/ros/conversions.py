@@ -90,11 +90,22 @@ def heater_command_to_ros(stamp_ns, duty, source_stamp_ns=0):
 
 
 def heater_duty_from_ros(msg):
-    """The duty of a HeaterCommand; CommandError unless it is finite and in [0, 1]."""
+    """The duty of a HeaterCommand; CommandError unless it is finite and in [0, 1] and both
+    stamps are times (a malformed message is no command, whatever its duty)."""
+    stamp_to_ns(msg.header.stamp, 'heater command')
+    _check_source_stamp(msg.source_stamp)
     duty = msg.duty
     if not (math.isfinite(duty) and 0.0 <= duty <= 1.0):
         raise CommandError('heater command', f'duty {duty} is not in [0, 1]')
     return duty
+
+
+def _check_source_stamp(stamp):
+    try:
+        stamp_to_ns(stamp, 'heater command')
+    except CommandError as error:
+        raise CommandError('heater command', error.reason.replace('header.stamp',
+                                                                    'source_stamp')) from None
 
 
 def controller_state_to_ros(joint_name, algorithm, stamp_ns, mode, position, output,
