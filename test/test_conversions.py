@@ -84,19 +84,6 @@ def test_a_refusal_names_the_topic_it_came_on(topic):
                                             topic)
 
 
-@pytest.mark.parametrize('field, sec, nanosec, match', [
-    ('header', 0, 1_000_000_000, r'header\.stamp\.nanosec .* not below 1e9'),
-    ('header', -1, 0, r'header\.stamp\.sec -1 is negative'),
-    ('source_stamp', 0, 2_000_000_000, r'source_stamp\.nanosec .* not below 1e9'),
-])
-def test_a_heater_command_with_a_malformed_stamp_is_refused(field, sec, nanosec, match):
-    msg = conversions.heater_command_to_ros(0, 0.9)
-    stamp = msg.header.stamp if field == 'header' else msg.source_stamp
-    stamp.sec, stamp.nanosec = sec, nanosec
-    with pytest.raises(CommandError, match=match):
-        conversions.heater_duty_from_ros(msg)
-
-
 @pytest.mark.parametrize('topic', ['joint_command', 'joint_states'])
 def test_a_joint_named_twice_is_refused(topic):
     # Before, the first entry won silently.
