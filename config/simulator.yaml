@@ -1,7 +1,8 @@
 # Parameters of the `simulator` node: the simulated Bowden-tube SMA servo.
 #   ros2 run bowden_servo_ros simulator --ros-args --params-file config/simulator.yaml
-# Units are SI, angles in rad, temperatures in degC. Sources: shared/reference
-# sma-device-facts.md ([paper] = the seed paper, [datasheet] = Dynalloy Flexinol, [lit]).
+# Units are SI, angles in rad, temperatures in degC. Sources: [paper] = the source paper
+# (Bowden tube NiTi actuators with LPV model and SMC), [datasheet] = Dynalloy Flexinol
+# technical sheet or a PTFE property table, [lit] = published literature.
 /**/simulator:  # any namespace: /simulator, /left/simulator, ...
   ros__parameters:
     joint_name: servo_joint          # shared by every node of one servo
