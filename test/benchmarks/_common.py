@@ -23,3 +23,13 @@ def percentile(values, q):
         return float('nan')
     i = min(len(values) - 1, max(0, int(round(q / 100 * (len(values) - 1)))))
     return values[i]
+
+
+def start_servo():
+    """The simulator and the controller (no command timeout) as processes, shipped parameters."""
+    top = conftest.TOP
+    sim = conftest.Process([conftest.executable('simulator'), '--ros-args', '--params-file',
+                            top / 'config/simulator.yaml'])
+    ctl = conftest.Process([conftest.executable('controller'), '--ros-args', '--params-file',
+                            top / 'config/controller.yaml', '-p', 'command_timeout:=0.0'])
+    return sim, ctl

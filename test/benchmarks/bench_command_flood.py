@@ -18,7 +18,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 import rclpy
 from sensor_msgs.msg import JointState
 
-from _common import conftest, percentile
+from _common import conftest, percentile, start_servo
 from bowden_servo_msgs.msg import ControllerState, HeaterCommand
 from bowden_servo_ros.ros.conversions import time_to_ns
 
@@ -54,11 +54,7 @@ def main():
     parser.add_argument('--count', type=int, default=100_000)
     parser.add_argument('--seconds', type=float, default=10.0)
     args = parser.parse_args()
-    top = conftest.TOP
-    sim = conftest.Process([conftest.executable('simulator'), '--ros-args', '--params-file',
-                            top / 'config/simulator.yaml'])
-    ctl = conftest.Process([conftest.executable('controller'), '--ros-args', '--params-file',
-                            top / 'config/controller.yaml', '-p', 'command_timeout:=0.0'])
+    sim, ctl = start_servo()
     rclpy.init()
     node = rclpy.create_node('bench_flood')
     commands, joint, held, dropped, state = [], [0], [0], [0], []

@@ -15,7 +15,7 @@ import time
 import rclpy
 from sensor_msgs.msg import JointState
 
-from _common import conftest, cpu_seconds, percentile
+from _common import cpu_seconds, percentile, start_servo
 from bowden_servo_msgs.msg import HeaterCommand
 from bowden_servo_ros.ros.conversions import time_to_ns
 
@@ -24,11 +24,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--seconds', type=float, default=30.0)
     args = parser.parse_args()
-    top = conftest.TOP
-    sim = conftest.Process([conftest.executable('simulator'), '--ros-args', '--params-file',
-                            top / 'config/simulator.yaml'])
-    ctl = conftest.Process([conftest.executable('controller'), '--ros-args', '--params-file',
-                            top / 'config/controller.yaml', '-p', 'command_timeout:=0.0'])
+    sim, ctl = start_servo()
     rclpy.init()
     node = rclpy.create_node('bench_graph')
     commands = []
