@@ -22,10 +22,11 @@ TIME_SCALE = 4.0   # the simulator publishes /clock; the controller runs on sim 
 MOVE_TIME = 2.4
 
 
-def start_pair(process, *controller_args, time_scale=TIME_SCALE):
+def start_pair(process, *controller_args, time_scale=TIME_SCALE, lockstep=False):
     sim = process([executable('simulator'), '--ros-args', '--params-file',
                    TOP / 'config/simulator.yaml', '-r', f'__ns:={NS}', '-p',
-                   f'time_scale:={time_scale}', '-p', 'publish_clock:=true'])
+                   f'time_scale:={time_scale}', '-p', 'publish_clock:=true',
+                   '-p', f'lockstep:={str(lockstep).lower()}'])
     ctl = process([executable('controller'), '--ros-args', '--params-file',
                    TOP / 'config/controller.yaml', '-r', f'__ns:={NS}', '-p',
                    'use_sim_time:=true', *controller_args])
@@ -64,10 +65,10 @@ class Loop:
 
 
 def test_a_joint_command_moves_the_servo_to_the_target(ros, process):
-    # In real time (still on sim time from /clock): at 4x, 1 ms of graph transport is 4 ms of
-    # plant time, and on a machine with half the speed of the one the design was measured on
-    # the loop's latency alone slowed the move past its bound (old code too).
-    sim, ctl = start_pair(process, '-p', 'command_timeout:=1.0', time_scale=1.0)
+    # In lockstep on sim time: the plant steps once the controller has answered, so the loop's
+    # latency is the controller's own on any machine. Free-running, the graph transport of a
+    # loaded 2-core CI machine alone slowed the move and left a 0.75 deg limit cycle.
+    sim, ctl = start_pair(process, '-p', 'command_timeout:=1.0', lockstep=True)
     loop = Loop(ros)
     assert loop.state[-1].mode == ControllerState.MODE_IDLE
     assert loop.heater[-1].duty == 0.0, 'no command yet: heater off'

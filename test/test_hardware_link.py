@@ -531,9 +531,13 @@ def test_no_port_fails_open(tmp_path):
 
 
 def test_corrupted_bytes_never_reach_the_samples(rig):
-    emu = rig.start(byte_error_rate=0.01, record=True)
+    emu = rig.start(record=True)
     hardware = rig.link()
     heater = heating(rig, hardware, duty=0.2)
+    # The noise starts once enabled: at 1 % of bytes either way, three tries of SET_ENABLE and
+    # its ACK (about 20 % lost each) all fail about once in a hundred runs, and the samples are
+    # what this test is about.
+    emu.call(lambda: setattr(emu, 'byte_error_rate', 0.01))
     time.sleep(2.0)
     heater.stop()
     samples = [s for s in rig.recorder.samples if s.feedback is not None]

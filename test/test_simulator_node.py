@@ -109,8 +109,11 @@ def test_an_inconsistent_configuration_fails_at_start_with_the_reason(process):
 
 def test_servo_state_reports_the_latency_of_the_command_in_effect(ros, process):
     """command_latency: from the measurement a command answers (source_stamp) to the tick from
-    which the plant runs on it; NaN before any command."""
-    sim = start_simulator(process)
+    which the plant runs on it; NaN before any command.
+
+    In lockstep: the plant waits for the answer to each joint_states, so "answered within the
+    tick" is an event, not a race against a 5 ms tick on a loaded machine."""
+    sim = start_simulator(process, '-p', 'publish_clock:=true', '-p', 'lockstep:=true')
     node = ros.node('latency_probe')
     seen = Recorder(node, '/sim_test')
     pub = node.create_publisher(HeaterCommand, '/sim_test/servo/heater_command', 10)
