@@ -53,7 +53,7 @@
                                      # +45 deg and more heat only strains the wire
     calibration:                     # angle = direction (counts - zero_counts) / counts_per_radian
       # These match the MCU emulator's potentiometer (mid-scale, 340 deg track, 12 bits).
-      # A REAL SERVO MUST BE CALIBRATED (procedure: core/hardware_link.py, Calibration).
+      # A REAL SERVO MUST BE CALIBRATED (procedure: core/link/hardware_link.py, Calibration).
       # counts_per_radian 0 = not calibrated: the node configures but refuses to activate.
       # Live while the node is not active.
       zero_counts: 2048.0            # counts at joint angle 0 (mid-stroke)

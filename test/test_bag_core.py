@@ -20,7 +20,7 @@ from sensor_msgs.msg import JointState
 import yaml
 
 from bowden_servo_msgs.msg import ControllerState, HeaterCommand, PlantTruth, ServoState
-from bowden_servo_ros.core import bag
+from bowden_servo_ros.core.bags import bag
 from bowden_servo_ros.core.errors import BagError, ParameterError
 from conftest import TOP
 
@@ -573,7 +573,7 @@ def test_a_file_size_limit_raises_a_bag_error(tmp_path):
     # SIGXFSZ, so the write fails instead of killing the process).
     code = (
         'import resource, sys\n'
-        'from bowden_servo_ros.core import bag\n'
+        'from bowden_servo_ros.core.bags import bag\n'
         'from bowden_servo_ros.core.errors import BagError\n'
         'resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))\n'
         f'w = bag.BagWriter({str(tmp_path / "bag")!r}, bag.BagWriterConfig(chunk_size=4096,'

@@ -18,7 +18,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ServoState
-from bowden_servo_ros.core import bag
+from bowden_servo_ros.core.bags import bag
 from conftest import executable, Process, RosHarness, TOP, trigger
 from helpers.ros_params import set_parameters
 from test_bag_core import (_Fields, cdr, decode, metadata_counts, READ_MSG, rosbags_read,

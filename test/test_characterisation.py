@@ -2,9 +2,9 @@
 
 import math
 
-from bowden_servo_ros.core import characterisation as ch
+from bowden_servo_ros.core.model import characterisation as ch
 from bowden_servo_ros.core.errors import ParameterError
-from bowden_servo_ros.core.plant import PlantParameters
+from bowden_servo_ros.core.model.plant import PlantParameters
 from bowden_servo_ros.tools import characterise as tool
 import pytest
 

@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-from bowden_servo_ros.core.command_schedule import CAPACITY, CommandSchedule
+from bowden_servo_ros.core.control.command_schedule import CAPACITY, CommandSchedule
 from bowden_servo_ros.core.errors import CommandError
 
 MS = 1_000_000   # ns

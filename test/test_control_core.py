@@ -5,16 +5,16 @@ import random
 
 import pytest
 
-from bowden_servo_ros.core import metrics
-from bowden_servo_ros.core.bangbang import plan_move
-from bowden_servo_ros.core.closed_loop import simulate, step_metrics
-from bowden_servo_ros.core.control import (
+from bowden_servo_ros.core.control import metrics
+from bowden_servo_ros.core.model.bangbang import plan_move
+from bowden_servo_ros.core.control.closed_loop import simulate, step_metrics
+from bowden_servo_ros.core.control.laws import (
     ControllerConfig, ControlOutput, LatencyEstimate, PidController, SlidingModeController,
     make_controller)
 from bowden_servo_ros.core.errors import ParameterError
-from bowden_servo_ros.core.lpv import HoldCurve
-from bowden_servo_ros.core.moves import CommandStream, Move, standard_moves
-from bowden_servo_ros.core.plant import PlantParameters, SmaServoPlant
+from bowden_servo_ros.core.model.lpv import HoldCurve
+from bowden_servo_ros.core.control.moves import CommandStream, Move, standard_moves
+from bowden_servo_ros.core.model.plant import PlantParameters, SmaServoPlant
 
 ALGORITHMS = ('smc', 'pid')
 DT = 0.005
@@ -232,7 +232,7 @@ def test_metrics_on_a_synthetic_trace():
 def test_hold_curve_reversal_times_and_gap_margin():
     """Crossing the gap takes longer passively (top) than at full heat (bottom), from the model."""
     curve = HoldCurve.of(PlantParameters())
-    from bowden_servo_ros.core.plant import COOLING, HEATING
+    from bowden_servo_ros.core.model.plant import COOLING, HEATING
     for degrees in (-20.0, 0.0, 20.0):
         angle = math.radians(degrees)
         cool, heat = curve.reversal_time(angle, HEATING), curve.reversal_time(angle, COOLING)

@@ -5,7 +5,7 @@ BOWDEN_REQUIRE_FIRMWARE_TESTS=1, as CI does, to make a missing tool a failure):
 
 * avr-gcc: build the firmware into a temp dir and check flash / RAM use;
 * gcc: compile bsp_protocol.c and safety.c for the host and drive them through ctypes
-  against core/protocol.py and FirmwareSafety (shared vectors, hypothesis);
+  against core/link/protocol.py and FirmwareSafety (shared vectors, hypothesis);
 * simavr + libsimavr-dev: run the firmware ELF in real time with its UART on a pty and talk
   to it with McuLink, exactly as the hardware_interface node will.
 """
@@ -22,9 +22,9 @@ import struct
 import subprocess
 import time
 
-from bowden_servo_ros.core.mcu_emulator import FirmwareSafety
-from bowden_servo_ros.core.mcu_link import McuLink
-from bowden_servo_ros.core.protocol import (
+from bowden_servo_ros.core.link.mcu_emulator import FirmwareSafety
+from bowden_servo_ros.core.link.mcu_link import McuLink
+from bowden_servo_ros.core.link.protocol import (
     Ack, AckResult, ClearFault, cobs_encode, crc16, FaultFlags, Feedback, Frame, FrameDecoder,
     Hello, HelloAck, McuConfig, ResetCause, SetConfig, SetDuty, SetEnable, StatusFlags,
     THERMAL_LIMIT_CEILING_DK, WATCHDOG_CEILING_MS,

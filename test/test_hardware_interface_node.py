@@ -20,8 +20,8 @@ from sensor_msgs.msg import JointState
 import pytest
 
 from bowden_servo_msgs.msg import HeaterCommand, ServoState
-from bowden_servo_ros.core.mcu_link import McuLink
-from bowden_servo_ros.core.protocol import (
+from bowden_servo_ros.core.link.mcu_link import McuLink
+from bowden_servo_ros.core.link.protocol import (
     FaultFlags, PROTOCOL_VERSION, StatusFlags,
 )
 

@@ -15,12 +15,12 @@ from hypothesis import given, settings, strategies as st
 import pytest
 
 from bowden_servo_ros.core.errors import CommandError, ParameterError
-from bowden_servo_ros.core.calibration import Calibration, NotCalibratedError
-from bowden_servo_ros.core.hardware_link import HardwareLink, HardwareLinkConfig, LinkNotReadyError
-from bowden_servo_ros.core.link_health import LinkState
-from bowden_servo_ros.core.mcu_emulator import McuEmulator
-from bowden_servo_ros.core.plant import PotentiometerParameters
-from bowden_servo_ros.core.protocol import (
+from bowden_servo_ros.core.link.calibration import Calibration, NotCalibratedError
+from bowden_servo_ros.core.link.hardware_link import HardwareLink, HardwareLinkConfig, LinkNotReadyError
+from bowden_servo_ros.core.link.link_health import LinkState
+from bowden_servo_ros.core.link.mcu_emulator import McuEmulator
+from bowden_servo_ros.core.model.plant import PotentiometerParameters
+from bowden_servo_ros.core.link.protocol import (
     FaultFlags, Feedback, Hello, HelloAck, LATCHED_FAULTS, PROTOCOL_VERSION, SetEnable,
     StatusFlags, VersionMismatchError,
 )
@@ -279,7 +279,7 @@ def test_calibration_from_the_stops():
 
 def test_the_emulator_calibration_reads_its_potentiometer():
     pot = PotentiometerParameters(noise_counts=0.0)
-    from bowden_servo_ros.core.plant import Potentiometer
+    from bowden_servo_ros.core.model.plant import Potentiometer
     counts = Potentiometer(pot).read(0.5)
     assert EMULATOR_CALIBRATION.angle(counts) == pytest.approx(0.5, abs=1e-3)
 
@@ -583,7 +583,7 @@ def test_close_turns_the_heater_off_first(rig):
 
 
 def test_diagnostics_assessment(rig):
-    from bowden_servo_ros.core.link_health import assess
+    from bowden_servo_ros.core.link.link_health import assess
     rig.start()
     hardware = rig.link()
     rig.recorder.wait(lambda s: True)

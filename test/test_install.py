@@ -55,8 +55,9 @@ def test_every_command_answers_help():
 
 def test_the_core_imports_with_rclpy_unavailable():
     core = TOP / 'src/bowden_servo_ros/bowden_servo_ros/core'
-    modules = sorted(p.stem for p in core.glob('*.py') if p.stem != '__init__')
-    assert 'plant' in modules
+    modules = sorted('.'.join(p.relative_to(core).with_suffix('').parts)
+                     for p in core.rglob('*.py') if p.stem != '__init__')
+    assert 'model.plant' in modules and 'link.protocol' in modules
     # A meta-path finder that refuses every ROS package makes any ROS import fail.
     code = (
         'import sys\n'

@@ -2,9 +2,9 @@
 
 import pytest
 
-from bowden_servo_ros.core.command_schedule import CommandSchedule
+from bowden_servo_ros.core.control.command_schedule import CommandSchedule
 from bowden_servo_ros.core.errors import ParameterError
-from bowden_servo_ros.core.lockstep import Lockstep
+from bowden_servo_ros.core.control.lockstep import Lockstep
 
 MS = 1_000_000
 

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from bowden_servo_ros.core.lpv import (
+from bowden_servo_ros.core.model.lpv import (
     HoldCurve, design_controller, linearise, lpv_table, relative_degree, snapshot)
-from bowden_servo_ros.core.plant import (
+from bowden_servo_ros.core.model.plant import (
     COOLING, DerivedConstants, HEATING, PlantParameters, SmaServoPlant)
 from bowden_servo_ros.tools import lpv_table as lpv_tool
 

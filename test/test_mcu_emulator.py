@@ -8,12 +8,12 @@ import sys
 import time
 
 from bowden_servo_ros.core.errors import LinkError, ParameterError
-from bowden_servo_ros.core.mcu_emulator import (
+from bowden_servo_ros.core.link.mcu_emulator import (
     EmulatorFaults, FirmwareSafety, McuEmulator, POWER_CEILING_UNITS, POWER_FRACTION_BITS,
     SUPPLY_FULL_SCALE_MV,
 )
-from bowden_servo_ros.core.mcu_link import McuLink
-from bowden_servo_ros.core.protocol import (
+from bowden_servo_ros.core.link.mcu_link import McuLink
+from bowden_servo_ros.core.link.protocol import (
     ADC_FULL_SCALE, AckResult, ClearFault, CommandRefusedError, DUTY_FULL_SCALE, FaultFlags,
     LinkDownError, LinkTimeoutError, McuConfig, ResetCause, SetConfig, SetDuty, StatusFlags,
     THERMAL_LIMIT_CEILING_DK,

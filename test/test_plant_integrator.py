@@ -3,9 +3,9 @@
 import math
 import time
 
-from bowden_servo_ros.core.characterisation import configurations, integrator_error, \
+from bowden_servo_ros.core.model.characterisation import configurations, integrator_error, \
     representative_runs, stroke_angles
-from bowden_servo_ros.core.plant import PlantParameters, SmaServoPlant
+from bowden_servo_ros.core.model.plant import PlantParameters, SmaServoPlant
 import pytest
 
 # Largest errors of the 1 ms step against a 0.1 ms one (measured: see bench_plant.py).

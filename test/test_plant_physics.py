@@ -1,9 +1,9 @@
-"""Physical invariants of the plant model (core/plant.py), for the tube and the bare wire."""
+"""Physical invariants of the plant model (core/model/plant.py), for the tube and the bare wire."""
 
 import math
 
 from bowden_servo_ros.core.errors import CommandError
-from bowden_servo_ros.core.plant import COOLING, DerivedConstants, HEATING, PhaseKinetics, \
+from bowden_servo_ros.core.model.plant import COOLING, DerivedConstants, HEATING, PhaseKinetics, \
     plant_derivatives, PlantParameters, SmaServoPlant, wire_resistance
 from hypothesis import given, HealthCheck, settings, strategies as st
 import pytest
@@ -273,7 +273,7 @@ def test_states_stay_within_physical_bounds(has_tube, voltage, dt, program):
 def test_the_reachable_stroke_of_the_shipped_device():
     """Rest (fully martensite, heater off) -48.3 deg, fully austenite +43.9 deg: a +45 deg
     reference is never reached. A load torque shifts both ends down."""
-    from bowden_servo_ros.core.plant import reachable_stroke
+    from bowden_servo_ros.core.model.plant import reachable_stroke
     low, high = reachable_stroke(PlantParameters())
     assert math.degrees(low) == pytest.approx(-48.28, abs=0.01)
     assert math.degrees(high) == pytest.approx(43.87, abs=0.01)
@@ -301,7 +301,7 @@ def test_values_outside_the_physical_range_are_refused_with_the_reason(name, val
 
 
 def test_the_load_is_bounded_by_the_wire_at_its_safe_stress():
-    from bowden_servo_ros.core.plant import SAFE_STRESS, safe_load_torque
+    from bowden_servo_ros.core.model.plant import SAFE_STRESS, safe_load_torque
     p = PlantParameters()
     # 172 MPa on 0.0491 mm^2 is 8.44 N, on the model's 5.09 mm arm 43 N mm; at the paper's
     # 180 MPa 45 N mm (the paper's 49 N mm implies a 5.5 mm arm [derived]).
@@ -316,6 +316,6 @@ def test_the_load_is_bounded_by_the_wire_at_its_safe_stress():
                                      {'gain_error': 0.9}, {'noise_counts': 1e9}])
 def test_potentiometer_values_outside_its_range_are_refused(changes):
     from bowden_servo_ros.core.errors import ParameterError
-    from bowden_servo_ros.core.plant import PotentiometerParameters
+    from bowden_servo_ros.core.model.plant import PotentiometerParameters
     with pytest.raises(ParameterError):
         PotentiometerParameters(**changes)

@@ -1,4 +1,4 @@
-"""Tests of the serial codec (core/protocol.py): no port needed."""
+"""Tests of the serial codec (core/link/protocol.py): no port needed."""
 
 import json
 import math
@@ -9,8 +9,8 @@ import subprocess
 import sys
 
 from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError, ProtocolError
-from bowden_servo_ros.core.mcu_link import FeedbackClock, McuLink
-from bowden_servo_ros.core.protocol import (
+from bowden_servo_ros.core.link.mcu_link import FeedbackClock, McuLink
+from bowden_servo_ros.core.link.protocol import (
     Ack, AckResult, BAUD_RATE, ClearFault, cobs_decode, cobs_encode, CommandRefusedError,
     CONFIG_LIMITS, config_problem, crc16, CrcError, decode_payload, DEFAULT_CONFIG,
     DUTY_FULL_SCALE, FaultFlags, Feedback, FEEDBACK_COPIES, FEEDBACK_RATE_MAX_HZ, Frame,
@@ -473,7 +473,7 @@ def test_link_down_is_a_link_error():
 
 def test_core_imports_without_rclpy():
     code = ('import sys; sys.modules["rclpy"] = None; '
-            'import bowden_servo_ros.core.protocol, bowden_servo_ros.core.mcu_emulator, '
+            'import bowden_servo_ros.core.link.protocol, bowden_servo_ros.core.link.mcu_emulator, '
             'bowden_servo_ros.tools.mcu_emulator')
     subprocess.run([sys.executable, '-c', code], check=True, cwd=REPO,
                    env={'PYTHONPATH': str(REPO / 'src' / 'bowden_servo_ros')})

@@ -6,7 +6,7 @@ from hypothesis import given, settings, strategies as st
 import pytest
 
 from bowden_servo_ros.core.errors import ParameterError
-from bowden_servo_ros.core.safety import (FAULT_DUTY_CAPPED, FAULT_OVER_TEMPERATURE,
+from bowden_servo_ros.core.control.safety import (FAULT_DUTY_CAPPED, FAULT_OVER_TEMPERATURE,
                                           FAULT_WATCHDOG_TRIPPED, HeaterGuard,
                                           HeaterSafetyConfig)
 

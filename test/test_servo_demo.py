@@ -121,9 +121,9 @@ def test_the_main_job_on_the_emulator_reports_the_heating_energy(tmp_path):
 
 def test_the_estimated_heating_power_is_duty_times_v_squared_over_r():
     from bowden_servo_msgs.msg import ServoState
-    from bowden_servo_ros.core import metrics
-    from bowden_servo_ros.core.lpv import HoldCurve
-    from bowden_servo_ros.core.plant import PlantParameters
+    from bowden_servo_ros.core.control import metrics
+    from bowden_servo_ros.core.model.lpv import HoldCurve
+    from bowden_servo_ros.core.model.plant import PlantParameters
     from bowden_servo_ros.tools.analysis import estimated_power
     assert metrics.heater_power(0.5, 10.0, 4.0) == 12.5
     states = [ServoState(duty_applied=d, supply_voltage=10.0, position=a)

@@ -4,11 +4,11 @@ import math
 
 import pytest
 
-from bowden_servo_ros.core.control import ControllerConfig, make_controller
-from bowden_servo_ros.core.moves import standard_moves
-from bowden_servo_ros.core.plant import (
+from bowden_servo_ros.core.control.laws import ControllerConfig, make_controller
+from bowden_servo_ros.core.control.moves import standard_moves
+from bowden_servo_ros.core.model.plant import (
     PlantParameters, Potentiometer, PotentiometerParameters, SmaServoPlant, reachable_stroke)
-from bowden_servo_ros.core.supervisor import Mode, StallGuard, Supervisor, SupervisorConfig
+from bowden_servo_ros.core.control.supervisor import Mode, StallGuard, Supervisor, SupervisorConfig
 
 RATE = 200.0       # Hz, control
 PLANT_STEPS = 5    # 1 kHz plant

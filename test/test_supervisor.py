@@ -5,7 +5,7 @@ import math
 import pytest
 
 from bowden_servo_ros.core.errors import CommandError, ParameterError
-from bowden_servo_ros.core.supervisor import Mode, Supervisor, SupervisorConfig
+from bowden_servo_ros.core.control.supervisor import Mode, Supervisor, SupervisorConfig
 
 
 def running(sup, t):
@@ -134,7 +134,7 @@ def test_bad_configuration_is_refused(changes):
 
 
 def test_defaults_lie_inside_the_reachable_stroke():
-    from bowden_servo_ros.core.plant import PlantParameters, reachable_stroke
+    from bowden_servo_ros.core.model.plant import PlantParameters, reachable_stroke
     low, high = reachable_stroke(PlantParameters())
     c = SupervisorConfig()
     assert low < c.position_min_rad < c.position_max_rad < high

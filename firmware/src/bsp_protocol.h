@@ -2,7 +2,7 @@
  * Bowden servo protocol (firmware/PROTOCOL.md), version 3: framing, CRC and message layouts.
  *
  * Portable C99 with no AVR headers, so the host test suite compiles this same file with gcc
- * and checks it byte for byte against the Python codec (core/protocol.py).
+ * and checks it byte for byte against the Python codec (core/link/protocol.py).
  * A frame on the wire is COBS(opcode u8 | seq u16 | body | crc16 u16) followed by 0x00;
  * integers are little-endian and the CRC is CRC-16/CCITT-FALSE over opcode, seq and body.
  */

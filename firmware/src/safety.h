@@ -2,7 +2,7 @@
  * Heater safety that does not depend on the host (firmware/README.md, "Safety").
  *
  * Portable C99: the AVR firmware calls it from its main loop, the host tests compile it with
- * gcc and drive it against its Python mirror (core/mcu_emulator.py: FirmwareSafety), so the
+ * gcc and drive it against its Python mirror (core/link/mcu_emulator.py: FirmwareSafety), so the
  * two must stay identical. Time is a free-running millisecond counter (wraps at 2^32). The
  * ceilings that no SET_CONFIG can raise, and the device facts behind them, are in device.h.
  */

@@ -45,7 +45,7 @@ def bench_writers(n=100_000):
     from rosbags.rosbag2 import Writer as RosbagsWriter
     from rosbags.typesys import get_types_from_msg, get_typestore, Stores
     from test_bag_core import _Fields, cdr, READ_MSG, type_name
-    from bowden_servo_ros.core import bag
+    from bowden_servo_ros.core.bags import bag
 
     messages = stack_messages(n)
     data = [cdr(m) for _, m in messages]
@@ -141,7 +141,7 @@ def run_publisher(seconds):
 
 
 def bench_recorder(seconds):
-    from bowden_servo_ros.core import bag
+    from bowden_servo_ros.core.bags import bag
     top = pathlib.Path(tempfile.mkdtemp(prefix='bench_recorder_'))
     try:
         rec = conftest.Process([conftest.executable('bag_recorder'), '--ros-args',
@@ -226,7 +226,7 @@ def make_bag(path, topics, rate, seconds):
     """A bag of JointState messages: ``topics`` topics at ``rate`` Hz, stamped in order."""
     from test_bag_core import cdr
     from sensor_msgs.msg import JointState
-    from bowden_servo_ros.core import bag
+    from bowden_servo_ros.core.bags import bag
     writer = bag.BagWriter(path)
     ids = [writer.add_topic(bag.TopicInfo(f'/play/t{k}', 'sensor_msgs/msg/JointState',
                                           (bag.QosProfile(),)))

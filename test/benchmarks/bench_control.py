@@ -20,11 +20,11 @@ import time
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1] / 'src/bowden_servo_ros'))
 
-from bowden_servo_ros.core import metrics  # noqa: E402
-from bowden_servo_ros.core.closed_loop import simulate, step_metrics  # noqa: E402
-from bowden_servo_ros.core.control import ControllerConfig, make_controller  # noqa: E402
-from bowden_servo_ros.core.moves import Move, sine_move, standard_moves  # noqa: E402
-from bowden_servo_ros.core.plant import PlantParameters  # noqa: E402
+from bowden_servo_ros.core.control import metrics  # noqa: E402
+from bowden_servo_ros.core.control.closed_loop import simulate, step_metrics  # noqa: E402
+from bowden_servo_ros.core.control.laws import ControllerConfig, make_controller  # noqa: E402
+from bowden_servo_ros.core.control.moves import Move, sine_move, standard_moves  # noqa: E402
+from bowden_servo_ros.core.model.plant import PlantParameters  # noqa: E402
 
 RATED_TORQUE = 49e-3          # N m, the paper's output torque with no antagonist
 OPEN_LOOP_PAPER = 0.10        # Hz, the paper's open-loop 70 % figure for the tube
@@ -160,7 +160,7 @@ def bandwidth(cfg, name, seed, iterations):
 def open_loop_figure():
     """The model's own open-loop 70 % frequency (characterisation module), else the paper's."""
     try:
-        from bowden_servo_ros.core.characterisation import tracking_frequency
+        from bowden_servo_ros.core.model.characterisation import tracking_frequency
         return tracking_frequency(PlantParameters(), iterations=4).frequency, 'model'
     except Exception as error:  # another engineer's module: do not let it stop the bench
         return OPEN_LOOP_PAPER, f'paper ({type(error).__name__})'

@@ -29,9 +29,9 @@ from lifecycle_msgs.srv import ChangeState
 from bowden_servo_msgs.msg import HeaterCommand, ServoState
 from diagnostic_msgs.msg import DiagnosticArray
 
-from bowden_servo_ros.core.hardware_link import HardwareLink, HardwareLinkConfig
-from bowden_servo_ros.core.mcu_emulator import EmulatorFaults
-from bowden_servo_ros.core.protocol import FEEDBACK_COPIES
+from bowden_servo_ros.core.link.hardware_link import HardwareLink, HardwareLinkConfig
+from bowden_servo_ros.core.link.mcu_emulator import EmulatorFaults
+from bowden_servo_ros.core.link.protocol import FEEDBACK_COPIES
 from bowden_servo_ros.ros import conversions
 from test_hardware_link import EMULATOR_CALIBRATION, ObservedEmulator   # noqa: I100
 

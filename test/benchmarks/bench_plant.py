@@ -12,9 +12,9 @@ import math
 import sys
 import time
 
-from bowden_servo_ros.core.characterisation import configurations, integrator_error, \
+from bowden_servo_ros.core.model.characterisation import configurations, integrator_error, \
     representative_runs
-from bowden_servo_ros.core.plant import SmaServoPlant
+from bowden_servo_ros.core.model.plant import SmaServoPlant
 
 BUDGET = 0.5  # s of wall time for 60 s of device time on one core
 

@@ -7,7 +7,7 @@ applies and the supply it measures, P = d V^2 / R_M, and sheds it with the devic
 constant; it cuts the heater once the stored heat reaches C x 115 K. Its twin
 `FirmwareSafety` (the same integer arithmetic as firmware/src/safety.c) integrates here, one
 1 ms tick at a time, the duty that the controller benchmark's moves apply
-(core.moves.standard_moves run closed loop by core.closed_loop.simulate, SMC and PID, on the
+(core.control.moves.standard_moves run closed loop by core.control.closed_loop.simulate, SMC and PID, on the
 nominal device) at 7, 10 and 12 V. Printed per supply: the highest share of the budget used
 (goal: under 70 %); then, for full power held from cold at 5, 7, 10 and 12 V, the time to the
 trip with the device's modelled temperature then (goal: it trips at every supply it can harm
@@ -23,13 +23,13 @@ import sys
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1] / 'src/bowden_servo_ros'))
 
-from bowden_servo_ros.core.closed_loop import simulate  # noqa: E402
-from bowden_servo_ros.core.control import ControllerConfig, make_controller  # noqa: E402
-from bowden_servo_ros.core.mcu_emulator import (  # noqa: E402
+from bowden_servo_ros.core.control.closed_loop import simulate  # noqa: E402
+from bowden_servo_ros.core.control.laws import ControllerConfig, make_controller  # noqa: E402
+from bowden_servo_ros.core.link.mcu_emulator import (  # noqa: E402
     FirmwareSafety, SUPPLY_FULL_SCALE_MV)
-from bowden_servo_ros.core.moves import standard_moves  # noqa: E402
-from bowden_servo_ros.core.plant import PlantParameters, SmaServoPlant  # noqa: E402
-from bowden_servo_ros.core.protocol import (  # noqa: E402
+from bowden_servo_ros.core.control.moves import standard_moves  # noqa: E402
+from bowden_servo_ros.core.model.plant import PlantParameters, SmaServoPlant  # noqa: E402
+from bowden_servo_ros.core.link.protocol import (  # noqa: E402
     ADC_FULL_SCALE, DEVICE_HEAT_CAPACITY_UJ_PER_K, DEVICE_RESISTANCE_MOHM, DEVICE_TAU_MS,
     DUTY_FULL_SCALE, FaultFlags, THERMAL_FULL_SCALE, THERMAL_LIMIT_CEILING_DK)
 

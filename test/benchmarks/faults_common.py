@@ -29,8 +29,8 @@ from rclpy.qos import qos_profile_sensor_data
 from bowden_servo_msgs.msg import HeaterCommand, ServoState
 from sensor_msgs.msg import JointState
 
-from bowden_servo_ros.core.mcu_emulator import SUPPLY_FULL_SCALE_MV
-from bowden_servo_ros.core.protocol import ADC_FULL_SCALE, Feedback, SetDuty
+from bowden_servo_ros.core.link.mcu_emulator import SUPPLY_FULL_SCALE_MV
+from bowden_servo_ros.core.link.protocol import ADC_FULL_SCALE, Feedback, SetDuty
 
 sys.path.insert(0, str(conftest.TOP / 'test/helpers'))
 from serial_proxy import SerialProxy   # noqa: E402

@@ -19,7 +19,7 @@ from serial_proxy import TO_HOST, TO_MCU
 from bowden_servo_msgs.msg import HeaterCommand
 from builtin_interfaces.msg import Time
 
-from bowden_servo_ros.core.protocol import Feedback, Frame, ProtocolError, SetDuty
+from bowden_servo_ros.core.link.protocol import Feedback, Frame, ProtocolError, SetDuty
 
 RECOVER_S = 5.0     # s allowed for heating again after a fault ends
 

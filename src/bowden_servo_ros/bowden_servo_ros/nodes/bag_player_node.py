@@ -29,7 +29,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_srvs.srv import Trigger
 
-from bowden_servo_ros.core import bag
+from bowden_servo_ros.core.bags import bag
 from bowden_servo_ros.core.errors import BagError, ParameterError
 from bowden_servo_ros.nodes.bag_recorder_node import message_class, string_list, \
     StringArraySpec

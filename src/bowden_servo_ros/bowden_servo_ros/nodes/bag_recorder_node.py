@@ -34,7 +34,7 @@ from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_srvs.srv import Trigger
 
-from bowden_servo_ros.core import bag
+from bowden_servo_ros.core.bags import bag
 from bowden_servo_ros.core.contract import STACK_TOPICS
 from bowden_servo_ros.core.errors import BagError, ParameterError
 from bowden_servo_ros.ros import conversions

@@ -5,10 +5,10 @@ Subscribes ``joint_command`` (sensor_msgs/JointState; the entry named ``joint_na
 ``servo/heater_command``, ``controller/state`` and ``/diagnostics``; serves ``~/enable``
 (std_srvs/SetBool). The law runs once per ``joint_states`` message, so the heater command
 follows the measurement it answers with the least delay. A command stamped ahead of the latest
-joint_states takes effect at its stamp (core.command_schedule, which also says what a newer
+joint_states takes effect at its stamp (core.control.command_schedule, which also says what a newer
 command does to held ones). A joint_states position the sensor cannot read is refused; a law
 whose state turns non-finite is restarted and reported (ERROR); full duty without progress
-stalls the servo to duty 0 (core.supervisor).
+stalls the servo to duty 0 (core.control.supervisor).
 """
 
 from dataclasses import dataclass
@@ -24,12 +24,12 @@ from std_srvs.srv import SetBool
 
 from bowden_servo_msgs.msg import ControllerState, HeaterCommand, ServoState
 
-from bowden_servo_ros.core.command_schedule import CommandSchedule
-from bowden_servo_ros.core.control import ALGORITHMS, ControllerConfig, make_controller
+from bowden_servo_ros.core.control.command_schedule import CommandSchedule
+from bowden_servo_ros.core.control.laws import ALGORITHMS, ControllerConfig, make_controller
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
-from bowden_servo_ros.core.plant import PlantParameters, PotentiometerParameters, \
+from bowden_servo_ros.core.model.plant import PlantParameters, PotentiometerParameters, \
     reachable_stroke
-from bowden_servo_ros.core.supervisor import Mode, Supervisor, SupervisorConfig, \
+from bowden_servo_ros.core.control.supervisor import Mode, Supervisor, SupervisorConfig, \
     TIMEOUT_ACTIONS
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node

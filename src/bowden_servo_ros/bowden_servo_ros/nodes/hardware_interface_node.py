@@ -5,12 +5,12 @@ protocol version fail it, and the log says which); activate clears the MCU's fau
 enables the heater, and is refused while the calibration is missing; deactivate, cleanup,
 shutdown, an error and SIGINT/SIGTERM send duty 0 and disable the heater before anything else.
 
-While configured the serial reader thread of `core.hardware_link.HardwareLink` publishes
+While configured the serial reader thread of `core.link.hardware_link.HardwareLink` publishes
 ``servo/state`` for every FEEDBACK frame (and once with FAULT_LINK_LOST when feedback stops)
 and, once calibrated, ``joint_states``; while active ``servo/heater_command`` reaches the
 heater, and a command older than ``timeouts.heater_command`` turns it off. ``/diagnostics``
 carries the link's health, the thermal budget, the calibration and the faults. The link
-reconnects by itself; the rules are in core/hardware_link.py, with the calibration procedure
+reconnects by itself; the rules are in core/link/hardware_link.py, with the calibration procedure
 (`Calibration`).
 
 The safety parameters (`SAFETY_PARAMETERS`) are bounded by the firmware's compiled ceilings
@@ -32,13 +32,13 @@ from sensor_msgs.msg import JointState
 from bowden_servo_msgs.msg import HeaterCommand, ServoState
 
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
-from bowden_servo_ros.core.calibration import Calibration
-from bowden_servo_ros.core.hardware_link import (
+from bowden_servo_ros.core.link.calibration import Calibration
+from bowden_servo_ros.core.link.hardware_link import (
     HardwareLink, HardwareLinkConfig, HOST_TIMEOUT_CEILING, THERMAL_LIMIT_CEILING,
     WATCHDOG_CEILING)
-from bowden_servo_ros.core.link_health import assess, fault_names
-from bowden_servo_ros.core.plant import PotentiometerParameters
-from bowden_servo_ros.core.protocol import (
+from bowden_servo_ros.core.link.link_health import assess, fault_names
+from bowden_servo_ros.core.model.plant import PotentiometerParameters
+from bowden_servo_ros.core.link.protocol import (
     ADC_FULL_SCALE, BAUD_RATE, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ)
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node

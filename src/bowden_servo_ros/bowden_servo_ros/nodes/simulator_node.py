@@ -4,7 +4,7 @@ Subscribes ``servo/heater_command``; publishes ``joint_states``, ``servo/state``
 ``simulator/truth`` (temperature, phase fraction) and ``/diagnostics``; with ``time_scale``
 other than 1 or ``publish_clock`` it also publishes ``/clock`` so that the other nodes can run
 on sim time, and with ``lockstep`` it steps only once the controller has answered the last
-joint_states (core.lockstep): a run that its replay reproduces exactly, on any machine.
+joint_states (core.control.lockstep): a run that its replay reproduces exactly, on any machine.
 """
 
 from dataclasses import dataclass
@@ -20,10 +20,10 @@ from sensor_msgs.msg import JointState
 from bowden_servo_msgs.msg import HeaterCommand, PlantTruth, ServoState
 
 from bowden_servo_ros.core.errors import ParameterError
-from bowden_servo_ros.core.lockstep import Lockstep
-from bowden_servo_ros.core.plant import (PlantParameters, Potentiometer,
+from bowden_servo_ros.core.control.lockstep import Lockstep
+from bowden_servo_ros.core.model.plant import (PlantParameters, Potentiometer,
                                          PotentiometerParameters, SmaServoPlant, wire_resistance)
-from bowden_servo_ros.core.safety import HeaterGuard, HeaterSafetyConfig
+from bowden_servo_ros.core.control.safety import HeaterGuard, HeaterSafetyConfig
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS, publisher, subscription

@@ -164,7 +164,7 @@ def _format(value):
 
 
 def servo_sample_to_ros(joint_name, stamp_ns, sample, command_latency=math.nan):
-    """Convert a `core.hardware_link.ServoSample` to bowden_servo_msgs/ServoState.
+    """Convert a `core.link.hardware_link.ServoSample` to bowden_servo_msgs/ServoState.
 
     ``command_latency``: s, see ServoState.msg (the link does not know the ROS side of it).
     """
@@ -180,8 +180,8 @@ def servo_sample_to_ros(joint_name, stamp_ns, sample, command_latency=math.nan):
 
 
 def link_health_values(health):
-    """Return a `core.link_health.LinkHealth` as DiagnosticStatus values, units in keys."""
-    from bowden_servo_ros.core.link_health import fault_names
+    """Return a `core.link.link_health.LinkHealth` as DiagnosticStatus values, units in keys."""
+    from bowden_servo_ros.core.link.link_health import fault_names
     ms = 1e3
     return {
         'link state': health.state.value,

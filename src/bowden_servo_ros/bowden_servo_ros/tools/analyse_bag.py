@@ -18,8 +18,8 @@ from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ControllerState, PlantTruth, ServoState
 
-from bowden_servo_ros.core import metrics
-from bowden_servo_ros.core.bag import BagReader
+from bowden_servo_ros.core.control import metrics
+from bowden_servo_ros.core.bags.bag import BagReader
 from bowden_servo_ros.core.errors import BowdenServoError
 from bowden_servo_ros.ros.conversions import time_to_ns, time_to_seconds
 from bowden_servo_ros.tools.analysis import format_figures, run_figures, step_figures, Trace

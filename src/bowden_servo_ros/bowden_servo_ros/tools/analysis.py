@@ -2,7 +2,7 @@
 
 Shared by `servo_demo` (live) and `analyse_bag` (from a bag): the run is cut into the
 stretches where the reference was constant (the steps of the run), and each is scored with
-`core.metrics`, on the true angle when the simulator's ground truth is there and on the
+`core.control.metrics`, on the true angle when the simulator's ground truth is there and on the
 measured one otherwise.
 """
 
@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from bowden_servo_ros.core import metrics
+from bowden_servo_ros.core.control import metrics
 from bowden_servo_ros.ros.conversions import time_to_seconds
 
 # A stretch shorter than this (s) is a ramp or a sine sample, not a step to score.
@@ -64,8 +64,8 @@ def estimated_power(servo_states, params=None):
     """
     if not servo_states:
         return np.array([]), np.array([])
-    from bowden_servo_ros.core.lpv import HoldCurve
-    from bowden_servo_ros.core.plant import PlantParameters
+    from bowden_servo_ros.core.model.lpv import HoldCurve
+    from bowden_servo_ros.core.model.plant import PlantParameters
     curve = HoldCurve.of(params or PlantParameters())
     t = np.array([time_to_seconds(m.header.stamp) for m in servo_states])
     angle = np.array([m.position for m in servo_states])

@@ -6,7 +6,7 @@ BAG is a bag directory or one .mcap file. A recorder killed by SIGKILL (or a pow
 leaves files without their summary and index, and can leave the end torn; some readers
 (rosbags, mcap's indexed reader) then refuse them. This rewrites each file with every whole
 chunk it holds, indexed, and metadata.yaml with the counts of what the new files hold
-(`core.bag.reindex`). Exit status 0 when every bag was rewritten; 1, with the reason, for a bag
+(`core.bags.bag.reindex`). Exit status 0 when every bag was rewritten; 1, with the reason, for a bag
 it cannot read at all (that bag is left as it was).
 """
 
@@ -14,7 +14,7 @@ import argparse
 import pathlib
 import sys
 
-from bowden_servo_ros.core import bag
+from bowden_servo_ros.core.bags import bag
 from bowden_servo_ros.core.errors import BagError
 
 

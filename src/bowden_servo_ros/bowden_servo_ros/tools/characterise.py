@@ -1,6 +1,6 @@
 """``characterise``: the paper's open-loop characterisation (Figs. 9 and 10) in simulation.
 
-Runs `bowden_servo_ros.core.characterisation` on the tube and the bare wire, prints the
+Runs `bowden_servo_ros.core.model.characterisation` on the tube and the bare wire, prints the
 results beside the paper's figures and writes the two figures' analogues as PNG files::
 
     characterise [--output DIR] [--quick] [--no-progress] [--set NAME=VALUE ...]
@@ -12,9 +12,9 @@ import math
 import os
 import sys
 
-from bowden_servo_ros.core import characterisation as ch
+from bowden_servo_ros.core.model import characterisation as ch
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
-from bowden_servo_ros.core.plant import PlantParameters
+from bowden_servo_ros.core.model.plant import PlantParameters
 
 LABELS = {'tube': 'Bowden tube', 'bare': 'bare wire'}
 FIGURE_9 = 'fig9_sine_tracking.png'

@@ -8,8 +8,8 @@ import math
 import sys
 
 from bowden_servo_ros.core.errors import ParameterError
-from bowden_servo_ros.core.lpv import design_controller, lpv_table
-from bowden_servo_ros.core.plant import PlantParameters
+from bowden_servo_ros.core.model.lpv import design_controller, lpv_table
+from bowden_servo_ros.core.model.plant import PlantParameters
 
 _HEADER = (f'{"branch":8} {"xi":>5} {"dxi/dT":>8} {"T":>6} {"hold":>6} {"pole_th":>8} '
            f'{"sens":>8} {"c_eff/c":>7} {"pole_d":>8} {"mech poles":>16} {"r":>2} '

@@ -12,8 +12,8 @@ import sys
 import threading
 
 from bowden_servo_ros.core.errors import BowdenServoError
-from bowden_servo_ros.core.mcu_emulator import EmulatorFaults, McuEmulator
-from bowden_servo_ros.core.plant import (PlantParameters, Potentiometer,
+from bowden_servo_ros.core.link.mcu_emulator import EmulatorFaults, McuEmulator
+from bowden_servo_ros.core.model.plant import (PlantParameters, Potentiometer,
                                          PotentiometerParameters, SmaServoPlant)
 
 

@@ -24,7 +24,7 @@ from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ControllerState, PlantTruth
 
-from bowden_servo_ros.core.moves import CommandStream, Move
+from bowden_servo_ros.core.control.moves import CommandStream, Move
 from bowden_servo_ros.ros.conversions import time_from_ns, time_to_seconds
 from bowden_servo_ros.tools.analyse_bag import read_run
 from bowden_servo_ros.tools.analysis import format_figures, run_figures, step_figures, Trace
@@ -33,7 +33,7 @@ from bowden_servo_ros.tools.plots import plot_run
 PACKAGE = 'bowden_servo_ros'
 JOINT = 'servo_joint'
 COMMAND_PERIOD = 0.05   # s between joint commands, as a robot's 20 Hz motion loop would send
-COMMAND_LEAD = 0.1      # s that each command is sent ahead of its stamp (core.moves)
+COMMAND_LEAD = 0.1      # s that each command is sent ahead of its stamp (core.control.moves)
 START_WAIT = 2.0        # wall s from the servo being up to the first command's stamp
 
 

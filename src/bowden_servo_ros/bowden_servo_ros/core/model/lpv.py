@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from bowden_servo_ros.core.plant import (
+from bowden_servo_ros.core.model.plant import (
     COOLING, DerivedConstants, HEATING, PhaseKinetics, PlantParameters, PotentiometerParameters,
     SmaServoPlant, plant_derivatives, wire_resistance)
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import math
 
 from bowden_servo_ros.core.errors import ParameterError
-from bowden_servo_ros.core.plant import DerivedConstants, PlantParameters, SmaServoPlant
+from bowden_servo_ros.core.model.plant import DerivedConstants, PlantParameters, SmaServoPlant
 
 # The paper's figures (Figs. 9 and 10, sma-device-facts.md).
 PAPER_TRACKING_FREQUENCY = {'tube': 0.10, 'bare': 0.08}  # Hz, 70 % amplitude

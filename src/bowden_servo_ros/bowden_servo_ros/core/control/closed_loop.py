@@ -12,9 +12,9 @@ import math
 
 import numpy as np
 
-from bowden_servo_ros.core import metrics
-from bowden_servo_ros.core.bangbang import BangBangRunner, plan_move
-from bowden_servo_ros.core.plant import (
+from bowden_servo_ros.core.control import metrics
+from bowden_servo_ros.core.model.bangbang import BangBangRunner, plan_move
+from bowden_servo_ros.core.model.plant import (
     PlantParameters, Potentiometer, PotentiometerParameters, SmaServoPlant)
 
 

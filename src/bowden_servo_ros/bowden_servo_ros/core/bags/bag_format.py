@@ -1,4 +1,4 @@
-"""What a rosbag2 MCAP bag holds, shared by the writer and the reader (`core.bag`).
+"""What a rosbag2 MCAP bag holds, shared by the writer and the reader (`core.bags.bag`).
 
 The names and versions of the layout, the QoS profiles of the channel metadata (rosbag2 v9
 YAML), ``ros2msg`` message definitions, topic selection and remapping, and the MCAP records

@@ -2,8 +2,8 @@
 
 A ROS-free codec in the style of mcap's records: each frame is a frozen dataclass with symmetric
 `encode` / `decode`, opcodes are an `IntEnum`, and the CRC is computed on encode and checked on
-decode (the byte layer, CRC and COBS, is `core.framing`). It works on bytes, so the tests
-need no port; `core.mcu_link.McuLink` puts it on a byte stream (a pyserial port or anything
+decode (the byte layer, CRC and COBS, is `core.link.framing`). It works on bytes, so the tests
+need no port; `core.link.mcu_link.McuLink` puts it on a byte stream (a pyserial port or anything
 with ``read``/``write``/``in_waiting``).
 
 On the wire a frame is ``COBS(opcode u8 | seq u16 | body | crc16 u16) 0x00``: all integers are
@@ -31,7 +31,7 @@ import struct
 from typing import ClassVar
 
 from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError, ProtocolError
-from bowden_servo_ros.core.framing import cobs_decode, cobs_encode, crc16, FramingError
+from bowden_servo_ros.core.link.framing import cobs_decode, cobs_encode, crc16, FramingError
 
 PROTOCOL_VERSION = 3
 BAUD_RATE = 250000                # bit/s, 8N1; exact on a 16 MHz AVR (UBRR 7 with U2X)

@@ -75,9 +75,9 @@ import collections
 import math
 
 from bowden_servo_ros.core.errors import ParameterError
-from bowden_servo_ros.core.lpv import (
+from bowden_servo_ros.core.model.lpv import (
     HoldCurve, KNEE_DEAD_ZONES, design_controller, observer_noise)
-from bowden_servo_ros.core.plant import (
+from bowden_servo_ros.core.model.plant import (
     COOLING, HEATING, PlantParameters, PotentiometerParameters)
 
 ALGORITHMS = ('smc', 'pid')

@@ -43,11 +43,11 @@ import select
 import threading
 import time
 
-from bowden_servo_ros.core.calibration import Calibration, NotCalibratedError
+from bowden_servo_ros.core.link.calibration import Calibration, NotCalibratedError
 from bowden_servo_ros.core.errors import LinkError, ParameterError, ProtocolError
-from bowden_servo_ros.core.link_health import fault_names, LinkHealth, LinkState
-from bowden_servo_ros.core.mcu_link import McuLink, seq_newer
-from bowden_servo_ros.core.protocol import (
+from bowden_servo_ros.core.link.link_health import fault_names, LinkHealth, LinkState
+from bowden_servo_ros.core.link.mcu_link import McuLink, seq_newer
+from bowden_servo_ros.core.link.protocol import (
     ADC_FULL_SCALE, AckResult, BAUD_RATE, BITS_PER_BYTE, DEFAULT_FEEDBACK_RATE_HZ,
     duty_to_counts, FaultFlags, Feedback, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ,
     LATCHED_FAULTS, LinkDownError, LinkTimeoutError, McuConfig, SetDuty, SetEnable, StatusFlags,

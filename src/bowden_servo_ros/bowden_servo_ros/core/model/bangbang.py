@@ -11,7 +11,7 @@ controller.
 import copy
 from dataclasses import dataclass
 
-from bowden_servo_ros.core.plant import wire_resistance
+from bowden_servo_ros.core.model.plant import wire_resistance
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""The bag reader, the repair of a killed recorder's file, and the playback timeline (`core.bag`).
+"""The bag reader, the repair of a killed recorder's file, and the playback timeline (`core.bags.bag`).
 
 The reader takes a bag directory or one .mcap file, its own or another writer's, with or
 without a summary (a file that was never closed is indexed by a scan of its chunks).
@@ -22,7 +22,7 @@ from mcap.records import Channel, Schema
 from mcap.writer import MCAP0_MAGIC
 import yaml
 
-from bowden_servo_ros.core.bag_format import (
+from bowden_servo_ros.core.bags.bag_format import (
     bag_os_error, CHUNK_HEAD, FOOTER_HEAD, FOOTER_SIZE, MESSAGE_FIELDS, NS_PER_S,
     PROVISIONAL_END, qos_profiles_from_yaml, RECORD_HEAD,
 )

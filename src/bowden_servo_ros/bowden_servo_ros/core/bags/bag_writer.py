@@ -1,4 +1,4 @@
-"""The bag writer: rosbag2 MCAP files of raw CDR messages, safe against a crash (`core.bag`).
+"""The bag writer: rosbag2 MCAP files of raw CDR messages, safe against a crash (`core.bags.bag`).
 
 Crash safety: every chunk is committed to the file in one ``pwrite`` together with a valid
 provisional end (DataEnd, a Footer without summary, the magic), which the next commit
@@ -22,7 +22,7 @@ from mcap.exceptions import McapError
 from mcap.writer import Writer
 import yaml
 
-from bowden_servo_ros.core.bag_format import (
+from bowden_servo_ros.core.bags.bag_format import (
     bag_os_error, COMPRESSIONS, LIBRARY, MESSAGE_ENCODING, MESSAGE_OVERHEAD, METADATA_PERIOD,
     NS_PER_S, PROFILE, PROVISIONAL_END, qos_profiles_to_yaml, ROS_DISTRO, ROSBAG2_VERSION,
     SCHEMA_ENCODING,
@@ -460,7 +460,7 @@ def reindex(path, config=None):
     cannot be read at all, e.g. one that is not MCAP.
     """
     # Imported here: the reader does not need the writer, and this keeps the import one way.
-    from bowden_servo_ros.core.bag_reader import bag_files, BagReader, metadata_qos
+    from bowden_servo_ros.core.bags.bag_reader import bag_files, BagReader, metadata_qos
 
     path = pathlib.Path(path)
     sources = bag_files(path, metadata=False)

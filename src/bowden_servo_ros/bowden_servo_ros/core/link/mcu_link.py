@@ -17,7 +17,7 @@ import math
 import select
 import time
 
-from bowden_servo_ros.core.protocol import (
+from bowden_servo_ros.core.link.protocol import (
     Ack, BAUD_RATE, ClearFault, CommandRefusedError, DecoderStats, duty_to_counts, FaultFlags,
     Feedback, FrameDecoder, Hello, HelloAck, LATCHED_FAULTS, LinkDownError, LinkTimeoutError,
     MCU_TO_HOST, McuConfig, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable, StatusFlags,

@@ -1,6 +1,6 @@
 """The byte layer of the serial protocol: CRC-16/CCITT-FALSE and COBS framing (ROS-free).
 
-Generic, independent of the frames that `core.protocol` defines on top: COBS removes every
+Generic, independent of the frames that `core.link.protocol` defines on top: COBS removes every
 0x00 so that 0x00 can delimit frames and a receiver resynchronises at the next one after any
 error, and the CRC guards each frame's content.
 """

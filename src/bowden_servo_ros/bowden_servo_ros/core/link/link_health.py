@@ -6,7 +6,7 @@
 from dataclasses import dataclass
 import enum
 
-from bowden_servo_ros.core.protocol import FaultFlags
+from bowden_servo_ros.core.link.protocol import FaultFlags
 
 
 class LinkState(enum.Enum):

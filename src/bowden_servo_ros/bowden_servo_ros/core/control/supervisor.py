@@ -36,7 +36,7 @@ import enum
 import math
 
 from bowden_servo_ros.core.errors import CommandError, ParameterError
-from bowden_servo_ros.core.plant import PotentiometerParameters
+from bowden_servo_ros.core.model.plant import PotentiometerParameters
 
 TIMEOUT_ACTIONS = ('relax', 'hold')
 FULL_DUTY = 0.9   # of the law's duty ceiling: at or above it the law is asking for all it has

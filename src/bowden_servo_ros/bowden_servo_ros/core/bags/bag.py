@@ -12,16 +12,16 @@ Times are integer nanoseconds (log time = receive time) unless a name says other
 """
 
 # The pieces live in their own modules; this one names what the rest of the stack uses.
-from bowden_servo_ros.core.bag_format import (  # noqa: F401
+from bowden_servo_ros.core.bags.bag_format import (  # noqa: F401
     COMPRESSIONS, DEFINITION_SEPARATOR, DURATION_INFINITE, message_definition, msg_dependencies,
     msg_file_reader, namespaces_holding, normalize_type_name, parse_qos_overrides, parse_remaps,
     playback_qos, QosProfile, qos_profiles_from_yaml, qos_profiles_to_yaml, recording_qos,
     TopicSelection,
 )
-from bowden_servo_ros.core.bag_reader import (  # noqa: F401
+from bowden_servo_ros.core.bags.bag_reader import (  # noqa: F401
     BagMessage, BagReader, BagTopic, PlaybackTimeline, repair,
 )
-from bowden_servo_ros.core.bag_writer import (  # noqa: F401
+from bowden_servo_ros.core.bags.bag_writer import (  # noqa: F401
     BagWriter, BagWriterConfig, reindex, ReindexedFile, TopicInfo,
 )
 

@@ -4,7 +4,7 @@ from dataclasses import dataclass
 import math
 
 from bowden_servo_ros.core.errors import ParameterError
-from bowden_servo_ros.core.protocol import ADC_FULL_SCALE
+from bowden_servo_ros.core.link.protocol import ADC_FULL_SCALE
 
 
 class NotCalibratedError(ParameterError):

@@ -25,8 +25,8 @@ import time
 import tty
 
 from bowden_servo_ros.core.errors import LinkError, ParameterError
-from bowden_servo_ros.core.plant import Potentiometer, SmaServoPlant
-from bowden_servo_ros.core.protocol import (
+from bowden_servo_ros.core.model.plant import Potentiometer, SmaServoPlant
+from bowden_servo_ros.core.link.protocol import (
     Ack, AckResult, ADC_FULL_SCALE, ClearFault, config_problem, DEFAULT_CONFIG,
     DEVICE_HEAT_CAPACITY_UJ_PER_K, DEVICE_RESISTANCE_MOHM, DEVICE_TAU_MS, DUTY_FULL_SCALE,
     FEEDBACK_COPIES, FaultFlags, Feedback, FrameDecoder, Hello, HelloAck, HOST_TO_MCU,
