@@ -16,7 +16,8 @@ import pytest
 
 from bowden_servo_ros.core.errors import CommandError, ParameterError
 from bowden_servo_ros.core.link.calibration import Calibration, NotCalibratedError
-from bowden_servo_ros.core.link.hardware_link import HardwareLink, HardwareLinkConfig, LinkNotReadyError
+from bowden_servo_ros.core.link.hardware_link import (HardwareLink, HardwareLinkConfig,
+                                                      LinkNotReadyError)
 from bowden_servo_ros.core.link.link_health import LinkState
 from bowden_servo_ros.core.link.mcu_emulator import McuEmulator
 from bowden_servo_ros.core.model.plant import PotentiometerParameters

@@ -7,8 +7,8 @@ applies and the supply it measures, P = d V^2 / R_M, and sheds it with the devic
 constant; it cuts the heater once the stored heat reaches C x 115 K. Its twin
 `FirmwareSafety` (the same integer arithmetic as firmware/src/safety.c) integrates here, one
 1 ms tick at a time, the duty that the controller benchmark's moves apply
-(core.control.moves.standard_moves run closed loop by core.control.closed_loop.simulate, SMC and PID, on the
-nominal device) at 7, 10 and 12 V. Printed per supply: the highest share of the budget used
+(core.control.moves.standard_moves run closed loop by core.control.closed_loop.simulate, SMC
+and PID, on the nominal device) at 7, 10 and 12 V. Printed per supply: the highest share of the budget used
 (goal: under 70 %); then, for full power held from cold at 5, 7, 10 and 12 V, the time to the
 trip with the device's modelled temperature then (goal: it trips at every supply it can harm
 the device at), against the first-order figure -tau ln(1 - dT_max G / P).

@@ -22,7 +22,8 @@ from bowden_servo_msgs.msg import HeaterCommand, PlantTruth, ServoState
 from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.control.lockstep import Lockstep
 from bowden_servo_ros.core.model.plant import (PlantParameters, Potentiometer,
-                                         PotentiometerParameters, SmaServoPlant, wire_resistance)
+                                               PotentiometerParameters, SmaServoPlant,
+                                               wire_resistance)
 from bowden_servo_ros.core.control.safety import HeaterGuard, HeaterSafetyConfig
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node

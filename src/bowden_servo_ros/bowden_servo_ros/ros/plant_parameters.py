@@ -10,7 +10,8 @@ validation refuses what depends on other values (the load the wire carries, the 
 from dataclasses import fields
 import math
 
-from bowden_servo_ros.core.model.plant import PLANT_BOUNDS, PlantParameters, PotentiometerParameters
+from bowden_servo_ros.core.model.plant import (PLANT_BOUNDS, PlantParameters,
+                                               PotentiometerParameters)
 from bowden_servo_ros.ros.parameters import ParameterSpec
 
 # Unit and meaning of each plant parameter; the defaults are PlantParameters'.

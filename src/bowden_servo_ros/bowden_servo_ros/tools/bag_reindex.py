@@ -6,8 +6,8 @@ BAG is a bag directory or one .mcap file. A recorder killed by SIGKILL (or a pow
 leaves files without their summary and index, and can leave the end torn; some readers
 (rosbags, mcap's indexed reader) then refuse them. This rewrites each file with every whole
 chunk it holds, indexed, and metadata.yaml with the counts of what the new files hold
-(`core.bags.bag.reindex`). Exit status 0 when every bag was rewritten; 1, with the reason, for a bag
-it cannot read at all (that bag is left as it was).
+(`core.bags.bag.reindex`). Exit status 0 when every bag was rewritten; 1, with the reason, for
+a bag it cannot read at all (that bag is left as it was).
 """
 
 import argparse

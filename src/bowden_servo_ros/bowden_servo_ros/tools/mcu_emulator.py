@@ -14,7 +14,7 @@ import threading
 from bowden_servo_ros.core.errors import BowdenServoError
 from bowden_servo_ros.core.link.mcu_emulator import EmulatorFaults, McuEmulator
 from bowden_servo_ros.core.model.plant import (PlantParameters, Potentiometer,
-                                         PotentiometerParameters, SmaServoPlant)
+                                               PotentiometerParameters, SmaServoPlant)
 
 
 def _probability(text):

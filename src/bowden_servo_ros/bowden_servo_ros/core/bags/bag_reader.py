@@ -1,4 +1,4 @@
-"""The bag reader, the repair of a killed recorder's file, and the playback timeline (`core.bags.bag`).
+"""The bag reader, the repair of a killed recorder's file, the playback timeline (`bags.bag`).
 
 The reader takes a bag directory or one .mcap file, its own or another writer's, with or
 without a summary (a file that was never closed is indexed by a scan of its chunks).
