@@ -24,10 +24,11 @@ import time
 
 from bowden_servo_ros.core.link.mcu_emulator import FirmwareSafety
 from bowden_servo_ros.core.link.mcu_link import McuLink
+from bowden_servo_ros.core.link import protocol
 from bowden_servo_ros.core.link.protocol import (
-    Ack, AckResult, ClearFault, cobs_encode, crc16, FaultFlags, Feedback, Frame, FrameDecoder,
-    Hello, HelloAck, McuConfig, ResetCause, SetConfig, SetDuty, SetEnable, StatusFlags,
-    THERMAL_LIMIT_CEILING_DK, WATCHDOG_CEILING_MS,
+    Ack, AckResult, ADC_FULL_SCALE, ClearFault, cobs_encode, crc16, FaultFlags,
+    Feedback, Frame, FrameDecoder, Hello, HelloAck, McuConfig, POT_RAIL_MARGIN, ResetCause,
+    SetConfig, SetDuty, SetEnable, StatusFlags, THERMAL_LIMIT_CEILING_DK, WATCHDOG_CEILING_MS,
 )
 from hypothesis import given, settings, strategies as st
 import pytest
@@ -471,7 +472,25 @@ def test_sim_thermal_budget(sim_link):
 def loosening_configs():
     """SET_CONFIG bodies past a compiled ceiling, each with the others at their boot value."""
     return ({'watchdog_timeout_ms': WATCHDOG_CEILING_MS + 1}, {'watchdog_timeout_ms': 5000},
-            {'thermal_limit_dk': THERMAL_LIMIT_CEILING_DK + 1}, {'thermal_limit_dk': 65535})
+            {'thermal_limit_dk': THERMAL_LIMIT_CEILING_DK + 1}, {'thermal_limit_dk': 65535},
+            # a pot threshold at (or near) its rail never trips
+            {'pot_open_below': 0}, {'pot_open_below': POT_RAIL_MARGIN - 1},
+            {'pot_shorted_above': ADC_FULL_SCALE}, {'pot_shorted_above': ADC_FULL_SCALE - 3})
+
+
+def test_the_codec_holds_the_firmwares_own_ceilings():
+    """The host's copies of device.h's constants (protocol.py) are the compiled ones."""
+    defines = {name: int(value) for name, value in re.findall(
+        r'^#define (\w+) (\d+)[uUlL]*\s', (FIRMWARE / 'src/device.h').read_text(), re.M)}
+    mirrored = {'WATCHDOG_CEILING_MS': 'WATCHDOG_CEILING_MS',
+                'THERMAL_LIMIT_CEILING_DK': 'THERMAL_LIMIT_CEILING_DK',
+                'POWER_CEILING_MW': 'POWER_CEILING_MW',
+                'POT_RAIL_MARGIN_COUNTS': 'POT_RAIL_MARGIN',
+                'DEVICE_HEAT_CAPACITY_UJ_PER_K': 'DEVICE_HEAT_CAPACITY_UJ_PER_K',
+                'DEVICE_TAU_MS': 'DEVICE_TAU_MS',
+                'DEVICE_RESISTANCE_MOHM': 'DEVICE_RESISTANCE_MOHM'}
+    for c_name, py_name in mirrored.items():
+        assert defines[c_name] == getattr(protocol, py_name), c_name
 
 
 def test_sim_a_loosening_set_config_is_refused_and_changes_nothing(sim_link):

@@ -151,7 +151,9 @@ def test_commands_refused_before_handshake_and_with_faults(link):
     ack = link.request(SetConfig, watchdog_timeout_ms=1, check=False)
     assert ack.result == AckResult.INVALID_VALUE
     # Looser than the firmware's ceilings: refused with a result of its own.
-    for loose in ({'watchdog_timeout_ms': 5000}, {'thermal_limit_dk': 65535}):
+    # A pot threshold at its rail would never trip: as loose as a long watchdog.
+    for loose in ({'watchdog_timeout_ms': 5000}, {'thermal_limit_dk': 65535},
+                  {'pot_open_below': 0}, {'pot_shorted_above': 4095}):
         assert link.request(SetConfig, check=False, **loose).result == AckResult.ABOVE_CEILING
     assert link.request(ClearFault, mask=0x3D).ok
     assert link.set_enabled(True).ok

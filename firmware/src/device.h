@@ -26,6 +26,9 @@
 /* Stored heat above ambient that trips THERMAL_BUDGET_SPENT, at most: 115 K of rise, in dK.
  * Full power held trips at any supply above 6.73 V; the controller's moves peak at 87 K. */
 #define THERMAL_LIMIT_CEILING_DK 1150u
+/* Potentiometer fault thresholds: at least this many counts inside the ADC's rails. An open
+ * or shorted wiper reads its rail (0 or 4095), so a threshold at the rail would never trip. */
+#define POT_RAIL_MARGIN_COUNTS 4u
 /* Heating power, at most: full duty up to 13 V on R_M (the 5-12 V supply range + 8 %). Above
  * it the firmware lowers the duty so that d V^2 / R_M stays at this. */
 #define POWER_CEILING_MW 51840UL

@@ -16,7 +16,9 @@ void safety_default_config(struct bsp_config *c)
 uint8_t safety_config_valid(const struct bsp_config *c)
 {
     if (c->watchdog_timeout_ms > WATCHDOG_CEILING_MS
-        || c->thermal_limit_dk > THERMAL_LIMIT_CEILING_DK) {
+        || c->thermal_limit_dk > THERMAL_LIMIT_CEILING_DK
+        || c->pot_open_below < POT_RAIL_MARGIN_COUNTS
+        || c->pot_shorted_above > BSP_ADC_FULL_SCALE - POT_RAIL_MARGIN_COUNTS) {
         return BSP_ABOVE_CEILING;
     }
     if (c->watchdog_timeout_ms < 10

@@ -39,7 +39,7 @@ from bowden_servo_ros.core.link.hardware_link import (
 from bowden_servo_ros.core.link.link_health import assess, fault_names
 from bowden_servo_ros.core.model.plant import PotentiometerParameters
 from bowden_servo_ros.core.link.protocol import (
-    ADC_FULL_SCALE, BAUD_RATE, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ)
+    ADC_FULL_SCALE, BAUD_RATE, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ, POT_RAIL_MARGIN)
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS, publisher, subscription
@@ -51,7 +51,6 @@ from bowden_servo_ros.ros.spinning import spin_ticked
 EMULATOR_CALIBRATION = Calibration.from_potentiometer(PotentiometerParameters())
 LINK = HardwareLinkConfig()
 PORT_EXAMPLE = '/dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00'
-POT_RAIL_MARGIN = 4          # counts between a pot fault threshold and its ADC rail
 POSITION_GUARD_RAD = 1.2     # rad, the widest angle guard (about 69 deg)
 
 SPECS = [

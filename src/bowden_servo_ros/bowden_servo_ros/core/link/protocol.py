@@ -54,6 +54,7 @@ MAX_ENCODED_FRAME = MAX_RAW_FRAME + 1  # COBS adds one byte per 254
 WATCHDOG_CEILING_MS = 250         # longest link watchdog
 THERMAL_LIMIT_CEILING_DK = 1150   # stored heat limit as a rise above ambient, 0.1 K (115 K)
 POWER_CEILING_MW = 51840          # heating power: full duty up to 13 V on R_M
+POT_RAIL_MARGIN = 4               # counts a pot fault threshold keeps inside the ADC's rails
 # The device the firmware budgets (device.h; firmware/PROTOCOL.md, "Thermal budget").
 DEVICE_HEAT_CAPACITY_UJ_PER_K = 703000  # C = m_tube c_tube + m_wire c_wire, 0.65 + 0.053 J/K
 DEVICE_TAU_MS = 5810                    # C / G, G = h A_s = 0.121 W/K
@@ -518,6 +519,10 @@ CONFIG_LIMITS = {
 }
 CEILINGS = {'watchdog_timeout_ms': WATCHDOG_CEILING_MS,
             'thermal_limit_dk': THERMAL_LIMIT_CEILING_DK}
+# A pot threshold at its rail never trips: the compiled margin is a ceiling too (a floor for
+# pot_open_below). Name -> (lowest, highest) the firmware takes.
+RAIL_LIMITS = {'pot_open_below': (POT_RAIL_MARGIN, ADC_FULL_SCALE),
+               'pot_shorted_above': (0, ADC_FULL_SCALE - POT_RAIL_MARGIN)}
 
 
 def config_problem(config):
@@ -530,6 +535,12 @@ def config_problem(config):
         value = getattr(config, name)
         if value > ceiling:
             return (name, value, f'must not exceed the firmware ceiling {ceiling}',
+                    AckResult.ABOVE_CEILING)
+    for name, (low, high) in RAIL_LIMITS.items():
+        value = getattr(config, name)
+        if not low <= value <= high:
+            return (name, value, f'must be in [{low}, {high}]: the firmware keeps a pot '
+                    f'threshold {POT_RAIL_MARGIN} counts inside the rails',
                     AckResult.ABOVE_CEILING)
     for name in McuConfig._names():
         value = getattr(config, name)
