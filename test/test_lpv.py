@@ -163,3 +163,43 @@ def test_lpv_table_command_refuses_bad_values(capsys):
     assert lpv_tool.main(['--supply-voltage', '-3', '--tube-only']) == 2
     assert 'supply_voltage' in capsys.readouterr().err
     assert math.isfinite(design_controller().sliding_bandwidth)
+
+
+def test_surface_order_on_the_snapshots():
+    """First- against second-order sliding surface (the paper's future work), linearised in
+    the boundary layer on every snapshot where the angle sees the temperature: both stable
+    with the design's gains; the integrating second-order surface tolerates far less heating
+    lag, and less the steeper its alpha, which is why alpha is scheduled on a lag budget."""
+    from bowden_servo_ros.core.model.lpv import LAG_MARGIN_MAX, surface_stability
+    design = design_controller(TUBE)
+    steep = surface_stability(TUBE, design)
+    assert len(steep) == len([s for s in lpv_table(TUBE) if s.xi_slope != 0.0])
+    for row in steep:
+        assert row.first.slowest_pole < 0.0 and row.second.slowest_pole < 0.0, row.label
+        assert len(row.first.poles) == 3 and len(row.second.poles) == 4
+        assert 0.0 < row.second.lag_margin < row.first.lag_margin <= LAG_MARGIN_MAX
+    alpha_budget, _ = design.surface_slopes(0.1)   # the slopes for a 100 ms lag budget
+    budget = surface_stability(TUBE, design, alpha=alpha_budget)
+    assert min(r.second.lag_margin for r in steep) < 0.1 < 2.0 * 0.1 < \
+        min(r.second.lag_margin for r in budget)
+
+
+def test_the_lag_margin_is_where_a_pole_crosses():
+    """Just inside the margin every pole is in the left half-plane; just past it one is not."""
+    from bowden_servo_ros.core.model.lpv import surface_loop, surface_stability
+    design = design_controller(TUBE)
+    row = surface_stability(TUBE, design)[3]
+    snap = [s for s in lpv_table(TUBE) if s.xi_slope != 0.0][3]
+    c = DerivedConstants.of(TUBE)
+    a, b, cm = linearise(TUBE, snap.martensite_fraction, snap.xi_slope, snap.temperature,
+                         snap.hold_duty, c)
+    from bowden_servo_ros.core.model.plant import wire_resistance
+    b_power = b * wire_resistance(c, snap.martensite_fraction) / TUBE.supply_voltage ** 2
+    margin = row.second.lag_margin
+
+    def worst(lag):
+        m = surface_loop(a, b_power, cm, 2, design.sliding_bandwidth, design.gain,
+                         design.fast_root, lag)
+        return max(np.linalg.eigvals(m).real)
+
+    assert worst(0.95 * margin) < 0.0 < worst(1.05 * margin)

@@ -4,13 +4,22 @@ The controller reads the simulated potentiometer (12 bit over 340 deg, 0.5 count
 200 Hz; the plant runs at 1 kHz. Figures per move: 2 % settling time up and down (and its ratio
 to the bang-bang limit from the same plant state), overshoot, steady-state error of the true
 angle, RMS and max tracking error, duty total variation per second, heating energy. Then the
-closed-loop bandwidth (the paper's 70 % swing measure) and robustness on perturbed plants.
+closed-loop bandwidth (the paper's 70 % swing measure: the first frequency, scanning upward,
+where the swing falls below 70 %, with the phase lag beside it) and robustness on perturbed
+plants. The controllers: SMC, PID+FF (the PID with the SMC's reference feed-forward and turn
+anticipation: the fair baseline) and the PID without it.
+
+The controllers are designed on the design model (``design_parameters`` of the truth plant's
+defaults) and, with ``--plant truth`` (the default once core/model/truth.py exists), run on
+the truth plant; ``--plant lumped`` runs them on the design model itself, as before.
 
 Usage: ``bench_control.py [--quick] [--plants N] [--seed S] [--alpha A] [--observer W]
-[--delay N]`` (N control periods of transport between a measurement and its duty).
+[--delay N] [--plant truth|lumped]`` (N control periods of transport between a measurement
+and its duty).
 """
 
 import argparse
+from dataclasses import replace
 import math
 import pathlib
 import random
@@ -24,7 +33,13 @@ from bowden_servo_ros.core.control import metrics  # noqa: E402
 from bowden_servo_ros.core.control.closed_loop import simulate, step_metrics  # noqa: E402
 from bowden_servo_ros.core.control.laws import ControllerConfig, make_controller  # noqa: E402
 from bowden_servo_ros.core.control.moves import Move, sine_move, standard_moves  # noqa: E402
-from bowden_servo_ros.core.model.plant import PlantParameters  # noqa: E402
+from bowden_servo_ros.core.model.plant import PlantParameters, SmaServoPlant  # noqa: E402
+
+try:   # the truth plant (issue 11 parts 2-3)
+    from bowden_servo_ros.core.model.truth import (  # noqa: E402
+        TruthParameters, TruthPlant, design_parameters)
+except ImportError:
+    TruthParameters = TruthPlant = design_parameters = None
 
 RATED_TORQUE = 49e-3          # N m, the paper's output torque with no antagonist
 OPEN_LOOP_PAPER = 0.10        # Hz, the paper's open-loop 70 % figure for the tube
@@ -32,11 +47,22 @@ DEG = math.degrees
 
 
 COMMAND_DELAY = [0]   # control periods of transport (--delay); a list so main can set it
+# The plant the controllers run on (--plant): its parameters and factory; main sets them.
+PLANT = {'name': 'lumped', 'params': PlantParameters(), 'factory': SmaServoPlant}
+# name -> (law, reference feed-forward)
+LAWS = {'smc': ('smc', True), 'pid+ff': ('pid', True), 'pid': ('pid', False)}
 
 
-def run(move, controller, **options):
-    """`simulate` with the transport delay of this run."""
-    return simulate(move, controller, command_delay=COMMAND_DELAY[0], **options)
+def run(move, controller, params=None, **options):
+    """`simulate` with the transport delay and the plant of this run."""
+    return simulate(move, controller, command_delay=COMMAND_DELAY[0],
+                    params=params or PLANT['params'], plant_factory=PLANT['factory'],
+                    **options)
+
+
+def controller(name, cfg):
+    law, feedforward = LAWS[name]
+    return make_controller(law, replace(cfg, reference_feedforward=feedforward))
 
 
 def _fmt(value, digits=2):
@@ -81,15 +107,15 @@ def summarise_steps(rows):
 
 
 def bench_moves(cfg, seed):
-    print('== moves on the nominal device (tube, 10 V, 22 degC) ==')
+    print(f'== moves on the nominal device (tube, 10 V, 22 degC), {PLANT["name"]} plant ==')
     print('settle = worst 2 % settling time s (x = worst ratio to the bang-bang limit from the '
           'same state, ! = n segments never settled); ov, ss = worst overshoot and |steady-state '
           'error| deg; rms, max deg; tv = duty variation 1/s; E = heating energy J')
     results = {}
     for move in standard_moves():
-        names = ('smc', 'pid') if move.is_sine else ('smc', 'pid', 'bangbang')
+        names = tuple(LAWS) + (() if move.is_sine else ('bangbang',))
         for name in names:
-            ctl = 'bangbang' if name == 'bangbang' else make_controller(name, cfg)
+            ctl = 'bangbang' if name == 'bangbang' else controller(name, cfg)
             trace = run(move, ctl, seed=seed, limits=(name != 'bangbang'
                                                            and not move.is_sine))
             fig = move_figures(move, trace)
@@ -113,7 +139,7 @@ def bench_moves(cfg, seed):
 def check_goals(results):
     print('\n== goals ==')
     steps = [k for k in results if 'summary' in results[k] and k[1] != 'bangbang']
-    for name in ('smc', 'pid'):
+    for name in LAWS:
         mine = [results[k]['summary'] for k in steps if k[1] == name]
         ov = max(s['overshoot'] for s in mine)
         ss = max(s['steady'] for s in mine)
@@ -127,54 +153,60 @@ def check_goals(results):
     for move in standard_moves():
         if move.is_sine:
             smc = results[(move.name, 'smc')]['rms']
-            pid = results[(move.name, 'pid')]['rms']
-            gain = 1.0 - smc / pid
-            print(f'{move.name}: RMS smc {smc:.2f} vs pid {pid:.2f} deg: {100 * gain:.0f} % '
-                  f'lower -> {"met" if gain >= 0.25 else "NOT met"} (goal 25 %)')
+            for base in ('pid+ff', 'pid'):
+                pid = results[(move.name, base)]['rms']
+                gain = 1.0 - smc / pid
+                print(f'{move.name}: RMS smc {smc:.2f} vs {base} {pid:.2f} deg: '
+                      f'{100 * gain:.0f} % lower -> {"met" if gain >= 0.25 else "NOT met"} '
+                      f'(goal 25 %)')
 
 
-def swing_ratio(cfg, name, frequency, seed):
+def response(cfg, name, frequency, seed):
+    """`metrics.FrequencyPoint` of a +/-20 deg sine at ``frequency`` Hz, last two periods."""
     move = sine_move(frequency, cycles=4.0)
-    trace = run(move, make_controller(name, cfg), seed=seed)
+    trace = run(move, controller(name, cfg), seed=seed)
     t0 = move.duration - 2.0 / frequency
     m = trace.window(t0, move.duration)
-    return metrics.swing_ratio(trace.angle[m], trace.reference[m])
+    return metrics.frequency_response(trace.times[m], trace.angle[m], trace.reference[m],
+                                      frequency)
 
 
-def bandwidth(cfg, name, seed, iterations):
-    """Frequency (Hz) where the tracked swing of a +/-20 deg sine falls to 70 %."""
-    low, high = 0.03, 1.0
-    r_low, r_high = swing_ratio(cfg, name, low, seed), swing_ratio(cfg, name, high, seed)
-    if r_low < 0.7 or r_high >= 0.7:
-        return math.nan
-    for _ in range(iterations):
-        mid = math.sqrt(low * high)
-        r = swing_ratio(cfg, name, mid, seed)
-        if r >= 0.7:
-            low, r_low = mid, r
-        else:
-            high, r_high = mid, r
-    return low * (high / low) ** ((r_low - 0.7) / (r_low - r_high))
+def bandwidth(cfg, name, seed, step):
+    """Scan upward from 0.03 Hz by factors of ``step`` to the first swing below 70 %;
+    returns (`metrics.Bandwidth`, the points measured)."""
+    points, f = [], 0.03
+    while f <= 1.0 + 1e-9:
+        points.append(response(cfg, name, f, seed))
+        if points[-1].swing < 0.7:
+            break
+        f *= step
+    return metrics.bandwidth_scan(points), points
 
 
 def open_loop_figure():
     """The model's own open-loop 70 % frequency (characterisation module), else the paper's."""
     try:
         from bowden_servo_ros.core.model.characterisation import tracking_frequency
-        return tracking_frequency(PlantParameters(), iterations=4).frequency, 'model'
+        return tracking_frequency(PLANT['params'], iterations=4).frequency, 'model'
     except Exception as error:  # another engineer's module: do not let it stop the bench
         return OPEN_LOOP_PAPER, f'paper ({type(error).__name__})'
 
 
 def bench_bandwidth(cfg, seed, quick):
-    print('\n== closed-loop bandwidth (70 % of a +/-20 deg swing) ==')
-    iterations = 4 if quick else 6
+    print('\n== closed-loop bandwidth (first frequency, scanning upward, where the swing of a '
+          '+/-20 deg sine falls below 70 %; phase lag of the fundamental beside it) ==')
+    step = 1.5 if quick else 1.25
     open_loop, source = open_loop_figure()
     print(f'open loop: {open_loop:.3f} Hz ({source}); goal >= 2x = {2 * open_loop:.3f} Hz')
-    for name in ('smc', 'pid'):
-        f = bandwidth(cfg, name, seed, iterations)
-        verdict = 'met' if math.isfinite(f) and f >= 2 * open_loop else 'NOT met'
-        print(f'{name}: {_fmt(f, 3)} Hz ({_fmt(f / open_loop, 1)}x open loop) -> {verdict}')
+    for name in LAWS:
+        bw, points = bandwidth(cfg, name, seed, step)
+        scan = ', '.join(f'{p.frequency:.3g} Hz {p.swing:.2f}/{DEG(p.phase_lag):.0f} deg'
+                         for p in points)
+        verdict = 'met' if math.isfinite(bw.frequency) and bw.frequency >= 2 * open_loop \
+            else 'NOT met'
+        print(f'{name}: {_fmt(bw.frequency, 3)} Hz ({_fmt(bw.frequency / open_loop, 1)}x open '
+              f'loop), phase lag {_fmt(DEG(bw.phase_lag), 0)} deg -> {verdict}')
+        print(f'   scan (swing/lag): {scan}')
     print('limit: every reversal of the sine needs the temperature to cross the hysteresis gap '
           '(C_A - C_M) before the angle moves back; at the top the gap is crossed by passive '
           'cooling, so the swing is cut as soon as a half period is comparable with that time')
@@ -205,8 +237,8 @@ ROBUST_SINE = sine_move(0.1, cycles=2.0)
 
 def robust_run(cfg, name, params, seed):
     """RMS (deg) over steps + sine, worst hold peak-to-peak and steady error (deg)."""
-    steps = run(ROBUST_STEPS, make_controller(name, cfg), params=params, seed=seed)
-    sine = run(ROBUST_SINE, make_controller(name, cfg), params=params, seed=seed)
+    steps = run(ROBUST_STEPS, controller(name, cfg), params=params, seed=seed)
+    sine = run(ROBUST_SINE, controller(name, cfg), params=params, seed=seed)
     sq, n = 0.0, 0
     for move, trace in ((ROBUST_STEPS, steps), (ROBUST_SINE, sine)):
         m = trace.window(move.lead_in, move.duration)
@@ -230,10 +262,10 @@ def bench_robustness(cfg, plants, seed):
           f'+/-30 %; ambient 10-40 degC; supply 8-12 V; load 0-20 % of 49 N mm), controllers '
           'tuned for the nominal plant ==')
     rng = random.Random(seed)
-    base = PlantParameters()
-    nominal = {name: robust_run(cfg, name, base, seed)[0] for name in ('smc', 'pid')}
+    base = PLANT['params']
+    nominal = {name: robust_run(cfg, name, base, seed)[0] for name in LAWS}
     draws = [perturbed(rng, base) for _ in range(plants)]
-    for name in ('smc', 'pid'):
+    for name in LAWS:
         stable, ratios, worst = 0, [], None
         for i, params in enumerate(draws):
             rms, cycle, steady = robust_run(cfg, name, params, seed + i)
@@ -266,13 +298,24 @@ def main(argv=None):
                         help='observer bandwidth, rad/s (0: the LPV design)')
     parser.add_argument('--delay', type=int, default=0,
                         help='control periods of transport between a measurement and its duty')
+    parser.add_argument('--plant', choices=('truth', 'lumped'),
+                        default='truth' if TruthPlant else 'lumped',
+                        help='the plant the controllers run on (designed on the design model)')
     args = parser.parse_args(argv)
+    if args.plant == 'truth':
+        if TruthPlant is None:
+            parser.error('--plant truth: core/model/truth.py is not there')
+        truth = TruthParameters()
+        PLANT.update(name='truth', params=truth, factory=TruthPlant)
+        design = design_parameters(truth)
+    else:
+        design = PlantParameters()
     plants = args.plants or (8 if args.quick else 30)
     if args.delay < 0:
         parser.error('--delay must be >= 0 control periods')
     COMMAND_DELAY[0] = args.delay
     start = time.monotonic()
-    cfg = ControllerConfig(sliding_bandwidth_rad_s=args.alpha,
+    cfg = ControllerConfig(plant=design, sliding_bandwidth_rad_s=args.alpha,
                            observer_bandwidth_rad_s=args.observer)
     smc = make_controller('smc', cfg)
     alpha, reaching = smc.design.surface_slopes(COMMAND_DELAY[0] * smc.design.control_period)

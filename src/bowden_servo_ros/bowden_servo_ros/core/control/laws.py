@@ -64,10 +64,12 @@ rate is a filtered difference of the reference, zeroed on jumps that no plant co
 step command has no derivative kick). e'' is reported from a filtered difference of e' only.
 
 PID (`PidController`): ISA form on the same observer, derivative on the measurement, static
-bias (the model's hold power at the start, bumpless), conditional integration (frozen while
-the output is saturated in the error's direction) with the same hysteresis-aware dead zones as
-the sliding mode (without them it hunts through the gap by several degrees), integral clamped
-to ``[0, P_max]``; gains by SIMC from the same LPV peak gain and delay.
+bias (the model's hold power at the start, bumpless), with ``reference_feedforward`` the SMC's
+reference feed-forward (``k r'`` and the turn anticipation, so the baseline is fair),
+conditional integration (frozen while the output is saturated in the error's direction) with
+the same hysteresis-aware dead zones as the sliding mode (without them it hunts through the gap
+by several degrees), integral clamped to ``[0, P_max]``; gains by SIMC from the same LPV peak
+gain and delay.
 """
 
 from dataclasses import dataclass, field, fields
@@ -102,9 +104,15 @@ class ControllerConfig:
     * ``observer_bandwidth_rad_s``: derivative observer's poles, rad/s (0: LPV design);
     * ``dead_zone_rad``: no integration inside it, rad (< 0: one ADC count or 3 noise sd);
     * ``reversal_dead_zone_rad``: overshoots below it are accepted, rad (< 0: 3 ADC counts);
-    * ``reference_feedforward``: use the reference rate in e' and anticipate its turns (SMC);
+    * ``reference_feedforward``: use the reference rate in e' and anticipate its turns (both
+      laws: the PID adds ``k r'`` with the SMC's rate gain ``k`` and the same anticipation);
     * ``max_update_gap_s``: a longer gap between updates resets the controller, s;
     * ``assumed_latency_s``: the loop's transport latency until one is observed, s;
+    * ``heating_lag_s``: a lag between duty and heat that the model does not have, budgeted
+      for: added to the stop delay the surface's slopes are scheduled on (as the latency is), s;
+    * ``surface_order``: 2, the paper's second-order surface (the equivalent control
+      integrated); 1, the first-order surface ``e' + alpha e`` on the model's hold power
+      (no integrator: the LPV comparison of `lpv.surface_stability`);
     * ``min_supply_voltage_v``: below it the heater cannot work: duty 0, integrators held, V;
     * ``pid_kp_w_per_rad``, ``pid_ti_s``, ``pid_td_s``: PID gains (0: LPV/SIMC design).
     """
@@ -123,6 +131,8 @@ class ControllerConfig:
     reference_feedforward: bool = True
     max_update_gap_s: float = 0.5
     assumed_latency_s: float = 0.005
+    heating_lag_s: float = 0.0
+    surface_order: int = 2
     min_supply_voltage_v: float = 1.0
     pid_kp_w_per_rad: float = 0.0
     pid_ti_s: float = 0.0
@@ -169,6 +179,10 @@ class ControllerConfig:
                 self.reaching_bandwidth_rad_s < self.sliding_bandwidth_rad_s:
             raise ParameterError('reaching_bandwidth_rad_s', self.reaching_bandwidth_rad_s,
                                  'must be >= sliding_bandwidth_rad_s')
+        if self.surface_order not in (1, 2) or isinstance(self.surface_order, bool):
+            raise ParameterError('surface_order', self.surface_order, 'must be 1 or 2')
+        if not 0.0 <= self.heating_lag_s <= 1.0:
+            raise ParameterError('heating_lag_s', self.heating_lag_s, 'must be in [0, 1] s')
         if not 0.0 <= self.assumed_latency_s <= 1.0:
             raise ParameterError('assumed_latency_s', self.assumed_latency_s,
                                  'must be in [0, 1] s')
@@ -309,6 +323,7 @@ class _Controller:
         self._error_acceleration = 0.0
         self._direction = 0
         self._slow_rate = 0.0
+        self._reversing = 0      # +1 heating ahead of a bottom, -1 cut ahead of a top
         self._last = None
         self._reset_law(position)
 
@@ -441,70 +456,6 @@ class _Controller:
         reversing = self._direction != 0 and (error > 0.0) != (self._direction > 0)
         return not (reversing and abs(error) < self.reversal_dead_zone)
 
-    def _reset_law(self, position):
-        raise NotImplementedError
-
-    def _law(self, error, error_rate, rate, reference, p_max, dt, powered):
-        raise NotImplementedError
-
-
-class SlidingModeController(_Controller):
-    """Second-order sliding surface in integral form, boundary layer, equivalent control."""
-
-    name = 'smc'
-
-    def __init__(self, config):
-        super().__init__(config)
-        d = self.design
-        self.knee = KNEE_DEAD_ZONES * self.reversal_dead_zone
-        self._latency_changed()
-        self.gamma = max(config.fast_root_rad_s or d.fast_root, self.alpha)
-        self.gain = d.gain   # K / Phi, W per rad/s
-
-    def _latency_changed(self):
-        """The surface's slopes for the stop delay plus the latency (unless configured)."""
-        alpha, reaching = self.design.surface_slopes(self.latency.value)
-        self.alpha = self.config.sliding_bandwidth_rad_s or alpha
-        self.reaching = max(self.config.reaching_bandwidth_rad_s or reaching, self.alpha)
-
-    def describe(self):
-        return (f'alpha {self.alpha:.3g} 1/s, reaching {self.reaching:.3g} 1/s beyond '
-                f'{math.degrees(self.knee):.2g} deg, gamma {self.gamma:.3g} 1/s, rate gain '
-                f'{self.gain:.3g} W s/rad, observer {self.observer_bandwidth:.3g} rad/s')
-
-    def _law_state(self):
-        return (self._equivalent,)
-
-    def _reset_law(self, position):
-        self._equivalent = self.hold.hold_power(position)
-        self._approach = 0       # sign of the move under way (0: holding, centred)
-        self._reached = True     # the move under way has reached the sliding surface
-        self._landing = None     # W: the bound on the equivalent control while a stop lands
-        self._reversing = 0      # +1 heating ahead of a bottom, -1 cut ahead of a top
-
-    def _centre(self, error, angle):
-        """Move the equivalent control into the middle of the hysteresis gap on arrival.
-
-        Stopped on a branch, the wire holds only at exactly that branch's hold power: the
-        estimate ``v`` is never exact, so the angle creeps on by tenths of a degree (past the
-        target, the reversal dead zone then accepts it). Half the model's gap in hold power
-        away from the branch the move came on, the temperature settles between the branches
-        and the hysteresis holds the angle with that margin on both sides. Only past the
-        target (by more than the dead zone): short of it the move must go on. The step is taken
-        from the learned ``v``, not from the model's hold power, so an ambient or heat
-        transfer the model does not know shifts both alike.
-        """
-        if abs(error) > self.reversal_dead_zone:
-            approach = 1 if error > 0.0 else -1
-            # A reach lands within a reversal dead zone of the knee: farther out (or the other
-            # way) the law is reaching again, a new move.
-            if approach != self._approach or abs(error) > self.knee + self.reversal_dead_zone:
-                self._reached = False
-            self._approach = approach
-        elif self._approach and error * self._approach < -self.dead_zone:
-            self._equivalent -= self._approach * self.hold.gap_margin(angle)
-            self._approach = 0
-
     def _anticipate(self, error, angle):
         """Reverse the heater ahead of a turn of the reference (+1 heat, -1 off, 0 no).
 
@@ -528,6 +479,70 @@ class SlidingModeController(_Controller):
                 error * r1 < self.reversal_dead_zone * abs(r1):
             self._reversing = -1 if r1 > 0.0 else 1
         return self._reversing
+
+    def _reset_law(self, position):
+        raise NotImplementedError
+
+    def _law(self, error, error_rate, rate, reference, p_max, dt, powered):
+        raise NotImplementedError
+
+
+class SlidingModeController(_Controller):
+    """Second-order sliding surface in integral form, boundary layer, equivalent control."""
+
+    name = 'smc'
+
+    def __init__(self, config):
+        super().__init__(config)
+        d = self.design
+        self.knee = KNEE_DEAD_ZONES * self.reversal_dead_zone
+        self._latency_changed()
+        self.gamma = max(config.fast_root_rad_s or d.fast_root, self.alpha)
+        self.gain = d.gain   # K / Phi, W per rad/s
+
+    def _latency_changed(self):
+        """The surface's slopes for the stop delay plus the latency (unless configured)."""
+        alpha, reaching = self.design.surface_slopes(self.latency.value
+                                                     + self.config.heating_lag_s)
+        self.alpha = self.config.sliding_bandwidth_rad_s or alpha
+        self.reaching = max(self.config.reaching_bandwidth_rad_s or reaching, self.alpha)
+
+    def describe(self):
+        return (f'alpha {self.alpha:.3g} 1/s, reaching {self.reaching:.3g} 1/s beyond '
+                f'{math.degrees(self.knee):.2g} deg, gamma {self.gamma:.3g} 1/s, rate gain '
+                f'{self.gain:.3g} W s/rad, observer {self.observer_bandwidth:.3g} rad/s')
+
+    def _law_state(self):
+        return (self._equivalent,)
+
+    def _reset_law(self, position):
+        self._equivalent = self.hold.hold_power(position)
+        self._approach = 0       # sign of the move under way (0: holding, centred)
+        self._reached = True     # the move under way has reached the sliding surface
+        self._landing = None     # W: the bound on the equivalent control while a stop lands
+
+    def _centre(self, error, angle):
+        """Move the equivalent control into the middle of the hysteresis gap on arrival.
+
+        Stopped on a branch, the wire holds only at exactly that branch's hold power: the
+        estimate ``v`` is never exact, so the angle creeps on by tenths of a degree (past the
+        target, the reversal dead zone then accepts it). Half the model's gap in hold power
+        away from the branch the move came on, the temperature settles between the branches
+        and the hysteresis holds the angle with that margin on both sides. Only past the
+        target (by more than the dead zone): short of it the move must go on. The step is taken
+        from the learned ``v``, not from the model's hold power, so an ambient or heat
+        transfer the model does not know shifts both alike.
+        """
+        if abs(error) > self.reversal_dead_zone:
+            approach = 1 if error > 0.0 else -1
+            # A reach lands within a reversal dead zone of the knee: farther out (or the other
+            # way) the law is reaching again, a new move.
+            if approach != self._approach or abs(error) > self.knee + self.reversal_dead_zone:
+                self._reached = False
+            self._approach = approach
+        elif self._approach and error * self._approach < -self.dead_zone:
+            self._equivalent -= self._approach * self.hold.gap_margin(angle)
+            self._approach = 0
 
     def _shaped_error(self, error):
         """The surface's error term (rad/s): ``alpha e`` inside the knee, the reaching slope
@@ -579,10 +594,14 @@ class SlidingModeController(_Controller):
         if powered:
             self._centre(error, angle)
             self._reach(sigma_1, angle)
+        if self.config.surface_order == 1:
+            # First-order surface: the model's hold power is the equivalent control.
+            self._equivalent = self.hold.hold_power(reference)
         raw = self._equivalent + switching
         power = max(0.0, min(p_max, raw))
         saturated = raw <= 0.0 or raw >= p_max
-        if powered and dt > 0.0 and self._integrate(error, rate):
+        if self.config.surface_order == 2 and powered and dt > 0.0 and \
+                self._integrate(error, rate):
             self._equivalent += self.gamma * switching * dt
         if powered:
             self._bound_landing()
@@ -615,7 +634,17 @@ class PidController(_Controller):
         self._integral = self.hold.hold_power(position)   # W, includes the bias
 
     def _law(self, error, error_rate, rate, reference, p_max, dt, powered):
-        raw = self._integral + self.kp * (error - self.td * rate)
+        sliding = -rate + error / self.ti
+        if self.config.reference_feedforward:
+            # The SMC's feed-forward, the same for both: the reference rate through the
+            # model's peak rate gain (k r'), and the heater reversed ahead of a turn.
+            reversing = self._anticipate(error, reference - error)
+            if reversing:
+                return (p_max if reversing > 0 else 0.0), sliding, True
+            feedforward = self.design.gain * (error_rate + rate)
+        else:
+            feedforward = 0.0
+        raw = self._integral + self.kp * (error - self.td * rate) + feedforward
         power = max(0.0, min(p_max, raw))
         saturated = raw <= 0.0 or raw >= p_max
         # Conditional integration: not while the output is saturated in the error's direction.
@@ -623,7 +652,6 @@ class PidController(_Controller):
         if powered and dt > 0.0 and not winding and self._integrate(error, rate):
             self._integral += self.kp / self.ti * error * dt
             self._integral = max(0.0, min(p_max, self._integral))
-        sliding = -rate + error / self.ti
         return power, sliding, saturated
 
 

@@ -3,6 +3,7 @@
 Inputs are sequences of equal length: times in s, angles in rad, duty 0..1, power in W.
 """
 
+from dataclasses import dataclass
 import math
 
 import numpy as np
@@ -84,6 +85,79 @@ def swing_ratio(angle, reference):
     a, r = _arrays(angle, reference)
     span = float(np.ptp(r))
     return float(np.ptp(a)) / span if span > 0.0 else math.nan
+
+
+@dataclass(frozen=True)
+class FrequencyPoint:
+    """The tracked response at one frequency: ``swing`` (peak-to-peak ratio, the paper's 70 %
+    measure), ``gain`` (ratio of the fundamentals) and ``phase_lag`` (rad, > 0 = angle behind,
+    in (-pi, pi]) of the angle against the reference."""
+
+    frequency: float   # Hz
+    swing: float
+    gain: float
+    phase_lag: float   # rad
+
+
+def _fundamental(t, x, frequency):
+    """Least-squares ``(amplitude, phase rad)`` of the sine at ``frequency`` Hz in ``x``."""
+    w = 2.0 * math.pi * frequency
+    basis = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])
+    (s, c, _), *_ = np.linalg.lstsq(basis, x, rcond=None)
+    return math.hypot(s, c), math.atan2(c, s)
+
+
+def frequency_response(times, angle, reference, frequency):
+    """`FrequencyPoint` of a sine-tracking run (times s, angles rad; whole periods best).
+
+    The swing alone cannot tell a response that follows from one that swings as wide half a
+    period late (180 deg behind, its error twice the reference's amplitude): the phase lag of
+    the fundamental is reported beside it.
+    """
+    t, a, r = _arrays(times, angle, reference)
+    if not (frequency > 0.0 and math.isfinite(frequency)):
+        raise ValueError(f'frequency {frequency!r} Hz must be finite and > 0')
+    amp_a, phase_a = _fundamental(t, a, frequency)
+    amp_r, phase_r = _fundamental(t, r, frequency)
+    lag = math.remainder(phase_r - phase_a, 2.0 * math.pi)
+    if lag <= -math.pi:
+        lag += 2.0 * math.pi
+    return FrequencyPoint(frequency=float(frequency), swing=swing_ratio(a, r),
+                          gain=amp_a / amp_r if amp_r > 0.0 else math.nan, phase_lag=lag)
+
+
+@dataclass(frozen=True)
+class Bandwidth:
+    """The result of `bandwidth_scan`: ``frequency`` Hz (NaN if not bracketed), the phase lag
+    (rad) there, and the scan's bracket ``(below, above)`` Hz."""
+
+    frequency: float
+    phase_lag: float
+    bracket: tuple
+
+
+def bandwidth_scan(points, threshold=0.7):
+    """The first frequency, scanning upward, at which the swing falls below ``threshold``.
+
+    ``points``: `FrequencyPoint`s in any order. The crossing is interpolated in log frequency
+    between the last point at or above the threshold and the first below it, and the phase
+    lag with it. A response that is not monotonic in frequency (a swing that recovers at a
+    higher frequency, half a period late) does not move the result: what counts is where the
+    swing is first lost. NaN when the lowest frequency is already below the threshold or no
+    point is.
+    """
+    ordered = sorted(points, key=lambda p: p.frequency)
+    for i, p in enumerate(ordered):
+        if p.swing < threshold:
+            if i == 0:
+                return Bandwidth(math.nan, math.nan, (math.nan, p.frequency))
+            q = ordered[i - 1]
+            u = (q.swing - threshold) / (q.swing - p.swing)
+            f = q.frequency * (p.frequency / q.frequency) ** u
+            return Bandwidth(float(f), q.phase_lag + u * (p.phase_lag - q.phase_lag),
+                             (q.frequency, p.frequency))
+    top = ordered[-1].frequency if ordered else math.nan
+    return Bandwidth(math.nan, math.nan, (top, math.nan))
 
 
 def limit_cycle_amplitude(times, angle, window=3.0):

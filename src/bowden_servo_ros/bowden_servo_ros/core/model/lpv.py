@@ -469,3 +469,118 @@ def design_controller(params=None, control_rate_hz=200.0, pot=None, rate_loop_ga
         dead_zone=dead_zone,
         reversal_dead_zone=reversal, pid_kp=pid_kp, pid_ti=pid_ti, pid_td=pid_td,
         reasons=reasons)
+
+
+@dataclass(frozen=True)
+class SurfaceStability:
+    """One sliding surface linearised on one snapshot, inside the boundary layer.
+
+    ``poles``: closed-loop eigenvalues (1/s); ``slowest_pole``: the largest real part (< 0:
+    asymptotically stable); ``lag_margin``: the largest first-order heating lag (s, a lag
+    between the law's power and the wire's heat) that keeps every pole in the left half-plane
+    (``LAG_MARGIN_MAX`` if it is larger than that; 0 if unstable without a lag).
+    """
+
+    order: int
+    poles: tuple
+    slowest_pole: float
+    lag_margin: float
+
+
+@dataclass(frozen=True)
+class SurfaceComparison:
+    """First- against second-order surface on one snapshot."""
+
+    label: str
+    first: SurfaceStability
+    second: SurfaceStability
+
+
+LAG_MARGIN_MAX = 2.0   # s: the search's ceiling, beyond every thermal time constant here
+
+
+def surface_loop(a, b_power, cm, order, alpha, gain, fast_root, lag=0.0):
+    """Closed-loop matrix of a snapshot ``(A, B per W, C)`` with the sliding law.
+
+    Deviations about the hold, reference fixed: ``e = -y``, ``e' = -C A z`` (``C B = 0``,
+    relative degree >= 2), ``sigma_1 = e' + alpha e``. Order 1, the surface ``sigma_1`` with
+    the model's hold power as the equivalent control: ``P = k sigma_1``. Order 2 (the
+    paper's, in integral form): ``P = v + k sigma_1``, ``v' = gamma k sigma_1``, so
+    ``dP/dt = k (e'' + (alpha + gamma) e' + alpha gamma e)``. ``lag`` s > 0 puts a first-order
+    lag between P and the plant (an extra state).
+    """
+    n = a.shape[0]
+    sigma = -(cm @ a + alpha * cm)            # row: sigma_1 = sigma @ z
+    states = n + (1 if order == 2 else 0) + (1 if lag > 0.0 else 0)
+    m = np.zeros((states, states))
+    m[:n, :n] = a
+    # the law's power as a row over the loop state
+    law = np.zeros(states)
+    law[:n] = gain * sigma[0]
+    if order == 2:
+        law[n] = 1.0
+        m[n, :n] = fast_root * gain * sigma[0]
+    if lag > 0.0:
+        j = states - 1
+        m[j, :] += law / lag
+        m[j, j] -= 1.0 / lag
+        m[:n, j] += b_power[:, 0]
+    else:
+        m[:n, :] += b_power @ law.reshape(1, -1)
+    return m
+
+
+def _stability(a, b_power, cm, order, alpha, gain, fast_root):
+    def slowest(lag):
+        poles = np.linalg.eigvals(surface_loop(a, b_power, cm, order, alpha, gain, fast_root,
+                                               lag))
+        return poles, float(max(p.real for p in poles))
+
+    poles, worst = slowest(0.0)
+    tol = 1e-9
+    if worst >= -tol:
+        margin = 0.0
+    elif slowest(LAG_MARGIN_MAX)[1] < -tol:
+        margin = LAG_MARGIN_MAX
+    else:
+        lo, hi = 0.0, LAG_MARGIN_MAX
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if slowest(mid)[1] < -tol:
+                lo = mid
+            else:
+                hi = mid
+        margin = lo
+    return SurfaceStability(order=order, poles=tuple(sorted(poles, key=lambda z: -z.real)),
+                            slowest_pole=worst, lag_margin=margin)
+
+
+def surface_stability(params=None, design=None, alpha=None, table=None):
+    """First- against second-order sliding surface on each LPV snapshot (the paper's future
+    work): a list of `SurfaceComparison`, with the design's gains (``alpha`` overrides the
+    design's sliding bandwidth, e.g. the controller's scheduled one).
+
+    Only the snapshots where the angle sees the temperature (``dxi/dT != 0``): in the
+    hysteresis gap the loop is open whatever the surface.
+    """
+    params = params or PlantParameters()
+    table = table if table is not None else lpv_table(params)
+    design = design or design_controller(params, table=table)
+    alpha = design.sliding_bandwidth if alpha is None else alpha
+    c = DerivedConstants.of(params)
+    v2 = params.supply_voltage ** 2
+    out = []
+    for s in table:
+        if s.xi_slope == 0.0 or v2 <= 0.0:
+            continue
+        a, b, cm = linearise(params, s.martensite_fraction, s.xi_slope, s.temperature,
+                             min(1.0, max(0.0, s.hold_duty)), c)
+        b_power = b * wire_resistance(c, s.martensite_fraction) / v2   # per W
+        label = f'{s.branch} xi={s.martensite_fraction:g}'
+        if s.branch == 'minor':
+            label = f'minor slope {s.xi_slope:.3g}/K'
+        out.append(SurfaceComparison(
+            label=label,
+            first=_stability(a, b_power, cm, 1, alpha, design.gain, design.fast_root),
+            second=_stability(a, b_power, cm, 2, alpha, design.gain, design.fast_root)))
+    return out
