@@ -31,6 +31,7 @@ from bowden_servo_ros.core.control.closed_loop import (  # noqa: E402
 from bowden_servo_ros.core.control.laws import ControllerConfig, make_controller  # noqa: E402
 from bowden_servo_ros.core.control.moves import Move  # noqa: E402
 from bowden_servo_ros.core.model import lpv  # noqa: E402
+from bowden_servo_ros.core.model.plant import PlantParameters, SmaServoPlant  # noqa: E402
 
 try:   # the truth plant (issue 11 parts 2-3); the lumped model until it exists
     from bowden_servo_ros.core.model.truth import (  # noqa: E402
@@ -46,7 +47,12 @@ except ImportError:
 
 DEG = math.degrees
 GOALS = {'limit_cycle_deg': 0.5, 'overshoot_deg': 1.5, 'steady_error_deg': 0.5}
-CONTROLLERS = (('smc', 'smc', True), ('pid+ff', 'pid', True), ('pid', 'pid', False))
+# label -> law, reference feed-forward, configuration changes. 'smc lag' is the design rule
+# with a heating-lag budget of 100 ms (the largest lag of the cases) in the stop delay.
+LAG_BUDGET_S = 0.1
+CONTROLLERS = (('smc', 'smc', True, {}),
+               ('smc lag', 'smc', True, {'heating_lag_s': LAG_BUDGET_S}),
+               ('pid+ff', 'pid', True, {}), ('pid', 'pid', False, {}))
 
 
 def hold_move(hold_s):
@@ -100,11 +106,11 @@ def bench_cases(args, truth, design):
     print(f'{"case":50} {"law":7} {"cycle":>6} {"ov":>6} {"ss":>6} {"x limit":>8}  '
           f'stable goals')
     out = {'plant': PLANT_NAME, 'hold_s': move.segments[0][0], 'goals': GOALS, 'cases': []}
-    tally = {label: 0 for label, _, _ in CONTROLLERS}
+    tally = {label: 0 for label, *_ in CONTROLLERS}
     for case in cases:
         limits = bang_bang_limits(case, move, truth, args.seed)
-        for label, name, feedforward in CONTROLLERS:
-            trace = measure(case, move, truth, design, args.seed, name, feedforward)
+        for label, name, feedforward, changes in CONTROLLERS:
+            trace = measure(case, move, truth, design, args.seed, name, feedforward, **changes)
             r = row(case, hold_metrics(move, trace, limits))
             r['controller'] = label
             ok = met(r)
@@ -156,10 +162,17 @@ def main(argv=None):
     parser.add_argument('--cases', default='', help='only cases whose name contains this')
     parser.add_argument('--surface', action='store_true',
                         help='also first- vs second-order surface')
+    parser.add_argument('--plant', choices=('truth', 'lumped'), default='truth',
+                        help='run on the truth plant (default) or on the design model itself')
     args = parser.parse_args(argv)
     start = time.monotonic()
-    truth = TruthParameters()
-    design = design_parameters(truth)
+    global TruthPlant, PLANT_NAME
+    if args.plant == 'lumped':
+        TruthPlant, PLANT_NAME = SmaServoPlant, 'lumped design model'
+        truth = PlantParameters()
+    else:
+        truth = TruthParameters()
+    design = truth if args.plant == 'lumped' else design_parameters(truth)
     smc = make_controller('smc', controller_config(design))
     print(f'designed on the design model, run on the {PLANT_NAME}; SMC: {smc.describe()}\n')
     out = bench_cases(args, truth, design)

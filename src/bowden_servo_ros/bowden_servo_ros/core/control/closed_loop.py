@@ -261,11 +261,11 @@ def hold_metrics(move, trace, limits=None, cycle_window=30.0, steady_window=10.0
 
     ``limit_cycle``: the largest peak-to-peak of the true angle over the last ``cycle_window``
     s of a hold, at most its second half (any motion there, oscillation or creep);
-    ``overshoot``: past the target in the move's direction; ``steady_error``: the largest |mean error| over the last
-    ``steady_window`` s; ``settle_ratio``: the worst 2 % settling time over ``limits`` (the
-    bang-bang limit's settling times per segment on the same plant; NaN unless ``stable``);
-    ``stable``: every segment settles into its 2 % band and stays there over the limit-cycle
-    window.
+    ``overshoot``: past the target in the move's direction; ``steady_error``: the largest
+    |mean error| over the last ``steady_window`` s; ``settle_ratio``: the worst 2 % settling
+    time over ``limits`` (the bang-bang limit's settling times per segment on the same plant;
+    NaN unless ``stable``); ``stable``: every segment settles into its 2 % band and stays
+    there over the limit-cycle window.
     """
     rows = step_metrics(move, trace)
     cycle = 0.0
