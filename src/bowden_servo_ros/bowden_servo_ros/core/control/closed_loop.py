@@ -256,7 +256,11 @@ def robustness_cases():
     )
 
 
-def hold_metrics(move, trace, limits=None, cycle_window=30.0, steady_window=10.0):
+SETTLE_FLOOR = math.radians(0.25)   # rad: half the 0.5 deg limit-cycle goal of issue 11
+
+
+def hold_metrics(move, trace, limits=None, cycle_window=30.0, steady_window=10.0,
+                 settle_floor=SETTLE_FLOOR):
     """Figures of a step move with long holds (rad, s), worst over its segments.
 
     ``limit_cycle``: the largest peak-to-peak of the true angle over the last ``cycle_window``
@@ -264,10 +268,17 @@ def hold_metrics(move, trace, limits=None, cycle_window=30.0, steady_window=10.0
     ``overshoot``: past the target in the move's direction; ``steady_error``: the largest
     |mean error| over the last ``steady_window`` s; ``settle_ratio``: the worst 2 % settling
     time over ``limits`` (the bang-bang limit's settling times per segment on the same plant;
-    NaN unless ``stable``); ``stable``: every segment settles into its 2 % band and stays
-    there over the limit-cycle window.
+    NaN unless ``stable``); ``stable``: every segment settles into its band and stays
+    there over the limit-cycle window. The band is 2 % of the step but at least
+    ``settle_floor`` rad: a hold inside the limit-cycle goal counts as settled.
     """
     rows = step_metrics(move, trace)
+    for (t0, t1, previous, target), r in zip(move.segment_bounds(), rows):
+        m = trace.window(t0, t1)
+        step = target - previous
+        band = max(0.02, settle_floor / abs(step)) if step else 0.02
+        r['settling'] = metrics.settling_time(trace.times[m], trace.angle[m], target, step,
+                                              band)
     cycle = 0.0
     stable = True
     for (t0, t1, _, _), r in zip(move.segment_bounds(), rows):
