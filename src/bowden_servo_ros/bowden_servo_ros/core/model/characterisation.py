@@ -32,6 +32,8 @@ import math
 
 from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.model.plant import DerivedConstants, PlantParameters, SmaServoPlant
+from bowden_servo_ros.core.model.truth import (
+    ReturnPointHysteresis, TruthParameters, TruthPlant, design_parameters)
 
 # The paper's figures (Figs. 9 and 10, sma-device-facts.md).
 PAPER_TRACKING_FREQUENCY = {'tube': 0.10, 'bare': 0.08}  # Hz, 70 % amplitude
@@ -41,16 +43,26 @@ TRACKING_LEVEL = 0.7           # the paper's "track (70 %)"
 CONFIGURATIONS = ('tube', 'bare')
 
 
+def plant_of(params):
+    """The plant the experiments run: `TruthPlant` for `TruthParameters`, else the lumped."""
+    return TruthPlant(params) if isinstance(params, TruthParameters) else SmaServoPlant(params)
+
+
+def design_of(params):
+    """The lumped model of ``params`` (`design_parameters` for the truth): the drive's scale."""
+    return design_parameters(params) if isinstance(params, TruthParameters) else params
+
+
 def configurations(params=None):
-    """Return the tube and bare-wire variants of ``params``: {'tube': ..., 'bare': ...}."""
-    params = params or PlantParameters()
+    """Return the tube and bare-wire variants of ``params`` (default: the truth plant's)."""
+    params = params or TruthParameters()
     return {'tube': params.with_values(has_tube=True),
             'bare': params.with_values(has_tube=False)}
 
 
 def stroke_angles(params):
     """Quasi-static rocker angles (rad) fully martensite and fully austenite, as (rest, full)."""
-    plant = SmaServoPlant(params)
+    plant = plant_of(params)
     r = plant.constants.rocker_arm_radius
     return (params.angle_at_rest + plant.equilibrium_contraction(1.0) / r,
             params.angle_at_rest + plant.equilibrium_contraction(0.0) / r)
@@ -64,7 +76,12 @@ def _check_step(dt):
 # --- Sine tracking (Fig. 9) -------------------------------------------------------------------
 
 def sine_centre_power(params):
-    """Mean heating power (W) of the sine drive: holds the band's middle at equilibrium."""
+    """Mean heating power (W) of the sine drive: holds the band's middle at equilibrium.
+
+    For the truth plant the band and the conductance are its design model's: the middle at the
+    nominal stress, the series wire-tube-ambient conductance (`design_parameters`).
+    """
+    params = design_of(params)
     c = DerivedConstants.of(params)
     centre = 0.5 * (params.austenite_centre_temperature + params.martensite_centre_temperature)
     if centre <= params.ambient_temperature:
@@ -93,7 +110,7 @@ class SineResponse:
     trace: tuple = ()        # (t s, angle rad, power W) samples of the measured period
 
 
-def sine_response(params, frequency, dt=1e-3, settle_time=40.0, record_every=0):
+def sine_response(params, frequency, dt=1e-3, settle_time=40.0, record_every=0, amplitude=1.0):
     """Run the power sine at ``frequency`` (Hz) until periodic, then measure one period.
 
     The settling lasts ``settle_time`` seconds rounded up to whole periods (at least one),
@@ -104,7 +121,11 @@ def sine_response(params, frequency, dt=1e-3, settle_time=40.0, record_every=0):
     if not (math.isfinite(frequency) and frequency > 0.0):
         raise ParameterError('frequency', frequency, 'must be finite and > 0 Hz')
     centre_power = sine_centre_power(params)
-    plant = SmaServoPlant(params)
+    if not 0.0 < amplitude <= 1.0:
+        raise ParameterError('amplitude', amplitude, 'must be in (0, 1]: a share of the '
+                             'swing from ambient')
+    swing_power = amplitude * centre_power
+    plant = plant_of(params)
     c = plant.constants
     state = plant.state
     r_m, r_a = c.resistance_martensite, c.resistance_austenite
@@ -116,7 +137,7 @@ def sine_response(params, frequency, dt=1e-3, settle_time=40.0, record_every=0):
     step = plant.step
     for k in range(settle_periods * steps_per_period):
         xi = state.martensite_fraction
-        step(centre_power * (1.0 - cos(omega * k * dt)) * (xi * r_m + (1.0 - xi) * r_a)
+        step((centre_power - swing_power * cos(omega * k * dt)) * (xi * r_m + (1.0 - xi) * r_a)
              * per_volt2, dt)
     a_min = t_min = math.inf
     a_max = t_max = -math.inf
@@ -125,7 +146,7 @@ def sine_response(params, frequency, dt=1e-3, settle_time=40.0, record_every=0):
     start = settle_periods * steps_per_period
     for k in range(start, start + steps_per_period):
         xi = state.martensite_fraction
-        power = centre_power * (1.0 - cos(omega * k * dt))
+        power = centre_power - swing_power * cos(omega * k * dt)
         duty = power * (xi * r_m + (1.0 - xi) * r_a) * per_volt2
         step(duty, dt)
         angle = plant.angle
@@ -157,7 +178,7 @@ class TrackingResult:
 
 def tracking_frequency(params, level=TRACKING_LEVEL, reference_frequency=0.01,
                        bracket=(0.02, 0.4), iterations=6, sweep=(), dt=1e-3,
-                       settle_time=40.0, progress=None):
+                       settle_time=40.0, progress=None, amplitude=1.0):
     """Frequency (Hz) at which the angle swing falls to ``level`` of its low-frequency swing.
 
     Bisection in log f inside ``bracket`` for ``iterations`` steps, then log-linear
@@ -174,7 +195,8 @@ def tracking_frequency(params, level=TRACKING_LEVEL, reference_frequency=0.01,
 
     def response(frequency):
         if frequency not in responses:
-            responses[frequency] = sine_response(params, frequency, dt, settle_time)
+            responses[frequency] = sine_response(params, frequency, dt, settle_time,
+                                                 amplitude=amplitude)
             if progress:
                 progress()
         return responses[frequency]
@@ -240,7 +262,7 @@ def step_cycle(params, voltage, rise=0.9, fall=0.1, cycles=2, dt=1e-3, heat_time
     rest, full = stroke_angles(params)
     up = rest + rise * (full - rest)
     down = rest + fall * (full - rest)
-    plant = SmaServoPlant(params)
+    plant = plant_of(params)
     step = plant.step
     heat_steps = int(round(heat_timeout / dt))
     cool_steps = int(round(cool_timeout / dt))
@@ -384,7 +406,7 @@ class Characterisation:
 
 def characterise(params=None, settings=FULL, progress=None):
     """Run the sine-tracking and step-cycle experiments on the tube and the bare wire."""
-    params = params or PlantParameters()
+    params = params or TruthParameters()
     configs = configurations(params.with_values(supply_voltage=settings.sine_voltage))
     tracking = {}
     traces = {}
@@ -425,12 +447,13 @@ def representative_runs(params):
       ambient to C_A + 20 K through all of its latent heat, then off: the fastest heating the
       supply gives (the tube ~2.6 s, the bare wire ~0.26 s at 10 V).
     """
-    c = DerivedConstants.of(params)
+    design = design_of(params)
+    c = DerivedConstants.of(design)
     volt2 = params.supply_voltage ** 2
-    d_hot = min(1.0, c.conductance * (params.austenite_centre_temperature + 40.0
+    d_hot = min(1.0, c.conductance * (design.austenite_centre_temperature + 40.0
                                       - params.ambient_temperature)
                 * c.resistance_austenite / volt2)
-    energy = (c.heat_capacity_sensible * (params.austenite_centre_temperature + 20.0
+    energy = (c.heat_capacity_sensible * (design.austenite_centre_temperature + 20.0
                                           - params.ambient_temperature)
               + c.latent_heat_capacity)
     pulse = energy * c.resistance_austenite / volt2 if volt2 > 0.0 else 0.0
@@ -451,8 +474,8 @@ def integrator_error(params, duty, duration, dt=1e-3, refinement=10):
     _check_step(dt)
     if refinement < 2:
         raise ParameterError('refinement', refinement, 'must be >= 2')
-    coarse = SmaServoPlant(params)
-    fine = SmaServoPlant(params)
+    coarse = plant_of(params)
+    fine = plant_of(params)
     fine_dt = dt / refinement
     worst = [0.0, 0.0, 0.0]
     for k in range(int(round(duration / dt))):
@@ -465,3 +488,37 @@ def integrator_error(params, duty, duration, dt=1e-3, refinement=10):
         worst[2] = max(worst[2], abs(coarse.state.martensite_fraction
                                      - fine.state.martensite_fraction))
     return IntegratorError(*worst)
+
+
+# --- Return-point memory ----------------------------------------------------------------------
+
+def hysteresis_return_point_error(params=None, cycles=10, span=0.5, step=0.01):
+    """Drift of xi over ``cycles`` small temperature cycles (the issue's check); near 0.
+
+    The truth plant's hysteresis operator (no stress shift: ``u`` is the temperature) is heated
+    from cold to C_A, where xi = 0.50 on the major heating curve (93.0 degC for the "90 degC"
+    alloy), then cycled between C_A and C_A + ``span`` in ``step`` K steps. The first heating to
+    C_A + span transforms (xi 0.50 to 0.43) and the cooling back hardly returns any (the cooling
+    curve lies near C_M): the cycle is then a closed minor loop. The result is xi at the end of
+    the last cycle minus xi at the end of the first, both back at C_A. The lumped model's eq. 3
+    ratchets instead (0.50 to 0.10 over ten 93.0-93.5 degC cycles).
+    """
+    params = params or TruthParameters()
+    c_a = params.austenite_centre_temperature
+    kin = ReturnPointHysteresis(params.transformation_steepness, c_a,
+                                params.martensite_centre_temperature,
+                                params.ambient_temperature, heating=True)
+    n = max(1, int(round(span / step)))
+    u = params.ambient_temperature
+    while u < c_a:
+        u = min(c_a, u + 1.0)
+        kin.update(u)
+    after_first = None
+    for _ in range(cycles):
+        for i in range(1, n + 1):
+            kin.update(c_a + span * i / n)
+        for i in range(n - 1, -1, -1):
+            kin.update(c_a + span * i / n)
+        if after_first is None:
+            after_first = kin.xi
+    return kin.xi - after_first

@@ -20,8 +20,9 @@
   enclosing curve. Minor loops therefore close and a small temperature cycle does not ratchet.
 * **Stress** (Clausius-Clapeyron). The hysteresis sees the effective temperature
   ``u = T_w - (sigma - sigma_ref) / C_sigma``, which is the same as shifting C_A and C_M by
-  ``(sigma - sigma_ref) / C_sigma``; ``sigma`` is the wire's tensile force over its section
-  (never below 0: a wire cannot push), from the start of each step.
+  ``(sigma - sigma_ref) / C_sigma``; ``sigma`` is the load the wire carries (band force and
+  load torque at the present contraction) over its section, never below 0 (a wire cannot
+  push), from the start of each step.
 * **Mechanics.** Eq. 5 at the wire's end as in the lumped plant, plus Coulomb friction
   ``F_c`` of the rocker's pivot and the potentiometer's wiper.
 
@@ -87,11 +88,19 @@ class TruthParameters(PlantParameters):
     ``reference_stress``; ``heat_transfer_coefficient`` is on the tube's outer surface only.
     """
 
-    # W/K, wire to tube: CALIBRATED (README, calibration table): the Fig. 9 tube frequency
-    # and motion at 5 V, inside the physical range of TRUTH_BOUNDS
-    wire_tube_conductance: float = 0.15
-    # Pa/K, dsigma/dT of the transformation, inside 6-13 MPa/K [lit]
-    stress_coefficient: float = 10e6
+    # The "70 degC" alloy, As/Af/Ms/Mf = 68/78/52/42 degC [lit], at reference_stress: CALIBRATED
+    # choice (the "90 degC" one cannot move the tube at 5 V unless G_wt < 0.22 W/K, and then
+    # the tube tracks a sine 2.7x faster than the paper's)
+    austenite_centre_temperature: float = 73.0    # C_A, degC, (As + Af) / 2
+    martensite_centre_temperature: float = 47.0   # C_M, degC, (Ms + Mf) / 2
+    # W/(m^2 K) on the bare wire: CALIBRATED on Fig. 9's bare wire (0.08 Hz [paper])
+    bare_wire_heat_transfer_coefficient: float = 110.0
+    # W/K, wire to tube: CALIBRATED on Fig. 9's tube (0.1 Hz [paper]) with motion at 5 V,
+    # inside the physical range of TRUTH_BOUNDS
+    wire_tube_conductance: float = 0.3
+    # Pa/K, dsigma/dT of the transformation: the low end of 6-13 MPa/K [lit] (CALIBRATED choice:
+    # the largest shift, +6.8 K at the band's 41 MPa, brings the tube's Fig. 9 frequency up)
+    stress_coefficient: float = 6e6
     # Pa: the [lit] transformation temperatures taken as the load-free (DSC) values
     reference_stress: float = 0.0
     # N at the wire end, pivot + potentiometer wiper: a stated range (TRUTH_BOUNDS); the
@@ -370,10 +379,10 @@ class TruthPlant:
                    + p.load_torque / c.rocker_arm_radius) / c.wire_area
 
     def _wire_stress(self):
-        c, s = self.constants, self.state
-        xi = s.martensite_fraction
-        k_wire = xi * c.stiffness_martensite + (1.0 - xi) * c.stiffness_austenite
-        force = k_wire * (c.stroke * (1.0 - xi) - s.contraction)
+        """Pa: the load on the wire, band and load torque at the present contraction."""
+        p, c = self.params, self.constants
+        force = (p.antagonist_preload + p.antagonist_stiffness * self.state.contraction
+                 + p.load_torque / c.rocker_arm_radius)
         return force / c.wire_area if force > 0.0 else 0.0
 
     def set_parameters(self, params):
@@ -433,10 +442,12 @@ class TruthPlant:
         t_w0 = s.temperature
         x0 = s.contraction
         v0 = s.contraction_rate
-        # Stress from the start of the step: shifts the transformation over the whole step.
+        # Stress: the load the wire carries (band and load torque at the start of the step), not
+        # its constitutive force, which the stiff wire makes spike with each change of xi (a
+        # stiff loop through the shift); inertia, damping and friction (< 0.5 N) left out.
         k_m, k_a = c.stiffness_martensite, c.stiffness_austenite
         k_wire = xi0 * k_m + (1.0 - xi0) * k_a
-        force = k_wire * (c.stroke * (1.0 - xi0) - x0)
+        force = p.antagonist_preload + p.antagonist_stiffness * x0 + p.load_torque / c.rocker_arm_radius
         stress = force / c.wire_area if force > 0.0 else 0.0
         shift = (stress - p.reference_stress) / p.stress_coefficient
         c_ws = c.wire_heat_capacity
