@@ -3,18 +3,24 @@
 Runs `bowden_servo_ros.core.model.characterisation` on the tube and the bare wire, prints the
 results beside the paper's figures and writes the two figures' analogues as PNG files::
 
-    characterise [--output DIR] [--quick] [--no-progress] [--set NAME=VALUE ...]
+    characterise [--output DIR] [--quick] [--no-progress] [--set NAME=VALUE ...] [--json FILE]
+
+The plant is the truth plant (`TruthParameters` defaults); ``--json FILE`` writes the figures'
+numbers: ``fig9_tube_hz``, ``fig9_bare_hz``, ``fig10_crossover_v``, ``fig10`` (a list of
+``{supply_v, tube_cycle_s, bare_cycle_s}``, null where no cycle completes),
+``hysteresis_return_point_error`` and ``step_cycle_5v_s`` (the tube at the paper's 5 V).
 """
 
 import argparse
 from dataclasses import fields
+import json
 import math
 import os
 import sys
 
 from bowden_servo_ros.core.model import characterisation as ch
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
-from bowden_servo_ros.core.model.plant import PlantParameters
+from bowden_servo_ros.core.model.truth import TruthParameters
 
 LABELS = {'tube': 'Bowden tube', 'bare': 'bare wire'}
 FIGURE_9 = 'fig9_sine_tracking.png'
@@ -24,7 +30,7 @@ FIGURE_10 = 'fig10_cycle_time.png'
 def parse_assignment(text):
     """Turn ``NAME=VALUE`` into a (name, value) pair typed like the PlantParameters field."""
     name, sep, value = text.partition('=')
-    kinds = {f.name: f.type for f in fields(PlantParameters)}
+    kinds = {f.name: f.type for f in fields(TruthParameters)}
     if not sep or name not in kinds:
         raise argparse.ArgumentTypeError(
             f'{text!r}: expected NAME=VALUE with NAME one of {", ".join(sorted(kinds))}')
@@ -53,6 +59,8 @@ def build_parser():
                         type=parse_assignment, metavar='NAME=VALUE',
                         help='change a plant parameter (SI units, degC), repeatable; '
                              'has_tube and supply_voltage are set by each experiment')
+    parser.add_argument('--json', metavar='FILE', default=None,
+                        help='also write the numbers as JSON to FILE')
     return parser
 
 
@@ -95,7 +103,33 @@ def report(result):
     lines.append(f'  tube ahead from {cycles.crossover_voltage + cycles.advantage_margin:.1f} V '
                  f'(mean): model {_percent(cycles.advantage).strip()}, paper about '
                  f'{100 * ch.PAPER_CYCLE_ADVANTAGE:.0f} %')
+    five = ch.step_cycle(ch.configurations(result.params)['tube'], 5.0)
+    lines.append(f'  tube at the paper\'s 5 V: cycle {_seconds(five.cycle_time).strip()} s '
+                 f'(heating {five.heating_time:.2f} s, cooling {five.cooling_time:.2f} s)')
+    lines.append('')
+    error = ch.hysteresis_return_point_error(result.params)
+    lines.append(f'Return-point memory: xi drift over ten C_A..C_A+0.5 K cycles {error:+.2e}')
     return '\n'.join(lines)
+
+
+def _finite(value):
+    return value if math.isfinite(value) else None
+
+
+def summary(result):
+    """The numbers ``--json`` writes (module docstring)."""
+    cycles = result.cycles
+    five = ch.step_cycle(ch.configurations(result.params)['tube'], 5.0)
+    return {
+        'fig9_tube_hz': _finite(result.tracking['tube'].frequency),
+        'fig9_bare_hz': _finite(result.tracking['bare'].frequency),
+        'fig10_crossover_v': _finite(cycles.crossover_voltage),
+        'fig10': [{'supply_v': t.voltage, 'tube_cycle_s': _finite(t.cycle_time),
+                   'bare_cycle_s': _finite(b.cycle_time)}
+                  for t, b in zip(cycles.tube, cycles.bare)],
+        'hysteresis_return_point_error': ch.hysteresis_return_point_error(result.params),
+        'step_cycle_5v_s': _finite(five.cycle_time),
+    }
 
 
 def write_figures(result, directory):
@@ -172,7 +206,7 @@ def main(argv=None):
     """Entry point of ``characterise``; returns the exit status."""
     args = build_parser().parse_args(argv)
     try:
-        params = PlantParameters().with_values(**dict(args.changes))
+        params = TruthParameters().with_values(**dict(args.changes))
     except (ParameterError, TypeError) as error:
         print(f'characterise: {error}', file=sys.stderr)
         return 2
@@ -188,6 +222,10 @@ def main(argv=None):
     finally:
         bar.close()
     print(report(result))
+    if args.json:
+        with open(args.json, 'w', encoding='utf-8') as stream:
+            json.dump(summary(result), stream, indent=2)
+        print(f'wrote {args.json}')
     for path in write_figures(result, args.output):
         print(f'wrote {path}')
     return 0

@@ -1,6 +1,12 @@
 """The paper's open-loop characterisation (its Figs. 9 and 10), run on the plant model.
 
-ROS-free, plain Python. Every experiment runs `SmaServoPlant` at the simulator's 1 ms step.
+ROS-free, plain Python. Every experiment runs at the simulator's 1 ms step on the truth plant
+(`TruthPlant`, for `TruthParameters`, the default) or on the lumped `SmaServoPlant` (for
+`PlantParameters`); drives that need the plant's conductance or band take them from the truth
+plant's design model (`design_parameters`).
+
+Drive amplitudes: Fig. 9's power sine swings from 0 to ``2 P_c`` (``sine_amplitude`` 1, the
+largest unclipped sine); Fig. 10's heats at full duty of the supply.
 
 * **Sine tracking** (Fig. 9, `tracking_frequency`). The heater follows a *power* sine
   ``P(t) = P_c (1 - cos(2 pi f t))`` with ``P_c = h A_s (T_c - T_inf)`` and ``T_c`` the middle
@@ -369,6 +375,9 @@ class CharacterisationSettings:
     # V for the sine test: with a power sine it only has to supply the peak (14 W, tube),
     # 7.5 V or more
     sine_voltage: float = 10.0
+    # the power sine's swing as a share of P_c (1: from 0 to 2 P_c, the largest unclipped one);
+    # Fig. 9 depends on it (README, calibration table)
+    sine_amplitude: float = 1.0
     voltages: tuple = tuple(5.0 + 0.5 * i for i in range(21))  # V, 5 to 15
     crossover_iterations: int = 6
     # s of settling before a sine period is measured: near the 70 % point the bare wire's
@@ -414,7 +423,8 @@ def characterise(params=None, settings=FULL, progress=None):
         tracking[name] = tracking_frequency(
             configs[name], reference_frequency=settings.reference_frequency,
             bracket=settings.bracket, iterations=settings.iterations, sweep=settings.sweep,
-            dt=settings.dt, settle_time=settings.settle_time, progress=progress)
+            dt=settings.dt, settle_time=settings.settle_time, progress=progress,
+            amplitude=settings.sine_amplitude)
         traces[name] = sine_response(configs[name], settings.trace_frequency, settings.dt,
                                      settings.settle_time, record_every=20)
         if progress:
