@@ -119,8 +119,9 @@ class CHelloAck(ctypes.Structure):
 class CSafety(ctypes.Structure):
     _fields_ = [('cfg', CConfig), ('enabled', c_uint8), ('faults', c_uint8),
                 ('duty_cmd', c_uint16), ('duty_ceiling', c_uint16), ('power_full', c_uint32),
-                ('last_cmd_ms', c_uint32), ('heat_uj', c_uint32), ('heat_limit_uj', c_uint32),
-                ('pot_low', c_uint8), ('pot_high', c_uint8)]
+                ('last_cmd_ms', c_uint32), ('heat_wire_uj', c_uint32),
+                ('heat_tube_uj', c_uint32), ('wire_rise_mk', c_uint32),
+                ('rise_limit_mk', c_uint32), ('pot_low', c_uint8), ('pot_high', c_uint8)]
 
 
 @pytest.fixture(scope='module')
@@ -301,10 +302,11 @@ def test_c_safety_matches_firmware_safety(lib, after_reset, start_ms, ops):
     now = start_ms
 
     def same(where):
-        assert (c.enabled, c.faults, c.duty_cmd, c.duty_ceiling, c.power_full, c.heat_uj,
-                c.heat_limit_uj, c.pot_low, c.pot_high) == (
-            int(py.enabled), py.faults, py.duty_cmd, py.duty_ceiling, py.power_full, py.heat_uj,
-            py.heat_limit_uj, py.pot_low, py.pot_high), where
+        assert (c.enabled, c.faults, c.duty_cmd, c.duty_ceiling, c.power_full, c.heat_wire_uj,
+                c.heat_tube_uj, c.wire_rise_mk, c.rise_limit_mk, c.pot_low, c.pot_high) == (
+            int(py.enabled), py.faults, py.duty_cmd, py.duty_ceiling, py.power_full,
+            py.heat_wire_uj, py.heat_tube_uj, py.wire_rise_mk, py.rise_limit_mk, py.pot_low,
+            py.pot_high), where
         assert lib.safety_output(ctypes.byref(c)) == py.output(), where
         assert lib.safety_thermal_load(ctypes.byref(c)) == py.thermal_load(), where
 
@@ -457,8 +459,8 @@ def test_sim_watchdog_latch_and_clear(sim, sim_link):
 
 
 def test_sim_thermal_budget(sim_link):
-    # A 2 K limit is 1.41 J of stored heat: at 10 V (30.7 W on R_M) full duty spends it in
-    # about 46 ms.
+    # A 2 K limit on the wire's rise is 0.106 J in the wire's own 0.053 J/K: at 10 V (24.5 W
+    # on R_A) full duty reaches it in about 5 ms.
     session(sim_link, McuConfig(thermal_limit_dk=20))
     deadline = time.monotonic() + WAIT
     frame = None
@@ -486,8 +488,10 @@ def test_the_codec_holds_the_firmwares_own_ceilings():
                 'THERMAL_LIMIT_CEILING_DK': 'THERMAL_LIMIT_CEILING_DK',
                 'POWER_CEILING_MW': 'POWER_CEILING_MW',
                 'POT_RAIL_MARGIN_COUNTS': 'POT_RAIL_MARGIN',
-                'DEVICE_HEAT_CAPACITY_UJ_PER_K': 'DEVICE_HEAT_CAPACITY_UJ_PER_K',
-                'DEVICE_TAU_MS': 'DEVICE_TAU_MS',
+                'DEVICE_WIRE_HEAT_CAPACITY_UJ_PER_K': 'DEVICE_WIRE_HEAT_CAPACITY_UJ_PER_K',
+                'DEVICE_TUBE_HEAT_CAPACITY_UJ_PER_K': 'DEVICE_TUBE_HEAT_CAPACITY_UJ_PER_K',
+                'DEVICE_WIRE_TUBE_CONDUCTANCE_UW_PER_K': 'DEVICE_WIRE_TUBE_CONDUCTANCE_UW_PER_K',
+                'DEVICE_AMBIENT_CONDUCTANCE_UW_PER_K': 'DEVICE_AMBIENT_CONDUCTANCE_UW_PER_K',
                 'DEVICE_RESISTANCE_MOHM': 'DEVICE_RESISTANCE_MOHM'}
     for c_name, py_name in mirrored.items():
         assert defines[c_name] == getattr(protocol, py_name), c_name

@@ -14,8 +14,11 @@ from bowden_servo_ros.core.link.mcu_emulator import (
 )
 from bowden_servo_ros.core.link.mcu_link import McuLink
 from bowden_servo_ros.core.link.protocol import (
-    ADC_FULL_SCALE, AckResult, ClearFault, CommandRefusedError, DUTY_FULL_SCALE, FaultFlags,
-    LinkDownError, LinkTimeoutError, McuConfig, ResetCause, SetConfig, SetDuty, StatusFlags,
+    ADC_FULL_SCALE, AckResult, ClearFault, CommandRefusedError,
+    DEVICE_AMBIENT_CONDUCTANCE_UW_PER_K, DEVICE_RESISTANCE_MOHM,
+    DEVICE_TUBE_HEAT_CAPACITY_UJ_PER_K, DEVICE_WIRE_HEAT_CAPACITY_UJ_PER_K,
+    DEVICE_WIRE_TUBE_CONDUCTANCE_UW_PER_K, DUTY_FULL_SCALE, FaultFlags, LinkDownError,
+    LinkTimeoutError, McuConfig, POWER_CEILING_MW, ResetCause, SetConfig, SetDuty, StatusFlags,
     THERMAL_LIMIT_CEILING_DK,
 )
 from hypothesis import given, settings, strategies as st
@@ -160,8 +163,8 @@ def test_commands_refused_before_handshake_and_with_faults(link):
 
 
 def test_thermal_budget_cuts_and_clears_after_leaking(link):
-    # 2 K of stored heat, 1.41 J: full duty at the emulator's 10 V (30.7 W on R_M) spends it
-    # in about 46 ms.
+    # 2 K of the wire's rise, 0.106 J in its 0.053 J/K: full duty at the emulator's 10 V
+    # (24.5 W on R_A) reaches it in about 5 ms.
     config = McuConfig(thermal_limit_dk=20)
     start_session(link, config)
     t0 = time.monotonic()
@@ -173,7 +176,7 @@ def test_thermal_budget_cuts_and_clears_after_leaking(link):
     assert frame.faults & FaultFlags.THERMAL_BUDGET_SPENT and frame.duty_counts == 0
     assert frame.thermal_load > 9000   # it leaks from the moment of the trip
     assert link.clear_fault(check=False).result == AckResult.FAULT_PERSISTS
-    # Below half the limit after tau ln 2 = 4.0 s (the device's 5.81 s): then it clears.
+    # Once the wire has shed half of it into the tube (C_w / G_wt = 0.18 s): then it clears.
     deadline = time.monotonic() + 3 * WAIT + 1.0
     while link.clear_fault(check=False).result != AckResult.OK:
         link.send_duty(0.0)
@@ -454,8 +457,11 @@ def test_safety_boot_state_and_enable():
     assert s.clear(0xFF, 0) == AckResult.OK
     assert s.set_enabled(True, 0) == AckResult.OK
     # Until the ADC has measured the supply, it is taken at full scale (28.5 V): the power
-    # ceiling then allows 20.8 % duty.
-    assert s.command(4000, 1) and s.output() == 2079 and s.faults & FaultFlags.DUTY_CAPPED
+    # ceiling then allows 20.8 % duty (ceiling / (V^2 / R_A), less the fixed point's rounding).
+    allowed = (DUTY_FULL_SCALE * POWER_CEILING_MW * DEVICE_RESISTANCE_MOHM
+               / SUPPLY_FULL_SCALE_MV ** 2)
+    assert s.command(4000, 1) and 0 <= allowed - s.output() < 3, (s.output(), allowed)
+    assert s.faults & FaultFlags.DUTY_CAPPED
     s.supply_sample(SUPPLY_COUNTS[10.0])
     assert s.output() == 4000 and not s.faults & FaultFlags.DUTY_CAPPED
     assert not s.command(DUTY_FULL_SCALE + 1, 2) and s.output() == 4000
@@ -478,19 +484,38 @@ def held_full_power(volts, seconds):
     return None, peak
 
 
-@pytest.mark.parametrize('volts, low, high', [(7.0, 14.0, 17.0), (10.0, 3.2, 3.8),
-                                              (12.0, 2.1, 2.5)])
-def test_full_power_held_trips_the_budget_as_the_device_heats(volts, low, high):
-    # First order, from cold: t = -tau ln(1 - C dT_max / (tau P)), P = V^2 / R_M;
-    # 7 V: 15.0 W, 124 K of steady rise against 115 K; 10 V: 30.7 W; 12 V: 44.2 W.
+def two_node_rise(volts, duration, dt=1e-4):
+    """The wire's rise (K) under full power, the budget's model in floats at a tenth of its
+    step: (time of reaching the ceiling or None, peak rise)."""
+    c_w, c_t = DEVICE_WIRE_HEAT_CAPACITY_UJ_PER_K * 1e-6, DEVICE_TUBE_HEAT_CAPACITY_UJ_PER_K * 1e-6
+    g_wt = DEVICE_WIRE_TUBE_CONDUCTANCE_UW_PER_K * 1e-6
+    g_ta = DEVICE_AMBIENT_CONDUCTANCE_UW_PER_K * 1e-6
+    power = volts ** 2 / (DEVICE_RESISTANCE_MOHM * 1e-3)
+    limit = THERMAL_LIMIT_CEILING_DK / 10.0
+    wire = tube = 0.0
+    for n in range(int(duration / dt)):
+        flow = g_wt * (wire - tube)
+        wire, tube = wire + (power - flow) * dt / c_w, tube + (flow - g_ta * tube) * dt / c_t
+        if wire >= limit:
+            return (n + 1) * dt, wire
+    return None, wire
+
+
+@pytest.mark.parametrize('volts', [7.0, 10.0, 12.0])
+def test_full_power_held_trips_the_budget_as_the_wire_heats(volts):
+    # The integer budget against its model in floats: the fixed point costs under 2 %.
     trip_ms, _ = held_full_power(volts, 30.0)
-    assert trip_ms is not None and low <= trip_ms / 1000.0 <= high
+    expected, _ = two_node_rise(volts, 30.0)
+    assert trip_ms is not None and expected is not None
+    assert abs(trip_ms / 1000.0 - expected) <= 0.02 * expected + 0.002, (trip_ms, expected)
 
 
 def test_full_power_at_5_v_is_shed_and_never_trips():
-    # 7.7 W on R_M: the device sheds it at 63 K of rise, under the 115 K limit.
+    # 6.1 W on R_A: the wire settles at P (1/G_wt + 1/G_ta) = 71 K of rise, under the limit.
     trip_ms, peak = held_full_power(5.0, 60.0)
-    assert trip_ms is None and 5000 < peak < 5700
+    _, rise = two_node_rise(5.0, 60.0)
+    assert trip_ms is None
+    assert abs(peak - 100.0 * rise / (THERMAL_LIMIT_CEILING_DK / 10.0) * 100.0) < 100, peak
 
 
 def test_the_power_ceiling_lowers_the_duty_above_13_v():
@@ -526,6 +551,9 @@ def test_safety_clock_wraps():
     assert s.output() == 1000
 
 
+# The wire's rise from one tick at the power ceiling, mK.
+TICK_RISE_MK = -(-(POWER_CEILING_UNITS * DUTY_FULL_SCALE >> POWER_FRACTION_BITS) * 1000
+                 // DEVICE_WIRE_HEAT_CAPACITY_UJ_PER_K)
 operations = st.lists(st.one_of(
     st.tuples(st.just('command'), st.integers(0, 11000)),
     st.tuples(st.just('tick'), st.integers(1, 300)),
@@ -549,11 +577,11 @@ def test_safety_duty_never_exceeds_cap_and_budget_holds(ops):
         elif op == 'tick':
             for _ in range(value):
                 now += 1
+                before = s.wire_rise_mk
                 s.tick(now)
-                # At most one tick of heat past the limit, and never more than the ceiling's
-                # power, whatever the supply.
-                assert s.heat_uj <= s.heat_limit_uj + (
-                    POWER_CEILING_UNITS * DUTY_FULL_SCALE >> POWER_FRACTION_BITS) + 1
+                # The heater takes the wire at most one tick past the limit (or past where it
+                # was, if the limit was lowered under it), whatever the supply.
+                assert s.wire_rise_mk <= max(before, s.rise_limit_mk) + TICK_RISE_MK + 1
         elif op == 'pot':
             s.pot_sample(value)
         elif op == 'enable':

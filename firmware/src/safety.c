@@ -56,7 +56,7 @@ static void trip(struct safety *s, uint8_t fault)
 static void apply_config(struct safety *s, const struct bsp_config *c)
 {
     s->cfg = *c;
-    s->heat_limit_uj = (uint32_t)c->thermal_limit_dk * (DEVICE_HEAT_CAPACITY_UJ_PER_K / 10u);
+    s->rise_limit_mk = (uint32_t)c->thermal_limit_dk * 100u;
     update_capped(s);
 }
 
@@ -67,7 +67,9 @@ void safety_init(struct safety *s, uint8_t after_reset)
     s->faults = after_reset ? BSP_FAULT_RESET_BROWN_OUT : 0;
     s->duty_cmd = 0;
     s->last_cmd_ms = 0;
-    s->heat_uj = 0;
+    s->heat_wire_uj = 0;
+    s->heat_tube_uj = 0;
+    s->wire_rise_mk = 0;
     s->pot_low = 0;
     s->pot_high = 0;
     s->duty_ceiling = BSP_DUTY_FULL_SCALE;
@@ -120,9 +122,9 @@ uint8_t safety_command(struct safety *s, uint16_t duty_counts, uint32_t now_ms)
 uint8_t safety_clear(struct safety *s, uint8_t mask, uint32_t now_ms)
 {
     uint8_t keep = 0;
-    /* Faults whose cause is still present stay latched; the thermal one until the stored
-     * heat has leaked to half the limit, so that clearing it does not chatter at the limit. */
-    if (s->heat_uj > s->heat_limit_uj / 2u) {
+    /* Faults whose cause is still present stay latched; the thermal one until the wire has
+     * cooled to half the limit, so that clearing it does not chatter at the limit. */
+    if (s->wire_rise_mk > s->rise_limit_mk / 2u) {
         keep |= BSP_FAULT_THERMAL_BUDGET_SPENT;
     }
     if (s->pot_low) {
@@ -188,14 +190,42 @@ uint16_t safety_output(const struct safety *s)
     return s->duty_cmd < limit ? s->duty_cmd : limit;
 }
 
+static uint32_t wire_rise_mk(uint32_t heat_uj)
+{
+    return ((heat_uj >> 2) * WIRE_MK_SCALE) >> 14;
+}
+
+static uint32_t tube_rise_mk(uint32_t heat_uj)
+{
+    return ((heat_uj >> 4) * TUBE_MK_SCALE) >> 12;
+}
+
+static uint32_t take(uint32_t *heat_uj, uint32_t flow_uj)
+{
+    if (flow_uj > *heat_uj) {
+        flow_uj = *heat_uj;
+    }
+    *heat_uj -= flow_uj;
+    return flow_uj;
+}
+
 void safety_tick(struct safety *s, uint32_t now_ms)
 {
-    /* The heat stored above ambient over the millisecond that ends now: dE/dt = P - E/tau,
-     * with P = d V^2 / R_M from the measured supply (rounded up) and the leak rounded down. */
-    s->heat_uj -= ((s->heat_uj >> 8) * LEAK_SCALE) >> 16;
-    s->heat_uj += ((uint32_t)safety_output(s) * s->power_full
-                   + ((1UL << POWER_FRACTION_BITS) - 1u)) >> POWER_FRACTION_BITS;
-    if (s->heat_uj >= s->heat_limit_uj) {
+    /* The millisecond that ends now, on the two nodes (device.h): the wire and the tube
+     * exchange heat across the gap, the tube sheds to the air, then the wire takes the Joule
+     * heat P = d V^2 / R_A of the measured supply (rounded up). */
+    uint32_t rise_w = wire_rise_mk(s->heat_wire_uj);
+    uint32_t rise_t = tube_rise_mk(s->heat_tube_uj);
+    if (rise_w >= rise_t) {
+        s->heat_tube_uj += take(&s->heat_wire_uj, ((rise_w - rise_t) * WIRE_TUBE_SCALE) >> 16);
+    } else {
+        s->heat_wire_uj += take(&s->heat_tube_uj, ((rise_t - rise_w) * WIRE_TUBE_SCALE) >> 16);
+    }
+    take(&s->heat_tube_uj, (rise_t * AMBIENT_SCALE) >> 16);
+    s->heat_wire_uj += ((uint32_t)safety_output(s) * s->power_full
+                        + ((1UL << POWER_FRACTION_BITS) - 1u)) >> POWER_FRACTION_BITS;
+    s->wire_rise_mk = wire_rise_mk(s->heat_wire_uj);
+    if (s->wire_rise_mk >= s->rise_limit_mk) {
         trip(s, BSP_FAULT_THERMAL_BUDGET_SPENT);
     }
     if (s->enabled && !(s->faults & BSP_FAULTS_LATCHED)
@@ -206,7 +236,7 @@ void safety_tick(struct safety *s, uint32_t now_ms)
 
 uint16_t safety_thermal_load(const struct safety *s)
 {
-    /* heat_limit_uj / 10000 >= 70 (the limit is at least 1 K): no division by zero. */
-    uint32_t load = s->heat_uj / (s->heat_limit_uj / BSP_THERMAL_FULL_SCALE);
+    /* rise / (100 x limit_dk) in counts of 10000; limit_dk >= 10, rise < 2^32 / 100. */
+    uint32_t load = s->wire_rise_mk * 100u / s->cfg.thermal_limit_dk;
     return load > BSP_THERMAL_FULL_SCALE ? (uint16_t)BSP_THERMAL_FULL_SCALE : (uint16_t)load;
 }

@@ -23,8 +23,10 @@ struct safety {
     uint16_t duty_ceiling;             /* duty that gives POWER_CEILING at this supply */
     uint32_t power_full;               /* power at full duty, power units (device.h) */
     uint32_t last_cmd_ms;              /* time of the last valid SET_DUTY (or enable/clear) */
-    uint32_t heat_uj;                  /* heat stored above ambient, uJ (first-order model) */
-    uint32_t heat_limit_uj;            /* C x thermal_limit_dk: THERMAL_BUDGET_SPENT at this */
+    uint32_t heat_wire_uj;             /* heat above ambient in the wire node, uJ */
+    uint32_t heat_tube_uj;             /* heat above ambient in the tube node, uJ */
+    uint32_t wire_rise_mk;             /* the wire's modelled rise above ambient, mK */
+    uint32_t rise_limit_mk;            /* thermal_limit_dk in mK: THERMAL_BUDGET_SPENT at this */
     uint8_t pot_low;                   /* consecutive samples below pot_open_below */
     uint8_t pot_high;                  /* consecutive samples above pot_shorted_above */
 };
@@ -64,7 +66,7 @@ void safety_tick(struct safety *s, uint32_t now_ms);
 /* Duty to apply now (counts of 10000): 0 unless enabled and free of latched faults. */
 uint16_t safety_output(const struct safety *s);
 
-/* Stored heat as a fraction of the limit in force, counts of 10000 (saturates). */
+/* The wire's modelled rise as a fraction of the limit in force, counts of 10000 (saturates). */
 uint16_t safety_thermal_load(const struct safety *s);
 
 #endif /* SAFETY_H */

@@ -2,7 +2,8 @@
 
 `McuEmulator` plays the ATmega328P of firmware/: it opens a pseudo-terminal (pyserial opens
 the slave path like /dev/ttyACM0), streams FEEDBACK at the configured rate, answers HELLO,
-SET_CONFIG, SET_ENABLE and CLEAR_FAULT, and heats a `SmaServoPlant` whose angle it reads back
+SET_CONFIG, SET_ENABLE and CLEAR_FAULT, and heats a plant (default: the truth plant,
+`TruthPlant`; any with `SmaServoPlant`'s interface) whose angle it reads back
 through a `Potentiometer`. Its heater safety is `FirmwareSafety`, a line-by-line mirror of
 firmware/src/safety.c (the tests drive both with the same sequences and compare), and its
 frame handling mirrors firmware/src/main.c (a SET_DUTY must be newer than the last one taken).
@@ -25,10 +26,13 @@ import time
 import tty
 
 from bowden_servo_ros.core.errors import LinkError, ParameterError
-from bowden_servo_ros.core.model.plant import Potentiometer, SmaServoPlant
+from bowden_servo_ros.core.model.plant import Potentiometer
+from bowden_servo_ros.core.model.truth import TruthPlant
 from bowden_servo_ros.core.link.protocol import (
     Ack, AckResult, ADC_FULL_SCALE, ClearFault, config_problem, DEFAULT_CONFIG,
-    DEVICE_HEAT_CAPACITY_UJ_PER_K, DEVICE_RESISTANCE_MOHM, DEVICE_TAU_MS, DUTY_FULL_SCALE,
+    DEVICE_AMBIENT_CONDUCTANCE_UW_PER_K, DEVICE_RESISTANCE_MOHM,
+    DEVICE_TUBE_HEAT_CAPACITY_UJ_PER_K, DEVICE_WIRE_HEAT_CAPACITY_UJ_PER_K,
+    DEVICE_WIRE_TUBE_CONDUCTANCE_UW_PER_K, DUTY_FULL_SCALE,
     FEEDBACK_COPIES, FaultFlags, Feedback, FrameDecoder, Hello, HelloAck, HOST_TO_MCU,
     LATCHED_FAULTS, McuConfig, POWER_CEILING_MW, PROTOCOL_VERSION, ResetCause, SetConfig,
     SetDuty, SetEnable, StatusFlags, THERMAL_FULL_SCALE,
@@ -45,9 +49,13 @@ TICK_S = 1e-3              # the firmware's safety tick and the plant's step
 # The thermal budget's fixed point, as firmware/src/device.h computes it.
 POWER_FRACTION_BITS = 13   # power units of 10000/8192 mW: duty x power >> 13 is uJ per ms
 POWER_SCALE = -(-(SUPPLY_FULL_SCALE_MV ** 2 * 65536 * 8192)
-                // (4095 * 4095 * DEVICE_RESISTANCE_MOHM * 10000))   # rounded up: 798
+                // (4095 * 4095 * DEVICE_RESISTANCE_MOHM * 10000))   # rounded up: 638
 POWER_CEILING_UNITS = POWER_CEILING_MW * 8192 // 10000
-LEAK_SCALE = (1 << 24) // DEVICE_TAU_MS                             # rounded down: 2887
+# The two nodes (device.h): rise scales rounded up, conductance scales rounded down.
+WIRE_MK_SCALE = -(-65536000 // DEVICE_WIRE_HEAT_CAPACITY_UJ_PER_K)           # 1237
+TUBE_MK_SCALE = -(-65536000 // DEVICE_TUBE_HEAT_CAPACITY_UJ_PER_K)           # 102
+WIRE_TUBE_SCALE = 65536 * DEVICE_WIRE_TUBE_CONDUCTANCE_UW_PER_K // 1000000
+AMBIENT_SCALE = 65536 * DEVICE_AMBIENT_CONDUCTANCE_UW_PER_K // 1000000       # 7929
 
 _U32 = 0xFFFFFFFF
 _LATCHED = int(LATCHED_FAULTS)
@@ -58,8 +66,9 @@ class FirmwareSafety:
     """Python twin of firmware/src/safety.c: same state, same integer arithmetic, same order.
 
     Time is the MCU's millisecond counter (wraps at 2^32). Duty is in counts of
-    `DUTY_FULL_SCALE`; ``heat_uj`` is the heat stored above ambient (uJ) of the first-order
-    model dE/dt = d V^2 / R_M - E / tau, tripping at ``heat_limit_uj`` = C x thermal_limit.
+    `DUTY_FULL_SCALE`. The thermal budget is a model of two nodes, wire and tube:
+    ``heat_wire_uj`` and ``heat_tube_uj`` above ambient (uJ); ``wire_rise_mk`` (mK) trips
+    THERMAL_BUDGET_SPENT at ``rise_limit_mk`` = thermal_limit.
     """
 
     POT_DEBOUNCE = 3
@@ -69,7 +78,9 @@ class FirmwareSafety:
         self.faults = int(FaultFlags.RESET_BROWN_OUT) if after_reset else 0
         self.duty_cmd = 0
         self.last_cmd_ms = 0
-        self.heat_uj = 0
+        self.heat_wire_uj = 0
+        self.heat_tube_uj = 0
+        self.wire_rise_mk = 0
         self.pot_low = 0
         self.pot_high = 0
         self.duty_ceiling = DUTY_FULL_SCALE
@@ -97,7 +108,7 @@ class FirmwareSafety:
 
     def _apply(self, config):
         self.config = config
-        self.heat_limit_uj = config.thermal_limit_dk * (DEVICE_HEAT_CAPACITY_UJ_PER_K // 10)
+        self.rise_limit_mk = config.thermal_limit_dk * 100
         self._update_capped()
 
     def configure(self, values):
@@ -136,9 +147,9 @@ class FirmwareSafety:
     def clear(self, mask, now_ms):
         """Clear the latched faults in ``mask`` whose cause is gone; an `AckResult`."""
         keep = 0
-        # A cause still present keeps its fault; the thermal one stays until the stored heat
-        # has leaked to half the limit, so that clearing it does not chatter at the limit.
-        if self.heat_uj > self.heat_limit_uj // 2:
+        # A cause still present keeps its fault; the thermal one stays until the wire has
+        # cooled to half the limit, so that clearing it does not chatter at the limit.
+        if self.wire_rise_mk > self.rise_limit_mk // 2:
             keep |= int(FaultFlags.THERMAL_BUDGET_SPENT)
         if self.pot_low:
             keep |= int(FaultFlags.POT_OPEN)
@@ -185,19 +196,29 @@ class FirmwareSafety:
 
     def tick(self, now_ms):
         """Advance one millisecond to ``now_ms``: thermal budget, then link watchdog."""
-        self.heat_uj -= ((self.heat_uj >> 8) * LEAK_SCALE) >> 16
-        self.heat_uj += (self.output() * self.power_full
-                         + (1 << POWER_FRACTION_BITS) - 1) >> POWER_FRACTION_BITS
-        if self.heat_uj >= self.heat_limit_uj:
+        rise_w = ((self.heat_wire_uj >> 2) * WIRE_MK_SCALE) >> 14
+        rise_t = ((self.heat_tube_uj >> 4) * TUBE_MK_SCALE) >> 12
+        if rise_w >= rise_t:
+            flow = min(self.heat_wire_uj, ((rise_w - rise_t) * WIRE_TUBE_SCALE) >> 16)
+            self.heat_wire_uj -= flow
+            self.heat_tube_uj += flow
+        else:
+            flow = min(self.heat_tube_uj, ((rise_t - rise_w) * WIRE_TUBE_SCALE) >> 16)
+            self.heat_tube_uj -= flow
+            self.heat_wire_uj += flow
+        self.heat_tube_uj -= min(self.heat_tube_uj, (rise_t * AMBIENT_SCALE) >> 16)
+        self.heat_wire_uj += (self.output() * self.power_full
+                              + (1 << POWER_FRACTION_BITS) - 1) >> POWER_FRACTION_BITS
+        self.wire_rise_mk = ((self.heat_wire_uj >> 2) * WIRE_MK_SCALE) >> 14
+        if self.wire_rise_mk >= self.rise_limit_mk:
             self._trip(FaultFlags.THERMAL_BUDGET_SPENT)
         if (self.enabled and not self.faults & _LATCHED
                 and ((now_ms - self.last_cmd_ms) & _U32) > self.config.watchdog_timeout_ms):
             self._trip(FaultFlags.WATCHDOG_TRIPPED)
 
     def thermal_load(self):
-        """Stored heat in counts of `THERMAL_FULL_SCALE` of its limit (saturates)."""
-        return min(THERMAL_FULL_SCALE,
-                   self.heat_uj // (self.heat_limit_uj // THERMAL_FULL_SCALE))
+        """The wire's modelled rise in counts of `THERMAL_FULL_SCALE` of its limit (saturates)."""
+        return min(THERMAL_FULL_SCALE, self.wire_rise_mk * 100 // self.config.thermal_limit_dk)
 
 
 def _seq_newer(seq, reference):
@@ -262,7 +283,7 @@ class McuEmulator:
         ``link_path``: also make this path a symlink to the pty (removed on unplug and exit).
         ``on_port``: called with the slave path at every plug (the executable prints it).
         """
-        self.plant = plant or SmaServoPlant()
+        self.plant = plant or TruthPlant()
         self.potentiometer = potentiometer or Potentiometer(seed=seed)
         self.faults = faults or EmulatorFaults()
         self.link_path = link_path

@@ -52,13 +52,16 @@ MAX_ENCODED_FRAME = MAX_RAW_FRAME + 1  # COBS adds one byte per 254
 
 # Compiled ceilings of the firmware (firmware/src/device.h): no SET_CONFIG can raise them.
 WATCHDOG_CEILING_MS = 250         # longest link watchdog
-THERMAL_LIMIT_CEILING_DK = 1150   # stored heat limit as a rise above ambient, 0.1 K (115 K)
-POWER_CEILING_MW = 51840          # heating power: full duty up to 13 V on R_M
+THERMAL_LIMIT_CEILING_DK = 1000   # the wire's modelled rise above ambient, 0.1 K (100 K)
+POWER_CEILING_MW = 41480          # heating power: full duty up to 13 V on R_A
 POT_RAIL_MARGIN = 4               # counts a pot fault threshold keeps inside the ADC's rails
 # The device the firmware budgets (device.h; firmware/PROTOCOL.md, "Thermal budget").
-DEVICE_HEAT_CAPACITY_UJ_PER_K = 703000  # C = m_tube c_tube + m_wire c_wire, 0.65 + 0.053 J/K
-DEVICE_TAU_MS = 5810                    # C / G, G = h A_s = 0.121 W/K
-DEVICE_RESISTANCE_MOHM = 3260           # R_M: the lower resistance, the larger power
+# Two thermal nodes, wire and tube, as the truth plant (core/model/truth.py).
+DEVICE_WIRE_HEAT_CAPACITY_UJ_PER_K = 53000       # C_w = m_wire c_wire
+DEVICE_TUBE_HEAT_CAPACITY_UJ_PER_K = 647000      # C_t = m_tube c_tube
+DEVICE_WIRE_TUBE_CONDUCTANCE_UW_PER_K = 300000   # G_wt, calibrated (README, "Calibration")
+DEVICE_AMBIENT_CONDUCTANCE_UW_PER_K = 121000     # G_ta = h A_s on the tube
+DEVICE_RESISTANCE_MOHM = 4074                    # R_A: the hot wire's resistance
 
 
 class Opcode(enum.IntEnum):
@@ -365,7 +368,7 @@ class SetConfig(Frame):
 
     watchdog_timeout_ms: int = 100    # longest gap between SET_DUTY frames while enabled
     duty_cap_counts: int = DUTY_FULL_SCALE  # largest duty applied, 1/10000
-    thermal_limit_dk: int = THERMAL_LIMIT_CEILING_DK  # stored heat limit, rise in 0.1 K
+    thermal_limit_dk: int = THERMAL_LIMIT_CEILING_DK  # the wire's modelled rise, 0.1 K
     feedback_rate_hz: int = DEFAULT_FEEDBACK_RATE_HZ
     pot_open_below: int = 16          # pot counts below this read as POT_OPEN
     pot_shorted_above: int = 4079     # pot counts above this read as POT_SHORTED
