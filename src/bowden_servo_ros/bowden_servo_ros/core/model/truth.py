@@ -41,7 +41,12 @@ The integration, per fixed step ``dt``:
 
 Against a 10x finer step (``characterisation.integrator_error`` on
 ``representative_runs``; ``test/benchmarks/bench_plant.py`` prints them) the 1 ms step is off
-by < 1e-3 deg and < 1e-3 K on ordinary runs; the harshest runs are listed by the benchmark.
+by < 0.004 deg and < 2e-4 K on the tube's step and sine runs, 0.036 deg and 9e-4 K on its full
+pulse; on the bare wire by 0.011 deg / 4e-3 K (sine) and 0.10 deg / 0.01 K on the full pulse
+at 10 V (heating at ~500 K/s). Larger than the lumped plant's (the stress is taken from the
+start of the step, the friction is first order). Speed: 30-42x real time at the 1 ms step on
+a machine at load 3 (the lumped plant: 90-118x there); issue 11's 300x is not met in pure
+Python.
 
 `design_parameters` is THE rule that derives the lumped (design) model from the truth:
 same wire, mechanics and loads; heat capacity ``C_w + C_t``; conductance the series of
