@@ -38,13 +38,13 @@
                                      # firmware ceiling 0.25 s
       duty_max: 1.0                  # safety: duty cap; 1 as the controller and simulator
                                      # assume, the thermal budget below guards the wire (the
-                                     # MCU lowers the duty itself above 13 V: 51.8 W at most)
-      thermal_limit: 115.0           # K, safety: heat the device may store, as a rise above
-                                     # ambient, before the MCU cuts the heater; it counts
-                                     # d V^2 / R_M from the supply it measures, shed with the
-                                     # device's 5.81 s (firmware/PROTOCOL.md). 115 K is the
-                                     # firmware ceiling: full power held trips above 6.7 V,
-                                     # the controller's moves peak at 87 K; lower is stricter
+                                     # MCU lowers the duty itself above 13 V: 41.5 W at most)
+      thermal_limit: 100.0           # K, safety: the wire's rise above ambient, as the MCU
+                                     # models it on two nodes (wire, tube) from d V^2 / R_A and
+                                     # the supply it measures, at which it cuts the heater
+                                     # (firmware/PROTOCOL.md). 100 K is the firmware ceiling:
+                                     # full power held trips above 5.9 V, the controller's
+                                     # moves peak at 66 K; lower is stricter
       pot_open_below: 16             # counts, live: below = POT_OPEN (wiper or track open)
       pot_shorted_above: 4079        # counts, live: above = POT_SHORTED
     limits:                          # live

@@ -19,7 +19,7 @@
 #define BSP_MAX_ENCODED (BSP_MAX_RAW + 1)
 #define BSP_MAX_BODY (BSP_MAX_RAW - BSP_HEADER_SIZE - BSP_CRC_SIZE)
 #define BSP_DUTY_FULL_SCALE 10000u     /* duty counts at 100 % on */
-#define BSP_THERMAL_FULL_SCALE 10000u  /* thermal_load with the stored heat at its limit */
+#define BSP_THERMAL_FULL_SCALE 10000u  /* thermal_load with the wire's rise at its limit */
 #define BSP_ADC_FULL_SCALE 4095u       /* 12-bit oversampled counts */
 
 enum bsp_opcode {
@@ -89,7 +89,7 @@ struct bsp_decoder {
 struct bsp_config {
     uint16_t watchdog_timeout_ms;
     uint16_t duty_cap_counts;
-    uint16_t thermal_limit_dk;         /* stored heat limit, as a rise above ambient, 0.1 K */
+    uint16_t thermal_limit_dk;         /* limit of the wire's modelled rise above ambient, 0.1 K */
     uint16_t feedback_rate_hz;
     uint16_t pot_open_below;
     uint16_t pot_shorted_above;

@@ -92,11 +92,11 @@ SPECS = [
                   WATCHDOG_CEILING),
     ParameterSpec('mcu.duty_max', LINK.duty_max, 'Largest duty the MCU applies (it lowers it '
                   'further above 13 V); read-only while active', '1', 0.0, 1.0),
-    ParameterSpec('mcu.thermal_limit', LINK.thermal_limit, 'MCU thermal budget: the heat the '
-                  'device may store, as a rise above ambient, before the MCU cuts the heater '
-                  '(firmware/PROTOCOL.md, "Thermal budget"); the firmware ceiling '
-                  f'{THERMAL_LIMIT_CEILING:g} K can only be made stricter; read-only while '
-                  'active', 'K', 1.0, THERMAL_LIMIT_CEILING),
+    ParameterSpec('mcu.thermal_limit', LINK.thermal_limit, 'MCU thermal budget: the wire\'s '
+                  'rise above ambient, as the MCU models it on two nodes (wire and tube), at '
+                  'which it cuts the heater (firmware/PROTOCOL.md, "Thermal budget"); the '
+                  f'firmware ceiling {THERMAL_LIMIT_CEILING:g} K can only be made stricter; '
+                  'read-only while active', 'K', 1.0, THERMAL_LIMIT_CEILING),
     # An open or shorted wiper reads its rail; a threshold at the rail (0, 4095) never trips.
     ParameterSpec('mcu.pot_open_below', LINK.pot_open_below, 'Potentiometer reading below '
                   'which the MCU latches POT_OPEN', 'counts', POT_RAIL_MARGIN,

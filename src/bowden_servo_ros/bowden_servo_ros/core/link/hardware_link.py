@@ -101,7 +101,7 @@ class HardwareLinkConfig:
     backoff_max: float = 0.5             # s, the wait doubles up to this
     watchdog_timeout: float = 0.1        # s, MCU: longest gap between SET_DUTY frames
     duty_max: float = 1.0                # MCU: largest duty applied
-    thermal_limit: float = THERMAL_LIMIT_CEILING  # K, MCU: stored heat limit, rise above ambient
+    thermal_limit: float = THERMAL_LIMIT_CEILING  # K, MCU: limit of the wire's modelled rise
     pot_open_below: int = 16             # MCU: counts, POT_OPEN below
     pot_shorted_above: int = 4079        # MCU: counts, POT_SHORTED above
     position_min: float = -0.87          # rad, plausible range (diagnostics) ...

@@ -39,7 +39,7 @@ FEEDBACK_COPIES = 3               # each FEEDBACK frame is sent this many times 
 BITS_PER_BYTE = 10                # 8N1: start + 8 data + stop
 FRAME_DELIMITER = 0x00
 DUTY_FULL_SCALE = 10000           # duty counts at 100 % on
-THERMAL_FULL_SCALE = 10000        # thermal_load counts with the stored heat at its limit
+THERMAL_FULL_SCALE = 10000        # thermal_load counts with the wire's rise at its limit
 ADC_FULL_SCALE = 4095             # 10-bit ADC oversampled 16x, decimated to 12 bits
 DEFAULT_FEEDBACK_RATE_HZ = 200
 FEEDBACK_RATE_MIN_HZ = 10
@@ -418,7 +418,7 @@ class Feedback(Frame):
     status: int = 0           # StatusFlags
     faults: int = 0           # FaultFlags (bits 0-5)
     last_duty_seq: int = 0    # seq of the newest SET_DUTY taken, or of the session's HELLO
-    thermal_load: int = 0     # stored heat, 1/10000 of the limit in force
+    thermal_load: int = 0     # the wire's modelled rise, 1/10000 of the limit in force
     rx_errors: int = 0        # bad frames the MCU received, wraps at 256
 
     @property
@@ -436,7 +436,7 @@ class Feedback(Frame):
 
     @property
     def thermal_fraction(self):
-        """Thermal budget used (stored heat over its limit), 1 = spent."""
+        """Thermal budget used (the wire's modelled rise over its limit), 1 = spent."""
         return self.thermal_load / THERMAL_FULL_SCALE
 
 
@@ -498,9 +498,9 @@ class McuConfig:
                 feedback_rate=DEFAULT_FEEDBACK_RATE_HZ, pot_open_below=16, pot_shorted_above=4079):
         """Build from seconds, a duty fraction, kelvin and Hz (rounded to the wire's units).
 
-        ``thermal_limit`` (K) is the heat the MCU lets the device store, as a rise above
-        ambient: it integrates dE/dt = d V^2 / R_M - E / tau and cuts the heater at
-        E = C x ``thermal_limit`` (firmware/PROTOCOL.md, "Thermal budget").
+        ``thermal_limit`` (K) is the wire's rise above ambient at which the MCU cuts the
+        heater, on its model of two thermal nodes, wire and tube, heated by d V^2 / R_A
+        (firmware/PROTOCOL.md, "Thermal budget").
         """
         return cls(watchdog_timeout_ms=int(round(watchdog_timeout * 1000.0)),
                    duty_cap_counts=duty_to_counts(duty_cap),
