@@ -35,8 +35,10 @@
     max_update_gap: 0.5              # s: a longer gap restarts the law bumplessly
     min_supply_voltage: 1.0          # V: below it the heater cannot work, duty 0
     diagnostics_period: 1.0          # s
-    model:                           # the device the LPV design assumes: keep it equal to
-                                     # the simulator's plant (or your calibrated device)
+    model:                           # the device the LPV design assumes, lumped: by default
+                                     # the design model of the simulator's truth plant
+                                     # (core.model.truth.design_parameters), or your
+                                     # calibrated device
       # NiTi wire [paper] 0.25 mm x 200 mm, Flexinol-type [datasheet]
       wire_diameter: 0.00025         # m
       wire_length: 0.2               # m
@@ -48,12 +50,10 @@
       youngs_modulus_martensite: 28.0e+09  # Pa, low end of 28-40 GPa [lit]
       youngs_modulus_austenite: 75.0e+09   # Pa, low end of 75-83 GPa [lit]
       recoverable_strain: 0.04       # eps_L: 8 mm stroke over 200 mm [paper]
-      # Logistic phase kinetics (eqs. 2-3). CALIBRATED: the "90 C" alloy, As/Af/Ms/Mf =
-      # 88/98/72/62 C [lit]. With the "70 C" alloy the tube's open-loop sine tracking
-      # reaches only 0.057 Hz against the paper's 0.1 Hz (a band nearer ambient cools
-      # over a smaller temperature difference); with the 90 C alloy it is 0.092 Hz.
-      austenite_centre_temperature: 93.0   # C_A = (As + Af) / 2, degC
-      martensite_centre_temperature: 67.0  # C_M = (Ms + Mf) / 2, degC
+      # Logistic phase kinetics (eqs. 2-3): the truth plant's "70 C" alloy (As/Af/Ms/Mf =
+      # 68/78/52/42 C [lit]) shifted to the wire's stress under the band (Clausius-Clapeyron)
+      austenite_centre_temperature: 79.51898646904404   # C_A, degC
+      martensite_centre_temperature: 53.51898646904404  # C_M, degC
       transformation_steepness: 0.589      # k = 2 ln(19) / (Af - As): 5%..95% over 10 K
       # PTFE Bowden tube [paper] 1/16 in OD, 1/32 in ID; PTFE [datasheet]
       has_tube: true                 # false: the bare wire in still air (Fig. 9 comparison)
@@ -61,12 +61,10 @@
       tube_inner_diameter: 0.000794   # m
       tube_density: 2180.0           # kg/m^3, middle of 2130-2230
       tube_specific_heat: 1000.0     # J/(kg K)
-      heat_transfer_coefficient: 121.0  # W/(m^2 K) on the tube's outer surface [paper]
-      # CALIBRATED, bare wire only: the paper measured h only with the tube. Natural
-      # convection on a 0.25 mm cylinder gives ~47 (Nu ~ 0.45); 75 puts the step-cycle
-      # crossover at 9.0 V (paper: ~9 V) and gives a still-air cooling time of 5.1 s
-      # (Dynalloy: 4.5 s for this wire, 90 C alloy).
-      bare_wire_heat_transfer_coefficient: 75.0  # W/(m^2 K)
+      # W/(m^2 K) on the tube's outer surface: the truth plant's wire-tube gap and the
+      # tube's 121 W/(m^2 K) [paper] in series, so that the hold power is the truth's
+      heat_transfer_coefficient: 86.28637645821713
+      bare_wire_heat_transfer_coefficient: 110.0  # W/(m^2 K), the truth plant's (calibrated)
       ambient_temperature: 22.0      # degC
       supply_voltage: 10.0           # V: the paper needed > 9 V to beat the bare wire
       # Mechanics at the wire's end (eq. 5); the paper gives no values

@@ -58,6 +58,10 @@ def test_heating_raises_the_angle_and_the_command_timeout_turns_it_off(ros, proc
     assert seen.truth[-1].branch == PlantTruth.BRANCH_HEATING
     hot = seen.truth[-1].wire_temperature
     assert hot > 60.0
+    # The truth plant: the heated wire runs ahead of its tube, and carries the band's stress
+    # (2 N on 0.049 mm^2: about 41 MPa).
+    assert 22.0 < seen.truth[-1].tube_temperature < hot
+    assert 30e6 < seen.truth[-1].wire_stress < 60e6, seen.truth[-1].wire_stress
     peak = seen.joint[-1].position[0]
     # Heater stopped (duty 0 commanded): the wire cools, the angle falls.
     heating['duty'] = 0.0

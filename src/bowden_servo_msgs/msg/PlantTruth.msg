@@ -9,8 +9,14 @@ std_msgs/Header header
 
 string joint_name
 
-# Lumped wire and tube temperature, degC (as sensor_msgs/Temperature).
+# The wire's temperature, degC (as sensor_msgs/Temperature).
 float64 wire_temperature
+
+# The PTFE tube's temperature, degC; NaN for the bare wire in air.
+float64 tube_temperature
+
+# Tensile stress in the wire, Pa: it shifts the transformation temperatures.
+float64 wire_stress
 
 # Martensite phase fraction xi, in [0, 1]; 1 = cold and long.
 float64 martensite_fraction

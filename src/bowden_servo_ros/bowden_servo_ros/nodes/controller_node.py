@@ -29,6 +29,7 @@ from bowden_servo_ros.core.control.laws import ALGORITHMS, ControllerConfig, mak
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
 from bowden_servo_ros.core.model.plant import PlantParameters, PotentiometerParameters, \
     reachable_stroke
+from bowden_servo_ros.core.model.truth import design_parameters, TruthParameters
 from bowden_servo_ros.core.control.supervisor import Mode, Supervisor, SupervisorConfig, \
     TIMEOUT_ACTIONS
 from bowden_servo_ros.ros import conversions
@@ -39,6 +40,9 @@ from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, group
 from bowden_servo_ros.ros.plant_parameters import plant_specs, potentiometer_specs
 from bowden_servo_ros.ros.spinning import spin_ticked
 
+# The device the design assumes by default: the design model the one rule derives from the
+# truth plant the simulator runs (core.model.truth.design_parameters).
+DESIGN_MODEL = design_parameters(TruthParameters())
 # How long the last heater command of duty 0 waits for its subscribers' acknowledgement, s.
 HEATER_OFF_ACK_TIMEOUT = 0.5
 # servo/state's supply above it is not a reading: the MCU's divider reads at most 28.5 V
@@ -98,7 +102,7 @@ SPECS = [
                   0.0, 60.0),
     ParameterSpec('diagnostics_period', 1.0, 'Period of /diagnostics', 's', 0.1, 60.0,
                   read_only=True),
-] + plant_specs('model') + potentiometer_specs('potentiometer')
+] + plant_specs('model', defaults=DESIGN_MODEL) + potentiometer_specs('potentiometer')
 
 
 @dataclass(frozen=True)

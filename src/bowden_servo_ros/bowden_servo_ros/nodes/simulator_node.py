@@ -21,9 +21,9 @@ from bowden_servo_msgs.msg import HeaterCommand, PlantTruth, ServoState
 
 from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.control.lockstep import Lockstep
-from bowden_servo_ros.core.model.plant import (PlantParameters, Potentiometer,
-                                               PotentiometerParameters, SmaServoPlant,
+from bowden_servo_ros.core.model.plant import (Potentiometer, PotentiometerParameters,
                                                wire_resistance)
+from bowden_servo_ros.core.model.truth import TruthParameters, TruthPlant
 from bowden_servo_ros.core.control.safety import HeaterGuard, HeaterSafetyConfig
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node
@@ -31,7 +31,7 @@ from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS, publisher, subscrip
 from bowden_servo_ros.ros.spinning import spin_ticked, TickStatistics
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
     joint_name_spec
-from bowden_servo_ros.ros.plant_parameters import plant_specs, potentiometer_specs
+from bowden_servo_ros.ros.plant_parameters import potentiometer_specs, truth_specs
 
 # These can change while running: disturbance experiments. Their physical ranges (and every
 # other plant parameter's) are in the descriptors and the core's validation (PLANT_BOUNDS).
@@ -68,7 +68,7 @@ SPECS = [
                   'after an over-temperature', 'K', 0.0, 50.0),
     ParameterSpec('diagnostics_period', 1.0, 'Period of /diagnostics', 's', 0.1, 60.0,
                   read_only=True),
-] + plant_specs('plant', live=PLANT_LIVE) + potentiometer_specs('potentiometer')
+] + truth_specs('plant', live=PLANT_LIVE) + potentiometer_specs('potentiometer')
 
 
 @dataclass(frozen=True)
@@ -87,7 +87,7 @@ class SimulatorConfig:
     seed: int
     diagnostics_period: float
     safety: HeaterSafetyConfig
-    plant: PlantParameters
+    plant: TruthParameters
     potentiometer: PotentiometerParameters
 
     @staticmethod
@@ -118,7 +118,7 @@ class SimulatorConfig:
                                  '[{:g}, {:g}] degC: from the coldest ambient to the top of '
                                  'safety.temperature_limit'.format(*INITIAL_TEMPERATURE_RANGE))
         return cls(safety=HeaterSafetyConfig(**grouped(values, 'safety')),
-                   plant=PlantParameters(**grouped(values, 'plant')),
+                   plant=TruthParameters(**grouped(values, 'plant')),
                    potentiometer=PotentiometerParameters(**grouped(values, 'potentiometer')),
                    **plain)
 
@@ -132,7 +132,7 @@ class SimulatorNode(Node):
                                          self._apply_config)
         cfg = self.parameters.config
         initial = None if math.isnan(cfg.initial_temperature) else cfg.initial_temperature
-        self.plant = SmaServoPlant(cfg.plant, temperature=initial)
+        self.plant = TruthPlant(cfg.plant, temperature=initial)
         self.potentiometer = Potentiometer(cfg.potentiometer, seed=cfg.seed)
         self.guard = HeaterGuard(cfg.safety)
         self.steps_per_tick = int(round(cfg.physics_rate / cfg.feedback_rate))
@@ -237,7 +237,9 @@ class SimulatorNode(Node):
                                heating_power=s.heating_power,
                                wire_resistance=wire_resistance(plant.constants,
                                                                s.martensite_fraction),
-                               load_torque=cfg.plant.load_torque)
+                               load_torque=cfg.plant.load_torque,
+                               tube_temperature=s.extra.get('tube_temperature', math.nan),
+                               wire_stress=s.extra.get('wire_stress', math.nan))
             truth.header.stamp = stamp
             self.truth_pub.publish(truth)
 

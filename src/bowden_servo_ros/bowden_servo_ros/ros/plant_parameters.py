@@ -1,7 +1,8 @@
 """Parameter specs of the plant model and the potentiometer, shared by the nodes that hold them.
 
-The simulator declares them as ``plant.*`` (the device it simulates), the controller as
-``model.*`` (the device its design assumes); the defaults are the core dataclasses' own. Each
+The simulator declares them as ``plant.*`` (the device it simulates: the truth plant's
+`TruthParameters`), the controller as ``model.*`` (the device its design assumes: the lumped
+`PlantParameters`, whose defaults `design_parameters` derives from the truth plant's). Each
 numeric one carries its physical range in the descriptor, the core's `PLANT_BOUNDS` (with the
 reason for each), so rclpy refuses a value outside it before the node sees it; the core's
 validation refuses what depends on other values (the load the wire carries, the tube's bore).
@@ -12,6 +13,7 @@ import math
 
 from bowden_servo_ros.core.model.plant import (PLANT_BOUNDS, PlantParameters,
                                                PotentiometerParameters)
+from bowden_servo_ros.core.model.truth import TRUTH_BOUNDS, TruthParameters
 from bowden_servo_ros.ros.parameters import ParameterSpec
 
 # Unit and meaning of each plant parameter; the defaults are PlantParameters'.
@@ -45,6 +47,12 @@ PLANT_DOCS = {
     'load_torque': ('N m', 'External load torque, positive opposes heating'),
     'angle_at_rest': ('rad', 'Rocker angle at zero contraction'),
     'stroke_angle': ('rad', 'Rocker swing for the full stroke'),
+    # The truth plant's own (TruthParameters)
+    'wire_tube_conductance': ('W/K', 'Wire-to-tube conductance across the air gap'),
+    'stress_coefficient': ('Pa/K', 'Clausius-Clapeyron slope: stress per K of shift of the '
+                           'transformation temperatures'),
+    'reference_stress': ('Pa', 'Wire stress at which the transformation temperatures hold'),
+    'coulomb_friction': ('N', 'Coulomb friction of the rocker, at the wire end'),
 }
 POTENTIOMETER_DOCS = {
     'resolution_bits': ('bit', 'ADC resolution after oversampling'),
@@ -65,8 +73,8 @@ POTENTIOMETER_BOUNDS = {
 }
 
 
-def _group_specs(prefix, dataclass_type, docs, bounds, live):
-    defaults = dataclass_type()
+def _group_specs(prefix, dataclass_type, docs, bounds, live, defaults=None):
+    defaults = defaults if defaults is not None else dataclass_type()
     return [ParameterSpec(f'{prefix}.{f.name}', getattr(defaults, f.name), docs[f.name][1],
                           unit=docs[f.name][0], minimum=bounds.get(f.name, (None,))[0],
                           maximum=bounds.get(f.name, (None, None))[1],
@@ -74,9 +82,18 @@ def _group_specs(prefix, dataclass_type, docs, bounds, live):
             for f in fields(dataclass_type)]
 
 
-def plant_specs(prefix, live=()):
-    """Specs of every `PlantParameters` field as ``<prefix>.<field>``; ``live`` ones writable."""
-    return _group_specs(prefix, PlantParameters, PLANT_DOCS, PLANT_BOUNDS, live)
+def plant_specs(prefix, live=(), defaults=None):
+    """Specs of every `PlantParameters` field as ``<prefix>.<field>``; ``live`` ones writable.
+
+    ``defaults``: a `PlantParameters` whose values are the defaults (else the dataclass's).
+    """
+    return _group_specs(prefix, PlantParameters, PLANT_DOCS, PLANT_BOUNDS, live, defaults)
+
+
+def truth_specs(prefix, live=()):
+    """Specs of every `TruthParameters` field as ``<prefix>.<field>``; ``live`` ones writable."""
+    return _group_specs(prefix, TruthParameters, PLANT_DOCS, {**PLANT_BOUNDS, **TRUTH_BOUNDS},
+                        live)
 
 
 def potentiometer_specs(prefix):

@@ -13,8 +13,8 @@ import threading
 
 from bowden_servo_ros.core.errors import BowdenServoError
 from bowden_servo_ros.core.link.mcu_emulator import EmulatorFaults, McuEmulator
-from bowden_servo_ros.core.model.plant import (PlantParameters, Potentiometer,
-                                               PotentiometerParameters, SmaServoPlant)
+from bowden_servo_ros.core.model.plant import Potentiometer, PotentiometerParameters
+from bowden_servo_ros.core.model.truth import TruthParameters, TruthPlant
 
 
 def _probability(text):
@@ -39,10 +39,10 @@ def build_parser():
                         help='also make PATH a symlink to the port (removed on exit)')
     parser.add_argument('--seed', type=int, default=0, help='random seed of noise and faults')
     plant = parser.add_argument_group('plant')
-    plant.add_argument('--supply-voltage', type=float, default=PlantParameters.supply_voltage,
+    plant.add_argument('--supply-voltage', type=float, default=TruthParameters.supply_voltage,
                        metavar='V', help='heater supply voltage (default %(default)s V)')
     plant.add_argument('--ambient-temperature', type=float,
-                       default=PlantParameters.ambient_temperature, metavar='DEGC',
+                       default=TruthParameters.ambient_temperature, metavar='DEGC',
                        help='ambient temperature (default %(default)s degC)')
     plant.add_argument('--bare-wire', action='store_true',
                        help='the wire in still air, without its PTFE tube')
@@ -77,7 +77,7 @@ def build_parser():
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
-        params = PlantParameters(supply_voltage=args.supply_voltage,
+        params = TruthParameters(supply_voltage=args.supply_voltage,
                                  ambient_temperature=args.ambient_temperature,
                                  has_tube=not args.bare_wire)
         potentiometer = Potentiometer(PotentiometerParameters(noise_counts=args.pot_noise),
@@ -103,7 +103,7 @@ def main(argv=None):
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    emulator = McuEmulator(plant=SmaServoPlant(params), potentiometer=potentiometer,
+    emulator = McuEmulator(plant=TruthPlant(params), potentiometer=potentiometer,
                            faults=faults, link_path=args.link, seed=args.seed,
                            on_port=announce)
     try:

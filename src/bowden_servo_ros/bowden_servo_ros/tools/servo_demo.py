@@ -151,7 +151,7 @@ def main(argv=None):
     # The figures come from the bag, as anyone analysing the run later would get them.
     control, truth, servo = read_run(bag, args.namespace)
     # With the emulator there is no ground truth: the energy comes from servo/state and the
-    # wire of the emulator's plant (the default PlantParameters, as mcu_emulator runs it).
+    # wire of the emulator's plant (the default TruthParameters, as mcu_emulator runs it).
     trace = Trace.of(control, truth, servo_states=servo)
     servo = 'emulated hardware' if args.emulator else 'simulated'
     print(f'fig. 12 sequence: {servo} Bowden-tube servo, '
