@@ -10,7 +10,8 @@ import pytest
 from bowden_servo_ros.core.control import metrics
 from bowden_servo_ros.core.control.closed_loop import (
     LaggedHeater, PlantCase, Trace, hold_metrics, robustness_cases, run_case, simulate)
-from bowden_servo_ros.core.control.laws import ControllerConfig, make_controller
+from bowden_servo_ros.core.control.laws import (
+    ControllerConfig, SlidingModeController, make_controller)
 from bowden_servo_ros.core.control.moves import Move
 from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.model.plant import (
@@ -166,11 +167,26 @@ HOLDS = Move('15, 0, 10 deg', 0.0, tuple((12.0, a * DEG) for a in (15.0, 0.0, 10
              lead_in=4.0)
 
 
-@pytest.mark.xfail(strict=True, reason='goal NOT met (issue 11 part 4): after a move down, the '
-                   'up-move from the cooling branch with a 100 ms lag overshoots ~1.5-2 deg '
-                   'and hunts through the hysteresis gap; see README, robustness')
 def test_the_goals_hold_with_a_100_ms_heating_lag_on_every_move():
-    assert _met(_goals(LAG, ControllerConfig(heating_lag_s=0.1), HOLDS))
+    """With the lag budget the approach rate is capped (the heat still in the lag when the
+    law stops must not carry the move past the knee): every move of the holds meets the goals,
+    the up-move from the cooling branch included."""
+    figures = _goals(LAG, ControllerConfig(heating_lag_s=0.1), HOLDS)
+    assert _met(figures), {k: math.degrees(v) for k, v in figures.items()}
+
+
+def test_without_the_approach_cap_the_lagged_holds_overshoot():
+    """The cap is what meets them: the same budget with an uncapped reaching slope overshoots
+    on the lagged plant (the heat in the lag carries the stop past the knee)."""
+    class Uncapped(SlidingModeController):
+        def _latency_changed(self):
+            super()._latency_changed()
+            self.approach_rate = math.inf
+
+    ctl = Uncapped(ControllerConfig(heating_lag_s=0.1))
+    trace = run_case(LAG, HOLDS, ctl, PlantParameters(), seed=3)
+    f = hold_metrics(HOLDS, trace, cycle_window=3.0, steady_window=2.0)
+    assert not _met({k: f[k] for k in GOALS})
 
 
 @pytest.mark.xfail(strict=True, reason='goal NOT met (issue 11 part 4): with 3x the designed '

@@ -41,7 +41,10 @@ the reaching slope keeps full heat until that delay would land the move on the k
 the approach, restarts from the model's hold power on the branch of the move, and is not
 integrated past it while the stop lands (see `_reach`). The loop's transport adds to the stop
 delay: `observe_latency` takes it as the servo measures it (ServoState.command_latency) and
-both slopes are scheduled on a cautious estimate of it (`LatencyEstimate`).
+both slopes are scheduled on a cautious estimate of it (`LatencyEstimate`). With a heating-lag
+budget (``heating_lag_s``) the wire does not stop when the heating drops (the heat in the lag
+still arrives), so the approach rate is also capped at ``knee (alpha + reaching)``, the rate
+from which the stop delay, lag included, carries the move one knee.
 
 Hysteresis-aware integration: the equivalent control is frozen inside a dead zone of about one
 ADC count, and after a stop just past the reference (an overshoot below the reversal dead zone)
@@ -506,6 +509,12 @@ class SlidingModeController(_Controller):
                                                      + self.config.heating_lag_s)
         self.alpha = self.config.sliding_bandwidth_rad_s or alpha
         self.reaching = max(self.config.reaching_bandwidth_rad_s or reaching, self.alpha)
+        # With a heating-lag budget the wire does not stop when the heating drops: the heat
+        # in the lag, (P - P_hold) lag, still arrives. The reaching slope cannot bound it, so
+        # the approach rate is capped where the stop delay (lag included) carries the move
+        # one knee: alpha knee + reaching knee (rad/s). No budget: no cap (the lumped design).
+        self.approach_rate = (self.knee * (self.alpha + self.reaching)
+                              if self.config.heating_lag_s > 0.0 else math.inf)
 
     def describe(self):
         return (f'alpha {self.alpha:.3g} 1/s, reaching {self.reaching:.3g} 1/s beyond '
@@ -550,7 +559,8 @@ class SlidingModeController(_Controller):
         size = abs(error)
         if size <= self.knee:
             return self.alpha * error
-        return math.copysign(self.alpha * self.knee + self.reaching * (size - self.knee), error)
+        return math.copysign(min(self.approach_rate, self.alpha * self.knee
+                                 + self.reaching * (size - self.knee)), error)
 
     def _reach(self, sigma_1, angle):
         """On reaching the surface, start the equivalent control from the model's hold.
