@@ -27,6 +27,9 @@
       dead_zone: -1.0                # rad; < 0 -> one ADC count or 3 noise sd
       reversal_dead_zone: -1.0       # rad; < 0 -> 3 ADC counts
       reference_feedforward: true    # use the reference rate in e'
+      heating_lag: 0.1               # s of heating lag the design model lacks, budgeted in
+                                     # the stop delay (SMC): the truth plant's wire runs ahead
+                                     # of its tube; 0 = none
       pid_kp: 0.0                    # W/rad; 0 -> SIMC design (pid only)
       pid_ti: 0.0                    # s; 0 -> SIMC design
       pid_td: 0.0                    # s; 0 -> SIMC design

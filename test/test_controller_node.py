@@ -18,8 +18,10 @@ from conftest import executable, TOP
 
 NS = '/ctl_test'
 TIME_SCALE = 4.0   # the simulator publishes /clock; the controller runs on sim time
-# Sim seconds the benchmark measured for the move from rest (-48 deg) to 0 deg: 2.4 s.
-MOVE_TIME = 2.4
+# Sim seconds the move from rest (-48 deg) to within 0.5 deg of 0 takes in the core's closed
+# loop on the truth plant, with the default 100 ms heating-lag budget: 3.3-5.2 s for 0-1
+# control periods of transport (closed_loop.simulate, seed 0). The budget caps the approach.
+MOVE_TIME = 5.2
 
 
 def start_pair(process, *controller_args, time_scale=TIME_SCALE, lockstep=False):

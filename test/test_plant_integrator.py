@@ -1,4 +1,8 @@
-"""Accuracy, order and stiff stability of `SmaServoPlant.step` at the simulator's 1 ms step."""
+"""Accuracy, order and stiff stability of the plants' steps at the simulator's 1 ms step.
+
+Both plants: the lumped design model (`SmaServoPlant`) and the truth plant the simulator runs
+(`TruthPlant`).
+"""
 
 import math
 import time
@@ -8,35 +12,48 @@ from bowden_servo_ros.core.model.characterisation import configurations, integra
 from bowden_servo_ros.core.model.plant import PlantParameters, SmaServoPlant
 import pytest
 
-# Largest errors of the 1 ms step against a 0.1 ms one (measured: see bench_plant.py).
-# 'full pulse' on the bare wire heats at up to ~460 K/s, past Dynalloy's rating.
-LIMITS = {  # (angle deg, temperature K)
-    ('tube', 'step heat'): (1e-4, 1e-5),
-    ('tube', 'sine duty'): (1e-4, 1e-5),
-    ('tube', 'full pulse'): (1e-3, 1e-4),
-    ('bare', 'step heat'): (1e-4, 1e-4),
-    ('bare', 'sine duty'): (1e-4, 1e-4),
-    ('bare', 'full pulse'): (0.05, 0.03),
+# Largest errors of the 1 ms step against a 0.1 ms one (measured: see bench_plant.py), with
+# a margin of about 2. 'full pulse' on the bare wire heats at up to ~460 K/s, past Dynalloy's
+# rating. The truth plant's are larger: its stress shift is taken at the start of each step
+# and its friction and reversals are first order.
+LIMITS = {  # (angle deg, temperature K, phase fraction)
+    ('lumped', 'tube', 'step heat'): (1e-4, 1e-5, 1e-3),
+    ('lumped', 'tube', 'sine duty'): (1e-4, 1e-5, 1e-3),
+    ('lumped', 'tube', 'full pulse'): (1e-3, 1e-4, 1e-3),
+    ('lumped', 'bare', 'step heat'): (1e-4, 1e-4, 1e-3),
+    ('lumped', 'bare', 'sine duty'): (1e-4, 1e-4, 1e-3),
+    ('lumped', 'bare', 'full pulse'): (0.05, 0.03, 1e-3),
+    ('truth', 'tube', 'step heat'): (7e-3, 2e-4, 1e-4),      # measured 3.4e-3, 8.5e-5, 3.7e-5
+    ('truth', 'tube', 'full pulse'): (0.07, 2e-3, 1e-3),     # 3.6e-2, 9.4e-4, 3.9e-4
+    ('truth', 'bare', 'sine duty'): (0.025, 9e-3, 3e-4),     # 1.1e-2, 4.4e-3, 1.2e-4
+    ('truth', 'bare', 'full pulse'): (0.2, 0.02, 2.5e-3),    # 0.10, 9.9e-3, 1.1e-3
 }
 
 
-@pytest.mark.parametrize('config,run', sorted(LIMITS))
-def test_one_millisecond_step_against_a_ten_times_finer_one(config, run, record_property):
-    params = configurations()[config]
+def variants(plant):
+    """The tube and bare-wire parameters of the lumped plant or of the truth plant."""
+    return configurations(PlantParameters() if plant == 'lumped' else None)
+
+
+@pytest.mark.parametrize('plant,config,run', sorted(LIMITS))
+def test_one_millisecond_step_against_a_ten_times_finer_one(plant, config, run,
+                                                             record_property):
+    params = variants(plant)[config]
     duty, duration = representative_runs(params)[run]
     error = integrator_error(params, duty, duration, dt=1e-3, refinement=10)
-    angle_limit, temperature_limit = LIMITS[config, run]
+    angle_limit, temperature_limit, fraction_limit = LIMITS[plant, config, run]
     record_property('max_angle_error_deg', math.degrees(error.angle))
     record_property('max_temperature_error_K', error.temperature)
     assert math.degrees(error.angle) < angle_limit, error
     assert error.temperature < temperature_limit, error
-    assert error.fraction < 1e-3, error
+    assert error.fraction < fraction_limit, error
 
 
 @pytest.mark.parametrize('config', ['tube', 'bare'])
-def test_the_scheme_is_second_order(config):
-    """Halving the step quarters both the temperature and the angle error."""
-    params = configurations()[config]
+def test_the_lumped_scheme_is_second_order(config):
+    """Halving the step quarters both the temperature and the angle error (the truth plant's
+    first-order parts, stress and reversals, leave it no clean order: bench_plant.py)."""
+    params = variants('lumped')[config]
     duty, _ = representative_runs(params)['sine duty']
     # 25 s: the first heating through the whole band and the cooling back
     coarse = integrator_error(params, duty, 25.0, dt=2e-3, refinement=10)

@@ -43,6 +43,8 @@ from bowden_servo_ros.ros.spinning import spin_ticked
 # The device the design assumes by default: the design model the one rule derives from the
 # truth plant the simulator runs (core.model.truth.design_parameters).
 DESIGN_MODEL = design_parameters(TruthParameters())
+# s: the largest heating lag of the robustness cases (bench_robustness.py), the design's default.
+HEATING_LAG_BUDGET = 0.1
 # How long the last heater command of duty 0 waits for its subscribers' acknowledgement, s.
 HEATER_OFF_ACK_TIMEOUT = 0.5
 # servo/state's supply above it is not a reading: the MCU's divider reads at most 28.5 V
@@ -93,6 +95,11 @@ SPECS = [
                   0.0, 1e4),
     ParameterSpec('gains.pid_ti', 0.0, 'PID integral time; 0 = SIMC design', 's', 0.0, 1e3),
     ParameterSpec('gains.pid_td', 0.0, 'PID derivative time; 0 = SIMC design', 's', 0.0, 1e2),
+    # The design's budget for heating lag the design model does not have: the truth plant's
+    # wire heats ahead of its tube, and the robustness cases add 30-100 ms (README, "Robustness").
+    ParameterSpec('gains.heating_lag', HEATING_LAG_BUDGET, 'Heating lag the design model does '
+                  'not have, budgeted in the stop delay of the sliding surface (SMC); 0 = none',
+                  's', 0.0, 1.0),
     ParameterSpec('assumed_latency', 0.005, 'Transport latency of the loop assumed until '
                   'servo/state reports one (command_latency); the sliding surface is scheduled '
                   'on it', 's', 0.0, 1.0),
@@ -132,7 +139,7 @@ class ControllerNodeConfig:
             dead_zone_rad=gains['dead_zone'], reversal_dead_zone_rad=gains['reversal_dead_zone'],
             reference_feedforward=gains['reference_feedforward'],
             max_update_gap_s=v['max_update_gap'], min_supply_voltage_v=v['min_supply_voltage'],
-            assumed_latency_s=v['assumed_latency'],
+            assumed_latency_s=v['assumed_latency'], heating_lag_s=gains['heating_lag'],
             pid_kp_w_per_rad=gains['pid_kp'], pid_ti_s=gains['pid_ti'], pid_td_s=gains['pid_td'])
         low, high = reachable_stroke(control.plant)
         for name, value in (('limits.position_min', v['limits.position_min']),

@@ -38,11 +38,17 @@ START_WAIT = 2.0        # wall s from the servo being up to the first command's 
 
 
 def fig12_move():
-    """Steps both ways across the stroke, then a slow sine: the paper's Fig. 12 kind of run."""
+    """Steps both ways across the stroke: the paper's Fig. 12 kind of run.
+
+    8 s a step, and 10 s for the last, 50 deg of cooling to near the martensite end: on the
+    truth plant it takes 5-7 s with the controller's default heating-lag budget (the tube
+    cools the wire only as fast as it sheds its own heat), and a step is judged on its last
+    seconds.
+    """
     deg = math.radians
     return Move('fig. 12 sequence', deg(-30.0), tuple(
-        (duration, deg(r)) for duration, r in ((6.0, 0.0), (6.0, 30.0), (6.0, 10.0),
-                                               (6.0, -20.0), (6.0, 20.0), (6.0, -30.0))),
+        (duration, deg(r)) for duration, r in ((8.0, 0.0), (8.0, 30.0), (8.0, 10.0),
+                                               (8.0, -20.0), (8.0, 20.0), (10.0, -30.0))),
         lead_in=8.0)
 
 
