@@ -60,7 +60,9 @@ def move_use(move, name, volts, seed):
     """Run ``move`` closed loop on the truth plant; return (highest budget use, trips, the
     truth wire's peak temperature degC) as the MCU counts them."""
     params = TruthParameters().with_values(supply_voltage=volts)
-    config = ControllerConfig(plant=design_parameters(params))
+    # As the controller node runs it: the design model of the truth plant, and its default
+    # heating-lag budget (gains.heating_lag, 0.1 s).
+    config = ControllerConfig(plant=design_parameters(params), heating_lag_s=0.1)
     plant = TruthPlant(params)
     trace = simulate(move, make_controller(name, config), plant=plant, seed=seed)
     safety = budget_for(volts)
