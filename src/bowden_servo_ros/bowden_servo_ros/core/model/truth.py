@@ -61,7 +61,7 @@ import math
 from bowden_servo_ros.core.errors import CommandError, ParameterError
 from bowden_servo_ros.core.model.plant import (
     COOLING, HEATING, DerivedConstants, PlantParameters, PlantState, _TRBDF2_C0, _TRBDF2_C1,
-    _TRBDF2_D, _TRBDF2_GAMMA, _logistic)
+    _TRBDF2_D, _TRBDF2_GAMMA, _logistic, SmaServoPlant)
 
 # Range of each new parameter (inclusive): (low, high, reason).
 TRUTH_BOUNDS = {
@@ -520,13 +520,8 @@ class TruthPlant:
         s.extra['wire_stress'] = stress
         s.extra['temperature_shift'] = shift
 
-    def run(self, duties, dt):
-        """Step through a sequence of duties; return the angle (rad) after each step."""
-        angles = []
-        for duty in duties:
-            self.step(duty, dt)
-            angles.append(self.angle)
-        return angles
+    # Step through a sequence of duties, the angle (rad) after each: the lumped plant's loop.
+    run = SmaServoPlant.run
 
 
 def reachable_stroke(params):
