@@ -58,6 +58,7 @@ leave two things open.
 from dataclasses import dataclass, field, fields, replace
 import math
 import random
+import sys
 
 from bowden_servo_ros.core.errors import CommandError, ParameterError
 
@@ -283,6 +284,9 @@ class DerivedConstants:
 # Largest |z| the logistic is evaluated at: exp(-700) ~ 1e-304 is still a normal double, so
 # the scales xi / logistic() stay finite however hot the (bare) wire gets.
 _LOGISTIC_ARGUMENT_LIMIT = 700.0
+_EXP_LIMIT = math.exp(-_LOGISTIC_ARGUMENT_LIMIT)
+# The largest finite double: `0 <= dt <= _FLOAT_MAX` is a finite dt >= 0 (NaN fails too).
+_FLOAT_MAX = sys.float_info.max
 
 
 def _logistic(z):
@@ -399,6 +403,7 @@ class SmaServoPlant:
         x0 = self.equilibrium_contraction(xi)
         self.state = PlantState(temperature=t0, martensite_fraction=xi, contraction=x0,
                                 contraction_rate=0.0, branch=self.kinetics.branch)
+        self._fast_params = self._fast_dt = None   # `_prepare` on the first step
 
     def set_parameters(self, params):
         """Change the parameters while running, keeping the state (xi stays continuous)."""
@@ -428,20 +433,44 @@ class SmaServoPlant:
         """True rocker angular velocity in rad/s."""
         return self.state.contraction_rate / self.constants.rocker_arm_radius
 
+    def _prepare(self, dt):
+        """Constants of `step` for the present parameters and step size ``dt`` (s).
+
+        Computed again only when ``params`` (by identity) or ``dt`` changes, not per step; each
+        is the same expression `step` used to evaluate, so the results are unchanged.
+        """
+        p, c = self.params, self.constants
+        inv_m = 1.0 / p.effective_mass
+        b = p.damping * inv_m
+        d = _TRBDF2_D * dt
+        self._fast = (
+            p.supply_voltage, c.resistance_martensite, c.resistance_austenite, c.conductance,
+            p.ambient_temperature, c.heat_capacity_sensible, c.latent_heat_capacity,
+            -c.conductance * dt, inv_m, b, c.stiffness_martensite, c.stiffness_austenite,
+            p.antagonist_stiffness, c.stroke, p.antagonist_preload + p.load_torque
+            / c.rocker_arm_radius, d, 1.0 + d * b, d * d)
+        self._fast_params = p
+        self._fast_dt = dt
+
     def step(self, duty, dt):
         """Advance by ``dt`` seconds (>= 0) with the heater at ``duty``, clamped to [0, 1].
 
         Any duty is accepted: NaN and values below 0 heat nothing, values above 1 (and +inf)
         heat fully, as the firmware does.
         """
-        if not 0.0 <= dt < math.inf:
+        # Written for speed (issue 11: >= 300x real time at 1 ms): constants from `_prepare`,
+        # the kinetics' slope and fraction inlined (the same formulas as `PhaseKinetics`, one
+        # logistic per temperature), locals instead of attribute look-ups.
+        if not 0.0 <= dt <= _FLOAT_MAX:
             raise CommandError('time step', f'dt={dt!r} s must be finite and >= 0')
-        p, c, s, kin = self.params, self.constants, self.state, self.kinetics
+        if dt != self._fast_dt or self.params is not self._fast_params:
+            self._prepare(dt)
+        (volt, r_m, r_a, conductance, t_inf, c_sensible, latent, decay, inv_m, b, k_m, k_a,
+         k_ant, stroke, offset, d, den_b, dd) = self._fast
+        s, kin = self.state, self.kinetics
+        exp = math.exp
         duty = 0.0 if not duty > 0.0 else (1.0 if duty > 1.0 else duty)
-        drive = duty * p.supply_voltage * p.supply_voltage  # V^2: P = drive / R(xi)
-        r_m, r_a = c.resistance_martensite, c.resistance_austenite
-        conductance = c.conductance
-        t_inf = p.ambient_temperature
+        drive = duty * volt * volt  # V^2: P = drive / R(xi)
         xi0 = s.martensite_fraction
         t0 = s.temperature
         # Predictor: P and c_eff at the start. The branch follows the sign of dT/dt.
@@ -450,39 +479,83 @@ class SmaServoPlant:
             kin.reinitialise(t0, xi0, HEATING)
         elif target < t0 and kin.branch != COOLING:
             kin.reinitialise(t0, xi0, COOLING)
-        heat_capacity = c.heat_capacity_sensible - c.latent_heat_capacity * kin.slope(t0)
-        t1 = target + (t0 - target) * math.exp(-conductance * dt / heat_capacity)
+        # The active branch: z = k_z (T - centre), xi = scale / (1 + exp(z)) heating,
+        # 1 - that cooling; dxi/dT = -scale k g (1 - g) (`PhaseKinetics`).
+        heating = kin.branch == HEATING
+        scale = kin.scale
+        if heating:
+            k_z = kin.k
+            centre = kin.c_a
+        else:
+            k_z = -kin.k
+            centre = kin.c_m
+        slope_factor = -scale * kin.k
+        z = k_z * (t0 - centre)
+        if z > _LOGISTIC_ARGUMENT_LIMIT:
+            slope = 0.0
+        else:
+            if z > 0.0:
+                e = exp(-z)
+                g = e / (1.0 + e)
+            else:
+                g = 1.0 / (1.0 + exp(z if z > -_LOGISTIC_ARGUMENT_LIMIT
+                                     else -_LOGISTIC_ARGUMENT_LIMIT))
+            slope = 0.0 if scale * g >= 1.0 else slope_factor * g * (1.0 - g)
+        heat_capacity = c_sensible - latent * slope
+        t1 = target + (t0 - target) * exp(decay / heat_capacity)
         # Corrector: the same exact solution with P and c_eff at the predicted midpoint.
         t_mid = 0.5 * (t0 + t1)
-        xi_mid = kin.fraction(t_mid)
+        z = k_z * (t_mid - centre)
+        if z > 0.0:
+            e = exp(-z) if z < _LOGISTIC_ARGUMENT_LIMIT else _EXP_LIMIT
+            g = e / (1.0 + e)
+        else:
+            g = 1.0 / (1.0 + exp(z if z > -_LOGISTIC_ARGUMENT_LIMIT
+                                 else -_LOGISTIC_ARGUMENT_LIMIT))
+        sg = scale * g
+        if heating:
+            xi_mid = sg if sg < 1.0 else 1.0
+        else:
+            xi_mid = 1.0 - sg
+            if not xi_mid > 0.0:
+                xi_mid = 0.0
+        slope = 0.0 if z > _LOGISTIC_ARGUMENT_LIMIT or sg >= 1.0 else \
+            slope_factor * g * (1.0 - g)
         power = drive / (xi_mid * r_m + (1.0 - xi_mid) * r_a)
         target = t_inf + power / conductance
-        heat_capacity = c.heat_capacity_sensible - c.latent_heat_capacity * kin.slope(t_mid)
-        temperature = target + (t0 - target) * math.exp(-conductance * dt / heat_capacity)
-        xi = kin.fraction(temperature)
+        heat_capacity = c_sensible - latent * slope
+        temperature = target + (t0 - target) * exp(decay / heat_capacity)
+        z = k_z * (temperature - centre)
+        if z > 0.0:
+            e = exp(-z) if z < _LOGISTIC_ARGUMENT_LIMIT else _EXP_LIMIT
+            g = e / (1.0 + e)
+        else:
+            g = 1.0 / (1.0 + exp(z if z > -_LOGISTIC_ARGUMENT_LIMIT
+                                 else -_LOGISTIC_ARGUMENT_LIMIT))
+        sg = scale * g
+        if heating:
+            xi = sg if sg < 1.0 else 1.0
+        else:
+            xi = 1.0 - sg
+            if not xi > 0.0:
+                xi = 0.0
         # Mechanics, x'' = f(xi) - k(xi) x - b x' (per unit mass), by TR-BDF2: a trapezoidal
         # stage to gamma dt, then BDF2 to dt. L-stable and second order; xi is linear in time.
-        inv_m = 1.0 / p.effective_mass
-        b = p.damping * inv_m
-        k_m, k_a, k_ant = c.stiffness_martensite, c.stiffness_austenite, p.antagonist_stiffness
-        stroke = c.stroke
-        offset = p.antagonist_preload + p.load_torque / c.rocker_arm_radius
         x0 = s.contraction
         v0 = s.contraction_rate
-        d = _TRBDF2_D * dt
         k_wire = xi0 * k_m + (1.0 - xi0) * k_a
         a0 = (k_wire * stroke * (1.0 - xi0) - offset - (k_wire + k_ant) * x0) * inv_m - b * v0
         xi_g = xi0 + _TRBDF2_GAMMA * (xi - xi0)
         k_wire = xi_g * k_m + (1.0 - xi_g) * k_a
         k = (k_wire + k_ant) * inv_m
         f = (k_wire * stroke * (1.0 - xi_g) - offset) * inv_m
-        v_g = (v0 + d * (a0 + f - k * (x0 + d * v0))) / (1.0 + d * b + d * d * k)
+        v_g = (v0 + d * (a0 + f - k * (x0 + d * v0))) / (den_b + dd * k)
         x_g = x0 + d * (v0 + v_g)
         k_wire = xi * k_m + (1.0 - xi) * k_a
         k = (k_wire + k_ant) * inv_m
         f = (k_wire * stroke * (1.0 - xi) - offset) * inv_m
         rx = _TRBDF2_C1 * x_g - _TRBDF2_C0 * x0
-        v = (_TRBDF2_C1 * v_g - _TRBDF2_C0 * v0 + d * (f - k * rx)) / (1.0 + d * b + d * d * k)
+        v = (_TRBDF2_C1 * v_g - _TRBDF2_C0 * v0 + d * (f - k * rx)) / (den_b + dd * k)
         s.contraction = rx + d * v
         s.contraction_rate = v
         s.temperature = temperature

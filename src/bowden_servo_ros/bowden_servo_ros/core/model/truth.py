@@ -61,7 +61,8 @@ import math
 from bowden_servo_ros.core.errors import CommandError, ParameterError
 from bowden_servo_ros.core.model.plant import (
     COOLING, HEATING, DerivedConstants, PlantParameters, PlantState, _TRBDF2_C0, _TRBDF2_C1,
-    _TRBDF2_D, _TRBDF2_GAMMA, _logistic, SmaServoPlant)
+    _TRBDF2_D, _TRBDF2_GAMMA, _EXP_LIMIT, _FLOAT_MAX, _LOGISTIC_ARGUMENT_LIMIT, _logistic,
+    SmaServoPlant)
 
 # Range of each new parameter (inclusive): (low, high, reason).
 TRUTH_BOUNDS = {
@@ -203,12 +204,23 @@ class ReturnPointHysteresis:
     ``(-inf, 1)`` and ``(+inf, 0)``, are its bottom and are never popped. The present branch
     starts at ``points[-1]`` and aims at ``points[-2]``; it heats when ``points[-1]`` is a
     low-temperature reversal (``heating``).
+
+    For speed (`TruthPlant.step` reads them directly) the operator caches the present branch's
+    constants (the logistic at its two ends, which only change on a reversal or a wipe-out),
+    keyed by the identity of ``points[-1]``, ``points[-2]`` and ``heating``, and the logistic
+    at ``u`` from the last `update`; changing ``k``, ``c_a`` or ``c_m`` drops both.
     """
 
-    __slots__ = ('k', 'c_a', 'c_m', 'points', 'heating', 'u', 'xi')
+    __slots__ = ('_k', '_c_a', '_c_m', 'points', 'heating', 'u', 'xi',
+                 # the present branch (`_refresh_branch`)
+                 '_origin', '_aim', '_branch_heating', '_centre', '_u_aim', '_x_o', '_x_a',
+                 '_dxi', '_s_a', '_span', '_slope_factor',
+                 # the logistic _g at u = _g_at on the branch heating when _g_heating
+                 '_g_at', '_g_heating', '_g')
 
     def __init__(self, k, c_a, c_m, u, xi=None, heating=False):
-        self.k, self.c_a, self.c_m = k, c_a, c_m
+        self._k, self._c_a, self._c_m = k, c_a, c_m
+        self._forget()
         if xi is None:   # on the major loop: its heating (from cold) or cooling curve
             self.points = ([(math.inf, 0.0), (-math.inf, 1.0)] if heating
                            else [(-math.inf, 1.0), (math.inf, 0.0)])
@@ -218,8 +230,60 @@ class ReturnPointHysteresis:
         else:
             self.reanchor(u, xi, heating)
 
+    def _forget(self):
+        """Drop the caches (they hold for the present k, c_a and c_m only)."""
+        self._origin = self._aim = self._branch_heating = None
+        self._g_at = math.nan   # equal to no u
+        self._g_heating = None
+
+    @property
+    def k(self):
+        """Steepness of the logistic, 1/K."""
+        return self._k
+
+    @k.setter
+    def k(self, value):
+        self._k = value
+        self._forget()
+
+    @property
+    def c_a(self):
+        """Centre of the heating (austenite) curve, degC."""
+        return self._c_a
+
+    @c_a.setter
+    def c_a(self, value):
+        self._c_a = value
+        self._forget()
+
+    @property
+    def c_m(self):
+        """Centre of the cooling (martensite) curve, degC."""
+        return self._c_m
+
+    @c_m.setter
+    def c_m(self, value):
+        self._c_m = value
+        self._forget()
+
     def _shape(self, u, heating):
-        return _logistic(self.k * (u - (self.c_a if heating else self.c_m)))
+        return _logistic(self._k * (u - (self._c_a if heating else self._c_m)))
+
+    def _refresh_branch(self):
+        """Cache the present branch's constants (from points[-1] to points[-2]): the same
+        quantities `_on` and `slope` compute, so the cached path gives the same numbers."""
+        origin, aim, heating = self.points[-1], self.points[-2], self.heating
+        s_o = self._shape(origin[0], heating)
+        s_a = self._shape(aim[0], heating)
+        self._origin, self._aim, self._branch_heating = origin, aim, heating
+        self._centre = self._c_a if heating else self._c_m
+        self._u_aim = aim[0]
+        self._x_o = origin[1]
+        self._x_a = aim[1]
+        self._dxi = origin[1] - aim[1]
+        self._s_a = s_a
+        self._span = s_o - s_a
+        self._slope_factor = -(origin[1] - aim[1]) * self._k
 
     def _on(self, origin, aim, heating, u):
         """xi at ``u`` on the branch from ``origin`` to ``aim`` (in the given direction)."""
@@ -258,7 +322,7 @@ class ReturnPointHysteresis:
         if span == 0.0:
             return 0.0
         g = self._shape(u, heating)
-        return -(origin[1] - aim[1]) * self.k * g * (1.0 - g) / span
+        return -(origin[1] - aim[1]) * self._k * g * (1.0 - g) / span
 
     def update(self, u):
         """Move the input to ``u``: reversal, wiping out, then xi on the branch; return xi."""
@@ -278,7 +342,19 @@ class ReturnPointHysteresis:
             while u <= points[-2][0]:
                 del points[-2:]
         self.u = u
-        self.xi = self._on(points[-1], points[-2], heating, u)
+        # xi on the branch (`_on`, through the branch cache), keeping the logistic at u
+        if (points[-1] is not self._origin or points[-2] is not self._aim
+                or heating != self._branch_heating):
+            self._refresh_branch()
+        g = self._shape(u, heating)
+        self._g_at, self._g_heating, self._g = u, heating, g
+        span = self._span
+        if span == 0.0:
+            self.xi = self._x_o
+        else:
+            ratio = (g - self._s_a) / span
+            ratio = 0.0 if ratio < 0.0 else (1.0 if ratio > 1.0 else ratio)
+            self.xi = self._x_a + self._dxi * ratio
         return self.xi
 
     def major(self, u, heating):
@@ -319,6 +395,7 @@ class ReturnPointHysteresis:
         self.heating = heating
         self.u = u
         self.xi = xi
+        self._g_at = math.nan   # the logistic at u is not known
 
 
 def _two_nodes(t_w, t_t, power, c_w, c_t, g_wt, g_ta, t_inf, dt):
@@ -375,6 +452,7 @@ class TruthPlant:
             self.state.extra['tube_temperature'] = t0
         self.state.extra['wire_stress'] = self._wire_stress()
         self.state.extra['temperature_shift'] = shift
+        self._fast_params = self._fast_dt = None   # `_prepare` on the first step
 
     def _static_stress(self, xi):
         p = self.params
@@ -429,85 +507,212 @@ class TruthPlant:
         """True rocker angular velocity in rad/s."""
         return self.state.contraction_rate / self.constants.rocker_arm_radius
 
+    def _prepare(self, dt):
+        """Constants of `step` for the present parameters and step size ``dt`` (s).
+
+        Computed again only when ``params`` (by identity) or ``dt`` changes, not per step; each
+        is the same expression `step` used to evaluate, so the results are unchanged.
+        """
+        p, c = self.params, self.constants
+        inv_m = 1.0 / p.effective_mass
+        b = p.damping * inv_m
+        fc = p.coulomb_friction * inv_m
+        d = _TRBDF2_D * dt
+        g_wt, g_ta, c_t = c.wire_tube_conductance, c.ambient_conductance, c.tube_heat_capacity
+        self._fast = (
+            p.supply_voltage, c.resistance_martensite, c.resistance_austenite,
+            p.ambient_temperature, p.antagonist_preload, p.antagonist_stiffness,
+            p.load_torque / c.rocker_arm_radius, c.wire_area, p.reference_stress,
+            p.stress_coefficient, c.wire_heat_capacity, c.latent_heat_capacity, p.has_tube,
+            # two nodes (`_two_nodes`): only a11 and a12 depend on c_w
+            g_wt, g_ta, -g_wt, g_wt / c_t if p.has_tube else 0.0,
+            -(g_wt + g_ta) / c_t if p.has_tube else 0.0,
+            # bare wire: exp(decay / c_w) over the step
+            -g_ta * dt,
+            inv_m, b, c.stiffness_martensite, c.stiffness_austenite, c.stroke,
+            p.antagonist_preload + p.load_torque / c.rocker_arm_radius, d, 1.0 + d * b, d * d,
+            2.0 * d * fc, d * fc)
+        self._fast_params = p
+        self._fast_dt = dt
+
     def step(self, duty, dt):
         """Advance by ``dt`` seconds (>= 0) with the heater at ``duty``, clamped to [0, 1].
 
         NaN and values below 0 heat nothing, values above 1 (and +inf) heat fully.
         """
-        if not 0.0 <= dt < math.inf:
+        # Written for speed (issue 11: >= 300x real time at 1 ms): constants from `_prepare`;
+        # `_two_nodes` and, on the present branch, the hysteresis' fraction, slope and update
+        # inlined over its caches (the same formulas; a reversal or a wipe-out takes the
+        # operator's own methods); locals instead of attribute look-ups.
+        if not 0.0 <= dt <= _FLOAT_MAX:
             raise CommandError('time step', f'dt={dt!r} s must be finite and >= 0')
         if dt == 0.0:
             return
-        p, c, s, kin = self.params, self.constants, self.state, self.kinetics
+        if dt != self._fast_dt or self.params is not self._fast_params:
+            self._prepare(dt)
+        (volt, r_m, r_a, t_inf, preload, k_ant, load_force, area, ref_stress, stress_coefficient,
+         c_ws, latent, has_tube, g_wt, g_ta, neg_g_wt, a21, a22, decay, inv_m, b, k_m, k_a,
+         stroke, offset, d, den_b, dd, slip_g, slip_2) = self._fast
+        s, kin = self.state, self.kinetics
+        exp, sqrt = math.exp, math.sqrt
         duty = 0.0 if not duty > 0.0 else (1.0 if duty > 1.0 else duty)
-        drive = duty * p.supply_voltage * p.supply_voltage
-        r_m, r_a = c.resistance_martensite, c.resistance_austenite
-        t_inf = p.ambient_temperature
+        drive = duty * volt * volt
         xi0 = s.martensite_fraction
         t_w0 = s.temperature
         x0 = s.contraction
         v0 = s.contraction_rate
+        extra = s.extra
         # Stress: the load the wire carries (band and load torque at the start of the step), not
         # its constitutive force, which the stiff wire makes spike with each change of xi (a
         # stiff loop through the shift); inertia, damping and friction (< 0.5 N) left out.
-        k_m, k_a = c.stiffness_martensite, c.stiffness_austenite
         k_wire = xi0 * k_m + (1.0 - xi0) * k_a
-        force = p.antagonist_preload + p.antagonist_stiffness * x0 + p.load_torque / c.rocker_arm_radius
-        stress = force / c.wire_area if force > 0.0 else 0.0
-        shift = (stress - p.reference_stress) / p.stress_coefficient
-        c_ws = c.wire_heat_capacity
-        latent = c.latent_heat_capacity
+        force = preload + k_ant * x0 + load_force
+        stress = force / area if force > 0.0 else 0.0
+        shift = (stress - ref_stress) / stress_coefficient
         power = drive / (xi0 * r_m + (1.0 - xi0) * r_a)
-        if p.has_tube:
-            t_t0 = s.extra['tube_temperature']
-            g_wt, g_ta, c_t = c.wire_tube_conductance, c.ambient_conductance, c.tube_heat_capacity
+        # The hysteresis' present branch (its cache refreshed on a reversal or wipe-out).
+        points = kin.points
+        current = kin.heating
+        if (points[-1] is not kin._origin or points[-2] is not kin._aim
+                or current != kin._branch_heating):
+            kin._refresh_branch()
+        k_u = kin._k
+        centre = kin._centre
+        span = kin._span
+        slope_factor = kin._slope_factor
+        u0 = kin.u
+        if has_tube:
+            t_t0 = extra['tube_temperature']
             heating = power > g_wt * (t_w0 - t_t0)
-            c_w = c_ws - latent * kin.slope(heating)
-            t_w1, _ = _two_nodes(t_w0, t_t0, power, c_w, c_t, g_wt, g_ta, t_inf, dt)
-            xi_mid = kin.fraction(0.5 * (t_w0 + t_w1) - shift)
-            power = drive / (xi_mid * r_m + (1.0 - xi_mid) * r_a)
-            u_mid = 0.5 * (t_w0 + t_w1) - shift
-            c_w = c_ws - latent * kin.slope(u_mid > kin.u, u_mid)
-            t_w, t_t = _two_nodes(t_w0, t_t0, power, c_w, c_t, g_wt, g_ta, t_inf, dt)
-            s.extra['tube_temperature'] = t_t
         else:
-            g = c.ambient_conductance
-            target = t_inf + power / g
+            target = t_inf + power / g_ta
             heating = target > t_w0
-            c_w = c_ws - latent * kin.slope(heating)
-            t_w1 = target + (t_w0 - target) * math.exp(-g * dt / c_w)
-            u_mid = 0.5 * (t_w0 + t_w1) - shift
+        # Predictor: dxi/du at the start, on the branch u takes in direction `heating`.
+        if heating != current:
+            slope = kin.slope(heating)   # a reversal: the prospective branch
+        elif span == 0.0:
+            slope = 0.0
+        else:
+            if kin._g_at == u0 and kin._g_heating == current:
+                g = kin._g
+            else:
+                z = k_u * (u0 - centre)
+                if z > 0.0:
+                    e = exp(-z) if z < _LOGISTIC_ARGUMENT_LIMIT else _EXP_LIMIT
+                    g = e / (1.0 + e)
+                else:
+                    g = 1.0 / (1.0 + exp(z if z > -_LOGISTIC_ARGUMENT_LIMIT
+                                         else -_LOGISTIC_ARGUMENT_LIMIT))
+            slope = slope_factor * g * (1.0 - g) / span
+        c_w = c_ws - latent * slope
+        if has_tube:
+            # `_two_nodes` for the wire alone
+            tt_eq = t_inf + power / g_ta
+            tw_eq = tt_eq + power / g_wt
+            a11 = neg_g_wt / c_w
+            a12 = g_wt / c_w
+            half = 0.5 * (a11 + a22)
+            disc = sqrt(0.25 * (a11 - a22) ** 2 + a12 * a21)
+            l1 = half + disc
+            l2 = half - disc
+            x1 = exp(l1 * dt)
+            x2 = exp(l2 * dt)
+            inv = 1.0 / (l1 - l2)
+            p = (x1 - x2) * inv
+            q = (l1 * x2 - l2 * x1) * inv
+            t_w1 = tw_eq + (p * a11 + q) * (t_w0 - tw_eq) + p * a12 * (t_t0 - tt_eq)
+        else:
+            t_w1 = target + (t_w0 - target) * exp(decay / c_w)
+        # Corrector: xi, P and c_w at the predicted midpoint.
+        u_mid = 0.5 * (t_w0 + t_w1) - shift
+        if (u_mid > u0) != current:
             xi_mid = kin.fraction(u_mid)
-            power = drive / (xi_mid * r_m + (1.0 - xi_mid) * r_a)
-            target = t_inf + power / g
-            c_w = c_ws - latent * kin.slope(u_mid > kin.u, u_mid)
-            t_w = target + (t_w0 - target) * math.exp(-g * dt / c_w)
-        xi = kin.update(t_w - shift)
+            slope = kin.slope(u_mid > u0, u_mid)
+        elif span == 0.0:
+            xi_mid = kin.xi if u_mid == u0 else kin._x_o
+            slope = 0.0
+        else:
+            z = k_u * (u_mid - centre)
+            if z > 0.0:
+                e = exp(-z) if z < _LOGISTIC_ARGUMENT_LIMIT else _EXP_LIMIT
+                g = e / (1.0 + e)
+            else:
+                g = 1.0 / (1.0 + exp(z if z > -_LOGISTIC_ARGUMENT_LIMIT
+                                     else -_LOGISTIC_ARGUMENT_LIMIT))
+            if u_mid == u0:
+                xi_mid = kin.xi
+            else:
+                ratio = (g - kin._s_a) / span
+                ratio = 0.0 if ratio < 0.0 else (1.0 if ratio > 1.0 else ratio)
+                xi_mid = kin._x_a + kin._dxi * ratio
+            slope = slope_factor * g * (1.0 - g) / span
+        power = drive / (xi_mid * r_m + (1.0 - xi_mid) * r_a)
+        c_w = c_ws - latent * slope
+        if has_tube:
+            tt_eq = t_inf + power / g_ta
+            tw_eq = tt_eq + power / g_wt
+            e_w = t_w0 - tw_eq
+            e_t = t_t0 - tt_eq
+            a11 = neg_g_wt / c_w
+            a12 = g_wt / c_w
+            half = 0.5 * (a11 + a22)
+            disc = sqrt(0.25 * (a11 - a22) ** 2 + a12 * a21)
+            l1 = half + disc
+            l2 = half - disc
+            x1 = exp(l1 * dt)
+            x2 = exp(l2 * dt)
+            inv = 1.0 / (l1 - l2)
+            p = (x1 - x2) * inv
+            q = (l1 * x2 - l2 * x1) * inv
+            t_w = tw_eq + (p * a11 + q) * e_w + p * a12 * e_t
+            extra['tube_temperature'] = tt_eq + p * a21 * e_w + (p * a22 + q) * e_t
+        else:
+            target = t_inf + power / g_ta
+            t_w = target + (t_w0 - target) * exp(decay / c_w)
+        # Phase: the hysteresis moved to u at the end (`ReturnPointHysteresis.update`).
+        u = t_w - shift
+        if u == u0:
+            xi = kin.xi
+        elif (u > u0) == current and (u < kin._u_aim if current else u > kin._u_aim):
+            # on along the present branch: no reversal, nothing wiped out
+            z = k_u * (u - centre)
+            if z > 0.0:
+                e = exp(-z) if z < _LOGISTIC_ARGUMENT_LIMIT else _EXP_LIMIT
+                g = e / (1.0 + e)
+            else:
+                g = 1.0 / (1.0 + exp(z if z > -_LOGISTIC_ARGUMENT_LIMIT
+                                     else -_LOGISTIC_ARGUMENT_LIMIT))
+            if span == 0.0:
+                xi = kin._x_o
+            else:
+                ratio = (g - kin._s_a) / span
+                xi = kin._x_a + kin._dxi * (0.0 if ratio < 0.0 else
+                                            (1.0 if ratio > 1.0 else ratio))
+            kin.u = u
+            kin.xi = xi
+            kin._g_at = u
+            kin._g_heating = current
+            kin._g = g
+        else:
+            xi = kin.update(u)
         # Mechanics: TR-BDF2 as SmaServoPlant, Coulomb friction implicit in each stage.
-        inv_m = 1.0 / p.effective_mass
-        b = p.damping * inv_m
-        fc = p.coulomb_friction * inv_m
-        k_ant = p.antagonist_stiffness
-        stroke = c.stroke
-        offset = p.antagonist_preload + p.load_torque / c.rocker_arm_radius
-        d = _TRBDF2_D * dt
         a0 = (k_wire * stroke * (1.0 - xi0) - offset - (k_wire + k_ant) * x0) * inv_m - b * v0
         xi_g = xi0 + _TRBDF2_GAMMA * (xi - xi0)
         k_wire = xi_g * k_m + (1.0 - xi_g) * k_a
         k = (k_wire + k_ant) * inv_m
         f = (k_wire * stroke * (1.0 - xi_g) - offset) * inv_m
-        den = 1.0 + d * b + d * d * k
+        den = den_b + dd * k
         v_free = (v0 + d * (a0 + f - k * (x0 + d * v0))) / den
-        slip = 2.0 * d * fc / den   # friction over the trapezoidal stage (length 2 d)
+        slip = slip_g / den   # friction over the trapezoidal stage (length 2 d)
         v_g = v_free - slip if v_free > slip else (v_free + slip if v_free < -slip else 0.0)
         x_g = x0 + d * (v0 + v_g)
         k_wire = xi * k_m + (1.0 - xi) * k_a
         k = (k_wire + k_ant) * inv_m
         f = (k_wire * stroke * (1.0 - xi) - offset) * inv_m
         rx = _TRBDF2_C1 * x_g - _TRBDF2_C0 * x0
-        den = 1.0 + d * b + d * d * k
+        den = den_b + dd * k
         v_free = (_TRBDF2_C1 * v_g - _TRBDF2_C0 * v0 + d * (f - k * rx)) / den
-        slip = d * fc / den
+        slip = slip_2 / den
         v = v_free - slip if v_free > slip else (v_free + slip if v_free < -slip else 0.0)
         s.contraction = rx + d * v
         s.contraction_rate = v
@@ -517,8 +722,8 @@ class TruthPlant:
         s.heating_power = power
         s.duty = duty
         s.time += dt
-        s.extra['wire_stress'] = stress
-        s.extra['temperature_shift'] = shift
+        extra['wire_stress'] = stress
+        extra['temperature_shift'] = shift
 
     # Step through a sequence of duties, the angle (rad) after each: the lumped plant's loop.
     run = SmaServoPlant.run
