@@ -258,11 +258,12 @@ def test_a_target_beyond_a_load_stalls_to_heater_off(ros, process):
     """With 40 N mm of load the stroke ends at 39.1 deg: the default limit, 40 deg, is beyond
     it. Without the guard both controllers held full duty for good."""
     stall_timeout = 4.0
-    # In real time (sim time from /clock all the same): at 4x a busy machine starves the loop
-    # into the simulator's command timeout, and the heater cuts out under the guard's feet.
+    # In lockstep: free-running at 4x, a busy machine starved the loop into the simulator's
+    # command timeout, and the heater cut out under the guard's feet.
     sim = process([executable('simulator'), '--ros-args', '--params-file',
                    TOP / 'config/simulator.yaml', '-r', f'__ns:={NS}', '-p',
-                   'publish_clock:=true', '-p', 'plant.load_torque:=0.04'])
+                   f'time_scale:={TIME_SCALE}', '-p', 'publish_clock:=true', '-p',
+                   'lockstep:=true', '-p', 'plant.load_torque:=0.04'])
     ctl = process([executable('controller'), '--ros-args', '--params-file',
                    TOP / 'config/controller.yaml', '-r', f'__ns:={NS}', '-p',
                    'use_sim_time:=true', '-p', 'command_timeout:=0.0', '-p',

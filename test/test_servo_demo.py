@@ -116,17 +116,18 @@ def test_a_replay_of_the_recorded_commands_reproduces_the_run(process, ros, tmp_
 def test_the_main_job_on_the_emulator_reports_the_heating_energy(tmp_path):
     """No ground truth on the hardware path: the energy comes from servo/state (duty, supply)
     and the wire's resistance, not NaN."""
-    demo = subprocess.run([executable('servo_demo'), '--emulator', '--output',
+    # Two of the six steps (-30 -> 0 -> +30 deg): the hardware path is real time only.
+    demo = subprocess.run([executable('servo_demo'), '--emulator', '--moves', '2', '--output',
                            str(tmp_path / 'emu'), '--no-progress'], capture_output=True,
                           text=True, timeout=300)
     assert demo.returncode == 0, demo.stdout + demo.stderr
     rows, run = figures(demo.stdout)
     energy = run[3]
     assert 'energy estimated from servo/state' in demo.stdout, demo.stdout
-    # Heating the emulated 0.25 mm wire through a 58 s run: tens of joules, not NaN.
+    # Heating the emulated 0.25 mm wire through a 24 s run: tens of joules, not NaN.
     assert 5.0 < energy < 500.0, demo.stdout
     steps = re.findall(r'^\s*[+-]\d+ -> [+-]\d+ deg.*\s(\S+)$', demo.stdout, re.M)
-    assert steps and all(float(e) == float(e) for e in steps), demo.stdout
+    assert len(steps) == 2 and all(float(e) == float(e) for e in steps), demo.stdout
 
 
 def test_the_estimated_heating_power_is_duty_times_v_squared_over_r():

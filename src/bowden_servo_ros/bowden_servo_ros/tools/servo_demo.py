@@ -5,7 +5,8 @@ YAML files from the package's share directory), sends a sequence of moves on
 ``joint_command`` with a progress bar, then reads the bag back and prints the tracking
 figures and the paths of the bag and of the PNG plot::
 
-    servo_demo [--time-scale 4] [--lockstep] [--output DIR] [--namespace NS]
+    servo_demo [--time-scale 4] [--lockstep] [--emulator] [--moves N] [--output DIR]
+               [--namespace NS]
 """
 
 import argparse
@@ -37,8 +38,9 @@ COMMAND_LEAD = 0.1      # s that each command is sent ahead of its stamp (core.c
 START_WAIT = 2.0        # wall s from the servo being up to the first command's stamp
 
 
-def fig12_move():
-    """Steps both ways across the stroke: the paper's Fig. 12 kind of run.
+def fig12_move(moves=None):
+    """Steps both ways across the stroke: the paper's Fig. 12 kind of run (its first
+    ``moves`` steps only, if given).
 
     8 s a step, and 10 s for the last, 50 deg of cooling to near the martensite end: on the
     truth plant it takes 5-7 s with the controller's default heating-lag budget (the tube
@@ -46,10 +48,9 @@ def fig12_move():
     seconds.
     """
     deg = math.radians
+    steps = ((8.0, 0.0), (8.0, 30.0), (8.0, 10.0), (8.0, -20.0), (8.0, 20.0), (10.0, -30.0))
     return Move('fig. 12 sequence', deg(-30.0), tuple(
-        (duration, deg(r)) for duration, r in ((8.0, 0.0), (8.0, 30.0), (8.0, 10.0),
-                                               (8.0, -20.0), (8.0, 20.0), (10.0, -30.0))),
-        lead_in=8.0)
+        (duration, deg(r)) for duration, r in steps[:moves]), lead_in=8.0)
 
 
 def start(name, namespace, *ros_args):
@@ -112,8 +113,12 @@ def main(argv=None):
     parser.add_argument('--emulator', action='store_true',
                         help='the hardware path: mcu_emulator on a pty + hardware_interface '
                         'instead of the simulator (real time only)')
+    parser.add_argument('--moves', type=int, default=6,
+                        help='drive only the first N of the six steps (a quick check)')
     parser.add_argument('--no-progress', action='store_true')
     args = parser.parse_args(argv)
+    if not 1 <= args.moves <= 6:
+        parser.error('--moves must be in [1, 6]')
     if not 0.1 <= args.time_scale <= 20.0:
         parser.error('--time-scale must be in [0.1, 20]')
     if args.emulator and (args.time_scale != 1.0 or args.lockstep):
@@ -140,7 +145,7 @@ def main(argv=None):
     node = rclpy.create_node('servo_demo', parameter_overrides=[
         Parameter('use_sim_time', value=sim_time)])
     try:
-        status = drive(node, args, fig12_move())
+        status = drive(node, args, fig12_move(args.moves))
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
