@@ -40,17 +40,14 @@ from bowden_servo_ros.core.model.truth import (
 # before the capacity rule drops a pair.
 STACK_CAPACITY = MAX_REVERSAL_POINTS + 3
 
-
-def _logistic(z):
-    """`plant._logistic` over an array: 1 / (1 + exp(z)), z clamped to +-700, the same two
-    forms (exp(-z) / (1 + exp(-z)) above 0) so the results are the scalar's."""
-    e = np.exp(-np.abs(np.clip(z, -_LOGISTIC_ARGUMENT_LIMIT, _LOGISTIC_ARGUMENT_LIMIT)))
-    return np.where(z > 0.0, e, 1.0) / (1.0 + e)
-
-
-def _unit_clip(ratio):
-    """ratio clipped to [0, 1]; NaN stays NaN (as the scalar's chained comparison)."""
-    return np.minimum(np.maximum(ratio, 0.0), 1.0)
+# How the step is written (for speed: at N <= 64 numpy's cost is per call, not per element): no
+# Python floats as operands (each converts, ~1 us), no np.where or .any() on the hot path
+# (np.copyto(where=) and np.count_nonzero are cheaper), constants as (N,) arrays. Some
+# expressions are regrouped against the scalar code to save calls, the same algebra:
+# 1 / (1 + exp(z)) for the logistic (the scalar takes exp(-z) / (1 + exp(-z)) above 0),
+# products with a stored reciprocal instead of a division, R(xi) = R_a + xi (R_m - R_a),
+# the two-node exponential from the half trace and discriminant. They change results by a few
+# ulp per step (test/test_truth_batch.py: < 1e-12 rad over 24 s).
 
 
 class ReturnPointBatch:
@@ -58,12 +55,13 @@ class ReturnPointBatch:
 
     ``points_u`` and ``points_xi`` (N, STACK_CAPACITY) hold each stack bottom first, ``depth``
     (N,) how many points it has (>= 2: the major loop's ends ``(-inf, 1)`` and ``(+inf, 0)``
-    are never popped); ``heating``, ``u`` and ``xi`` as the scalar operator's. The present
-    branch of plant i runs from point ``depth[i] - 1`` to point ``depth[i] - 2``; its
-    constants (the logistic at both ends) are cached by `refresh`, which `update` calls when a
-    reversal or a wipe-out changes a branch. For tests and studies: ``max_depth``, the deepest
-    stack any plant has had (MAX_REVERSAL_POINTS + 3 when the capacity rule was taken), and the
-    totals ``reversals``, ``wipe_outs`` (pairs popped) and ``capacity_drops``.
+    are never popped); ``heating``, ``u`` and ``xi`` as the scalar operator's, and ``slope``,
+    dxi/du at ``u`` on the present branch. The present branch of plant i runs from point
+    ``depth[i] - 1`` to point ``depth[i] - 2``; its constants (the logistic at both ends) are
+    cached by `refresh`, which `update` calls when a reversal or a wipe-out changes a branch.
+    For tests and studies: ``max_depth``, the deepest stack any plant has had
+    (MAX_REVERSAL_POINTS + 3 when the capacity rule was taken), and the totals ``reversals``,
+    ``wipe_outs`` (pairs popped) and ``capacity_drops``.
     """
 
     def __init__(self, k, c_a, c_m, u, heating):
@@ -74,6 +72,9 @@ class ReturnPointBatch:
         self.k, self.c_a, self.c_m = (np.broadcast_to(np.asarray(a, dtype=float), (n,)).copy()
                                       for a in (k, c_a, c_m))
         heating = np.broadcast_to(np.asarray(heating, dtype=bool), (n,)).copy()
+        self._zero = np.zeros(n)
+        self._one = np.ones(n)
+        self._limit = np.full(n, _LOGISTIC_ARGUMENT_LIMIT)
         self.points_u = np.zeros((n, STACK_CAPACITY))
         self.points_xi = np.zeros((n, STACK_CAPACITY))
         # heating: [(+inf, 0), (-inf, 1)] (the branch from -inf to +inf); cooling: the reverse
@@ -85,18 +86,23 @@ class ReturnPointBatch:
         self.max_depth = 2
         self.reversals = self.wipe_outs = self.capacity_drops = 0
         self.heating = heating
-        self.u = u
         self._rows = np.arange(n)
         self.refresh()
-        self.g = _logistic(self.k * (u - self.centre))
-        self.xi = self._on_present(self.g)
+        self._commit(u)
+
+    def _logistic(self, z):
+        """`plant._logistic`: 1 / (1 + exp(z)), z clamped to 700 above (below -700 it is 1
+        either way)."""
+        one = self._one
+        return one / (one + np.exp(np.minimum(z, self._limit)))
 
     def refresh(self):
         """Cache every plant's present branch (as `ReturnPointHysteresis._refresh_branch`) and
         what a reversal's branch needs of the top point.
 
         A branch of zero span (both ends' logistics equal) stays at its origin's xi with zero
-        slope: stored as span 1, dxi 0 and aim xi = origin xi, so the same formulas give that.
+        slope: stored as 1 / span = 1, dxi 0 and aim xi = origin xi, so the same formulas give
+        that.
         """
         rows, top = self._rows, self.depth - 1
         k, heating = self.k, self.heating
@@ -105,76 +111,89 @@ class ReturnPointBatch:
         a_u = self.points_u[rows, top - 1]
         a_xi = self.points_xi[rows, top - 1]
         self.centre = np.where(heating, self.c_a, self.c_m)
-        s_o = _logistic(k * (o_u - self.centre))
-        s_a = _logistic(k * (a_u - self.centre))
-        span = s_o - s_a
-        flat = span == 0.0
-        dxi = o_xi - a_xi
-        self.s_a = s_a
-        self.span = np.where(flat, 1.0, span)
-        self.dxi = np.where(flat, 0.0, dxi)
-        self.x_a = np.where(flat, o_xi, a_xi)
-        self.slope_factor = np.where(flat, 0.0, -dxi * k)
+        self.s_a, self.inv_span, self.dxi, self.x_a, self.slope_span = self._branch(
+            self._logistic(k * (o_u - self.centre)), self._logistic(k * (a_u - self.centre)),
+            o_xi, a_xi)
         self.u_aim = a_u
+        self.aim_sign = np.where(heating, 1.0, -1.0)   # (u - u_aim) * sign >= 0: u passed it
         # a reversal's branch starts at (u, xi) and aims at the top point, the other way
         self.top_u = o_u
         self.top_xi = o_xi
         self.reverse_centre = np.where(heating, self.c_m, self.c_a)
-        self.reverse_s_a = _logistic(k * (o_u - self.reverse_centre))
+        self.reverse_s_a = self._logistic(k * (o_u - self.reverse_centre))
 
-    def _on_present(self, g):
-        """xi on the present branch where the logistic is ``g``."""
-        return self.x_a + self.dxi * _unit_clip((g - self.s_a) / self.span)
+    def _branch(self, s_o, s_a, o_xi, a_xi):
+        """(s_a, 1 / span, dxi, aim xi, slope factor / span) of branches from (., o_xi) to
+        (., a_xi) with the logistic s_o and s_a at their ends."""
+        span = s_o - s_a
+        flat = span == 0.0
+        dxi = o_xi - a_xi
+        inv_span = 1.0 / np.where(flat, 1.0, span)
+        return (s_a, inv_span, np.where(flat, 0.0, dxi), np.where(flat, o_xi, a_xi),
+                np.where(flat, 0.0, -dxi * self.k * inv_span))
+
+    def _xi(self, g, s_a, inv_span, dxi, x_a):
+        """xi on a branch where the logistic is ``g``: the ratio clipped to [0, 1]."""
+        ratio = np.minimum(np.maximum((g - s_a) * inv_span, self._zero), self._one)
+        return x_a + dxi * ratio
+
+    def _commit(self, u):
+        """Set the input to ``u`` on the present branch: xi, the logistic and the slope."""
+        g = self._logistic(self.k * (u - self.centre))
+        self.u = u
+        self.xi = self._xi(g, self.s_a, self.inv_span, self.dxi, self.x_a)
+        self.slope = self.slope_span * g * (self._one - g)
 
     def _reverse_branch(self):
-        """(s_a, span, dxi, x_a, slope_factor, s_o) of each plant's reversal branch from
-        (u, xi) to the top point, zero span handled as in `refresh`."""
-        s_o = _logistic(self.k * (self.u - self.reverse_centre))
-        span = s_o - self.reverse_s_a
-        flat = span == 0.0
-        dxi = self.xi - self.top_xi
-        return (self.reverse_s_a, np.where(flat, 1.0, span), np.where(flat, 0.0, dxi),
-                np.where(flat, self.xi, self.top_xi), np.where(flat, 0.0, -dxi * self.k), s_o)
+        """`_branch` of each plant's reversal branch, from (u, xi) to the top point, and its
+        logistic at u."""
+        s_o = self._logistic(self.k * (self.u - self.reverse_centre))
+        return self._branch(s_o, self.reverse_s_a, self.xi, self.top_xi), s_o
 
     def input_slope(self, heating):
         """dxi/du (1/K) at the present input on the branch taken in direction ``heating``
         (array of bool): `ReturnPointHysteresis.slope(heating)`."""
-        g = self.g
-        slope = self.slope_factor * g * (1.0 - g) / self.span
         reverse = heating != self.heating
-        if reverse.any():
-            _, span, _, _, factor, g = self._reverse_branch()
-            slope = np.where(reverse, factor * g * (1.0 - g) / span, slope)
+        if not np.count_nonzero(reverse):
+            return self.slope
+        (_, _, _, _, slope_span), g = self._reverse_branch()
+        slope = self.slope.copy()
+        np.copyto(slope, slope_span * g * (self._one - g), where=reverse)
         return slope
 
     def prospective(self, u):
         """(xi, dxi/du) if the input moved to ``u`` now, reversal included, not committed:
         `ReturnPointHysteresis.fraction(u)` and ``slope(u > self.u, u)``."""
         reverse = (u > self.u) != self.heating
-        if reverse.any():
-            s_a_r, span_r, dxi_r, x_a_r, factor_r, _ = self._reverse_branch()
-            centre = np.where(reverse, self.reverse_centre, self.centre)
-            s_a = np.where(reverse, s_a_r, self.s_a)
-            span = np.where(reverse, span_r, self.span)
-            dxi = np.where(reverse, dxi_r, self.dxi)
-            x_a = np.where(reverse, x_a_r, self.x_a)
-            factor = np.where(reverse, factor_r, self.slope_factor)
-        else:
-            centre, s_a, span, dxi, x_a, factor = (self.centre, self.s_a, self.span, self.dxi,
-                                                   self.x_a, self.slope_factor)
-        g = _logistic(self.k * (u - centre))
-        xi = x_a + dxi * _unit_clip((g - s_a) / span)
-        xi = np.where(u == self.u, self.xi, xi)
-        return xi, factor * g * (1.0 - g) / span
+        if not np.count_nonzero(reverse):
+            g = self._logistic(self.k * (u - self.centre))
+            return (self._xi(g, self.s_a, self.inv_span, self.dxi, self.x_a),
+                    self.slope_span * g * (self._one - g))
+        (s_a, inv_span, dxi, x_a, slope_span), _ = self._reverse_branch()
+        s_a, inv_span, dxi, x_a, slope_span, centre = (
+            np.where(reverse, r, c) for r, c in (
+                (s_a, self.s_a), (inv_span, self.inv_span), (dxi, self.dxi), (x_a, self.x_a),
+                (slope_span, self.slope_span), (self.reverse_centre, self.centre)))
+        g = self._logistic(self.k * (u - centre))
+        xi = np.where(u == self.u, self.xi, self._xi(g, s_a, inv_span, dxi, x_a))
+        return xi, slope_span * g * (self._one - g)
 
     def update(self, u):
         """Move every input to ``u`` (N,): reversal, capacity rule, wiping out, then xi on the
-        branch (`ReturnPointHysteresis.update`); return xi (the array, not a copy)."""
-        moved = u != self.u
+        branch (`ReturnPointHysteresis.update`); return xi."""
         heating = u > self.u
+        # a plant that stays still has not passed its aim: a pass is always wiped out at once
+        if np.count_nonzero((heating != self.heating)
+                            | ((u - self.u_aim) * self.aim_sign >= self._zero)):
+            self._reverse_and_wipe_out(u, heating)
+        self._commit(u)
+        return self.xi
+
+    def _reverse_and_wipe_out(self, u, heating):
+        moved = u != self.u
         reverse = moved & (heating != self.heating)
-        changed = reverse.any()
         rows = self._rows
+        changed = bool(np.count_nonzero(reverse))
         if changed:
             r = rows[reverse]
             top = self.depth[r]
@@ -193,9 +212,9 @@ class ReturnPointBatch:
                 self.depth[full] = top - 1
         # Wiping out: pop pairs while u has passed the present branch's aim. The ends of the
         # major loop (+-inf) stop it; a step usually pops none, at most a few.
-        aim = self.u_aim if not changed else self.points_u[rows, self.depth - 2]
+        aim = self.points_u[rows, self.depth - 2] if changed else self.u_aim
         pop = moved & np.where(self.heating, u >= aim, u <= aim)
-        while pop.any():
+        while np.count_nonzero(pop):
             changed = True
             r = rows[pop]
             self.wipe_outs += r.size
@@ -204,11 +223,6 @@ class ReturnPointBatch:
             pop[r] = np.where(self.heating[r], u[r] >= aim, u[r] <= aim)
         if changed:
             self.refresh()
-        g = _logistic(self.k * (u - self.centre))
-        self.xi = np.where(moved, self._on_present(g), self.xi)
-        self.g = np.where(moved, g, self.g)
-        self.u = np.array(u, dtype=float)
-        return self.xi
 
 
 class TruthBatch:
@@ -218,7 +232,7 @@ class TruthBatch:
     bare wire), ``martensite_fraction``, ``contraction``, ``contraction_rate``,
     ``heating_power``, ``wire_stress``, ``temperature_shift``, ``duty``; ``angle`` and
     ``angular_velocity`` (rad, rad/s) from them; ``time`` (s, one clock). ``kinetics`` is the
-    `ReturnPointBatch`.
+    `ReturnPointBatch`. The arrays are replaced by each step, not written in place.
     """
 
     def __init__(self, params, temperatures=None):
@@ -247,7 +261,10 @@ class TruthBatch:
         # As TruthPlant.__init__: the shift depends on the static stress, which depends on xi.
         xi = np.where(cold, 1.0, 0.5)
         for _ in range(4):
-            shift = (self._static_stress(xi) - self._ref_stress) / self._stress_coefficient
+            x = self.equilibrium_contraction(xi)
+            stress = np.maximum(0.0, self._preload + self._k_ant * x + self._load_force) \
+                / self._area
+            shift = (stress - self._ref_stress) / self._stress_coefficient
             kin = ReturnPointBatch(self._k, self._c_a, self._c_m, t0 - shift, cold)
             xi = kin.xi
         self.kinetics = kin
@@ -262,34 +279,48 @@ class TruthBatch:
         self.heating_power = np.zeros(n)
         self.duty = np.zeros(n)
         self.time = 0.0
+        # the mechanics' f(xi) and k(xi) at the present xi (the next step's start)
+        self._f_end, self._k_end = self._stiffness(xi[None, :])
+        self._f_end, self._k_end = self._f_end[0], self._k_end[0]
         self._dt = None   # `_prepare` on the first step
 
     def _columns(self):
         """The per-plant parameters and constants as arrays (N,)."""
         ps, cs = self.params, self.constants
+        n = len(ps)
 
         def col(get):
             return np.array([get(p, c) for p, c in zip(ps, cs)], dtype=float)
 
         self._has_tube = np.array([p.has_tube for p in ps])
+        self._bare_mask = ~self._has_tube
         self._all_tube = bool(self._has_tube.all())
         self._any_tube = bool(self._has_tube.any())
-        self._volt = col(lambda p, c: p.supply_voltage)
-        self._r_m = col(lambda p, c: c.resistance_martensite)
+        self._zero, self._one, self._half = np.zeros(n), np.ones(n), np.full(n, 0.5)
+        self._gamma = np.full(n, _TRBDF2_GAMMA)
+        self._c1, self._c0 = np.full(n, _TRBDF2_C1), np.full(n, _TRBDF2_C0)
+        volt = col(lambda p, c: p.supply_voltage)
+        self._vv = volt * volt
         self._r_a = col(lambda p, c: c.resistance_austenite)
+        self._dr = col(lambda p, c: c.resistance_martensite) - self._r_a
         self._t_inf = col(lambda p, c: p.ambient_temperature)
         self._preload = col(lambda p, c: p.antagonist_preload)
         self._k_ant = col(lambda p, c: p.antagonist_stiffness)
         self._load_force = col(lambda p, c: p.load_torque / c.rocker_arm_radius)
+        self._offset = self._preload + self._load_force
         self._area = col(lambda p, c: c.wire_area)
+        self._inv_area = 1.0 / self._area
         self._ref_stress = col(lambda p, c: p.reference_stress)
         self._stress_coefficient = col(lambda p, c: p.stress_coefficient)
+        self._inv_csig = 1.0 / self._stress_coefficient
+        self._ref_csig = self._ref_stress / self._stress_coefficient
         self._c_ws = col(lambda p, c: c.wire_heat_capacity)
         self._latent = col(lambda p, c: c.latent_heat_capacity)
         self._g_ta = col(lambda p, c: c.ambient_conductance)
         # two nodes; a bare wire gets stand-ins that keep its unused tube path finite (a21 > 0:
         # distinct poles)
         self._g_wt = col(lambda p, c: c.wire_tube_conductance if p.has_tube else 1.0)
+        self._r_wa = 1.0 / self._g_ta + 1.0 / self._g_wt
         self._a21 = col(lambda p, c: c.wire_tube_conductance / c.tube_heat_capacity
                         if p.has_tube else 1.0)
         self._a22 = col(lambda p, c: -(c.wire_tube_conductance + c.ambient_conductance)
@@ -297,38 +328,43 @@ class TruthBatch:
         self._inv_m = col(lambda p, c: 1.0 / p.effective_mass)
         self._b = col(lambda p, c: p.damping * (1.0 / p.effective_mass))
         self._fc = col(lambda p, c: p.coulomb_friction * (1.0 / p.effective_mass))
-        self._k_m = col(lambda p, c: c.stiffness_martensite)
+        self._friction = bool(np.count_nonzero(self._fc))
         self._k_a = col(lambda p, c: c.stiffness_austenite)
+        self._k_m = col(lambda p, c: c.stiffness_martensite)
+        self._dk = self._k_m - self._k_a
         self._stroke = col(lambda p, c: c.stroke)
-        self._offset = col(lambda p, c: p.antagonist_preload
-                           + p.load_torque / c.rocker_arm_radius)
         self._arm = col(lambda p, c: c.rocker_arm_radius)
         self._angle_at_rest = col(lambda p, c: p.angle_at_rest)
         self._k = col(lambda p, c: p.transformation_steepness)
         self._c_a = col(lambda p, c: p.austenite_centre_temperature)
         self._c_m = col(lambda p, c: p.martensite_centre_temperature)
+        self._two = np.empty((2, n))   # scratch: the poles, then (xi_gamma, xi)
 
     def _prepare(self, dt):
         """The constants of `step` that depend on ``dt`` (s), as `TruthPlant._prepare`."""
+        n = self.size
         d = _TRBDF2_D * dt
+        self._dt2 = np.full((2, n), dt)
         self._decay = -self._g_ta * dt
-        self._d = d
+        self._d = np.full(n, d)
         self._den_b = 1.0 + d * self._b
-        self._dd = d * d
+        self._dd = np.full(n, d * d)
         self._slip_g = 2.0 * d * self._fc
         self._slip_2 = d * self._fc
         self._dt = dt
-
-    def _static_stress(self, xi):
-        force = self._preload + self._k_ant * self.equilibrium_contraction(xi) \
-            + self._load_force
-        return np.maximum(0.0, force) / self._area
 
     def equilibrium_contraction(self, xi):
         """The static contraction (m) of each plant at phase fraction ``xi``, present loads."""
         k_wire = xi * self._k_m + (1.0 - xi) * self._k_a
         return ((k_wire * self._stroke * (1.0 - xi) - self._preload - self._load_force)
                 / (k_wire + self._k_ant))
+
+    def _stiffness(self, xi):
+        """(f, k) of the mechanics x'' = f - k x - b x' per unit mass at ``xi`` ((2, N) or
+        (1, N)): f = (K(xi) stroke (1 - xi) - offset) / m, k = (K(xi) + k_ant) / m."""
+        k_wire = self._k_a + xi * self._dk
+        return ((k_wire * self._stroke * (self._one - xi) - self._offset) * self._inv_m,
+                (k_wire + self._k_ant) * self._inv_m)
 
     @property
     def angle(self):
@@ -340,26 +376,21 @@ class TruthBatch:
         """True rocker angular velocities (rad/s), (N,)."""
         return self.contraction_rate / self._arm
 
-    def _two_nodes(self, t_w0, t_t0, power, c_w, dt):
-        """`truth._two_nodes` for every plant: (wire, tube) temperatures after ``dt``."""
-        a22, a21 = self._a22, self._a21
-        tt_eq = self._t_inf + power / self._g_ta
-        tw_eq = tt_eq + power / self._g_wt
-        e_w = t_w0 - tw_eq
-        e_t = t_t0 - tt_eq
-        a11 = -self._g_wt / c_w
-        a12 = self._g_wt / c_w
-        half = 0.5 * (a11 + a22)
-        disc = np.sqrt(0.25 * (a11 - a22) ** 2 + a12 * a21)
-        l1 = half + disc
-        l2 = half - disc
-        x1 = np.exp(l1 * dt)
-        x2 = np.exp(l2 * dt)
-        inv = 1.0 / (l1 - l2)
-        p = (x1 - x2) * inv
-        q = (l1 * x2 - l2 * x1) * inv
-        return (tw_eq + (p * a11 + q) * e_w + p * a12 * e_t,
-                tt_eq + p * a21 * e_w + (p * a22 + q) * e_t)
+    def _exponential(self, c_w):
+        """exp(A dt) = p A + q I of the wire-tube network (`truth._two_nodes`) with the wire's
+        heat capacity ``c_w``: (a = G_wt / c_w, p, q)."""
+        half = self._half
+        a = self._g_wt / c_w                          # a11 = -a, a12 = a
+        w = half * (a + self._a22)
+        disc = np.sqrt(w * w + a * self._a21)         # > 0: distinct real poles
+        mean = w - a                                  # (a11 + a22) / 2
+        poles = self._two
+        np.add(mean, disc, out=poles[0])
+        np.subtract(mean, disc, out=poles[1])
+        x = np.exp(poles * self._dt2)
+        inv = half / disc                             # 1 / (l1 - l2)
+        cross = poles * x[::-1]                       # l1 x2, l2 x1
+        return a, (x[0] - x[1]) * inv, (cross[0] - cross[1]) * inv
 
     def _bare(self, t_w0, power, c_w):
         """The bare wire's exact step: the wire temperature after the step."""
@@ -374,80 +405,94 @@ class TruthBatch:
             raise CommandError('time step', f'dt={dt!r} s must be finite and >= 0')
         if dt == 0.0:
             return
-        n = self.size
         duty = np.asarray(duty, dtype=float)
-        if duty.shape != (n,):
+        if duty.shape != (self.size,):
             if duty.ndim != 0:
-                raise CommandError('duty', f'shape {duty.shape}: need ({n},) or a scalar')
-            duty = np.full(n, duty)
+                raise CommandError('duty', f'shape {duty.shape}: need ({self.size},) or a '
+                                   'scalar')
+            duty = np.full(self.size, duty)
         if dt != self._dt:
             self._prepare(dt)
         kin = self.kinetics
-        duty = np.where(duty > 0.0, np.minimum(duty, 1.0), 0.0)
-        drive = duty * self._volt * self._volt
+        zero, one, half = self._zero, self._one, self._half
+        tube, bare = self._any_tube, not self._all_tube
+        duty = np.minimum(np.fmax(duty, zero), one)   # fmax: NaN -> 0
+        drive = duty * self._vv
         xi0 = self.martensite_fraction
         t_w0 = self.temperature
+        t_t0 = self.tube_temperature
         x0 = self.contraction
         v0 = self.contraction_rate
-        k_m, k_a, inv_m, b = self._k_m, self._k_a, self._inv_m, self._b
-        stroke, offset, k_ant = self._stroke, self._offset, self._k_ant
-        r_m, r_a, c_ws, latent = self._r_m, self._r_a, self._c_ws, self._latent
         # Stress: the load the wire carries at the start of the step (as TruthPlant.step).
-        k_wire = xi0 * k_m + (1.0 - xi0) * k_a
-        force = self._preload + k_ant * x0 + self._load_force
-        stress = np.where(force > 0.0, force / self._area, 0.0)
-        shift = (stress - self._ref_stress) / self._stress_coefficient
-        power = drive / (xi0 * r_m + (1.0 - xi0) * r_a)
-        u0 = kin.u
-        t_t0 = self.tube_temperature
-        tube, bare = self._any_tube, not self._all_tube
+        stress = np.maximum(self._k_ant * x0 + self._offset, zero) * self._inv_area
+        shift = stress * self._inv_csig - self._ref_csig
+        power = drive / (self._r_a + xi0 * self._dr)
         if tube:
-            heating = power > self._g_wt * (t_w0 - t_t0)
+            rise = t_w0 - t_t0
+            heating = power > self._g_wt * rise
         if bare:
-            heating_bare = self._t_inf + power / self._g_ta > t_w0
-            heating = np.where(self._has_tube, heating, heating_bare) if tube else heating_bare
+            target = self._t_inf + power / self._g_ta
+            if tube:
+                np.copyto(heating, target > t_w0, where=self._bare_mask)
+            else:
+                heating = target > t_w0
         # Predictor: dxi/du at the start, on the branch u takes in direction `heating`.
-        c_w = c_ws - latent * kin.input_slope(heating)
+        c_w = self._c_ws - self._latent * kin.input_slope(heating)
         if tube:
-            t_w1 = self._two_nodes(t_w0, t_t0, power, c_w, dt)[0]
+            # t_w = tw_eq + (p a11 + q) e_w + p a12 e_t, a11 = -a12 = -a
+            a, p, q = self._exponential(c_w)
+            tw_eq = self._t_inf + power * self._r_wa
+            t_w1 = tw_eq + q * (t_w0 - tw_eq) + p * a * (power / self._g_wt - rise)
         if bare:
-            t_w1_bare = self._bare(t_w0, power, c_w)
-            t_w1 = np.where(self._has_tube, t_w1, t_w1_bare) if tube else t_w1_bare
+            t_w1_bare = target + (t_w0 - target) * np.exp(self._decay / c_w)
+            if tube:
+                np.copyto(t_w1, t_w1_bare, where=self._bare_mask)
+            else:
+                t_w1 = t_w1_bare
         # Corrector: xi, P and c_w at the predicted midpoint.
-        xi_mid, slope = kin.prospective(0.5 * (t_w0 + t_w1) - shift)
-        power = drive / (xi_mid * r_m + (1.0 - xi_mid) * r_a)
-        c_w = c_ws - latent * slope
+        xi_mid, slope = kin.prospective(half * (t_w0 + t_w1) - shift)
+        power = drive / (self._r_a + xi_mid * self._dr)
+        c_w = self._c_ws - self._latent * slope
         if tube:
-            t_w, t_t = self._two_nodes(t_w0, t_t0, power, c_w, dt)
+            a, p, q = self._exponential(c_w)
+            tt_eq = self._t_inf + power / self._g_ta
+            tw_eq = tt_eq + power / self._g_wt
+            e_w = t_w0 - tw_eq
+            e_t = t_t0 - tt_eq
+            t_w = tw_eq + q * e_w + p * a * (e_t - e_w)
+            t_t = tt_eq + p * self._a21 * e_w + (p * self._a22 + q) * e_t   # NaN: bare wires
         if bare:
             t_w_bare = self._bare(t_w0, power, c_w)
             if tube:
-                t_w = np.where(self._has_tube, t_w, t_w_bare)
-                t_t = np.where(self._has_tube, t_t, math.nan)
+                np.copyto(t_w, t_w_bare, where=self._bare_mask)
             else:
                 t_w, t_t = t_w_bare, t_t0
         # Phase: the hysteresis moved to u at the end.
-        xi = kin.update(t_w - shift).copy()
-        # Mechanics: TR-BDF2, Coulomb friction implicit in each stage (as TruthPlant.step).
+        xi = kin.update(t_w - shift)
+        # Mechanics: TR-BDF2 with xi linear in time, Coulomb friction implicit in each stage
+        # (as TruthPlant.step); f and k of the trapezoidal stage's end and the step's end at once.
         d, den_b, dd = self._d, self._den_b, self._dd
-        a0 = (k_wire * stroke * (1.0 - xi0) - offset - (k_wire + k_ant) * x0) * inv_m - b * v0
-        xi_g = xi0 + _TRBDF2_GAMMA * (xi - xi0)
-        k_wire = xi_g * k_m + (1.0 - xi_g) * k_a
-        k = (k_wire + k_ant) * inv_m
-        f = (k_wire * stroke * (1.0 - xi_g) - offset) * inv_m
+        a0 = self._f_end - self._k_end * x0 - self._b * v0
+        both = self._two
+        np.subtract(xi, xi0, out=both[0])
+        np.multiply(both[0], self._gamma, out=both[0])
+        np.add(both[0], xi0, out=both[0])
+        both[1] = xi
+        f_all, k_all = self._stiffness(both)
+        f, k = f_all[0], k_all[0]
         den = den_b + dd * k
-        v_free = (v0 + d * (a0 + f - k * (x0 + d * v0))) / den
-        slip = self._slip_g / den
-        v_g = np.where(v_free > slip, v_free - slip, np.where(v_free < -slip, v_free + slip, 0.0))
-        x_g = x0 + d * (v0 + v_g)
-        k_wire = xi * k_m + (1.0 - xi) * k_a
-        k = (k_wire + k_ant) * inv_m
-        f = (k_wire * stroke * (1.0 - xi) - offset) * inv_m
-        rx = _TRBDF2_C1 * x_g - _TRBDF2_C0 * x0
+        dv0 = d * v0
+        v_g = (v0 + d * (a0 + f - k * (x0 + dv0))) / den
+        if self._friction:   # the slip velocity, or 0 while the net force is within F_c
+            v_g = np.copysign(np.maximum(np.abs(v_g) - self._slip_g / den, zero), v_g)
+        x_g = x0 + dv0 + d * v_g
+        f, k = f_all[1], k_all[1]
+        rx = self._c1 * x_g - self._c0 * x0
         den = den_b + dd * k
-        v_free = (_TRBDF2_C1 * v_g - _TRBDF2_C0 * v0 + d * (f - k * rx)) / den
-        slip = self._slip_2 / den
-        v = np.where(v_free > slip, v_free - slip, np.where(v_free < -slip, v_free + slip, 0.0))
+        v = (self._c1 * v_g - self._c0 * v0 + d * (f - k * rx)) / den
+        if self._friction:
+            v = np.copysign(np.maximum(np.abs(v) - self._slip_2 / den, zero), v)
+        self._f_end, self._k_end = f, k
         self.contraction = rx + d * v
         self.contraction_rate = v
         self.temperature = t_w
