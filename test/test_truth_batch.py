@@ -50,10 +50,12 @@ def nested_program(seconds, dt=DT, warm=8.0, mean=0.5, f=4.0, decay=0.92):
 
 def compare(params, temperatures, duties, dt=DT):
     """Step a batch and the scalar plants with ``duties`` (T, N); return the largest
-    differences (angle rad, wire and tube temperature K, xi) and the batch."""
+    differences (angle rad, wire and tube temperature K, xi), the batch, the plants and the
+    deepest stack each plant had after a step."""
     batch = TruthBatch(params, temperatures)
     plants = [TruthPlant(p, t) for p, t in zip(params, temperatures)]
     worst = np.zeros(4)
+    deepest = np.zeros(len(plants), dtype=int)
 
     def check():
         for i, plant in enumerate(plants):
@@ -72,12 +74,13 @@ def compare(params, temperatures, duties, dt=DT):
         for plant, duty in zip(plants, row):
             plant.step(duty, dt)
         check()
-    return worst, batch, plants
+        np.maximum(deepest, batch.kinetics.depth, out=deepest)
+    return worst, batch, plants, deepest
 
 
 def test_one_plant_equals_the_truth_plant():
     duties = np.array(duty_program(1, 20.0))[:, None]
-    worst, batch, _ = compare([TruthParameters()], [None], duties)
+    worst, batch, _, _ = compare([TruthParameters()], [None], duties)
     assert worst[0] <= TOL and worst[1] <= TOL * 100.0 and worst[3] <= TOL
     assert batch.kinetics.reversals > 10 and batch.kinetics.wipe_outs > 0
 
@@ -100,12 +103,12 @@ def test_five_different_plants_equal_their_truth_plants():
     random_duties = [duty_program(seed, seconds) for seed in (2, 3, 4)]
     duties = np.array([random_duties[0], nested_program(seconds), random_duties[1],
                        random_duties[2], nested_program(seconds, mean=0.33, f=2.0, warm=12.0)]).T
-    worst, batch, plants = compare(params, temperatures, duties)
+    worst, batch, plants, deepest = compare(params, temperatures, duties)
     assert worst[0] <= TOL and worst[1] <= TOL * 100.0 and worst[2] <= TOL * 100.0
     assert worst[3] <= TOL
     kin = batch.kinetics
     # every path of the stack was taken: reversals, wipe-outs, the capacity rule
-    assert kin.max_depth == MAX_REVERSAL_POINTS + 3 and kin.capacity_drops > 0
+    assert deepest.max() == MAX_REVERSAL_POINTS + 2 and kin.capacity_drops > 0
     assert kin.wipe_outs > 10 and kin.reversals > 100
     assert max(len(p.kinetics.points) for p in plants) == MAX_REVERSAL_POINTS + 2
     # the deep plant in the band: its loops change xi, not only the flat tails
@@ -146,7 +149,8 @@ def test_the_batched_operator_is_the_scalar_one_through_capacity_and_wipe_out():
     # Inputs straight into the operators: an oscillation nested 50 deep around C_A (the
     # capacity rule drops pairs from the 33rd), a sweep that wipes out every loop, then a
     # random walk with repeated inputs (no move) and small reversals.
-    ks, c_as, c_ms = [0.589, 1.2, 0.3], [73.0, 80.0, 60.0], [47.0, 50.0, 40.0]
+    # the fourth, steep and 100 K up, saturates its logistic (|z| > 700): zero-span branches
+    ks, c_as, c_ms = [0.589, 1.2, 0.3, 5.0], [73.0, 80.0, 60.0, 73.0], [47.0, 50.0, 40.0, 47.0]
     rng = np.random.default_rng(7)
     inputs = [73.0 + 12.0 * 0.95 ** (j / 20.0) * math.sin(2 * math.pi * j / 40.0)
               for j in range(2000)]
@@ -155,10 +159,10 @@ def test_the_batched_operator_is_the_scalar_one_through_capacity_and_wipe_out():
     inputs += list(walk)
     scalar = [ReturnPointHysteresis(k, c_a, c_m, 22.0, heating=True)
               for k, c_a, c_m in zip(ks, c_as, c_ms)]
-    batch = ReturnPointBatch(ks, c_as, c_ms, [22.0] * 3, [True] * 3)
+    batch = ReturnPointBatch(ks, c_as, c_ms, [22.0] * 4, [True] * 4)
     assert batch.xi == pytest.approx([kin.xi for kin in scalar], abs=1e-15)
     deepest = 0
-    offsets = np.array([0.0, 5.0, -10.0])
+    offsets = np.array([0.0, 5.0, -10.0, 100.0])
     for u in inputs:
         us = u + offsets
         xi = batch.update(us)
@@ -213,6 +217,17 @@ def test_dt_zero_changes_nothing_and_a_bad_dt_or_duty_shape_is_refused():
     with pytest.raises(CommandError):
         batch.run(np.zeros((3, 3)), 1e-3)
     assert batch.time == time
+
+
+def test_bare_wires_without_friction_equal_their_truth_plants():
+    # all bare (no tube path at all) and no friction anywhere (its stages skipped)
+    params = [TruthParameters(has_tube=False, coulomb_friction=0.0),
+              TruthParameters(has_tube=False, coulomb_friction=0.0, supply_voltage=4.0,
+                              load_torque=-0.01)]
+    duties = np.array([duty_program(8, 10.0), duty_program(9, 10.0)]).T
+    worst, batch, _, _ = compare(params, [None, 50.0], duties)
+    assert worst[0] <= TOL and worst[1] <= TOL * 100.0 and worst[3] <= TOL
+    assert np.isnan(batch.tube_temperature).all() and batch.kinetics.reversals > 10
 
 
 def test_run_gives_the_angle_after_each_step():

@@ -59,9 +59,8 @@ class ReturnPointBatch:
     dxi/du at ``u`` on the present branch. The present branch of plant i runs from point
     ``depth[i] - 1`` to point ``depth[i] - 2``; its constants (the logistic at both ends) are
     cached by `refresh`, which `update` calls when a reversal or a wipe-out changes a branch.
-    For tests and studies: ``max_depth``, the deepest stack any plant has had
-    (MAX_REVERSAL_POINTS + 3 when the capacity rule was taken), and the totals ``reversals``,
-    ``wipe_outs`` (pairs popped) and ``capacity_drops``.
+    For tests and studies, the totals ``reversals``, ``wipe_outs`` (pairs popped) and
+    ``capacity_drops`` (pairs dropped by the capacity rule).
     """
 
     def __init__(self, k, c_a, c_m, u, heating):
@@ -74,6 +73,8 @@ class ReturnPointBatch:
         heating = np.broadcast_to(np.asarray(heating, dtype=bool), (n,)).copy()
         self._zero = np.zeros(n)
         self._one = np.ones(n)
+        self._minus_one = -self._one
+        self._neg_k = -self.k
         self._limit = np.full(n, _LOGISTIC_ARGUMENT_LIMIT)
         self.points_u = np.zeros((n, STACK_CAPACITY))
         self.points_xi = np.zeros((n, STACK_CAPACITY))
@@ -83,10 +84,12 @@ class ReturnPointBatch:
         self.points_xi[:, 0] = np.where(heating, 0.0, 1.0)
         self.points_xi[:, 1] = 1.0 - self.points_xi[:, 0]
         self.depth = np.full(n, 2, dtype=np.intp)
-        self.max_depth = 2
         self.reversals = self.wipe_outs = self.capacity_drops = 0
         self.heating = heating
-        self._rows = np.arange(n)
+        self._base = np.arange(n) * STACK_CAPACITY
+        self._base_top, self._base_aim = self._base - 1, self._base - 2
+        self._flat_u, self._flat_xi = self.points_u.reshape(-1), self.points_xi.reshape(-1)
+        self._most = np.full(n, MAX_REVERSAL_POINTS + 2, dtype=np.intp)
         self.refresh()
         self._commit(u)
 
@@ -98,39 +101,41 @@ class ReturnPointBatch:
 
     def refresh(self):
         """Cache every plant's present branch (as `ReturnPointHysteresis._refresh_branch`) and
-        what a reversal's branch needs of the top point.
-
-        A branch of zero span (both ends' logistics equal) stays at its origin's xi with zero
-        slope: stored as 1 / span = 1, dxi 0 and aim xi = origin xi, so the same formulas give
-        that.
-        """
-        rows, top = self._rows, self.depth - 1
+        what a reversal's branch needs of the top point."""
+        top = self._base_top + self.depth     # flat indices into the (N, capacity) stacks
+        points_u, points_xi = self._flat_u, self._flat_xi
+        o_u, o_xi = points_u.take(top), points_xi.take(top)
+        top = self._base_aim + self.depth
+        a_u, a_xi = points_u.take(top), points_xi.take(top)
         k, heating = self.k, self.heating
-        o_u = self.points_u[rows, top]
-        o_xi = self.points_xi[rows, top]
-        a_u = self.points_u[rows, top - 1]
-        a_xi = self.points_xi[rows, top - 1]
         self.centre = np.where(heating, self.c_a, self.c_m)
         self.s_a, self.inv_span, self.dxi, self.x_a, self.slope_span = self._branch(
             self._logistic(k * (o_u - self.centre)), self._logistic(k * (a_u - self.centre)),
             o_xi, a_xi)
         self.u_aim = a_u
-        self.aim_sign = np.where(heating, 1.0, -1.0)   # (u - u_aim) * sign >= 0: u passed it
-        # a reversal's branch starts at (u, xi) and aims at the top point, the other way
-        self.top_u = o_u
+        self.aim_sign = np.where(heating, self._one, self._minus_one)   # (u - aim) sign >= 0:
+        # u has passed the aim. A reversal's branch starts at (u, xi), aims at the top point.
         self.top_xi = o_xi
         self.reverse_centre = np.where(heating, self.c_m, self.c_a)
         self.reverse_s_a = self._logistic(k * (o_u - self.reverse_centre))
 
     def _branch(self, s_o, s_a, o_xi, a_xi):
         """(s_a, 1 / span, dxi, aim xi, slope factor / span) of branches from (., o_xi) to
-        (., a_xi) with the logistic s_o and s_a at their ends."""
+        (., a_xi) with the logistic s_o and s_a at their ends.
+
+        A branch of zero span (both ends' logistics equal) stays at its origin's xi with zero
+        slope (as `ReturnPointHysteresis._on`): stored as 1 / span = 1, dxi 0 and aim xi =
+        origin xi, so the same formulas give that.
+        """
         span = s_o - s_a
-        flat = span == 0.0
         dxi = o_xi - a_xi
-        inv_span = 1.0 / np.where(flat, 1.0, span)
-        return (s_a, inv_span, np.where(flat, 0.0, dxi), np.where(flat, o_xi, a_xi),
-                np.where(flat, 0.0, -dxi * self.k * inv_span))
+        flat = span == self._zero
+        if np.count_nonzero(flat):
+            span = np.where(flat, 1.0, span)
+            dxi = np.where(flat, 0.0, dxi)
+            a_xi = np.where(flat, o_xi, a_xi)
+        inv_span = self._one / span
+        return s_a, inv_span, dxi, a_xi, dxi * self._neg_k * inv_span
 
     def _xi(self, g, s_a, inv_span, dxi, x_a):
         """xi on a branch where the logistic is ``g``: the ratio clipped to [0, 1]."""
@@ -143,12 +148,16 @@ class ReturnPointBatch:
         self.u = u
         self.xi = self._xi(g, self.s_a, self.inv_span, self.dxi, self.x_a)
         self.slope = self.slope_span * g * (self._one - g)
+        self._reverse_cache = None
 
-    def _reverse_branch(self):
-        """`_branch` of each plant's reversal branch, from (u, xi) to the top point, and its
-        logistic at u."""
-        s_o = self._logistic(self.k * (self.u - self.reverse_centre))
-        return self._branch(s_o, self.reverse_s_a, self.xi, self.top_xi), s_o
+    def _reverse(self):
+        """(s_o, `_branch`) of each plant's reversal branch, from (u, xi) to the top point,
+        s_o its logistic at u; computed once per input."""
+        if self._reverse_cache is None:
+            s_o = self._logistic(self.k * (self.u - self.reverse_centre))
+            self._reverse_cache = (s_o,) + self._branch(s_o, self.reverse_s_a, self.xi,
+                                                        self.top_xi)
+        return self._reverse_cache
 
     def input_slope(self, heating):
         """dxi/du (1/K) at the present input on the branch taken in direction ``heating``
@@ -156,7 +165,7 @@ class ReturnPointBatch:
         reverse = heating != self.heating
         if not np.count_nonzero(reverse):
             return self.slope
-        (_, _, _, _, slope_span), g = self._reverse_branch()
+        g, _, _, _, _, slope_span = self._reverse()
         slope = self.slope.copy()
         np.copyto(slope, slope_span * g * (self._one - g), where=reverse)
         return slope
@@ -164,63 +173,69 @@ class ReturnPointBatch:
     def prospective(self, u):
         """(xi, dxi/du) if the input moved to ``u`` now, reversal included, not committed:
         `ReturnPointHysteresis.fraction(u)` and ``slope(u > self.u, u)``."""
+        one = self._one
+        g = self._logistic(self.k * (u - self.centre))
+        xi = self._xi(g, self.s_a, self.inv_span, self.dxi, self.x_a)
+        slope = self.slope_span * g * (one - g)
         reverse = (u > self.u) != self.heating
-        if not np.count_nonzero(reverse):
-            g = self._logistic(self.k * (u - self.centre))
-            return (self._xi(g, self.s_a, self.inv_span, self.dxi, self.x_a),
-                    self.slope_span * g * (self._one - g))
-        (s_a, inv_span, dxi, x_a, slope_span), _ = self._reverse_branch()
-        s_a, inv_span, dxi, x_a, slope_span, centre = (
-            np.where(reverse, r, c) for r, c in (
-                (s_a, self.s_a), (inv_span, self.inv_span), (dxi, self.dxi), (x_a, self.x_a),
-                (slope_span, self.slope_span), (self.reverse_centre, self.centre)))
-        g = self._logistic(self.k * (u - centre))
-        xi = np.where(u == self.u, self.xi, self._xi(g, s_a, inv_span, dxi, x_a))
-        return xi, slope_span * g * (self._one - g)
+        if np.count_nonzero(reverse):
+            _, s_a, inv_span, dxi, x_a, slope_span = self._reverse()
+            g = self._logistic(self.k * (u - self.reverse_centre))
+            np.copyto(xi, self._xi(g, s_a, inv_span, dxi, x_a), where=reverse)
+            np.copyto(slope, slope_span * g * (one - g), where=reverse)
+            np.copyto(xi, self.xi, where=u == self.u)
+        return xi, slope
 
     def update(self, u):
         """Move every input to ``u`` (N,): reversal, capacity rule, wiping out, then xi on the
         branch (`ReturnPointHysteresis.update`); return xi."""
         heating = u > self.u
-        # a plant that stays still has not passed its aim: a pass is always wiped out at once
-        if np.count_nonzero((heating != self.heating)
-                            | ((u - self.u_aim) * self.aim_sign >= self._zero)):
-            self._reverse_and_wipe_out(u, heating)
+        turned = heating != self.heating
+        # a plant that stays still has not passed its aim: a pass is wiped out at once
+        if np.count_nonzero(turned | ((u - self.u_aim) * self.aim_sign >= self._zero)):
+            self._reverse_and_wipe_out(u, heating, turned)
         self._commit(u)
         return self.xi
 
-    def _reverse_and_wipe_out(self, u, heating):
+    def _reverse_and_wipe_out(self, u, heating, turned):
         moved = u != self.u
-        reverse = moved & (heating != self.heating)
-        rows = self._rows
-        changed = bool(np.count_nonzero(reverse))
+        reverse = moved & turned
+        count = np.count_nonzero(reverse)
+        changed = bool(count)
         if changed:
-            r = rows[reverse]
-            top = self.depth[r]
-            self.points_u[r, top] = self.u[r]
-            self.points_xi[r, top] = self.xi[r]
-            self.depth[r] = top + 1
-            self.heating[r] = heating[r]
-            self.max_depth = max(self.max_depth, int(self.depth.max()))
-            self.reversals += r.size
-            full = r[self.depth[r] > MAX_REVERSAL_POINTS + 2]
-            if full.size:   # drop the innermost closed pair below the present branch
+            # push (u, xi) where the direction reversed: every plant writes the free slot above
+            # its top (at most index MAX_REVERSAL_POINTS + 2, so there is one), the reversed
+            # ones take it onto the stack
+            top = self._base + self.depth
+            self._flat_u[top] = self.u
+            self._flat_xi[top] = self.xi
+            self.depth += reverse
+            np.copyto(self.heating, heating, where=reverse)
+            self.reversals += count
+            if np.count_nonzero(self.depth > self._most):
+                # drop the innermost closed pair below the present branch
+                full = np.flatnonzero(self.depth > self._most)
                 self.capacity_drops += full.size
                 top = self.depth[full] - 1
                 self.points_u[full, top - 2] = self.points_u[full, top]
                 self.points_xi[full, top - 2] = self.points_xi[full, top]
                 self.depth[full] = top - 1
+            aim = self._flat_u.take(self._base_aim + self.depth)
+            sign = np.where(self.heating, self._one, self._minus_one)
+        else:
+            aim, sign = self.u_aim, self.aim_sign
         # Wiping out: pop pairs while u has passed the present branch's aim. The ends of the
         # major loop (+-inf) stop it; a step usually pops none, at most a few.
-        aim = self.points_u[rows, self.depth - 2] if changed else self.u_aim
-        pop = moved & np.where(self.heating, u >= aim, u <= aim)
-        while np.count_nonzero(pop):
+        pop = moved & ((u - aim) * sign >= self._zero)
+        count = np.count_nonzero(pop)
+        while count:
             changed = True
-            r = rows[pop]
-            self.wipe_outs += r.size
-            self.depth[r] -= 2
-            aim = self.points_u[r, self.depth[r] - 2]
-            pop[r] = np.where(self.heating[r], u[r] >= aim, u[r] <= aim)
+            self.wipe_outs += count
+            self.depth -= pop
+            self.depth -= pop
+            aim = self._flat_u.take(self._base_aim + self.depth)
+            pop &= (u - aim) * sign >= self._zero
+            count = np.count_nonzero(pop)
         if changed:
             self.refresh()
 
