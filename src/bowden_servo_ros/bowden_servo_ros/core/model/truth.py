@@ -214,7 +214,7 @@ class ReturnPointHysteresis:
     __slots__ = ('_k', '_c_a', '_c_m', 'points', 'heating', 'u', 'xi',
                  # the present branch (`_refresh_branch`)
                  '_origin', '_aim', '_branch_heating', '_centre', '_u_aim', '_x_o', '_x_a',
-                 '_dxi', '_s_a', '_span', '_slope_factor',
+                 '_dxi', '_s_a', '_span', '_inv_span', '_slope_span',
                  # the logistic _g at u = _g_at on the branch heating when _g_heating
                  '_g_at', '_g_heating', '_g')
 
@@ -270,11 +270,13 @@ class ReturnPointHysteresis:
         return _logistic(self._k * (u - (self._c_a if heating else self._c_m)))
 
     def _refresh_branch(self):
-        """Cache the present branch's constants (from points[-1] to points[-2]): the same
-        quantities `_on` and `slope` compute, so the cached path gives the same numbers."""
+        """Cache the present branch's constants (from points[-1] to points[-2]), from which
+        xi(u) = x_a + dxi clamp((g(u) - s_a) / span) and dxi/du = slope_span g (1 - g), with
+        g(u) = 1 / (1 + exp(k (u - centre))): `_on` and `slope` with the ends' logistic kept."""
         origin, aim, heating = self.points[-1], self.points[-2], self.heating
         s_o = self._shape(origin[0], heating)
         s_a = self._shape(aim[0], heating)
+        span = s_o - s_a
         self._origin, self._aim, self._branch_heating = origin, aim, heating
         self._centre = self._c_a if heating else self._c_m
         self._u_aim = aim[0]
@@ -282,8 +284,9 @@ class ReturnPointHysteresis:
         self._x_a = aim[1]
         self._dxi = origin[1] - aim[1]
         self._s_a = s_a
-        self._span = s_o - s_a
-        self._slope_factor = -(origin[1] - aim[1]) * self._k
+        self._span = span
+        self._inv_span = 1.0 / span if span != 0.0 else 0.0
+        self._slope_span = -(origin[1] - aim[1]) * self._k / span if span != 0.0 else 0.0
 
     def _on(self, origin, aim, heating, u):
         """xi at ``u`` on the branch from ``origin`` to ``aim`` (in the given direction)."""
@@ -508,30 +511,42 @@ class TruthPlant:
         return self.state.contraction_rate / self.constants.rocker_arm_radius
 
     def _prepare(self, dt):
-        """Constants of `step` for the present parameters and step size ``dt`` (s).
-
-        Computed again only when ``params`` (by identity) or ``dt`` changes, not per step; each
-        is the same expression `step` used to evaluate, so the results are unchanged.
-        """
+        """Constants of `step` for the present parameters and step size ``dt`` (s), computed
+        again only when ``params`` (by identity) or ``dt`` changes, not per step."""
         p, c = self.params, self.constants
         inv_m = 1.0 / p.effective_mass
-        b = p.damping * inv_m
-        fc = p.coulomb_friction * inv_m
         d = _TRBDF2_D * dt
+        k_m, k_a, stroke = c.stiffness_martensite, c.stiffness_austenite, c.stroke
         g_wt, g_ta, c_t = c.wire_tube_conductance, c.ambient_conductance, c.tube_heat_capacity
+        inv_g_wt = 1.0 / g_wt if p.has_tube else 0.0
+        a21 = g_wt / c_t if p.has_tube else 0.0
+        a22 = -(g_wt + g_ta) / c_t if p.has_tube else 0.0
+        load = p.antagonist_preload + p.load_torque / c.rocker_arm_radius   # N at x = 0
+        # Mechanics per unit mass, times d: the wire's force f(xi) = k_wire(xi) (stroke
+        # (1 - xi)) - load = f_0 + xi (f_1 + f_2 xi) and the stiffness k(xi) = k_wire(xi) + k_band
+        # = k_0 + k_1 xi, with k_wire(xi) = xi k_m + (1 - xi) k_a (as SmaServoPlant).
+        f_0 = (k_a * stroke - load) * inv_m
+        f_1 = (k_m - 2.0 * k_a) * stroke * inv_m
+        f_2 = -(k_m - k_a) * stroke * inv_m
         self._fast = (
-            p.supply_voltage, c.resistance_martensite, c.resistance_austenite,
-            p.ambient_temperature, p.antagonist_preload, p.antagonist_stiffness,
-            p.load_torque / c.rocker_arm_radius, c.wire_area, p.reference_stress,
-            p.stress_coefficient, c.wire_heat_capacity, c.latent_heat_capacity, p.has_tube,
-            # two nodes (`_two_nodes`): only a11 and a12 depend on c_w
-            g_wt, g_ta, -g_wt, g_wt / c_t if p.has_tube else 0.0,
-            -(g_wt + g_ta) / c_t if p.has_tube else 0.0,
-            # bare wire: exp(decay / c_w) over the step
+            p.supply_voltage ** 2, c.resistance_martensite - c.resistance_austenite,
+            c.resistance_austenite, p.ambient_temperature, load, p.antagonist_stiffness,
+            1.0 / c.wire_area, p.reference_stress, 1.0 / p.stress_coefficient,
+            c.wire_heat_capacity, c.latent_heat_capacity, p.has_tube,
+            # thermal: G_wt, 1 / G_wt, 1 / G_ta (G_wa bare), 1 / G_wt + 1 / G_ta; the two nodes'
+            # matrix [[2 w, -2 w], [a21, a22]] with w = -G_wt / (2 C_w) by its pieces: -G_wt / 2,
+            # a21, a22, a22 / 2, 2 a21 (`_two_nodes`). Not pre-multiplied by dt: those rounded
+            # products bias the poles by the same ulp every step, and the slow pole (half +
+            # disc, a cancellation) carries it into a drift (1e-11 relative over the 0.1 ms
+            # full pulse's 3e5 steps, against 1e-12 without).
+            g_wt, inv_g_wt, 1.0 / g_ta, inv_g_wt + 1.0 / g_ta, -0.5 * g_wt, a21,
+            a22, 0.5 * a22, 2.0 * a21,
+            # bare wire: exp(decay / C_w) over the step
             -g_ta * dt,
-            inv_m, b, c.stiffness_martensite, c.stiffness_austenite, c.stroke,
-            p.antagonist_preload + p.load_torque / c.rocker_arm_radius, d, 1.0 + d * b, d * d,
-            2.0 * d * fc, d * fc)
+            d * f_0, d * f_1, d * f_2, d * (k_a + p.antagonist_stiffness) * inv_m,
+            d * (k_m - k_a) * inv_m, d * p.damping * inv_m, d, _TRBDF2_C1 * d,
+            1.0 + d * p.damping * inv_m, 2.0 * d * p.coulomb_friction * inv_m,
+            d * p.coulomb_friction * inv_m)
         self._fast_params = p
         self._fast_dt = dt
 
@@ -542,21 +557,22 @@ class TruthPlant:
         """
         # Written for speed (issue 11: >= 300x real time at 1 ms): constants from `_prepare`;
         # `_two_nodes` and, on the present branch, the hysteresis' fraction, slope and update
-        # inlined over its caches (the same formulas; a reversal or a wipe-out takes the
-        # operator's own methods); locals instead of attribute look-ups.
+        # inlined over the operator's caches (a reversal or a wipe-out takes its own methods);
+        # locals instead of attribute look-ups. The same equations as before, reordered.
         if not 0.0 <= dt <= _FLOAT_MAX:
             raise CommandError('time step', f'dt={dt!r} s must be finite and >= 0')
         if dt == 0.0:
             return
         if dt != self._fast_dt or self.params is not self._fast_params:
             self._prepare(dt)
-        (volt, r_m, r_a, t_inf, preload, k_ant, load_force, area, ref_stress, stress_coefficient,
-         c_ws, latent, has_tube, g_wt, g_ta, neg_g_wt, a21, a22, decay, inv_m, b, k_m, k_a,
-         stroke, offset, d, den_b, dd, slip_g, slip_2) = self._fast
+        (volt2, r_mx, r_a, t_inf, load, k_ant, inv_area, ref_stress, inv_stress_coefficient,
+         c_ws, latent, has_tube, g_wt, inv_g_wt, inv_g_ta, inv_g_sum, w_factor, a21, a22, h22,
+         a21x, decay, df_0, df_1, df_2, dk_0, dk_1, db, d, c1d, den_b, slip_g,
+         slip_2) = self._fast
         s, kin = self.state, self.kinetics
-        exp, sqrt = math.exp, math.sqrt
+        exp = math.exp
         duty = 0.0 if not duty > 0.0 else (1.0 if duty > 1.0 else duty)
-        drive = duty * volt * volt
+        drive = duty * volt2
         xi0 = s.martensite_fraction
         t_w0 = s.temperature
         x0 = s.contraction
@@ -565,11 +581,10 @@ class TruthPlant:
         # Stress: the load the wire carries (band and load torque at the start of the step), not
         # its constitutive force, which the stiff wire makes spike with each change of xi (a
         # stiff loop through the shift); inertia, damping and friction (< 0.5 N) left out.
-        k_wire = xi0 * k_m + (1.0 - xi0) * k_a
-        force = preload + k_ant * x0 + load_force
-        stress = force / area if force > 0.0 else 0.0
-        shift = (stress - ref_stress) / stress_coefficient
-        power = drive / (xi0 * r_m + (1.0 - xi0) * r_a)
+        force = load + k_ant * x0
+        stress = force * inv_area if force > 0.0 else 0.0
+        shift = (stress - ref_stress) * inv_stress_coefficient
+        power = drive / (r_a + xi0 * r_mx)
         # The hysteresis' present branch (its cache refreshed on a reversal or wipe-out).
         points = kin.points
         current = kin.heating
@@ -579,19 +594,19 @@ class TruthPlant:
         k_u = kin._k
         centre = kin._centre
         span = kin._span
-        slope_factor = kin._slope_factor
+        latent_slope = latent * kin._slope_span   # C_w = c_ws - latent_slope g (1 - g)
         u0 = kin.u
         if has_tube:
             t_t0 = extra['tube_temperature']
             heating = power > g_wt * (t_w0 - t_t0)
         else:
-            target = t_inf + power / g_ta
+            target = t_inf + power * inv_g_ta
             heating = target > t_w0
-        # Predictor: dxi/du at the start, on the branch u takes in direction `heating`.
+        # Predictor: C_w at the start, on the branch u takes in direction `heating`.
         if heating != current:
-            slope = kin.slope(heating)   # a reversal: the prospective branch
+            c_w = c_ws - latent * kin.slope(heating)   # a reversal: the prospective branch
         elif span == 0.0:
-            slope = 0.0
+            c_w = c_ws
         else:
             if kin._g_at == u0 and kin._g_heating == current:
                 g = kin._g
@@ -603,34 +618,31 @@ class TruthPlant:
                 else:
                     g = 1.0 / (1.0 + exp(z if z > -_LOGISTIC_ARGUMENT_LIMIT
                                          else -_LOGISTIC_ARGUMENT_LIMIT))
-            slope = slope_factor * g * (1.0 - g) / span
-        c_w = c_ws - latent * slope
+            c_w = c_ws - latent_slope * g * (1.0 - g)
         if has_tube:
-            # `_two_nodes` for the wire alone
-            tt_eq = t_inf + power / g_ta
-            tw_eq = tt_eq + power / g_wt
-            a11 = neg_g_wt / c_w
-            a12 = g_wt / c_w
-            half = 0.5 * (a11 + a22)
-            disc = sqrt(0.25 * (a11 - a22) ** 2 + a12 * a21)
+            # `_two_nodes`, the wire's temperature only; the poles w + a22 / 2 +- disc
+            w = w_factor / c_w
+            disc = w - h22
+            disc = math.sqrt(disc * disc - w * a21x)
+            half = w + h22
             l1 = half + disc
             l2 = half - disc
             x1 = exp(l1 * dt)
             x2 = exp(l2 * dt)
-            inv = 1.0 / (l1 - l2)
-            p = (x1 - x2) * inv
-            q = (l1 * x2 - l2 * x1) * inv
-            t_w1 = tw_eq + (p * a11 + q) * (t_w0 - tw_eq) + p * a12 * (t_t0 - tt_eq)
+            inv = 1.0 / disc
+            e_w = t_w0 - t_inf - power * inv_g_sum   # from the equilibrium
+            t_w1 = (t_w0 + (0.5 * (l1 * x2 - l2 * x1) * inv - 1.0) * e_w
+                    + (x1 - x2) * w * inv * (t_w0 - t_t0 - power * inv_g_wt))
         else:
             t_w1 = target + (t_w0 - target) * exp(decay / c_w)
-        # Corrector: xi, P and c_w at the predicted midpoint.
+        # Corrector: xi, P and C_w at the predicted midpoint.
         u_mid = 0.5 * (t_w0 + t_w1) - shift
         if (u_mid > u0) != current:
             xi_mid = kin.fraction(u_mid)
-            slope = kin.slope(u_mid > u0, u_mid)
+            c_w = c_ws - latent * kin.slope(u_mid > u0, u_mid)
         elif span == 0.0:
             xi_mid = kin.xi if u_mid == u0 else kin._x_o
-            slope = 0.0
+            c_w = c_ws
         else:
             z = k_u * (u_mid - centre)
             if z > 0.0:
@@ -642,32 +654,31 @@ class TruthPlant:
             if u_mid == u0:
                 xi_mid = kin.xi
             else:
-                ratio = (g - kin._s_a) / span
-                ratio = 0.0 if ratio < 0.0 else (1.0 if ratio > 1.0 else ratio)
-                xi_mid = kin._x_a + kin._dxi * ratio
-            slope = slope_factor * g * (1.0 - g) / span
-        power = drive / (xi_mid * r_m + (1.0 - xi_mid) * r_a)
-        c_w = c_ws - latent * slope
+                ratio = (g - kin._s_a) * kin._inv_span
+                xi_mid = kin._x_a + kin._dxi * (0.0 if ratio < 0.0 else
+                                                (1.0 if ratio > 1.0 else ratio))
+            c_w = c_ws - latent_slope * g * (1.0 - g)
+        power = drive / (r_a + xi_mid * r_mx)
         if has_tube:
-            tt_eq = t_inf + power / g_ta
-            tw_eq = tt_eq + power / g_wt
-            e_w = t_w0 - tw_eq
-            e_t = t_t0 - tt_eq
-            a11 = neg_g_wt / c_w
-            a12 = g_wt / c_w
-            half = 0.5 * (a11 + a22)
-            disc = sqrt(0.25 * (a11 - a22) ** 2 + a12 * a21)
+            w = w_factor / c_w
+            disc = w - h22
+            disc = math.sqrt(disc * disc - w * a21x)
+            half = w + h22
             l1 = half + disc
             l2 = half - disc
             x1 = exp(l1 * dt)
             x2 = exp(l2 * dt)
-            inv = 1.0 / (l1 - l2)
+            inv = 0.5 / disc
+            tt_eq = t_inf + power * inv_g_ta
+            tw_eq = tt_eq + power * inv_g_wt
+            e_w = t_w0 - tw_eq
+            e_t = t_t0 - tt_eq
             p = (x1 - x2) * inv
             q = (l1 * x2 - l2 * x1) * inv
-            t_w = tw_eq + (p * a11 + q) * e_w + p * a12 * e_t
+            t_w = tw_eq + q * e_w + 2.0 * p * w * (e_w - e_t)
             extra['tube_temperature'] = tt_eq + p * a21 * e_w + (p * a22 + q) * e_t
         else:
-            target = t_inf + power / g_ta
+            target = t_inf + power * inv_g_ta
             t_w = target + (t_w0 - target) * exp(decay / c_w)
         # Phase: the hysteresis moved to u at the end (`ReturnPointHysteresis.update`).
         u = t_w - shift
@@ -685,7 +696,7 @@ class TruthPlant:
             if span == 0.0:
                 xi = kin._x_o
             else:
-                ratio = (g - kin._s_a) / span
+                ratio = (g - kin._s_a) * kin._inv_span
                 xi = kin._x_a + kin._dxi * (0.0 if ratio < 0.0 else
                                             (1.0 if ratio > 1.0 else ratio))
             kin.u = u
@@ -695,25 +706,21 @@ class TruthPlant:
             kin._g = g
         else:
             xi = kin.update(u)
-        # Mechanics: TR-BDF2 as SmaServoPlant, Coulomb friction implicit in each stage.
-        a0 = (k_wire * stroke * (1.0 - xi0) - offset - (k_wire + k_ant) * x0) * inv_m - b * v0
+        # Mechanics: TR-BDF2 as SmaServoPlant, x'' = f(xi) - k(xi) x - b x' per unit mass (here
+        # times d), Coulomb friction implicit in each stage: the stage's velocity numerator n,
+        # moved towards 0 by the friction impulse and held at 0 within it, over the denominator.
         xi_g = xi0 + _TRBDF2_GAMMA * (xi - xi0)
-        k_wire = xi_g * k_m + (1.0 - xi_g) * k_a
-        k = (k_wire + k_ant) * inv_m
-        f = (k_wire * stroke * (1.0 - xi_g) - offset) * inv_m
-        den = den_b + dd * k
-        v_free = (v0 + d * (a0 + f - k * (x0 + d * v0))) / den
-        slip = slip_g / den   # friction over the trapezoidal stage (length 2 d)
-        v_g = v_free - slip if v_free > slip else (v_free + slip if v_free < -slip else 0.0)
-        x_g = x0 + d * (v0 + v_g)
-        k_wire = xi * k_m + (1.0 - xi) * k_a
-        k = (k_wire + k_ant) * inv_m
-        f = (k_wire * stroke * (1.0 - xi) - offset) * inv_m
-        rx = _TRBDF2_C1 * x_g - _TRBDF2_C0 * x0
-        den = den_b + dd * k
-        v_free = (_TRBDF2_C1 * v_g - _TRBDF2_C0 * v0 + d * (f - k * rx)) / den
-        slip = slip_2 / den
-        v = v_free - slip if v_free > slip else (v_free + slip if v_free < -slip else 0.0)
+        k = dk_0 + dk_1 * xi_g
+        n = (v0 + df_0 + xi0 * (df_1 + df_2 * xi0) - (dk_0 + dk_1 * xi0) * x0 - db * v0
+             + df_0 + xi_g * (df_1 + df_2 * xi_g) - k * (x0 + d * v0))
+        v_g = ((n - slip_g if n > slip_g else (n + slip_g if n < -slip_g else 0.0))
+               / (den_b + d * k))
+        # C1 (x0 + d (v0 + v_g)) - C0 x0, as C1 - C0 = 1; so a stuck rocker (v = 0) keeps x0
+        # exactly, where C1 x0 - C0 x0 crept by about an ulp a step
+        rx = x0 + c1d * (v0 + v_g)
+        k = dk_0 + dk_1 * xi
+        n = _TRBDF2_C1 * v_g - _TRBDF2_C0 * v0 + df_0 + xi * (df_1 + df_2 * xi) - k * rx
+        v = (n - slip_2 if n > slip_2 else (n + slip_2 if n < -slip_2 else 0.0)) / (den_b + d * k)
         s.contraction = rx + d * v
         s.contraction_rate = v
         s.temperature = t_w
