@@ -13,7 +13,7 @@ from conftest import executable, TOP
 NODES = ['simulator', 'controller', 'hardware_interface']
 # Nodes that need an argument to start (a bag to play, a directory to record to) are started
 # by their own tests.
-OTHER_NODES = ['bag_recorder', 'bag_player']
+OTHER_NODES = ['bag_recorder', 'bag_player', 'excite']
 
 
 def console_scripts():

@@ -1,7 +1,8 @@
 """The layout shows the architecture: core/ has a subpackage per domain, imports point core-ward.
 
 core/model (the device model and its analysis) needs only the shared modules at core/'s root;
-control/ and link/ build on the model; bags/ stands alone. Nodes, ROS adapters and tools sit
+control/ and link/ build on the model; bags/ stands alone; ident/ (identification of a user's
+device: the experiment, the fit from bags) builds on the model and reads bags. Nodes, ROS adapters and tools sit
 outside and may import the core, never the other way round.
 """
 
@@ -10,7 +11,7 @@ import ast
 from conftest import TOP
 
 PACKAGE = TOP / 'src/bowden_servo_ros/bowden_servo_ros'
-SUBPACKAGES = {'model', 'control', 'link', 'bags'}
+SUBPACKAGES = {'model', 'control', 'link', 'bags', 'ident'}
 # What each part may import from the package. 'core': the modules at core/'s root.
 ALLOWED = {
     'core': {'core'},
@@ -18,6 +19,7 @@ ALLOWED = {
     'core.control': {'core', 'core.model', 'core.control'},
     'core.link': {'core', 'core.model', 'core.link'},
     'core.bags': {'core', 'core.bags'},
+    'core.ident': {'core', 'core.model', 'core.bags', 'core.ident'},
 }
 
 

@@ -90,7 +90,8 @@ def test_the_shipped_policies_are_what_the_generator_writes():
     servo = parse_policy(POLICY.read_text())
     replay = parse_policy(REPLAY_POLICY.read_text())
     assert {node for _, node, _ in servo.values()} == set(contract.SERVO_NODES)
-    assert {node for _, node, _ in replay.values()} == {'bag_player'}
+    assert {node for _, node, _ in replay.values()} == set(contract.REPLAY_NODES) == {
+        'bag_player', 'excite'}
     assert sorted(servo) == [f'/bowden_servo/{n}' for n in sorted(contract.SERVO_NODES)]
 
 
@@ -112,14 +113,17 @@ def test_only_each_servos_controller_may_publish_its_heater_command():
         ('/bowden_servo/controller', '/servo/heater_command'),
         ('/bowden_servo/left/controller', '/left/servo/heater_command'),
         ('/bowden_servo/right_gripper/controller', '/right_gripper/servo/heater_command')}
-    # The player's keys may: that is why they are apart. Narrowed to joint_command, not.
+    # The player's and the experiment's keys may: that is why they are apart. The player
+    # narrowed to joint_command may not; the experiment heats open loop, it always may.
     replay = parse_policy(security_policy.policy_text(namespaces, replay=True))
+    experiment = {'/bowden_servo/excite', '/bowden_servo/left/excite',
+                  '/bowden_servo/right_gripper/excite'}
     assert {path for path, _ in heater_publishers(replay)} == {
         '/bowden_servo/bag_player', '/bowden_servo/left/bag_player',
-        '/bowden_servo/right_gripper/bag_player'}
+        '/bowden_servo/right_gripper/bag_player'} | experiment
     narrow = parse_policy(security_policy.policy_text(
         namespaces, replay=True, player_topics=['joint_command']))
-    assert heater_publishers(narrow) == set()
+    assert {path for path, _ in heater_publishers(narrow)} == experiment
     assert by_node(narrow)[('/left', 'bag_player')][1]['publish'] == {
         '/left/joint_command', '/clock', '/rosout', '/parameter_events'}
 

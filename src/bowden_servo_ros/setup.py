@@ -33,6 +33,7 @@ setup(
         'console_scripts': [
             'simulator = bowden_servo_ros.nodes.simulator_node:main',
             'controller = bowden_servo_ros.nodes.controller_node:main',
+            'excite = bowden_servo_ros.nodes.excite_node:main',
             'characterise = bowden_servo_ros.tools.characterise:main',
             'lpv_table = bowden_servo_ros.tools.lpv_table:main',
             'servo_demo = bowden_servo_ros.tools.servo_demo:main',

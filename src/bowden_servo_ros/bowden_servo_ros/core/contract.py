@@ -78,12 +78,16 @@ NODES = {
         + (Interface(PUBLISH, '/clock', 'clock > 0'),
            Interface(SUBSCRIBE, '/clock', 'follow_clock'))
         + _all(REPLY, ('~/pause', '~/resume'))),
+    'excite': (
+        _all(PUBLISH, ('servo/heater_command', '/diagnostics'))
+        + _all(SUBSCRIBE, ('joint_states', 'servo/state', 'simulator/truth')) + (SIM_TIME,)),
 }
 MANAGED_NODES = frozenset({'hardware_interface'})
-# The nodes of a servo in use; the player gets keys of its own (it may publish every topic it
-# plays, servo/heater_command included), so a production keystore can leave it out.
+# The nodes of a servo in use. The player (it may publish every topic it plays,
+# servo/heater_command included) and the identification experiment (it drives the heater open
+# loop) get keys of their own, in the replay policy, so a production keystore can leave them out.
 SERVO_NODES = ('simulator', 'controller', 'hardware_interface', 'bag_recorder')
-REPLAY_NODES = ('bag_player',)
+REPLAY_NODES = ('bag_player', 'excite')
 
 _NAMESPACE = re.compile(r'^(/|(/[A-Za-z_][A-Za-z0-9_]*)+)$')
 _TOPIC = re.compile(r'^(~/|/)?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$')

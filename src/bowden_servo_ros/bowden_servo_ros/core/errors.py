@@ -34,3 +34,7 @@ class LinkError(BowdenServoError, OSError):
 
 class BagError(BowdenServoError, OSError):
     """A bag cannot be written or read."""
+
+
+class ExperimentError(BowdenServoError):
+    """An identification experiment stopped on a fault, or its data cannot serve a fit."""

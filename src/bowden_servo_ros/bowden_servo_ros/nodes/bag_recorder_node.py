@@ -16,13 +16,11 @@ readable. Other nodes are not affected: they only lose a subscriber.
 """
 
 from dataclasses import dataclass
-import importlib
-import json
 import math
 import pathlib
 import time
 
-from ament_index_python.packages import get_package_share_directory, PackageNotFoundError
+from ament_index_python.packages import get_package_share_directory
 from rclpy.callback_groups import CallbackGroup
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
@@ -38,6 +36,7 @@ from bowden_servo_ros.core.bags import bag
 from bowden_servo_ros.core.contract import STACK_TOPICS
 from bowden_servo_ros.core.errors import BagError, ParameterError
 from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.bag_topics import message_class, qos_from_rclpy, type_hash_from_share
 from bowden_servo_ros.ros.node_main import run_node, running, use_realtime_scheduling
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
 from bowden_servo_ros.ros.spinning import guard_services
@@ -140,45 +139,6 @@ class RecorderConfig:
 def default_output():
     """rosbag2's default bag name, from the local time."""
     return time.strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
-
-
-def message_class(type_name):
-    """The Python class of 'pkg/msg/Type'; BagError if it is not installed."""
-    pkg, kind, name = bag.normalize_type_name(type_name).split('/')
-    try:
-        return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
-    except (ImportError, AttributeError) as error:
-        raise BagError(f'message type {type_name} is not installed: {error}') from None
-
-
-def type_hash_from_share(type_name):
-    """The RIHS01 hash of a type from share/<pkg>/msg/<Type>.json ('' if not there)."""
-    pkg, _, name = bag.normalize_type_name(type_name).split('/')
-    try:
-        path = pathlib.Path(get_package_share_directory(pkg)) / 'msg' / f'{name}.json'
-        for entry in json.loads(path.read_text())['type_hashes']:
-            if entry['type_name'] == type_name:
-                return entry['hash_string']
-    except (PackageNotFoundError, OSError, ValueError, KeyError, TypeError):
-        pass
-    return ''
-
-
-def _duration(d):
-    ns = d.nanoseconds
-    return (ns // 1_000_000_000, ns % 1_000_000_000)
-
-
-def qos_from_rclpy(profile):
-    """Convert an rclpy QoSProfile (an offer as the graph reports it) to a bag.QosProfile."""
-    return bag.QosProfile(
-        history=profile.history.name.lower(), depth=profile.depth,
-        reliability=profile.reliability.name.lower(),
-        durability=profile.durability.name.lower(),
-        deadline=_duration(profile.deadline), lifespan=_duration(profile.lifespan),
-        liveliness=profile.liveliness.name.lower(),
-        liveliness_lease_duration=_duration(profile.liveliness_lease_duration),
-        avoid_ros_namespace_conventions=profile.avoid_ros_namespace_conventions)
 
 
 class OwnLoopGroup(CallbackGroup):

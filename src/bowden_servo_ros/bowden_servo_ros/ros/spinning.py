@@ -118,12 +118,13 @@ def _refusal(response, request, reason):
 
 
 def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
-                statistics=None):
+                statistics=None, until=None):
     """Spin ``node``, calling ``tick()`` every ``period`` s of the monotonic clock.
 
     Messages of ``fast_subscriptions`` are taken as soon as they arrive and handed to the
     subscriptions' own callbacks. Deadlines are absolute (start + k * period), so the mean rate
-    is exact; after an overrun of more than a whole period the missed ticks are skipped.
+    is exact; after an overrun of more than a whole period the missed ticks are skipped. The
+    spin also ends once ``until()`` is true (checked after every tick and message).
     """
     context = node.context
     guard_services(node)
@@ -135,7 +136,7 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
         now = time.monotonic()
         deadline = now
         next_service = now
-        while running(context):
+        while running(context) and not (until is not None and until()):
             now = time.monotonic()
             if now >= deadline:
                 tick()

@@ -26,8 +26,9 @@ HEADER = ('<?xml version="1.0" encoding="UTF-8"?>\n'
           '     test/test_security_policy.py holds the shipped files to the generator, and '
           'the\n     generator to the endpoints the running nodes create. -->\n')
 WHAT = {False: 'the servo nodes, one enclave each',
-        True: 'bag_player only. It may publish every topic it plays,\n     '
-              'servo/heater_command included: keep it out of a production keystore'}
+        True: 'bag_player and excite only. They drive the heater (the player\n     '
+              'publishes every topic it plays, servo/heater_command included; excite heats\n     '
+              'open loop): keep them out of a production keystore'}
 
 
 def _expressions(parent, tag, qualifier, names):
@@ -86,8 +87,8 @@ def parse_args(argv):
     parser.add_argument('--namespace', action='append', metavar='NS',
                         help="a servo's namespace, once per servo (default: /)")
     parser.add_argument('--replay', action='store_true',
-                        help="the bag_player's enclaves instead of the servo nodes': keys "
-                             'that may publish every topic played')
+                        help="the enclaves of bag_player and excite instead of the servo "
+                             "nodes': keys that may drive the heater")
     parser.add_argument('--player-topics', nargs='+', metavar='TOPIC',
                         help='with --replay: only these topics may be played (for example '
                              'joint_command, as replay.launch.xml plays); default: the stack '
