@@ -7,7 +7,7 @@ import pytest
 
 from bowden_servo_ros.core.control import metrics
 from bowden_servo_ros.core.model.bangbang import plan_move
-from bowden_servo_ros.core.control.closed_loop import simulate, step_metrics
+from bowden_servo_ros.core.control.closed_loop import SETTLE_FLOOR, simulate, step_metrics
 from bowden_servo_ros.core.control.laws import (
     ControllerConfig, ControlOutput, LatencyEstimate, PidController, SlidingModeController,
     make_controller)
@@ -254,11 +254,12 @@ def test_heater_is_cut_ahead_of_the_top_of_a_sine():
 
 
 def test_no_creep_past_the_target_after_a_step():
-    """On arrival the hold moves into the gap: the angle stays within the 2 % band."""
+    """On arrival the hold band freezes the power in the gap and steps it back on a creep of
+    1.5 counts: the angle stays within three counts (SETTLE_FLOOR, 0.25 deg) of the target."""
     move = Move('10 deg', 0.0, ((6.0, math.radians(10.0)),), lead_in=8.0)
     trace = simulate(move, make_controller('smc'), seed=1)
     m = trace.window(move.lead_in + 1.0, move.duration)
-    assert metrics.max_error(trace.reference[m], trace.angle[m]) < math.radians(0.2)
+    assert metrics.max_error(trace.reference[m], trace.angle[m]) < SETTLE_FLOOR
 
 
 def test_the_commanded_stretch_is_first_to_last_command():
@@ -340,14 +341,20 @@ def test_the_sliding_surface_is_scheduled_on_the_loop_latency():
 @pytest.mark.parametrize('index', [0, 3], ids=['10 deg', 'staircase'])
 def test_up_steps_land_near_the_bang_bang_limit(index, seed):
     """Full heat until the reaching slope says stop, then the model's hold: each up-step of
-    the benchmark's moves settles (2 %) within 1.3x of the bang-bang limit from the same state,
-    without overshoot past the band."""
+    the benchmark's moves settles (2 %, but at least SETTLE_FLOOR: the hold band holds within
+    three counts) within 1.3x of the bang-bang limit from the same state, without overshoot
+    past the 2 % band."""
     move = standard_moves()[index]
     trace = simulate(move, make_controller('smc'), seed=seed, limits=True)
-    rows = [r for r in step_metrics(move, trace) if r['direction'] == 'up']
+    rows = [(r, b) for r, b in zip(step_metrics(move, trace), move.segment_bounds())
+            if r['direction'] == 'up']
     assert rows
-    for row in rows:
-        assert row['settling'] <= 1.3 * row['limit']
+    for row, (t0, t1, previous, target) in rows:
+        m = trace.window(t0, t1)
+        band = max(0.02, SETTLE_FLOOR / abs(row['step']))
+        settling = metrics.settling_time(trace.times[m], trace.angle[m], target, row['step'],
+                                         band)
+        assert settling <= 1.3 * row['limit']
         assert row['overshoot'] < 0.02 * abs(row['step'])
 
 

@@ -189,8 +189,8 @@ def test_without_the_approach_cap_the_lagged_holds_overshoot():
     assert not _met({k: f[k] for k in GOALS})
 
 
-@pytest.mark.xfail(strict=True, reason='goal NOT met (issue 11 part 4): with 3x the designed '
-                   "potentiometer noise the hold hunts by ~1-3 deg through the hysteresis gap")
 def test_the_goals_hold_with_three_times_the_potentiometer_noise():
+    """The hold band decides on the filtered error and freezes the power: three times the
+    designed noise no longer makes the hold hunt (it did by 1-3 deg through the gap)."""
     case = PlantCase('pot noise x3', noise_scale=3.0)
     assert _met(_goals(case, ControllerConfig(heating_lag_s=0.1), HOLDS))

@@ -66,6 +66,21 @@ at speed its noise is small beside the rate, and its lag sets where a stop lands
 rate is a filtered difference of the reference, zeroed on jumps that no plant could follow (a
 step command has no derivative kick). e'' is reported from a filtered difference of e' only.
 
+Hold band (both laws, a shared piece of `_Controller`, `_hold`): a still reference held within
+1.5 ADC counts (the error filtered at the motion bandwidth) with the angle at rest freezes the
+heater power: through the hysteresis gap a constant power holds a constant temperature and, by
+return-point memory, a constant angle, where the integrators would chase a sub-degree error
+through the 26 K gap and back. The frozen power is the law's power through the heating-lag
+budget (the heat arriving now) moved half the model's gap off the branch of the last move; a
+creep of 1.5 counts away from the target at that power means the wire has reached a branch
+(the tube still warming or cooling) and steps the power another half gap back; the law
+re-engages from the frozen power (no kick) when the filtered error leaves 6 counts (0.5 deg)
+or the reference moves. Its entry half-width is ``hold_band_rad``.
+
+Transport lengthens the rate loop's delay as well as the stop delay: the fast root ``gamma``
+is scheduled on the latency estimate with the slopes (a quarter of the rate of one sample plus
+the transport).
+
 PID (`PidController`): ISA form on the same observer, derivative on the measurement, static
 bias (the model's hold power at the start, bumpless), with ``reference_feedforward`` the SMC's
 reference feed-forward (``k r'`` and the turn anticipation, so the baseline is fair),
@@ -81,13 +96,17 @@ import math
 
 from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.model.lpv import (
-    HoldCurve, KNEE_DEAD_ZONES, design_controller, observer_noise)
+    HoldCurve, KNEE_DEAD_ZONES, design_controller, observer_noise, potentiometer_count)
 from bowden_servo_ros.core.model.plant import (
     COOLING, HEATING, PlantParameters, PotentiometerParameters)
 
 ALGORITHMS = ('smc', 'pid')
 FAST_RATE_NOISE_SD = 10.0   # the fast observer's rate is used above this many noise sd
 LATENCY_WINDOW_S = 5.0      # s: the loop latency is the largest one seen over this window
+# Hold band (`_Controller._hold`), in ADC counts of the potentiometer:
+HOLD_ENTER_COUNTS = 1.5   # enter: as close as the one-count flicker of a still angle allows
+HOLD_LEAVE_COUNTS = 6.0   # leave: 0.5 deg, the steady-error goal of issue 11 part 4
+HOLD_CREEP_COUNTS = 1.5   # creep: more than the one-count flicker a still angle shows
 
 
 @dataclass(frozen=True)
@@ -117,6 +136,8 @@ class ControllerConfig:
       integrated); 1, the first-order surface ``e' + alpha e`` on the model's hold power
       (no integrator: the LPV comparison of `lpv.surface_stability`);
     * ``min_supply_voltage_v``: below it the heater cannot work: duty 0, integrators held, V;
+    * ``hold_band_rad``: the hold band's entry half-width, rad (< 0: 1.5 ADC counts; 0: no
+      hold band); it is left at 6 counts or twice that (see the module doc, "Hold band");
     * ``pid_kp_w_per_rad``, ``pid_ti_s``, ``pid_td_s``: PID gains (0: LPV/SIMC design).
     """
 
@@ -137,6 +158,7 @@ class ControllerConfig:
     heating_lag_s: float = 0.0
     surface_order: int = 2
     min_supply_voltage_v: float = 1.0
+    hold_band_rad: float = -1.0
     pid_kp_w_per_rad: float = 0.0
     pid_ti_s: float = 0.0
     pid_td_s: float = 0.0
@@ -192,6 +214,9 @@ class ControllerConfig:
         if not 0.0 < self.max_update_gap_s <= 10.0:
             raise ParameterError('max_update_gap_s', self.max_update_gap_s,
                                  'must be in (0, 10] s')
+        if not self.hold_band_rad <= 0.1:
+            raise ParameterError('hold_band_rad', self.hold_band_rad,
+                                 'must be <= 0.1 rad (< 0: from the model, 0: no hold band)')
         if 0.0 <= self.reversal_dead_zone_rad < self.dead_zone_rad:
             raise ParameterError('reversal_dead_zone_rad', self.reversal_dead_zone_rad,
                                  'must be >= dead_zone_rad')
@@ -306,6 +331,13 @@ class _Controller:
                                        d.control_period)
         self.fast_rate = FAST_RATE_NOISE_SD * fast_noise
         self.latency = LatencyEstimate(c.assumed_latency_s)
+        # Hold band (see `_hold`): enter, leave and creep thresholds, rad.
+        count = potentiometer_count(c.potentiometer)
+        self.hold_enter = (c.hold_band_rad if c.hold_band_rad >= 0.0
+                           else HOLD_ENTER_COUNTS * count)
+        self.hold_leave = max(HOLD_LEAVE_COUNTS * count, 2.0 * self.hold_enter)
+        self.hold_creep = HOLD_CREEP_COUNTS * count
+        self.hold_power_lag = max(c.heating_lag_s, d.control_period)
         self._time = None
         self._last = None
         self._good_position = None   # rad: the measurement of the last step that ended sound
@@ -328,6 +360,12 @@ class _Controller:
         self._slow_rate = 0.0
         self._reversing = 0      # +1 heating ahead of a bottom, -1 cut ahead of a top
         self._last = None
+        self._band_error = None  # rad: the error filtered at the motion bandwidth
+        self._holding = False
+        self._hold_power = 0.0   # W, while holding
+        self._hold_anchor = 0.0  # rad: the filtered angle the hold has last been centred at
+        self._hold_reference = None
+        self._lagged_power = None  # W: the law's power through the heating-lag budget
         self._reset_law(position)
 
     def observe_latency(self, latency_s, time_s):
@@ -370,7 +408,8 @@ class _Controller:
                   out.sliding_variable, self.observer.angle, self.observer.rate,
                   self.fast_observer.angle, self.fast_observer.rate, self._slow_rate,
                   self._error_rate, self._error_acceleration, self._reference_rate,
-                  self._reference_acceleration) + self._law_state()
+                  self._reference_acceleration, self._band_error or 0.0,
+                  self._lagged_power or 0.0, self._hold_power) + self._law_state()
         return all(map(math.isfinite, values))
 
     def _law_state(self):
@@ -415,8 +454,20 @@ class _Controller:
         resistance = self.hold.resistance_at(angle)
         powered = math.isfinite(voltage) and voltage >= self.config.min_supply_voltage_v
         p_max = self.config.duty_max * voltage * voltage / resistance if powered else 0.0
-        power, sliding, saturated = self._law(error, error_rate, rate, reference, p_max, dt,
-                                              powered)
+        held = self._hold(error, reference, dt, powered, p_max) if self.hold_enter > 0.0 \
+            else None
+        if held is None:
+            power, sliding, saturated = self._law(error, error_rate, rate, reference, p_max, dt,
+                                                  powered)
+        else:
+            power, sliding, saturated = held, self._held_sliding(
+                error, error_rate, rate, reference, held), False
+        if powered:
+            if self._lagged_power is None or dt <= 0.0:
+                self._lagged_power = power if self._lagged_power is None else self._lagged_power
+            else:
+                self._lagged_power += (1.0 - math.exp(-dt / self.hold_power_lag)) * (
+                    power - self._lagged_power)
         duty = power * resistance / (voltage * voltage) if powered else 0.0
         duty = min(self.config.duty_max, max(0.0, duty))
         self._last = ControlOutput(
@@ -483,6 +534,77 @@ class _Controller:
             self._reversing = -1 if r1 > 0.0 else 1
         return self._reversing
 
+    def _hold(self, error, reference, dt, powered, p_max):
+        """The hold band: the power (W) to hold the angle with, or None for the law to run.
+
+        Through the hysteresis gap a constant heater power gives a constant temperature and,
+        by return-point memory, a constant angle; the laws' integrators instead chase every
+        error past the dead zone through the gap and back (holds hunting 0.4-0.9 deg on the
+        truth plant). So, like an RC servo's dead band: once the error, filtered at the motion
+        bandwidth (the filter that judges rest; it also averages the potentiometer's noise),
+        is within ``hold_enter`` (1.5 counts) of a still reference with the angle at rest, the
+        power is frozen and nothing is integrated. The frozen power is the law's power through
+        the heating-lag budget (the heat arriving now, what the wire's temperature answers
+        to), moved half the model's gap off the branch of the last move (the wire stopped on
+        it; the step `SlidingModeController._centre` takes), so the temperature sits inside
+        the gap with that margin either way. It is learned, not the model's hold power: an
+        ambient or heat transfer the model does not know shifts it alike.
+
+        What makes a frozen power drift is a wire not at its equilibrium: the tube (the slow
+        thermal node) still warming or cooling, heat still in a lag. The wire then reaches a
+        branch and the angle creeps. A creep of ``hold_creep`` (1.5 counts) away from the
+        target (or past it) is answered by one more step of half the model's gap back into
+        the gap, not by the law: correcting the angle would cross the gap and come back. A
+        creep towards the target is let run. The law re-engages from the frozen power (its
+        integrator's state: no kick) when the filtered error leaves ``hold_leave`` (6 counts,
+        0.5 deg), the reference moves by more than the dead zone or the supply fails.
+        """
+        if self._band_error is None or dt <= 0.0:
+            self._band_error = error if self._band_error is None else self._band_error
+        else:
+            self._band_error += (1.0 - math.exp(-self.motion_bandwidth * dt)) * (
+                error - self._band_error)
+        static = abs(self._reference_rate) <= self.moving_rate
+        if self._holding:
+            angle = reference - self._band_error
+            if (not powered or not static or self._reversing
+                    or abs(reference - self._hold_reference) > self.dead_zone
+                    or abs(self._band_error) > self.hold_leave):
+                self._holding = False
+                self._band_error = error
+                self._resume_law(min(p_max, self._hold_power))
+                return None
+            creep = angle - self._hold_anchor
+            if abs(creep) > self.hold_creep:
+                if creep * (angle - reference) > 0.0:
+                    # At a constant power the angle moves only on a branch: back into the gap.
+                    self._hold_power = max(0.0, self._hold_power - math.copysign(
+                        self.hold.gap_margin(angle), creep))
+                self._hold_anchor = angle
+            return min(p_max, self._hold_power)
+        if (powered and static and not self._reversing and self._lagged_power is not None
+                and abs(self._band_error) < self.hold_enter
+                and abs(self._slow_rate) < self.moving_rate):
+            self._holding = True
+            self._hold_reference = reference
+            self._hold_anchor = reference - self._band_error
+            # The wire stopped on the branch of the last move: half the model's gap into it.
+            self._hold_power = max(0.0, self._lagged_power - self._direction
+                                   * self.hold.gap_margin(self._hold_anchor))
+            return min(p_max, self._hold_power)
+        return None
+
+    @property
+    def holding(self):
+        """Whether the hold band has frozen the power (see `_hold`)."""
+        return self._holding
+
+    def _held_sliding(self, error, error_rate, rate, reference, power):
+        raise NotImplementedError
+
+    def _resume_law(self, power):
+        raise NotImplementedError
+
     def _reset_law(self, position):
         raise NotImplementedError
 
@@ -499,9 +621,8 @@ class SlidingModeController(_Controller):
         super().__init__(config)
         d = self.design
         self.knee = KNEE_DEAD_ZONES * self.reversal_dead_zone
-        self._latency_changed()
-        self.gamma = max(config.fast_root_rad_s or d.fast_root, self.alpha)
         self.gain = d.gain   # K / Phi, W per rad/s
+        self._latency_changed()
 
     def _latency_changed(self):
         """The surface's slopes for the stop delay plus the latency (unless configured)."""
@@ -515,6 +636,13 @@ class SlidingModeController(_Controller):
         # one knee: alpha knee + reaching knee (rad/s). No budget: no cap (the lumped design).
         self.approach_rate = (self.knee * (self.alpha + self.reaching)
                               if self.config.heating_lag_s > 0.0 else math.inf)
+        # The fast root puts the rate loop's fast pole at a quarter of the rate of its delay,
+        # one sample (`lpv.design_controller`, step 4); transport lengthens that delay, so the
+        # root falls with it (with 4 periods of transport the unscheduled loop overshoots a
+        # 15 deg step by 4 deg on the truth plant).
+        period = self.design.control_period
+        fast_root = self.design.fast_root * period / (period + self.latency.value)
+        self.gamma = max(self.config.fast_root_rad_s or fast_root, self.alpha)
 
     def describe(self):
         return (f'alpha {self.alpha:.3g} 1/s, reaching {self.reaching:.3g} 1/s beyond '
@@ -523,6 +651,17 @@ class SlidingModeController(_Controller):
 
     def _law_state(self):
         return (self._equivalent,)
+
+    def _held_sliding(self, error, error_rate, rate, reference, power):
+        # As `_law` reports it, with the frozen power as the equivalent control.
+        return (error_rate + self._shaped_error(error)
+                + (power - self.hold.hold_power(reference)) / self.gain)
+
+    def _resume_law(self, power):
+        self._equivalent = power
+        self._approach = 0
+        self._reached = True
+        self._landing = None
 
     def _reset_law(self, position):
         self._equivalent = self.hold.hold_power(position)
@@ -639,6 +778,12 @@ class PidController(_Controller):
 
     def _law_state(self):
         return (self._integral,)
+
+    def _held_sliding(self, error, error_rate, rate, reference, power):
+        return -rate + error / self.ti
+
+    def _resume_law(self, power):
+        self._integral = power
 
     def _reset_law(self, position):
         self._integral = self.hold.hold_power(position)   # W, includes the bias
