@@ -283,8 +283,9 @@ class TruthBatch:
             kin = ReturnPointBatch(self._k, self._c_a, self._c_m, t0 - shift, cold)
             xi = kin.xi
         self.kinetics = kin
-        self.temperature = t0.copy()
-        self.tube_temperature = np.where(self._has_tube, t0, math.nan)
+        # (wire, tube) temperatures, degC; `temperature` and `tube_temperature` are the rows
+        self._temperatures = np.array([t0, np.where(self._has_tube, t0, math.nan)])
+        self.temperature, self.tube_temperature = self._temperatures
         self.martensite_fraction = xi.copy()
         self.contraction = self.equilibrium_contraction(xi)
         self.contraction_rate = np.zeros(n)
@@ -295,8 +296,7 @@ class TruthBatch:
         self.duty = np.zeros(n)
         self.time = 0.0
         # the mechanics' f(xi) and k(xi) at the present xi (the next step's start)
-        self._f_end, self._k_end = self._stiffness(xi[None, :])
-        self._f_end, self._k_end = self._f_end[0], self._k_end[0]
+        self._f_end, self._k_end = self._stiffness(xi)
         self._dt = None   # `_prepare` on the first step
 
     def _columns(self):
@@ -354,6 +354,20 @@ class TruthBatch:
         self._c_a = col(lambda p, c: p.austenite_centre_temperature)
         self._c_m = col(lambda p, c: p.martensite_centre_temperature)
         self._two = np.empty((2, n))   # scratch: the poles, then (xi_gamma, xi)
+        # the two-node network's matrix by rows: (a11, a22) with a11 = -a set per solve, and
+        # (a12, a21) with a12 = a; the equilibria T_inf + P (1 / G_ta + 1 / G_wt, 1 / G_ta)
+        self._own = np.array([np.zeros(n), self._a22])
+        self._cross = np.array([np.zeros(n), self._a21])
+        self._r_eq = np.array([self._r_wa, 1.0 / self._g_ta])
+        self._nan = np.full(n, math.nan)
+        # the mechanics per unit mass, f(xi) = f0 + xi (f1 + xi f2), k(xi) = k0 + xi k1
+        # (`_stiffness` multiplied out)
+        s_m = self._stroke * self._inv_m
+        self._f0 = (self._k_a * self._stroke - self._offset) * self._inv_m
+        self._f1 = (self._dk - self._k_a) * s_m
+        self._f2 = -self._dk * s_m
+        self._k0 = (self._k_a + self._k_ant) * self._inv_m
+        self._k1 = self._dk * self._inv_m
 
     def _prepare(self, dt):
         """The constants of `step` that depend on ``dt`` (s), as `TruthPlant._prepare`."""
@@ -364,8 +378,7 @@ class TruthBatch:
         self._d = np.full(n, d)
         self._den_b = 1.0 + d * self._b
         self._dd = np.full(n, d * d)
-        self._slip_g = 2.0 * d * self._fc
-        self._slip_2 = d * self._fc
+        self._slips = np.array([2.0 * d * self._fc, d * self._fc])   # the two stages' slips
         self._dt = dt
 
     def equilibrium_contraction(self, xi):
@@ -375,11 +388,10 @@ class TruthBatch:
                 / (k_wire + self._k_ant))
 
     def _stiffness(self, xi):
-        """(f, k) of the mechanics x'' = f - k x - b x' per unit mass at ``xi`` ((2, N) or
-        (1, N)): f = (K(xi) stroke (1 - xi) - offset) / m, k = (K(xi) + k_ant) / m."""
-        k_wire = self._k_a + xi * self._dk
-        return ((k_wire * self._stroke * (self._one - xi) - self._offset) * self._inv_m,
-                (k_wire + self._k_ant) * self._inv_m)
+        """(f, k) of the mechanics x'' = f - k x - b x' per unit mass at ``xi`` ((N,) or
+        (2, N)): f = (K(xi) stroke (1 - xi) - offset) / m, k = (K(xi) + k_ant) / m with
+        K(xi) = K_a + xi (K_m - K_a), as polynomials in xi."""
+        return (self._f0 + xi * (self._f1 + xi * self._f2), self._k0 + xi * self._k1)
 
     @property
     def angle(self):
@@ -434,8 +446,8 @@ class TruthBatch:
         duty = np.minimum(np.fmax(duty, zero), one)   # fmax: NaN -> 0
         drive = duty * self._vv
         xi0 = self.martensite_fraction
-        t_w0 = self.temperature
-        t_t0 = self.tube_temperature
+        temperatures = self._temperatures
+        t_w0, t_t0 = temperatures
         x0 = self.contraction
         v0 = self.contraction_rate
         # Stress: the load the wire carries at the start of the step (as TruthPlant.step).
@@ -469,19 +481,21 @@ class TruthBatch:
         power = drive / (self._r_a + xi_mid * self._dr)
         c_w = self._c_ws - self._latent * slope
         if tube:
+            # both nodes by rows: T_eq + (p A + q I) (T - T_eq), the tube's NaN for a bare wire
             a, p, q = self._exponential(c_w)
-            tt_eq = self._t_inf + power / self._g_ta
-            tw_eq = tt_eq + power / self._g_wt
-            e_w = t_w0 - tw_eq
-            e_t = t_t0 - tt_eq
-            t_w = tw_eq + q * e_w + p * a * (e_t - e_w)
-            t_t = tt_eq + p * self._a21 * e_w + (p * self._a22 + q) * e_t   # NaN: bare wires
+            own, cross = self._own, self._cross
+            np.negative(a, out=own[0])
+            cross[0] = a
+            equilibria = self._t_inf + power * self._r_eq
+            error = temperatures - equilibria
+            temperatures = equilibria + (p * own + q) * error + (p * cross) * error[::-1]
         if bare:
             t_w_bare = self._bare(t_w0, power, c_w)
             if tube:
-                np.copyto(t_w, t_w_bare, where=self._bare_mask)
+                np.copyto(temperatures[0], t_w_bare, where=self._bare_mask)
             else:
-                t_w, t_t = t_w_bare, t_t0
+                temperatures = np.array([t_w_bare, self._nan])
+        t_w = temperatures[0]
         # Phase: the hysteresis moved to u at the end.
         xi = kin.update(t_w - shift)
         # Mechanics: TR-BDF2 with xi linear in time, Coulomb friction implicit in each stage
@@ -493,25 +507,26 @@ class TruthBatch:
         np.multiply(both[0], self._gamma, out=both[0])
         np.add(both[0], xi0, out=both[0])
         both[1] = xi
-        f_all, k_all = self._stiffness(both)
-        f, k = f_all[0], k_all[0]
-        den = den_b + dd * k
+        f_both, k_both = self._stiffness(both)
+        den_both = den_b + dd * k_both
+        if self._friction:   # the slip velocity, or 0 while the net force is within F_c
+            slip_g, slip = self._slips / den_both
+        f, k, den = f_both[0], k_both[0], den_both[0]
         dv0 = d * v0
         v_g = (v0 + d * (a0 + f - k * (x0 + dv0))) / den
-        if self._friction:   # the slip velocity, or 0 while the net force is within F_c
-            v_g = np.copysign(np.maximum(np.abs(v_g) - self._slip_g / den, zero), v_g)
+        if self._friction:
+            v_g = np.copysign(np.maximum(np.abs(v_g) - slip_g, zero), v_g)
         x_g = x0 + dv0 + d * v_g
-        f, k = f_all[1], k_all[1]
+        f, k, den = f_both[1], k_both[1], den_both[1]
         rx = self._c1 * x_g - self._c0 * x0
-        den = den_b + dd * k
         v = (self._c1 * v_g - self._c0 * v0 + d * (f - k * rx)) / den
         if self._friction:
-            v = np.copysign(np.maximum(np.abs(v) - self._slip_2 / den, zero), v)
+            v = np.copysign(np.maximum(np.abs(v) - slip, zero), v)
         self._f_end, self._k_end = f, k
         self.contraction = rx + d * v
         self.contraction_rate = v
-        self.temperature = t_w
-        self.tube_temperature = t_t
+        self._temperatures = temperatures
+        self.temperature, self.tube_temperature = temperatures
         self.martensite_fraction = xi
         self.heating_power = power
         self.duty = duty
