@@ -4,7 +4,7 @@ Issue 12 (identification from bags) simulates the parameter sets of a Jacobian t
 issue 13 runs the plants of many joints in one process; both step N independent truth plants
 on one clock. `TruthBatch` holds N of them as arrays of shape (N,) and advances all of them
 with one `step`: the equations of `TruthPlant.step` (the `truth` module docstring states them),
-in the same order of operations:
+in the same sequence (a few expressions regrouped, see below):
 
 * the wire stress from the start of the step (band and load torque), its shift of the
   transformation temperatures;
@@ -20,21 +20,32 @@ MAX_REVERSAL_POINTS kept points, and the one a reversal pushes before the capaci
 the innermost closed pair) and a depth; the push, wipe-out and capacity rules are those of
 `ReturnPointHysteresis.update`.
 
-The results equal N scalar `TruthPlant` runs to rounding (test/test_truth_batch.py holds them
-to 1e-9). Speed: numpy costs a fixed ~0.5-2 us per operation at small N and a step is some 200
-operations, so the batch pays off against N scalar plants only from N ~ 20 on
-(test/benchmarks/bench_truth_batch.py prints the figures).
+The results equal N scalar `TruthPlant` runs to rounding: test/test_truth_batch.py holds the
+angle, the temperatures and xi to 1e-9 over 10-24 s of mixed drives (seen: < 2e-12 rad,
+< 3e-11 K, < 1e-15 in xi).
+
+Speed (test/benchmarks/bench_truth_batch.py): a step is some 170 numpy calls, and at N <= 64 a
+call costs its fixed ~0.6-1 us whatever N, so a step costs ~120-180 us at any N up to 64 (more
+when many plants reverse in the same step), where the scalar `TruthPlant.step` costs ~3.5 us a
+plant. The batch is therefore slower than N scalar plants below N ~ 40 and ~1.9x faster at
+N = 64 (2 cores at load ~3); it is the tool for many plants (a wide Jacobian, many bag segments,
+many joints), not for a few.
 """
 
 import math
+import sys
 
 import numpy as np
 
 from bowden_servo_ros.core.errors import CommandError, ParameterError
-from bowden_servo_ros.core.model.plant import (
-    _FLOAT_MAX, _LOGISTIC_ARGUMENT_LIMIT, _TRBDF2_C0, _TRBDF2_C1, _TRBDF2_D, _TRBDF2_GAMMA)
+from bowden_servo_ros.core.model.plant import _TRBDF2_C0, _TRBDF2_C1, _TRBDF2_D, _TRBDF2_GAMMA
 from bowden_servo_ros.core.model.truth import (
     MAX_REVERSAL_POINTS, TruthConstants, TruthParameters)
+
+# plant.py's limits, restated: the largest |z| the logistic is evaluated at (exp(-700) is still
+# a normal double) and the largest finite double (`0 <= dt <= _FLOAT_MAX`: finite, >= 0, no NaN)
+_LOGISTIC_ARGUMENT_LIMIT = 700.0
+_FLOAT_MAX = sys.float_info.max
 
 # Points a stack holds at most: the two ends, MAX_REVERSAL_POINTS, and one pushed by a reversal
 # before the capacity rule drops a pair.
@@ -42,12 +53,13 @@ STACK_CAPACITY = MAX_REVERSAL_POINTS + 3
 
 # How the step is written (for speed: at N <= 64 numpy's cost is per call, not per element): no
 # Python floats as operands (each converts, ~1 us), no np.where or .any() on the hot path
-# (np.copyto(where=) and np.count_nonzero are cheaper), constants as (N,) arrays. Some
-# expressions are regrouped against the scalar code to save calls, the same algebra:
-# 1 / (1 + exp(z)) for the logistic (the scalar takes exp(-z) / (1 + exp(-z)) above 0),
-# products with a stored reciprocal instead of a division, R(xi) = R_a + xi (R_m - R_a),
-# the two-node exponential from the half trace and discriminant. They change results by a few
-# ulp per step (test/test_truth_batch.py: < 1e-12 rad over 24 s).
+# (np.copyto(where=) and np.count_nonzero are cheaper), constants as (N,) arrays, quantities of
+# the same formula stacked as rows of (2, N) arrays (the two poles, the two thermal nodes, the
+# two TR-BDF2 stages). Some expressions are regrouped against the scalar code to save calls,
+# the same algebra: 1 / (1 + exp(z)) for the logistic (the scalar takes exp(-z) / (1 + exp(-z))
+# above 0), products with a stored reciprocal instead of a division, R(xi) = R_a + xi (R_m -
+# R_a), the two-node exponential from the half trace and discriminant, the mechanics' f(xi)
+# and k(xi) multiplied out as polynomials. They change results by a few ulp per step.
 
 
 class ReturnPointBatch:
