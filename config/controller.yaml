@@ -30,6 +30,9 @@
       heating_lag: 0.1               # s of heating lag the design model lacks, budgeted in
                                      # the stop delay (SMC): the truth plant's wire runs ahead
                                      # of its tube; 0 = none
+      hold_band: -1.0                # rad; a still reference held within it at rest
+                                     # freezes the heater power (no hunting through the
+                                     # gap); < 0 -> 1.5 ADC counts, 0 = off
       pid_kp: 0.0                    # W/rad; 0 -> SIMC design (pid only)
       pid_ti: 0.0                    # s; 0 -> SIMC design
       pid_td: 0.0                    # s; 0 -> SIMC design

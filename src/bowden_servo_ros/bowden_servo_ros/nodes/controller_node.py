@@ -100,6 +100,11 @@ SPECS = [
     ParameterSpec('gains.heating_lag', HEATING_LAG_BUDGET, 'Heating lag the design model does '
                   'not have, budgeted in the stop delay of the sliding surface (SMC); 0 = none',
                   's', 0.0, 1.0),
+    # The hold band (issue 11 part 4): a servo's dead band, so a hold does not hunt through
+    # the hysteresis gap (core.control.laws, "Hold band").
+    ParameterSpec('gains.hold_band', -1.0, 'Within it of a still reference, at rest, the heater '
+                  'power is frozen (both laws); left at 6 ADC counts or twice it; < 0 = 1.5 '
+                  'ADC counts, 0 = off', 'rad', -1.0, 0.1),
     ParameterSpec('assumed_latency', 0.005, 'Transport latency of the loop assumed until '
                   'servo/state reports one (command_latency); the sliding surface is scheduled '
                   'on it', 's', 0.0, 1.0),
@@ -140,6 +145,7 @@ class ControllerNodeConfig:
             reference_feedforward=gains['reference_feedforward'],
             max_update_gap_s=v['max_update_gap'], min_supply_voltage_v=v['min_supply_voltage'],
             assumed_latency_s=v['assumed_latency'], heating_lag_s=gains['heating_lag'],
+            hold_band_rad=gains['hold_band'],
             pid_kp_w_per_rad=gains['pid_kp'], pid_ti_s=gains['pid_ti'], pid_td_s=gains['pid_td'])
         low, high = reachable_stroke(control.plant)
         for name, value in (('limits.position_min', v['limits.position_min']),
