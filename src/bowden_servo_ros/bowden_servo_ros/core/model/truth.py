@@ -44,9 +44,11 @@ Against a 10x finer step (``characterisation.integrator_error`` on
 by < 0.004 deg and < 2e-4 K on the tube's step and sine runs, 0.036 deg and 9e-4 K on its full
 pulse; on the bare wire by 0.011 deg / 4e-3 K (sine) and 0.10 deg / 0.01 K on the full pulse
 at 10 V (heating at ~500 K/s). Larger than the lumped plant's (the stress is taken from the
-start of the step, the friction is first order). Speed: 30-42x real time at the 1 ms step on
-a machine at load 3 (the lumped plant: 90-118x there); issue 11's 300x is not met in pure
-Python.
+start of the step, the friction is first order). Speed (``bench_plant.py``, best of 15 at load
+2.5): 250-265x real time at the 1 ms step with the tube, 365-385x on the bare wire (the lumped
+plant 325-410x). Issue 11's 300x is not met by the tube in pure Python: a step is ~160 float
+operations at ~12.5 ns each (2.0 us), 6 exp and 2 sqrt (0.25 us), ~50 attribute and 4 dict
+accesses (0.3 us) and the call, the branches and the clamps.
 
 `design_parameters` is THE rule that derives the lumped (design) model from the truth:
 same wire, mechanics and loads; heat capacity ``C_w + C_t``; conductance the series of
