@@ -21,8 +21,8 @@ the innermost closed pair) and a depth; the push, wipe-out and capacity rules ar
 `ReturnPointHysteresis.update`.
 
 The results equal N scalar `TruthPlant` runs to rounding: test/test_truth_batch.py holds the
-angle, the temperatures and xi to 1e-9 over 10-24 s of mixed drives (seen: < 2e-12 rad,
-< 3e-11 K, < 1e-15 in xi).
+angle, the temperatures and xi to 1e-9 over 10-24 s of mixed drives (seen: 7e-14 rad,
+1.4e-12 K, 4e-14 in xi).
 
 Speed (test/benchmarks/bench_truth_batch.py): a step is some 170 numpy calls, and at N <= 64 a
 call costs its fixed ~0.6-1 us whatever N, so a step costs ~120-180 us at any N up to 64 (more
