@@ -13,7 +13,7 @@ from bowden_servo_ros.core.model.truth import (
 from bowden_servo_ros.core.model.truth_batch import ReturnPointBatch, TruthBatch
 
 DT = 5e-3   # s: equivalence, not accuracy, is tested; a coarse step keeps the test fast
-TOL = 1e-9
+TOL = 1e-9   # rad, K and xi, absolute (seen: 7e-14 rad, 1.4e-12 K, 4e-14)
 
 
 def duty_program(seed, seconds, dt=DT):
@@ -81,7 +81,7 @@ def compare(params, temperatures, duties, dt=DT):
 def test_one_plant_equals_the_truth_plant():
     duties = np.array(duty_program(1, 20.0))[:, None]
     worst, batch, _, _ = compare([TruthParameters()], [None], duties)
-    assert worst[0] <= TOL and worst[1] <= TOL * 100.0 and worst[3] <= TOL
+    assert worst[0] <= TOL and worst[1] <= TOL and worst[3] <= TOL
     assert batch.kinetics.reversals > 10 and batch.kinetics.wipe_outs > 0
 
 
@@ -104,7 +104,7 @@ def test_five_different_plants_equal_their_truth_plants():
     duties = np.array([random_duties[0], nested_program(seconds), random_duties[1],
                        random_duties[2], nested_program(seconds, mean=0.33, f=2.0, warm=12.0)]).T
     worst, batch, plants, deepest = compare(params, temperatures, duties)
-    assert worst[0] <= TOL and worst[1] <= TOL * 100.0 and worst[2] <= TOL * 100.0
+    assert worst[0] <= TOL and worst[1] <= TOL and worst[2] <= TOL
     assert worst[3] <= TOL
     kin = batch.kinetics
     # every path of the stack was taken: reversals, wipe-outs, the capacity rule
@@ -226,25 +226,25 @@ def test_bare_wires_without_friction_equal_their_truth_plants():
                               load_torque=-0.01)]
     duties = np.array([duty_program(8, 10.0), duty_program(9, 10.0)]).T
     worst, batch, _, _ = compare(params, [None, 50.0], duties)
-    assert worst[0] <= TOL and worst[1] <= TOL * 100.0 and worst[3] <= TOL
+    assert worst[0] <= TOL and worst[1] <= TOL and worst[3] <= TOL
     assert np.isnan(batch.tube_temperature).all() and batch.kinetics.reversals > 10
 
 
 def test_run_gives_the_angle_after_each_step():
     params = [TruthParameters(), TruthParameters(has_tube=False)]
-    duties = np.array([duty_program(5, 1.0, 1e-3), duty_program(6, 1.0, 1e-3)]).T
-    angles = TruthBatch(params).run(duties, 1e-3)
+    duties = np.array([duty_program(5, 2.0), duty_program(6, 2.0)]).T
+    angles = TruthBatch(params).run(duties, DT)
     assert angles.shape == duties.shape
     stepped = TruthBatch(params)
     for row, expected in zip(duties, angles):
-        stepped.step(row, 1e-3)
+        stepped.step(row, DT)
         np.testing.assert_array_equal(stepped.angle, expected)
     # one duty for all plants
-    same = TruthBatch(params).run(duties[:, 0], 1e-3)
+    same = TruthBatch(params).run(duties[:, 0], DT)
     assert same.shape == duties.shape
     assert same[-1, 0] == angles[-1, 0]
     plant = TruthPlant(params[1])
-    assert same[-1, 1] == pytest.approx(plant.run(duties[:, 0], 1e-3)[-1], abs=1e-12)
+    assert same[-1, 1] == pytest.approx(plant.run(duties[:, 0], DT)[-1], abs=1e-12)
 
 
 def test_only_truth_parameters_are_taken():
