@@ -201,17 +201,18 @@ class ReturnPointBatch:
     def update(self, u):
         """Move every input to ``u`` (N,): reversal, capacity rule, wiping out, then xi on the
         branch (`ReturnPointHysteresis.update`); return xi."""
-        heating = u > self.u
-        turned = heating != self.heating
-        # a plant that stays still has not passed its aim: a pass is wiped out at once
-        if np.count_nonzero(turned | ((u - self.u_aim) * self.aim_sign >= self._zero)):
-            self._reverse_and_wipe_out(u, heating, turned)
+        # sign: +1 on a heating branch, -1 cooling. A move against it reverses (a plant that
+        # stays still does not); one that reaches the aim wipes out (no plant rests beyond it).
+        sign, zero = self.aim_sign, self._zero
+        if np.count_nonzero(((u - self.u) * sign < zero) | ((u - self.u_aim) * sign >= zero)):
+            self._reverse_and_wipe_out(u)
         self._commit(u)
         return self.xi
 
-    def _reverse_and_wipe_out(self, u, heating, turned):
+    def _reverse_and_wipe_out(self, u):
+        heating = u > self.u
         moved = u != self.u
-        reverse = moved & turned
+        reverse = moved & (heating != self.heating)
         count = np.count_nonzero(reverse)
         changed = bool(count)
         if changed:
