@@ -25,11 +25,11 @@ angle, the temperatures and xi to 1e-9 over 10-24 s of mixed drives (seen: 7e-14
 1.4e-12 K, 4e-14 in xi).
 
 Speed (test/benchmarks/bench_truth_batch.py): a step is some 170 numpy calls, and at N <= 64 a
-call costs its fixed ~0.6-1 us whatever N, so a step costs ~120-180 us at any N up to 64 (more
-when many plants reverse in the same step), where the scalar `TruthPlant.step` costs ~3.5 us a
-plant. The batch is therefore slower than N scalar plants below N ~ 40 and ~1.9x faster at
-N = 64 (2 cores at load ~3); it is the tool for many plants (a wide Jacobian, many bag segments,
-many joints), not for a few.
+call costs its fixed ~0.6-1 us whatever N, so a step costs ~120-180 us at any N up to 64 on a
+quiet core (more when many plants reverse in the same step), where the scalar
+`TruthPlant.step` costs ~3.5 us a plant. The batch is therefore slower than N scalar plants
+below N ~ 40-50: 0.4-0.6x at N = 21, 1.2-1.9x faster at N = 64 (2 shared cores at load 3-4.5).
+It is the tool for many plants (a wide Jacobian, many bag segments, many joints), not a few.
 """
 
 import math
