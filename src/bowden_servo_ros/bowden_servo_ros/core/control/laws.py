@@ -78,7 +78,7 @@ re-engages from the frozen power (no kick) when the filtered error leaves 6 coun
 or the reference moves. Its entry half-width is ``hold_band_rad``.
 
 Transport lengthens the rate loop's delay as well as the stop delay: the fast root ``gamma``
-is scheduled on the latency estimate with the slopes (a quarter of the rate of one sample plus
+is scheduled on the typical (mean) latency (a quarter of the rate of one sample plus
 the transport).
 
 PID (`PidController`): ISA form on the same observer, derivative on the measurement, static
@@ -270,14 +270,22 @@ class LatencyEstimate:
     ``prior`` until the first sample. A window, not a decay: once the late samples have left it
     the estimate is exactly what the loop shows now, so a lockstep run (latency 0) does not
     depend on how its start-up went. Time going backwards (a bag in a loop) starts afresh.
+
+    ``typical``: the mean latency over about the same window (exponentially weighted, from the
+    first sample on; ``prior`` before it). The stops must expect the worst delay of the last
+    seconds, a linear loop only the delay it sees on average: on a loaded machine the graph's
+    transport is 0 ms at the median and spikes to 35 ms now and then (the servo_demo bag), and
+    a rate loop tuned on each spike for 5 s is several times slower than it need be.
     """
 
-    __slots__ = ('prior', 'window_s', '_samples')
+    __slots__ = ('prior', 'window_s', '_samples', 'typical', '_typical_time')
 
     def __init__(self, prior, window_s=LATENCY_WINDOW_S):
         self.prior = float(prior)
         self.window_s = window_s
         self._samples = collections.deque()   # (time s, latency s), latencies decreasing
+        self.typical = self.prior
+        self._typical_time = None
 
     @property
     def value(self):
@@ -295,6 +303,12 @@ class LatencyEstimate:
         samples.append((float(time_s), float(latency_s)))
         while samples[0][0] < time_s - self.window_s:
             samples.popleft()
+        if self._typical_time is None or time_s < self._typical_time:
+            self.typical = float(latency_s)
+        else:
+            k = 1.0 - math.exp(-(time_s - self._typical_time) / self.window_s)
+            self.typical += k * (latency_s - self.typical)
+        self._typical_time = float(time_s)
         return self.value
 
 
@@ -370,8 +384,11 @@ class _Controller:
 
     def observe_latency(self, latency_s, time_s):
         """Take the loop's transport latency (s) as the servo measured it (ServoState)."""
-        before = self.latency.value
-        if self.latency.add(latency_s, time_s) != before:
+        before, typical = self.latency.value, self.latency.typical
+        period = self.design.control_period
+        # The mean moves by a little each sample: reschedule on a change of 1 % of the delay.
+        if self.latency.add(latency_s, time_s) != before or \
+                abs(self.latency.typical - typical) > 0.01 * (period + typical):
             self._latency_changed()
 
     def _latency_changed(self):
@@ -639,9 +656,10 @@ class SlidingModeController(_Controller):
         # The fast root puts the rate loop's fast pole at a quarter of the rate of its delay,
         # one sample (`lpv.design_controller`, step 4); transport lengthens that delay, so the
         # root falls with it (with 4 periods of transport the unscheduled loop overshoots a
-        # 15 deg step by 4 deg on the truth plant).
+        # 15 deg step by 4 deg on the truth plant). On the typical latency, not the window's
+        # largest (see `LatencyEstimate`): a loop's margin is for the delay it mostly has.
         period = self.design.control_period
-        fast_root = self.design.fast_root * period / (period + self.latency.value)
+        fast_root = self.design.fast_root * period / (period + self.latency.typical)
         self.gamma = max(self.config.fast_root_rad_s or fast_root, self.alpha)
 
     def describe(self):
