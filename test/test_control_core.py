@@ -12,7 +12,7 @@ from bowden_servo_ros.core.control.laws import (
     ControllerConfig, ControlOutput, LatencyEstimate, PidController, SlidingModeController,
     make_controller)
 from bowden_servo_ros.core.errors import ParameterError
-from bowden_servo_ros.core.model.lpv import HoldCurve
+from bowden_servo_ros.core.model.lpv import HoldCurve, potentiometer_count
 from bowden_servo_ros.core.control.moves import CommandStream, Move, standard_moves
 from bowden_servo_ros.core.model.plant import PlantParameters, SmaServoPlant
 
@@ -335,6 +335,80 @@ def test_the_sliding_surface_is_scheduled_on_the_loop_latency():
     fixed = make_controller('smc', ControllerConfig(sliding_bandwidth_rad_s=20.0))
     fixed.observe_latency(0.05, 0.0)
     assert fixed.alpha == 20.0 and fixed.reaching >= 20.0
+
+
+
+def test_the_typical_latency_is_the_mean_and_one_spike_barely_moves_it():
+    est = LatencyEstimate(0.005, window_s=5.0)
+    assert est.typical == 0.005, 'the prior until a sample'
+    est.add(0.01, 0.0)
+    assert est.typical == 0.01, 'the first sample replaces the prior'
+    for k in range(1, 2001):
+        est.add(0.0, k * DT)
+    assert est.typical == pytest.approx(0.01 * math.exp(-2000 * DT / 5.0), rel=1e-6)
+    before = est.typical
+    est.add(0.035, 10.005)
+    assert est.value == 0.035, 'the stops see the spike at once'
+    assert est.typical - before == pytest.approx((0.035 - before) * (1 - math.exp(-DT / 5.0)))
+
+
+def test_the_fast_root_falls_with_the_typical_latency():
+    """The rate loop's fast pole is a quarter of the rate of its delay: one sample plus the
+    transport it mostly has."""
+    ctl = make_controller('smc', ControllerConfig(assumed_latency_s=0.0))
+    assert ctl.gamma == pytest.approx(ctl.design.fast_root)
+    period = ctl.design.control_period
+    ctl.observe_latency(4 * period, 0.0)
+    assert ctl.gamma == pytest.approx(ctl.design.fast_root / 5.0)
+    assert make_controller('smc', ControllerConfig(fast_root_rad_s=80.0)).gamma == 80.0
+
+
+def _hold_at(algorithm, offset_counts, **changes):
+    """A controller run to rest at ``offset_counts`` ADC counts past a still 10 deg target."""
+    ctl = make_controller(algorithm, ControllerConfig(**changes))
+    count = potentiometer_count(ctl.config.potentiometer)
+    target = math.radians(10.0)
+    ctl.reset(target, 0.0)
+    run(ctl, 400, target + offset_counts * count, target)
+    return ctl, target, count
+
+
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+def test_the_hold_band_freezes_the_power_near_a_still_target(algorithm):
+    """At rest within 1.5 counts the power is frozen: a steady error of one count is not
+    integrated (the laws would chase it through the hysteresis gap)."""
+    ctl, target, count = _hold_at(algorithm, 1.0)
+    assert ctl.holding
+    frozen = [run(ctl, 1, target + count, target, t0=2.0 + k * DT).duty for k in range(200)]
+    assert max(frozen) == min(frozen) > 0.0
+    free, *_ = _hold_at(algorithm, 1.0, hold_band_rad=0.0)
+    assert not free.holding
+
+
+def test_a_creep_away_from_the_target_steps_the_frozen_power_back_into_the_gap():
+    ctl, target, count = _hold_at('smc', 0.0)
+    assert ctl.holding
+    power = ctl._hold_power
+    run(ctl, 200, target + 2.0 * count, target, t0=2.0)   # creeps on past the target
+    assert ctl.holding
+    assert ctl._hold_power == pytest.approx(power - ctl.hold.gap_margin(target + 2.0 * count),
+                                            rel=0.05)
+
+
+@pytest.mark.parametrize('algorithm', ALGORITHMS)
+def test_the_law_reengages_from_the_frozen_power_outside_the_band_or_on_a_new_reference(
+        algorithm):
+    ctl, target, count = _hold_at(algorithm, 0.0)
+    frozen = ctl._hold_power
+    resumed = []
+    resume = ctl._resume_law
+    ctl._resume_law = lambda power: (resumed.append(power), resume(power))
+    ctl.update(2.0 + DT, target, target - 7.0 * count, V)
+    assert not ctl.holding, 'a new reference'
+    assert resumed == [frozen], 'the law goes on from the frozen power (its integrator state)'
+    ctl, target, count = _hold_at(algorithm, 0.0)
+    run(ctl, 100, target - 7.0 * count, target, t0=2.0)
+    assert not ctl.holding, 'filtered error past 6 counts'
 
 
 @pytest.mark.parametrize('seed', [1, 2])
