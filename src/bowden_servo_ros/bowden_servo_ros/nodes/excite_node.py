@@ -11,8 +11,8 @@ that message's stamp as ``source_stamp``, as the controller does: against
 
 It ends by itself: at the end of the program with the heater off (exit status 0), or at once on
 a fault, heater off (status 1, the reason logged): a fault flag that servo/state raises after
-the start (THERMAL_BUDGET_SPENT, a potentiometer fault, OVER_TEMPERATURE, LINK_LOST, a reset,
-the watchdog), ``joint_states`` that stop for ``feedback_timeout`` or that the sensor cannot
+the start (THERMAL_BUDGET_SPENT, a potentiometer fault, OVER_TEMPERATURE, LINK_LOST, a reset)
+or a heater it reports disabled, ``joint_states`` that stop for ``feedback_timeout`` or that the sensor cannot
 give, a supply below ``min_supply_voltage``. SIGINT stops it the same way. The bag is closed in
 every case; what was recorded stays.
 """
@@ -47,12 +47,14 @@ from bowden_servo_ros.ros.plant_parameters import plant_specs, potentiometer_spe
 from bowden_servo_ros.ros.spinning import spin_ticked
 
 DESIGN_MODEL = design_parameters(TruthParameters())
-# servo/state faults that end the experiment once raised after its start: every fault but the
-# duty cap (a lower cap of the hardware's is not a danger, only a smaller excitation).
-FATAL_FAULTS = (ServoState.FAULT_WATCHDOG_TRIPPED | ServoState.FAULT_THERMAL_BUDGET_SPENT
-                | ServoState.FAULT_POTENTIOMETER_OPEN | ServoState.FAULT_POTENTIOMETER_SHORTED
-                | ServoState.FAULT_RESET | ServoState.FAULT_OVER_TEMPERATURE
-                | ServoState.FAULT_LINK_LOST)
+# servo/state faults that end the experiment once raised after its start. Not the duty cap
+# (a lower cap of the hardware's is no danger, only a smaller excitation) nor a watchdog trip
+# on its own: a command that came late left the heater off for a while, which the recorded
+# duty_applied shows; a watchdog that latches disables the heater (heater_enabled false),
+# and that ends it.
+FATAL_FAULTS = (ServoState.FAULT_THERMAL_BUDGET_SPENT | ServoState.FAULT_POTENTIOMETER_OPEN
+                | ServoState.FAULT_POTENTIOMETER_SHORTED | ServoState.FAULT_RESET
+                | ServoState.FAULT_OVER_TEMPERATURE | ServoState.FAULT_LINK_LOST)
 HEATER_OFF_ACK_TIMEOUT = 0.5   # s, as the controller's last command waits
 WATCHDOG_PERIOD = 0.02         # s between checks that joint_states still come
 # What is recorded, with the QoS the stack's publishers offer it with (the topic contract).
@@ -132,6 +134,7 @@ class ExciteNode(Node):
         self.faults_at_start = None       # servo/state's flags when the program started
         self.feedback_ns = None
         self.fault_logged = False
+        self.heater_was_enabled = False
         self.heater_pub = publisher(self, HeaterCommand, HEATER_COMMAND, DEFAULT_QOS)
         self.diagnostics_pub = publisher(self, DiagnosticArray, '/diagnostics', 10)
         self.output = pathlib.Path(cfg.output or default_output()).absolute()
@@ -188,6 +191,10 @@ class ExciteNode(Node):
                                  | ServoState.FAULT_THERMAL_BUDGET_SPENT)
         if new or now:
             self._fault(f'servo/state raised fault flags 0x{(new | now):02x}')
+        elif msg.heater_enabled:
+            self.heater_was_enabled = True
+        elif self.heater_was_enabled:
+            self._fault('servo/state reports the heater disabled')
 
     def _on_joint_states(self, msg):
         cfg = self.parameters.config

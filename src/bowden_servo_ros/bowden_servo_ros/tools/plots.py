@@ -1,6 +1,9 @@
-"""PNG plots of a servo run (the analogue of the paper's Fig. 12), from recorded messages."""
+"""PNG plots of a servo run (the analogue of the paper's Fig. 12), from recorded messages, and
+of a fitted model against its bags."""
 
 import math
+
+import numpy as np
 
 from bowden_servo_ros.ros.conversions import time_to_seconds
 
@@ -41,6 +44,41 @@ def plot_run(path, control_states, truths, t0=0.0):
         twin = axes[3].twinx()
         twin.plot(tt, [m.martensite_fraction for m in truths], 'b', lw=1)
         twin.set_ylabel('xi', color='b')
+    axes[-1].set_xlabel('time, s')
+    for a in axes:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_fit(path, params, record, holdout=None, dt=0.05):
+    """The fitted model's angle against a bag's (and a held-out one's), with the duty -> PNG.
+
+    ``record``/``holdout`` are `core.ident.fit.Record`s; ``params`` the fitted TruthParameters.
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    from bowden_servo_ros.core.ident.fit import Grid, simulate_one
+
+    shown = [(r, label) for r, label in ((record, 'training'), (holdout, 'held out')) if r]
+    fig, axes = plt.subplots(2 * len(shown), 1, figsize=(10, 2.6 * 2 * len(shown)))
+    for k, (r, label) in enumerate(shown):
+        grid = Grid.of(r, dt)
+        t = (1 + np.arange(len(grid.duty))) * dt
+        model = simulate_one(params, grid)
+        ax = axes[2 * k]
+        ax.plot(r.t - r.t[0], np.degrees(r.angle), lw=1.2, label='measured')
+        ax.plot(t, np.degrees(model), lw=0.9, label='fitted model')
+        rms = math.degrees(float(np.sqrt(np.mean((model - grid.angle) ** 2))))
+        ax.set_title(f'{label}: {r.name}, RMS error {rms:.2f} deg')
+        ax.set_ylabel('angle, deg')
+        ax.legend(loc='upper right', fontsize=8)
+        axes[2 * k + 1].plot(r.t - r.t[0], r.duty, lw=0.6)
+        axes[2 * k + 1].set_ylabel('duty applied')
     axes[-1].set_xlabel('time, s')
     for a in axes:
         a.grid(alpha=0.3)
