@@ -19,7 +19,7 @@ from test_bag_core import rosbags_read
 from bowden_servo_ros.core.errors import ExperimentError, ParameterError
 from bowden_servo_ros.core.ident import fit as ident
 from bowden_servo_ros.core.ident.excitation import (
-    Excitation, ExcitationConfig, ExcitationProgram, Phase, Segment)
+    Excitation, ExcitationConfig, ExcitationProgram, Phase, run_on, Segment)
 from bowden_servo_ros.core.ident.parameter_file import parameter_text, read_truth
 from bowden_servo_ros.core.model.plant import Potentiometer, PotentiometerParameters
 from bowden_servo_ros.core.model.truth import design_parameters, TruthParameters, TruthPlant
@@ -220,20 +220,9 @@ def test_a_fault_on_the_servo_stops_it_with_the_heater_off_and_the_bag_kept(proc
 
 def experiment(params, seed, duration=150.0, noise=0.5):
     """`excite`'s program on a simulated device, as its bag would hold it: a `fit.Record`."""
-    plant = TruthPlant(params)
-    pot_params = PotentiometerParameters(noise_counts=noise)
-    pot = Potentiometer(pot_params, seed=seed)
+    pot = Potentiometer(PotentiometerParameters(noise_counts=noise), seed=seed)
     excitation = Excitation(ExcitationConfig(duration=duration, seed=seed), MODEL)
-    t, rows = 0.0, []
-    while not excitation.finished:
-        angle = pot_params.angle_of(pot.read(plant.angle))
-        duty = excitation.update(t, angle, params.supply_voltage).duty
-        rows.append((t, duty, params.supply_voltage, angle))
-        for _ in range(5):
-            plant.step(duty, PERIOD / 5)
-        t += PERIOD
-    t, duty, supply, angle = (np.array(c) for c in zip(*rows))
-    return ident.Record(f'seed {seed}', t, duty, supply, angle)
+    return ident.Record(f'seed {seed}', *run_on(TruthPlant(params), excitation, pot))
 
 
 FREE = ('wire_tube_conductance', 'austenite_centre_temperature',

@@ -264,3 +264,23 @@ class Excitation:
         if not self.finished:
             self.phase = Phase.FAULT
             self.reason = reason
+
+
+def run_on(plant, excitation, potentiometer=None, period=0.005, substeps=5):
+    """Run ``excitation`` on a simulated ``plant`` (`TruthPlant` or `SmaServoPlant`) as the node
+    runs it on a servo: the duty answers each sample of the angle (read through
+    ``potentiometer``, a `Potentiometer`, when given), held for ``period`` s in ``substeps``
+    physics steps. Returns numpy arrays (t s, duty, supply V, measured angle rad) per sample,
+    as a bag of the experiment holds them."""
+    supply = plant.params.supply_voltage
+    rows, t = [], 0.0
+    dt = period / substeps
+    while not excitation.finished:
+        angle = plant.angle if potentiometer is None else \
+            potentiometer.params.angle_of(potentiometer.read(plant.angle))
+        duty = excitation.update(t, angle, supply).duty
+        rows.append((t, duty, supply, angle))
+        for _ in range(substeps):
+            plant.step(duty, dt)
+        t += period
+    return tuple(np.array(column) for column in zip(*rows))
