@@ -1,0 +1,388 @@
+"""Online estimate of the hidden state: wire temperature, tube temperature, martensite fraction.
+
+Per feedback sample a controller (or the estimator node) calls::
+
+    est = StateEstimator(EstimatorConfig(plant=design_params))
+    e = est.update(time_s, angle_rad, duty, supply_voltage_v)   # -> Estimate
+
+``duty`` is the duty applied over the interval that ends at this sample (ServoState's
+``duty_applied`` of the previous sample: the heater ran at it since then).
+
+The filter: an extended Kalman filter on ``(T_w, T_t, xi)``, the DESIGN model's physics
+(`PlantParameters`, what the controller uses) split into two thermal nodes.
+
+* Why two nodes: the lumped model has one heat capacity, ``C_w + C_t`` = 0.70 J/K, so its
+  temperature moves at the tube's pace (~6 s). The wire alone, 0.053 J/K, runs ahead of the tube
+  by ``P / G_wt`` (16 K at a 5 W hold); the hysteresis and the angle follow the wire. The split
+  keeps the design model's steady state (the series of ``G_wt`` and ``G_ta`` is the design's
+  ``h A_s``, the capacities sum to its ``heat_capacity_sensible``) and adds the one number the
+  lumped model merges, ``wire_tube_conductance`` (default 0.3 W/K: the truth plant's CALIBRATED
+  value, inside the physical 0.028-0.43 W/K of an air gap to a wire on the PTFE wall,
+  `truth.TRUTH_BOUNDS`). Latent heat sits on the wire node (``m_w dH |dxi/dT|``).
+* Why an EKF and not a UKF: the thermal part is linear for a frozen power and capacity (solved
+  exactly over each sample, as the plant does), and the measurement is a smooth monotone map of
+  xi; the one strong nonlinearity is the hysteresis, which neither a first- nor a second-order
+  expansion handles: it is treated by its memory (below) and by linearising its inverse at the
+  measured xi, not at the predicted temperature, so that a start 20 K off is not a far-off
+  linearisation point. A UKF would cost ~7x the sigma-point propagations for no gain here.
+* The kinetics: the design model's `PhaseKinetics` (eqs. 2-3, the scale re-anchored at each
+  reversal of the wire temperature's rate, which the filter predicts from the power and the
+  two nodes). Predict: ``xi += xi_b(T_w') - xi_b(T_w)`` on the active branch ``b``.
+* Measurements, per sample:
+  1. the angle: ``angle = angle_at_rest + x_eq(xi) / r`` (the static map,
+     `SmaServoPlant.equilibrium_contraction`: the mechanics, ~2000 rad/s, is quasi-static at the
+     thermal pace), noise the potentiometer's (noise and quantisation) plus ``mechanics_std_rad``
+     for what the static map leaves out (Coulomb friction's dead band, the damping lag);
+  2. the branch, as a pseudo-measurement ``0 = T_w - T_b(xi)`` with ``T_b`` the inverse of the
+     active branch, linearised at the updated xi (``H = [1, 0, -1/slope]``), noise
+     ``hysteresis_std_k``: what the design kinetics leaves out (the stress's shift of the
+     transformation with the position, return-point memory inside minor loops). Used only where
+     the branch is steep (``|dxi/dT| >= min_branch_slope``): there the angle measures T; in the
+     hysteresis gap and on the saturated ends T is carried by the thermal model alone and its
+     variance grows by the process noise.
+* Process noise (stated as bias sizes, not tuned in silence): an error of the heating power of
+  ``power_error`` (relative) and of the loss to ambient of ``loss_error`` (relative) and
+  ``ambient_std_k`` (K), each turned into the white noise whose stationary spread through the
+  node's own relaxation is the steady offset that bias would cause (``sigma / G``); xi gets
+  ``kinetics_error`` of its predicted increment and a floor ``xi_rate_std`` (1/sqrt(s)).
+
+`Estimate` carries the variances; ``test/test_estimator.py`` checks their consistency (NEES)
+against the truth plant and ``test/benchmarks/bench_estimator.py`` prints the errors.
+"""
+
+from dataclasses import dataclass, field
+import math
+
+from bowden_servo_ros.core.errors import CommandError, ParameterError
+from bowden_servo_ros.core.model.plant import (
+    COOLING, HEATING, DerivedConstants, PhaseKinetics, PlantParameters, PotentiometerParameters)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """The estimator's model and noise sizes (units in the names; see the module docstring).
+
+    * ``plant``: the design model (the controller's ``model.*``);
+    * ``potentiometer``: the angle sensor (count size and noise);
+    * ``wire_tube_conductance``: G_wt, W/K; 0 = one lumped node (the design model as it is);
+    * ``power_error``, ``loss_error``: relative 1-sigma errors of heating power and loss;
+    * ``ambient_std_k``: 1-sigma error of the ambient temperature, K;
+    * ``kinetics_error``: relative 1-sigma error of the predicted xi increment;
+    * ``xi_rate_std``: xi random walk, 1/sqrt(s);
+    * ``mechanics_std_rad``: angle error the static map leaves out, rad;
+    * ``hysteresis_std_k``: error of the temperature read off the branch, K;
+    * ``min_branch_slope``: the branch pseudo-measurement is used where |dxi/dT| >= it, 1/K;
+    * ``initial_temperature_std_k``: prior spread of the temperatures at a reset, K;
+    * ``max_gap_s``: a longer gap between samples re-initialises from the measurement, s.
+    """
+
+    plant: PlantParameters = field(default_factory=PlantParameters)
+    potentiometer: PotentiometerParameters = field(default_factory=PotentiometerParameters)
+    wire_tube_conductance: float = 0.3
+    power_error: float = 0.1
+    loss_error: float = 0.1
+    ambient_std_k: float = 3.0
+    kinetics_error: float = 0.3
+    xi_rate_std: float = 0.01
+    mechanics_std_rad: float = math.radians(0.1)
+    hysteresis_std_k: float = 2.0
+    min_branch_slope: float = 0.01
+    initial_temperature_std_k: float = 10.0
+    max_gap_s: float = 1.0
+
+    def __post_init__(self):
+        if not isinstance(self.plant, PlantParameters):
+            raise ParameterError('plant', self.plant, 'must be a PlantParameters')
+        if not isinstance(self.potentiometer, PotentiometerParameters):
+            raise ParameterError('potentiometer', self.potentiometer,
+                                 'must be a PotentiometerParameters')
+        for name in ('wire_tube_conductance', 'power_error', 'loss_error', 'ambient_std_k',
+                     'kinetics_error', 'xi_rate_std', 'mechanics_std_rad', 'hysteresis_std_k',
+                     'min_branch_slope', 'initial_temperature_std_k', 'max_gap_s'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, (int, float))
+                                               and math.isfinite(value) and value >= 0.0):
+                raise ParameterError(name, value, 'must be a finite number >= 0')
+        for name in ('hysteresis_std_k', 'initial_temperature_std_k', 'max_gap_s'):
+            if not getattr(self, name) > 0.0:
+                raise ParameterError(name, getattr(self, name), 'must be > 0')
+        g_wt = self.wire_tube_conductance
+        if g_wt and self.plant.has_tube:
+            series = DerivedConstants.of(self.plant).conductance
+            if not g_wt > series * 1.01:
+                raise ParameterError('wire_tube_conductance', g_wt,
+                                     f'must exceed the design model\'s conductance {series:.4g} '
+                                     'W/K (it is the series of wire-tube and tube-ambient)')
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One estimate: temperatures degC, variances K^2 (NaN tube values: one lumped node)."""
+
+    time: float
+    temperature: float              # wire, degC
+    temperature_variance: float     # K^2
+    tube_temperature: float         # degC, NaN without a tube node
+    tube_temperature_variance: float
+    martensite_fraction: float      # xi, 1 = cold
+    martensite_fraction_variance: float
+    branch: int                     # HEATING (+1) or COOLING (-1)
+    branch_slope: float             # dxi/dT on the active branch at the estimate, 1/K
+    heating_power: float            # W, over the last interval (model)
+
+
+class StateEstimator:
+    """EKF on (wire temperature, tube temperature, xi); see the module docstring."""
+
+    def __init__(self, config=None):
+        self.config = config or EstimatorConfig()
+        self._setup()
+        self.reset()
+
+    def _setup(self):
+        cfg = self.config
+        p = cfg.plant
+        c = DerivedConstants.of(p)
+        self._c = c
+        wire_mass = c.wire_area * p.wire_length * p.wire_density
+        self._two_node = bool(cfg.wire_tube_conductance) and p.has_tube
+        if self._two_node:
+            self._c_w = wire_mass * p.wire_specific_heat
+            self._c_t = c.heat_capacity_sensible - self._c_w
+            self._g_wt = cfg.wire_tube_conductance
+            self._g_ta = 1.0 / (1.0 / c.conductance - 1.0 / self._g_wt)
+        else:
+            self._c_w = c.heat_capacity_sensible
+            self._c_t = self._g_wt = 0.0
+            self._g_ta = c.conductance
+        pot = cfg.potentiometer
+        counts_sd = math.hypot(pot.noise_counts, 1.0 / math.sqrt(12.0))
+        self._r_angle = (counts_sd / pot.nominal_counts_per_radian) ** 2 \
+            + cfg.mechanics_std_rad ** 2
+
+    # -- the static angle map and its inverse -------------------------------------------------
+    def angle_of(self, xi):
+        """Static rocker angle (rad) at phase fraction ``xi`` under the design model's loads."""
+        p, c = self.config.plant, self._c
+        k = xi * c.stiffness_martensite + (1.0 - xi) * c.stiffness_austenite
+        x = (k * c.stroke * (1.0 - xi) - p.antagonist_preload
+             - p.load_torque / c.rocker_arm_radius) / (k + p.antagonist_stiffness)
+        return p.angle_at_rest + x / c.rocker_arm_radius
+
+    def _angle_slope(self, xi):
+        """d angle / d xi (rad), analytic."""
+        p, c = self.config.plant, self._c
+        dk = c.stiffness_martensite - c.stiffness_austenite
+        k = c.stiffness_austenite + xi * dk
+        num = k * c.stroke * (1.0 - xi) - p.antagonist_preload - p.load_torque / c.rocker_arm_radius
+        den = k + p.antagonist_stiffness
+        dnum = dk * c.stroke * (1.0 - xi) - k * c.stroke
+        return (dnum * den - num * dk) / (den * den) / c.rocker_arm_radius
+
+    def xi_of(self, angle):
+        """xi whose static angle is ``angle`` (rad), clamped to [0, 1] (bisection)."""
+        lo, hi = 0.0, 1.0   # the angle falls as xi rises
+        if angle >= self.angle_of(0.0):
+            return 0.0
+        if angle <= self.angle_of(1.0):
+            return 1.0
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if self.angle_of(mid) > angle:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+
+    # -- state -----------------------------------------------------------------------------
+    def reset(self, temperature=None, tube_temperature=None, temperature_std=None,
+              martensite_fraction=None, branch=None):
+        """Forget the past; the next `update` starts from these (degC, K; None: ambient and
+        the configured spread, xi from the first angle)."""
+        cfg = self.config
+        t_amb = cfg.plant.ambient_temperature
+        self._tw = t_amb if temperature is None else float(temperature)
+        if tube_temperature is None:
+            tube_temperature = t_amb if temperature is None else self._tw
+        self._tt = float(tube_temperature)
+        sd = cfg.initial_temperature_std_k if temperature_std is None else float(temperature_std)
+        if not (math.isfinite(self._tw) and math.isfinite(self._tt) and sd > 0.0):
+            raise ParameterError('temperature', (self._tw, self._tt, sd),
+                                 'must be finite (and the spread > 0 K)')
+        self._init_sd = sd
+        self._xi_init = martensite_fraction
+        self._branch_init = branch
+        self._t = None
+        self._last = None
+
+    def _start(self, t, angle):
+        xi = self.xi_of(angle) if self._xi_init is None else float(self._xi_init)
+        self._xi = xi
+        branch = self._branch_init or (HEATING if xi > 0.5 else COOLING)
+        self._kin = PhaseKinetics(self.config.plant, self._tw, xi=xi, branch=branch)
+        v = self._init_sd ** 2
+        r = self._r_angle / max(self._angle_slope(xi) ** 2, 1e-12)
+        # The tube's error is the wire's (the same wrong belief about the past heat), mostly.
+        self._P = [[v, 0.9 * v, 0.0], [0.9 * v, v, 0.0], [0.0, 0.0, min(r, 0.25)]]
+        if not self._two_node:
+            self._P[1] = [0.0, 0.0, 0.0]
+            self._P[0][1] = 0.0
+        self._t = t
+        self._power = 0.0
+
+    def update(self, time_s, angle_rad, duty, supply_voltage_v):
+        """One sample: time (s), measured angle (rad), duty applied since the last sample
+        (clamped to [0, 1]), supply (V). Returns the `Estimate`."""
+        if not (math.isfinite(time_s) and math.isfinite(angle_rad)):
+            raise CommandError('estimator input', f'time {time_s!r} s and angle {angle_rad!r} '
+                               'rad must be finite')
+        duty = 0.0 if not duty > 0.0 else (1.0 if duty > 1.0 else float(duty))
+        volt = supply_voltage_v if supply_voltage_v > 0.0 else 0.0   # NaN: no heat
+        if self._t is None or time_s < self._t or time_s - self._t > self.config.max_gap_s:
+            if self._t is not None:   # time ran back or a long gap: start again from the
+                self._xi_init = None     # present temperatures, xi from the angle
+                self._init_sd = max(self._init_sd, math.sqrt(self._P[0][0]))
+            self._start(time_s, angle_rad)
+        else:
+            dt = time_s - self._t
+            if dt > 0.0:
+                self._predict(dt, duty * volt * volt)
+            self._t = time_s
+        self._correct_angle(angle_rad)
+        self._correct_branch()
+        return self._estimate()
+
+    def _predict(self, dt, drive):
+        cfg = self.config
+        c = self._c
+        kin = self._kin
+        tw, tt, xi = self._tw, self._tt, self._xi
+        t_inf = cfg.plant.ambient_temperature
+        r = xi * c.resistance_martensite + (1.0 - xi) * c.resistance_austenite
+        power = drive / r
+        dp_dxi = -power * (c.resistance_martensite - c.resistance_austenite) / r
+        slope0 = kin.slope(tw)
+        c_w = self._c_w + c.latent_heat_capacity * abs(slope0)
+        g_ta = self._g_ta
+        if self._two_node:
+            c_t, g_wt = self._c_t, self._g_wt
+            a11, a12 = -g_wt / c_w, g_wt / c_w
+            a21, a22 = g_wt / c_t, -(g_wt + g_ta) / c_t
+            half = 0.5 * (a11 + a22)
+            disc = math.sqrt(0.25 * (a11 - a22) ** 2 + a12 * a21)
+            l1, l2 = half + disc, half - disc
+            x1, x2 = math.exp(l1 * dt), math.exp(l2 * dt)
+            inv = 1.0 / (l1 - l2)
+            p_ = (x1 - x2) * inv
+            q_ = (l1 * x2 - l2 * x1) * inv
+            f11, f12, f21, f22 = p_ * a11 + q_, p_ * a12, p_ * a21, p_ * a22 + q_
+            rt, rw = 1.0 / g_ta, 1.0 / g_ta + 1.0 / g_wt   # K/W: equilibrium per watt
+            tt_eq = t_inf + power * rt
+            tw_eq = t_inf + power * rw
+            tw1 = tw_eq + f11 * (tw - tw_eq) + f12 * (tt - tt_eq)
+            tt1 = tt_eq + f21 * (tw - tw_eq) + f22 * (tt - tt_eq)
+            dtw_dp = rw * (1.0 - f11) - f12 * rt
+            dtt_dp = rt * (1.0 - f22) - f21 * rw
+        else:
+            f11 = math.exp(-g_ta * dt / c_w)
+            f12 = f21 = f22 = 0.0
+            tw_eq = t_inf + power / g_ta
+            tw1 = tw_eq + f11 * (tw - tw_eq)
+            tt1 = tt
+            dtw_dp = (1.0 - f11) / g_ta
+            dtt_dp = 0.0
+        # The branch follows the sign of the wire's predicted change (a reversal re-anchors).
+        if tw1 > tw and kin.branch != HEATING:
+            kin.reinitialise(tw, xi, HEATING)
+        elif tw1 < tw and kin.branch != COOLING:
+            kin.reinitialise(tw, xi, COOLING)
+        d_xi = kin.fraction(tw1) - kin.fraction(tw)
+        xi1 = min(1.0, max(0.0, xi + d_xi))
+        slope1 = kin.slope(tw1)
+        # Jacobian of (tw1, tt1, xi1) in (tw, tt, xi)
+        F = ((f11, f12, dtw_dp * dp_dxi),
+             (f21, f22, dtt_dp * dp_dxi),
+             (slope1 * f11 - kin.slope(tw), slope1 * f12, 1.0 + slope1 * dtw_dp * dp_dxi))
+        P = self._P
+        FP = [[F[i][0] * P[0][j] + F[i][1] * P[1][j] + F[i][2] * P[2][j] for j in range(3)]
+              for i in range(3)]
+        Pn = [[FP[i][0] * F[j][0] + FP[i][1] * F[j][1] + FP[i][2] * F[j][2] for j in range(3)]
+              for i in range(3)]
+        # Process noise: a bias of sigma (W) offsets a node by sigma / G in the steady state;
+        # the white noise 2 sigma^2 / (G C) per second has that stationary spread.
+        sig_p = cfg.power_error * power
+        if self._two_node:
+            sig_l = cfg.loss_error * g_ta * abs(tt - t_inf) + g_ta * cfg.ambient_std_k
+            Pn[0][0] += 2.0 * sig_p * sig_p / (self._g_wt * c_w) * dt
+            Pn[1][1] += 2.0 * (sig_p * sig_p + sig_l * sig_l) / (g_ta * self._c_t) * dt
+        else:
+            sig_l = cfg.loss_error * g_ta * abs(tw - t_inf) + g_ta * cfg.ambient_std_k
+            Pn[0][0] += 2.0 * (sig_p * sig_p + sig_l * sig_l) / (g_ta * c_w) * dt
+        Pn[2][2] += (cfg.kinetics_error * d_xi) ** 2 + cfg.xi_rate_std ** 2 * dt
+        self._P = Pn
+        self._tw, self._tt, self._xi = tw1, tt1, xi1
+        self._power = power
+
+    def _scalar_update(self, H, innovation, R):
+        """Kalman update with the scalar measurement row ``H``; Joseph-free, symmetrised."""
+        P = self._P
+        PH = [P[i][0] * H[0] + P[i][1] * H[1] + P[i][2] * H[2] for i in range(3)]
+        S = H[0] * PH[0] + H[1] * PH[1] + H[2] * PH[2] + R
+        if not S > 0.0:
+            return
+        K = [ph / S for ph in PH]
+        self._tw += K[0] * innovation
+        self._tt += K[1] * innovation
+        self._xi = min(1.0, max(0.0, self._xi + K[2] * innovation))
+        for i in range(3):
+            for j in range(i, 3):
+                v = P[i][j] - K[i] * PH[j]
+                P[i][j] = v
+                P[j][i] = v
+        for i in range(3):   # keep the diagonal positive against round-off
+            if P[i][i] < 1e-12:
+                P[i][i] = 1e-12
+
+    def _correct_angle(self, angle):
+        h = self._angle_slope(self._xi)
+        self._scalar_update((0.0, 0.0, h), angle - self.angle_of(self._xi), self._r_angle)
+
+    def _correct_branch(self):
+        kin = self._kin
+        xi = self._xi
+        t_b = self._branch_temperature(xi)
+        if t_b is None:
+            return
+        slope = kin.slope(t_b)
+        if abs(slope) < self.config.min_branch_slope:
+            return
+        # 0 = T_w - T_b(xi), linearised at the updated xi: H = [1, 0, -dT_b/dxi].
+        self._scalar_update((1.0, 0.0, -1.0 / slope), t_b - self._tw,
+                            self.config.hysteresis_std_k ** 2)
+
+    def _branch_temperature(self, xi):
+        """T (degC) at which the active branch has ``xi``; None where it has not."""
+        kin = self._kin
+        s = kin.scale
+        if kin.branch == HEATING:
+            # xi = s / (1 + exp(k (T - C_A)))
+            if not 0.0 < xi < s:
+                return None
+            return kin.c_a + math.log(s / xi - 1.0) / kin.k
+        # xi = 1 - s / (1 + exp(-k (T - C_M)))
+        if not 0.0 < 1.0 - xi < s:
+            return None
+        return kin.c_m - math.log(s / (1.0 - xi) - 1.0) / kin.k
+
+    def _estimate(self):
+        P = self._P
+        two = self._two_node
+        return Estimate(
+            time=self._t, temperature=self._tw, temperature_variance=P[0][0],
+            tube_temperature=self._tt if two else math.nan,
+            tube_temperature_variance=P[1][1] if two else math.nan,
+            martensite_fraction=self._xi, martensite_fraction_variance=P[2][2],
+            branch=self._kin.branch, branch_slope=self._kin.slope(self._tw),
+            heating_power=self._power)
+
+
