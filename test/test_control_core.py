@@ -338,18 +338,22 @@ def test_the_sliding_surface_is_scheduled_on_the_loop_latency():
 
 
 
-def test_the_typical_latency_is_the_mean_and_one_spike_barely_moves_it():
+def test_the_typical_latency_is_the_window_mean_and_one_spike_barely_moves_it():
     est = LatencyEstimate(0.005, window_s=5.0)
     assert est.typical == 0.005, 'the prior until a sample'
     est.add(0.01, 0.0)
     assert est.typical == 0.01, 'the first sample replaces the prior'
-    for k in range(1, 2001):
+    for k in range(1, 1000):
         est.add(0.0, k * DT)
-    assert est.typical == pytest.approx(0.01 * math.exp(-2000 * DT / 5.0), rel=1e-6)
-    before = est.typical
-    est.add(0.035, 10.005)
+    assert est.typical == pytest.approx(0.01 / 1000)
+    est.add(0.035, 1000 * DT)
     assert est.value == 0.035, 'the stops see the spike at once'
-    assert est.typical - before == pytest.approx((0.035 - before) * (1 - math.exp(-DT / 5.0)))
+    assert est.typical == pytest.approx((0.01 + 0.035) / 1001), 'the mean barely moves'
+    for k in range(1001, 3000):
+        est.add(0.0, k * DT)
+    assert est.typical == 0.0, 'exactly what the loop shows now: the start-up forgotten'
+    est.add(0.002, 1.0)
+    assert est.typical == 0.002, 'time going backwards starts afresh'
 
 
 def test_the_fast_root_falls_with_the_typical_latency():

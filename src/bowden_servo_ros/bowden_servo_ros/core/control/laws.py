@@ -271,21 +271,22 @@ class LatencyEstimate:
     the estimate is exactly what the loop shows now, so a lockstep run (latency 0) does not
     depend on how its start-up went. Time going backwards (a bag in a loop) starts afresh.
 
-    ``typical``: the mean latency over about the same window (exponentially weighted, from the
-    first sample on; ``prior`` before it). The stops must expect the worst delay of the last
-    seconds, a linear loop only the delay it sees on average: on a loaded machine the graph's
-    transport is 0 ms at the median and spikes to 35 ms now and then (the servo_demo bag), and
-    a rate loop tuned on each spike for 5 s is several times slower than it need be.
+    ``typical``: the mean of the samples of the same window (``prior`` before the first). The
+    stops must expect the worst delay of the last seconds, a linear loop only the delay it sees
+    on average: on a loaded machine the graph's transport is 0 ms at the median and spikes to
+    35 ms now and then (the servo_demo bag), and a rate loop tuned on each spike for 5 s is
+    several times slower than it need be. A window mean (`math.fsum` of what is in it), so it
+    too forgets the start-up exactly.
     """
 
-    __slots__ = ('prior', 'window_s', '_samples', 'typical', '_typical_time')
+    __slots__ = ('prior', 'window_s', '_samples', '_all', 'typical')
 
     def __init__(self, prior, window_s=LATENCY_WINDOW_S):
         self.prior = float(prior)
         self.window_s = window_s
         self._samples = collections.deque()   # (time s, latency s), latencies decreasing
+        self._all = collections.deque()       # (time s, latency s), every sample of the window
         self.typical = self.prior
-        self._typical_time = None
 
     @property
     def value(self):
@@ -298,17 +299,17 @@ class LatencyEstimate:
         samples = self._samples
         if samples and time_s < samples[-1][0]:
             samples.clear()
+            self._all.clear()
         while samples and samples[-1][1] <= latency_s:
             samples.pop()
         samples.append((float(time_s), float(latency_s)))
         while samples[0][0] < time_s - self.window_s:
             samples.popleft()
-        if self._typical_time is None or time_s < self._typical_time:
-            self.typical = float(latency_s)
-        else:
-            k = 1.0 - math.exp(-(time_s - self._typical_time) / self.window_s)
-            self.typical += k * (latency_s - self.typical)
-        self._typical_time = float(time_s)
+        every = self._all
+        every.append((float(time_s), float(latency_s)))
+        while every[0][0] < time_s - self.window_s:
+            every.popleft()
+        self.typical = math.fsum(x for _, x in every) / len(every)
         return self.value
 
 
