@@ -1,5 +1,7 @@
 """The paper's open-loop characterisation (Figs. 9 and 10) on the truth plant, quick run."""
 
+import contextlib
+import io
 import json
 import math
 
@@ -12,10 +14,37 @@ import pytest
 
 
 @pytest.fixture(scope='module')
-def quick():
-    calls = []
-    result = ch.characterise(None, ch.QUICK, progress=lambda: calls.append(1))
-    return result, len(calls)
+def command(tmp_path_factory):
+    """The ``characterise --quick --json`` command, run once (it takes tens of seconds): its
+    status, printed text, output directory and JSON path, the result it computed and how many
+    times it reported progress."""
+    out = tmp_path_factory.mktemp('characterise')
+    results, calls = [], []
+    original = ch.characterise
+
+    def recording(params, settings, progress):
+        def counted(*args):
+            calls.append(1)
+            progress(*args)
+        results.append(original(params, settings, progress=counted))
+        return results[-1]
+
+    text = io.StringIO()
+    ch.characterise = recording   # the command's own module: `tool.ch` is `ch`
+    try:
+        with contextlib.redirect_stdout(text):
+            status = tool.main(['--quick', '--no-progress', '--output', str(out / 'figures'),
+                                '--json', str(out / 'c.json')])
+    finally:
+        ch.characterise = original
+    return status, text.getvalue(), out, results, len(calls)
+
+
+@pytest.fixture(scope='module')
+def quick(command):
+    *_, results, calls = command
+    (result,) = results
+    return result, calls
 
 
 def test_tube_tracks_a_sine_faster_than_the_bare_wire(quick):
@@ -75,13 +104,11 @@ def test_progress_is_called_once_per_planned_run(quick):
     assert quick[1] == ch.QUICK.run_count()
 
 
-def test_the_command_prints_the_table_and_writes_the_figures(tmp_path, capsys):
-    path = tmp_path / 'c.json'
-    assert tool.main(['--quick', '--no-progress', '--output', str(tmp_path / 'out'),
-                      '--json', str(path)]) == 0
-    out = capsys.readouterr().out
+def test_the_command_prints_the_table_and_writes_the_figures(command):
+    status, out, directory, _, _ = command
+    assert status == 0
     assert 'Bowden tube' in out and 'bare wire' in out and 'crossover' in out
-    data = json.loads(path.read_text())
+    data = json.loads((directory / 'c.json').read_text())
     assert {'fig9_tube_hz', 'fig9_bare_hz', 'fig10_crossover_v', 'fig10',
             'hysteresis_return_point_error'} <= set(data)
     assert data['fig9_tube_hz'] > data['fig9_bare_hz'] > 0.0
@@ -89,7 +116,7 @@ def test_the_command_prints_the_table_and_writes_the_figures(tmp_path, capsys):
     assert [row['supply_v'] for row in data['fig10']] == list(ch.QUICK.voltages)
     assert all(row['tube_cycle_s'] > 0.0 for row in data['fig10'])
     for name in (tool.FIGURE_9, tool.FIGURE_10):
-        data = (tmp_path / 'out' / name).read_bytes()
+        data = (directory / 'figures' / name).read_bytes()
         assert data.startswith(b'\x89PNG') and len(data) > 10000
 
 

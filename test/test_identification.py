@@ -281,8 +281,11 @@ def test_identify_fits_the_excite_bag_and_the_nodes_take_its_file(excite_bag, tm
                                                                    process):
     path, _ = excite_bag
     out = tmp_path / 'device.yaml'
+    # Three parameters free (the fit of them all is the test above's and bench_identify's).
+    fixed = [a for p in ident.FIT_PARAMETERS if p.name not in FREE[:3]
+             for a in ('--fix', p.name)]
     result = subprocess.run([executable('identify'), '--bag', path, '--output', out,
-                             '--holdout', path, '--plot', tmp_path / 'fit.png'],
+                             '--holdout', path, '--plot', tmp_path / 'fit.png', *fixed],
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout + result.stderr
     for line in ('95 % interval', 'fit time'):
