@@ -14,6 +14,8 @@ from std_srvs.srv import SetBool
 
 from bowden_servo_msgs.msg import ControllerState, HeaterCommand, PlantTruth
 
+from bowden_servo_ros.core.control.command_schedule import CAPACITY
+
 from conftest import executable, TOP
 
 NS = '/ctl_test'
@@ -305,7 +307,7 @@ def test_a_target_beyond_a_load_stalls_to_heater_off(ros, process):
 
 def test_a_flood_of_future_stamped_commands_is_bounded_and_the_servo_stays_responsive(
         ros, process):
-    """100 k joint_commands stamped ahead used to grow the held schedule without bound, and a
+    """Joint_commands stamped ahead (100 k once) grew the held schedule without bound, and a
     held one overrode a newer command when it came due. (The schedule's own rules and its
     100 k bound are test_command_schedule's; the latency under a flood is bench_command_flood's.)
     """
@@ -320,7 +322,8 @@ def test_a_flood_of_future_stamped_commands_is_bounded_and_the_servo_stays_respo
     flood = loop.node.create_publisher(JointState, f'{NS}/joint_command', 10)
     heater_before = len(loop.heater)
     stamp = 0
-    for k in range(100_000):
+    # Three times the schedule's capacity (10 k): the bound must hold it back.
+    for k in range(3 * CAPACITY):
         # 9 s ahead of the feedback, rising, so that as many as can be are held at once.
         stamp = max(stamp + 1, loop.node.get_clock().now().nanoseconds + 9 * 10 ** 9)
         msg = JointState(name=['servo_joint'], position=[0.0])
@@ -335,7 +338,7 @@ def test_a_flood_of_future_stamped_commands_is_bounded_and_the_servo_stays_respo
     ros.spin_until(lambda: False, 2.0)
     held = [int(v['commands held']) for v in
             (controller_status([d])[2] for d in diagnostics if controller_status([d]))]
-    assert held and max(held) <= 10_000, held
+    assert held and max(held) <= CAPACITY, held
     # Responsive: a command that takes effect at once ends the flood's schedule ...
     target = math.radians(10.0)
     loop.pub.publish(JointState(name=['servo_joint'], position=[target]))
