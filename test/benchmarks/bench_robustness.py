@@ -9,11 +9,16 @@ cycle (peak-to-peak over the last 30 s of each 60 s hold), overshoot, steady-sta
 10 s) and the worst 2 % settling time over the bang-bang limit on the same plant.
 Goals: limit cycle < 0.5 deg, overshoot < 1.5 deg, steady-state error < 0.5 deg.
 
+Every row has the hold band (`laws`, "Hold band": the power frozen at rest within 1.5 counts,
+stepped back into the gap on a creep, the law re-engaged past 6 counts), the core's default
+and a shared piece of both laws, so the PID rows get it too. ``--no-hold`` adds the SMC with
+the lag budget and without it (``hold_band_rad`` 0), to show what it does.
+
 ``--surface``: first- against second-order sliding surface, on the LPV snapshots (closed-loop
 eigenvalues, lag margin) and in closed loop on the truth plant.
 
 Usage: ``bench_robustness.py [--json FILE] [--quick] [--seed S] [--cases SUBSTRING]
-[--surface]``.
+[--surface] [--no-hold]``.
 """
 
 import argparse
@@ -53,6 +58,7 @@ LAG_BUDGET_S = 0.1
 CONTROLLERS = (('smc', 'smc', True, {}),
                ('smc lag', 'smc', True, {'heating_lag_s': LAG_BUDGET_S}),
                ('pid+ff', 'pid', True, {}), ('pid', 'pid', False, {}))
+NO_HOLD = (('lag -hb', 'smc', True, {'heating_lag_s': LAG_BUDGET_S, 'hold_band_rad': 0.0}),)
 
 
 def hold_move(hold_s):
@@ -106,10 +112,11 @@ def bench_cases(args, truth, design):
     print(f'{"case":50} {"law":7} {"cycle":>6} {"ov":>6} {"ss":>6} {"x limit":>8}  '
           f'stable goals')
     out = {'plant': PLANT_NAME, 'hold_s': move.segments[0][0], 'goals': GOALS, 'cases': []}
-    tally = {label: 0 for label, *_ in CONTROLLERS}
+    controllers = CONTROLLERS + (NO_HOLD if args.no_hold else ())
+    tally = {label: 0 for label, *_ in controllers}
     for case in cases:
         limits = bang_bang_limits(case, move, truth, args.seed)
-        for label, name, feedforward, changes in CONTROLLERS:
+        for label, name, feedforward, changes in controllers:
             trace = measure(case, move, truth, design, args.seed, name, feedforward, **changes)
             r = row(case, hold_metrics(move, trace, limits))
             r['controller'] = label
@@ -162,6 +169,8 @@ def main(argv=None):
     parser.add_argument('--cases', default='', help='only cases whose name contains this')
     parser.add_argument('--surface', action='store_true',
                         help='also first- vs second-order surface')
+    parser.add_argument('--no-hold', action='store_true',
+                        help='also the SMC with the lag budget without the hold band')
     parser.add_argument('--plant', choices=('truth', 'lumped'), default='truth',
                         help='run on the truth plant (default) or on the design model itself')
     args = parser.parse_args(argv)
