@@ -44,13 +44,7 @@ def plot_run(path, control_states, truths, t0=0.0):
         twin = axes[3].twinx()
         twin.plot(tt, [m.martensite_fraction for m in truths], 'b', lw=1)
         twin.set_ylabel('xi', color='b')
-    axes[-1].set_xlabel('time, s')
-    for a in axes:
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, axes, path)
 
 
 def plot_fit(path, params, record, holdout=None, dt=0.05):
@@ -79,6 +73,12 @@ def plot_fit(path, params, record, holdout=None, dt=0.05):
         ax.legend(loc='upper right', fontsize=8)
         axes[2 * k + 1].plot(r.t - r.t[0], r.duty, lw=0.6)
         axes[2 * k + 1].set_ylabel('duty applied')
+    return _save(fig, axes, path)
+
+
+def _save(fig, axes, path):
+    """Time axis label, grids, the PNG; the figure closed."""
+    import matplotlib.pyplot as plt
     axes[-1].set_xlabel('time, s')
     for a in axes:
         a.grid(alpha=0.3)
