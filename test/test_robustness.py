@@ -194,3 +194,24 @@ def test_the_goals_hold_with_three_times_the_potentiometer_noise():
     designed noise no longer makes the hold hunt (it did by 1-3 deg through the gap)."""
     case = PlantCase('pot noise x3', noise_scale=3.0)
     assert _met(_goals(case, ControllerConfig(heating_lag_s=0.1), HOLDS))
+
+
+@pytest.mark.parametrize('case', [PlantCase('nominal'),
+                                  PlantCase('pot noise x3', noise_scale=3.0)],
+                         ids=lambda c: c.name)
+def test_on_the_truth_plant_the_hold_band_ends_the_hunting(case):
+    """The node's design (lag budget 0.1 s) on the truth plant: without the hold band the holds
+    hunt through the hysteresis gap by more than the 0.5 deg goal; with it they meet every goal
+    (measured: 0.66 / 0.79 deg without, 0.00 / 0.09 deg with)."""
+    from bowden_servo_ros.core.model.truth import TruthParameters, TruthPlant, design_parameters
+    truth = TruthParameters()
+    figures = {}
+    for band in (-1.0, 0.0):
+        config = ControllerConfig(plant=design_parameters(truth), heating_lag_s=0.1,
+                                  hold_band_rad=band)
+        trace = run_case(case, HOLDS, make_controller('smc', config), truth, seed=3,
+                         plant_factory=TruthPlant)
+        f = hold_metrics(HOLDS, trace, cycle_window=6.0, steady_window=4.0)
+        figures[band] = {k: f[k] for k in GOALS}
+    assert _met(figures[-1.0]), {k: math.degrees(v) for k, v in figures[-1.0].items()}
+    assert figures[0.0]['limit_cycle'] > GOALS['limit_cycle'], figures[0.0]
