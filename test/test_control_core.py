@@ -338,27 +338,25 @@ def test_the_sliding_surface_is_scheduled_on_the_loop_latency():
 
 
 
-def test_the_typical_latency_is_the_window_mean_and_one_spike_barely_moves_it():
+def test_the_typical_latency_is_the_window_median_and_spikes_do_not_move_it():
     est = LatencyEstimate(0.005, window_s=5.0)
     assert est.typical == 0.005, 'the prior until a sample'
     est.add(0.01, 0.0)
     assert est.typical == 0.01, 'the first sample replaces the prior'
     for k in range(1, 1000):
-        est.add(0.0, k * DT)
-    assert est.typical == pytest.approx(0.01 / 1000)
-    est.add(0.035, 1000 * DT)
-    assert est.value == 0.035, 'the stops see the spike at once'
-    assert est.typical == pytest.approx((0.01 + 0.035) / 1001), 'the mean barely moves'
-    for k in range(1001, 3000):
-        est.add(0.0, k * DT)
-    assert est.typical == 0.0, 'exactly what the loop shows now: the start-up forgotten'
+        est.add(0.0 if k % 10 else 0.035, k * DT)   # one command in ten 35 ms late
+    assert est.value == 0.035, 'the stops see the spikes'
+    assert est.typical == 0.0, 'the loop mostly has none'
+    for k in range(1000, 3000):
+        est.add(0.01, k * DT)
+    assert est.typical == 0.01, 'a constant transport is its own median'
     est.add(0.002, 1.0)
     assert est.typical == 0.002, 'time going backwards starts afresh'
 
 
 def test_the_fast_root_falls_with_the_typical_latency():
     """The rate loop's fast pole is a quarter of the rate of its delay: one sample plus the
-    transport it mostly has."""
+    transport it mostly has (the window median)."""
     ctl = make_controller('smc', ControllerConfig(assumed_latency_s=0.0))
     assert ctl.gamma == pytest.approx(ctl.design.fast_root)
     period = ctl.design.control_period

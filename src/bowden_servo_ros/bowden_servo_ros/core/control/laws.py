@@ -78,7 +78,7 @@ re-engages from the frozen power (no kick) when the filtered error leaves 6 coun
 or the reference moves. Its entry half-width is ``hold_band_rad``.
 
 Transport lengthens the rate loop's delay as well as the stop delay: the fast root ``gamma``
-is scheduled on the typical (mean) latency (a quarter of the rate of one sample plus
+is scheduled on the typical (median) latency (a quarter of the rate of one sample plus
 the transport).
 
 PID (`PidController`): ISA form on the same observer, derivative on the measurement, static
@@ -93,6 +93,7 @@ gain and delay.
 from dataclasses import dataclass, field, fields
 import collections
 import math
+import statistics
 
 from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.model.lpv import (
@@ -271,12 +272,12 @@ class LatencyEstimate:
     the estimate is exactly what the loop shows now, so a lockstep run (latency 0) does not
     depend on how its start-up went. Time going backwards (a bag in a loop) starts afresh.
 
-    ``typical``: the mean of the samples of the same window (``prior`` before the first). The
-    stops must expect the worst delay of the last seconds, a linear loop only the delay it sees
-    on average: on a loaded machine the graph's transport is 0 ms at the median and spikes to
-    35 ms now and then (the servo_demo bag), and a rate loop tuned on each spike for 5 s is
-    several times slower than it need be. A window mean (`math.fsum` of what is in it), so it
-    too forgets the start-up exactly.
+    ``typical``: the median of the samples of the same window (``prior`` before the first).
+    The stops must expect the worst delay of the last seconds, a linear loop only the delay it
+    mostly has: on a loaded machine the graph's transport is 0 ms at the median and spikes to
+    35-365 ms now and then (servo_demo bags), and a rate loop tuned on the spikes (their
+    maximum, or even their mean) is several times slower than it need be. A window median, so
+    it too forgets the start-up exactly; a constant transport is its own median.
     """
 
     __slots__ = ('prior', 'window_s', '_samples', '_all', 'typical')
@@ -309,7 +310,7 @@ class LatencyEstimate:
         every.append((float(time_s), float(latency_s)))
         while every[0][0] < time_s - self.window_s:
             every.popleft()
-        self.typical = math.fsum(x for _, x in every) / len(every)
+        self.typical = statistics.median(x for _, x in every)
         return self.value
 
 
