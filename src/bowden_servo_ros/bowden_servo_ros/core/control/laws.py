@@ -91,9 +91,9 @@ gain and delay.
 """
 
 from dataclasses import dataclass, field, fields
+import bisect
 import collections
 import math
-import statistics
 
 from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.model.lpv import (
@@ -280,13 +280,14 @@ class LatencyEstimate:
     it too forgets the start-up exactly; a constant transport is its own median.
     """
 
-    __slots__ = ('prior', 'window_s', '_samples', '_all', 'typical')
+    __slots__ = ('prior', 'window_s', '_samples', '_all', '_sorted', 'typical')
 
     def __init__(self, prior, window_s=LATENCY_WINDOW_S):
         self.prior = float(prior)
         self.window_s = window_s
         self._samples = collections.deque()   # (time s, latency s), latencies decreasing
         self._all = collections.deque()       # (time s, latency s), every sample of the window
+        self._sorted = []                     # their latencies, sorted (for the median)
         self.typical = self.prior
 
     @property
@@ -301,16 +302,19 @@ class LatencyEstimate:
         if samples and time_s < samples[-1][0]:
             samples.clear()
             self._all.clear()
+            self._sorted.clear()
         while samples and samples[-1][1] <= latency_s:
             samples.pop()
         samples.append((float(time_s), float(latency_s)))
         while samples[0][0] < time_s - self.window_s:
             samples.popleft()
-        every = self._all
+        every, ordered = self._all, self._sorted
         every.append((float(time_s), float(latency_s)))
+        bisect.insort(ordered, float(latency_s))
         while every[0][0] < time_s - self.window_s:
-            every.popleft()
-        self.typical = statistics.median(x for _, x in every)
+            del ordered[bisect.bisect_left(ordered, every.popleft()[1])]
+        n = len(ordered)
+        self.typical = ordered[n // 2] if n % 2 else 0.5 * (ordered[n // 2 - 1] + ordered[n // 2])
         return self.value
 
 
@@ -388,7 +392,7 @@ class _Controller:
         """Take the loop's transport latency (s) as the servo measured it (ServoState)."""
         before, typical = self.latency.value, self.latency.typical
         period = self.design.control_period
-        # The mean moves by a little each sample: reschedule on a change of 1 % of the delay.
+        # The median moves by a little at a time: reschedule on a change of 1 % of the delay.
         if self.latency.add(latency_s, time_s) != before or \
                 abs(self.latency.typical - typical) > 0.01 * (period + typical):
             self._latency_changed()
