@@ -55,7 +55,8 @@ import math
 
 from bowden_servo_ros.core.errors import CommandError, ParameterError
 from bowden_servo_ros.core.model.plant import (
-    COOLING, HEATING, DerivedConstants, PhaseKinetics, PlantParameters, PotentiometerParameters)
+    COOLING, HEATING, DerivedConstants, PhaseKinetics, PlantParameters, PotentiometerParameters,
+    _logistic)
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,10 @@ class EstimatorConfig:
     * ``mechanics_std_rad``: angle error the static map leaves out, rad;
     * ``hysteresis_std_k``: error of the temperature read off the branch, K;
     * ``min_branch_slope``: the branch pseudo-measurement is used where |dxi/dT| >= it, 1/K;
+    * ``reversal_band_k``: a reversal of the wire temperature counts past this many K, K;
+    * ``hysteresis_correlation_s``: the branch error's correlation time, s;
+    * ``heat_bias_std_w``, ``heat_bias_rate_w``: the heat balance's bias (a state, W, on the
+      tube node; the wire alone without a tube): its prior spread, W, and drift, W/sqrt(s);
     * ``initial_temperature_std_k``: prior spread of the temperatures at a reset, K;
     * ``max_gap_s``: a longer gap between samples re-initialises from the measurement, s.
     """
@@ -79,14 +84,18 @@ class EstimatorConfig:
     plant: PlantParameters = field(default_factory=PlantParameters)
     potentiometer: PotentiometerParameters = field(default_factory=PotentiometerParameters)
     wire_tube_conductance: float = 0.3
-    power_error: float = 0.1
-    loss_error: float = 0.1
-    ambient_std_k: float = 3.0
+    power_error: float = 0.05
+    loss_error: float = 0.05
+    ambient_std_k: float = 1.0
     kinetics_error: float = 0.3
     xi_rate_std: float = 0.01
     mechanics_std_rad: float = math.radians(0.1)
-    hysteresis_std_k: float = 2.0
+    hysteresis_std_k: float = 3.0
     min_branch_slope: float = 0.01
+    reversal_band_k: float = 2.0
+    hysteresis_correlation_s: float = 0.5
+    heat_bias_std_w: float = 2.0
+    heat_bias_rate_w: float = 0.05
     initial_temperature_std_k: float = 10.0
     max_gap_s: float = 1.0
 
@@ -98,7 +107,9 @@ class EstimatorConfig:
                                  'must be a PotentiometerParameters')
         for name in ('wire_tube_conductance', 'power_error', 'loss_error', 'ambient_std_k',
                      'kinetics_error', 'xi_rate_std', 'mechanics_std_rad', 'hysteresis_std_k',
-                     'min_branch_slope', 'initial_temperature_std_k', 'max_gap_s'):
+                     'min_branch_slope', 'reversal_band_k', 'hysteresis_correlation_s',
+                     'heat_bias_std_w', 'heat_bias_rate_w', 'initial_temperature_std_k',
+                     'max_gap_s'):
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, (int, float))
                                                and math.isfinite(value) and value >= 0.0):
@@ -129,6 +140,11 @@ class Estimate:
     branch: int                     # HEATING (+1) or COOLING (-1)
     branch_slope: float             # dxi/dT on the active branch at the estimate, 1/K
     heating_power: float            # W, over the last interval (model)
+
+
+def start_on(tw, extreme, heating):
+    """True if ``tw`` is at (or past) the branch's extreme: xi moves with it there."""
+    return tw >= extreme if heating else tw <= extreme
 
 
 class StateEstimator:
@@ -220,15 +236,22 @@ class StateEstimator:
         self._xi = xi
         branch = self._branch_init or (HEATING if xi > 0.5 else COOLING)
         self._kin = PhaseKinetics(self.config.plant, self._tw, xi=xi, branch=branch)
+        self._extreme = self._tw    # the wire's furthest temperature along the branch
+        self._anchor(self._tw, self._init_sd ** 2)
         v = self._init_sd ** 2
         r = self._r_angle / max(self._angle_slope(xi) ** 2, 1e-12)
         # The tube's error is the wire's (the same wrong belief about the past heat), mostly.
-        self._P = [[v, 0.9 * v, 0.0], [0.9 * v, v, 0.0], [0.0, 0.0, min(r, 0.25)]]
+        vb = self.config.heat_bias_std_w ** 2
+        self._P = [[v, 0.9 * v, 0.0, 0.0], [0.9 * v, v, 0.0, 0.0], [0.0, 0.0, min(r, 0.25), 0.0],
+                   [0.0, 0.0, 0.0, vb]]
         if not self._two_node:
-            self._P[1] = [0.0, 0.0, 0.0]
+            self._P[1] = [0.0, 0.0, 0.0, 0.0]
             self._P[0][1] = 0.0
+        self._bias = 0.0
         self._t = t
         self._power = 0.0
+        self._on_branch = True
+        self._dt = 0.0
 
     def update(self, time_s, angle_rad, duty, supply_voltage_v):
         """One sample: time (s), measured angle (rad), duty applied since the last sample
@@ -245,6 +268,7 @@ class StateEstimator:
             self._start(time_s, angle_rad)
         else:
             dt = time_s - self._t
+            self._dt = dt
             if dt > 0.0:
                 self._predict(dt, duty * volt * volt)
             self._t = time_s
@@ -261,7 +285,7 @@ class StateEstimator:
         r = xi * c.resistance_martensite + (1.0 - xi) * c.resistance_austenite
         power = drive / r
         dp_dxi = -power * (c.resistance_martensite - c.resistance_austenite) / r
-        slope0 = kin.slope(tw)
+        slope0 = kin.slope(tw) if self._on_branch else 0.0   # latent heat only on a branch
         c_w = self._c_w + c.latent_heat_capacity * abs(slope0)
         g_ta = self._g_ta
         if self._two_node:
@@ -277,37 +301,61 @@ class StateEstimator:
             q_ = (l1 * x2 - l2 * x1) * inv
             f11, f12, f21, f22 = p_ * a11 + q_, p_ * a12, p_ * a21, p_ * a22 + q_
             rt, rw = 1.0 / g_ta, 1.0 / g_ta + 1.0 / g_wt   # K/W: equilibrium per watt
-            tt_eq = t_inf + power * rt
-            tw_eq = t_inf + power * rw
+            # the heat bias b (W) enters the tube (its loss and ambient are what is unsure)
+            tt_eq = t_inf + power * rt + self._bias * rt
+            tw_eq = t_inf + power * rw + self._bias * rt
             tw1 = tw_eq + f11 * (tw - tw_eq) + f12 * (tt - tt_eq)
             tt1 = tt_eq + f21 * (tw - tw_eq) + f22 * (tt - tt_eq)
             dtw_dp = rw * (1.0 - f11) - f12 * rt
             dtt_dp = rt * (1.0 - f22) - f21 * rw
+            dtw_db = rt * (1.0 - f11 - f12)
+            dtt_db = rt * (1.0 - f22 - f21)
         else:
             f11 = math.exp(-g_ta * dt / c_w)
             f12 = f21 = f22 = 0.0
-            tw_eq = t_inf + power / g_ta
+            tw_eq = t_inf + (power + self._bias) / g_ta
             tw1 = tw_eq + f11 * (tw - tw_eq)
             tt1 = tt
-            dtw_dp = (1.0 - f11) / g_ta
-            dtt_dp = 0.0
-        # The branch follows the sign of the wire's predicted change (a reversal re-anchors).
-        if tw1 > tw and kin.branch != HEATING:
-            kin.reinitialise(tw, xi, HEATING)
-        elif tw1 < tw and kin.branch != COOLING:
-            kin.reinitialise(tw, xi, COOLING)
-        d_xi = kin.fraction(tw1) - kin.fraction(tw)
+            dtw_dp = dtw_db = (1.0 - f11) / g_ta
+            dtt_dp = dtt_db = 0.0
+        # The branch, with a memory of reversals smaller than `reversal_band_k` (module doc):
+        # while the wire is back from its extreme by less, xi stays (inside the gap); past the
+        # extreme again it goes on along the same branch; past the band it reverses, anchored
+        # at the extreme.
+        heating = kin.branch == HEATING
+        ext = self._extreme
+        ahead = tw1 > ext if heating else tw1 < ext
+        if ahead:
+            start = ext if (tw < ext if heating else tw > ext) else tw
+            d_xi = kin.fraction(tw1) - kin.fraction(start)
+            self._extreme = tw1
+            on_branch = True
+        elif abs(tw1 - ext) > cfg.reversal_band_k:
+            kin.reinitialise(ext, xi, COOLING if heating else HEATING)
+            self._anchor(ext, self._P[0][0])
+            d_xi = kin.fraction(tw1) - kin.fraction(ext)
+            self._extreme = tw1
+            on_branch = True
+        else:
+            d_xi = 0.0
+            on_branch = False
+        self._on_branch = on_branch
         xi1 = min(1.0, max(0.0, xi + d_xi))
-        slope1 = kin.slope(tw1)
+        slope1 = kin.slope(tw1) if on_branch else 0.0
         # Jacobian of (tw1, tt1, xi1) in (tw, tt, xi)
-        F = ((f11, f12, dtw_dp * dp_dxi),
-             (f21, f22, dtt_dp * dp_dxi),
-             (slope1 * f11 - kin.slope(tw), slope1 * f12, 1.0 + slope1 * dtw_dp * dp_dxi))
+        # xi's row has no temperature columns: the rate at which xi follows T is the least sure
+        # part of the model, so it must not tell T (it would, at 200 Hz, to 0.05 K and
+        # wrongly); T is told by the branch pseudo-measurement, with its error stated.
+        F = ((f11, f12, dtw_dp * dp_dxi, dtw_db),
+             (f21, f22, dtt_dp * dp_dxi, dtt_db),
+             (0.0, 0.0, 1.0 + slope1 * dtw_dp * dp_dxi, 0.0),
+             (0.0, 0.0, 0.0, 1.0))
         P = self._P
-        FP = [[F[i][0] * P[0][j] + F[i][1] * P[1][j] + F[i][2] * P[2][j] for j in range(3)]
-              for i in range(3)]
-        Pn = [[FP[i][0] * F[j][0] + FP[i][1] * F[j][1] + FP[i][2] * F[j][2] for j in range(3)]
-              for i in range(3)]
+        FP = [[F[i][0] * P[0][j] + F[i][1] * P[1][j] + F[i][2] * P[2][j] + F[i][3] * P[3][j]
+               for j in range(4)] for i in range(4)]
+        Pn = [[FP[i][0] * F[j][0] + FP[i][1] * F[j][1] + FP[i][2] * F[j][2] + FP[i][3] * F[j][3]
+               for j in range(4)] for i in range(4)]
+        Pn[3][3] += cfg.heat_bias_rate_w ** 2 * dt
         # Process noise: a bias of sigma (W) offsets a node by sigma / G in the steady state;
         # the white noise 2 sigma^2 / (G C) per second has that stationary spread.
         sig_p = cfg.power_error * power
@@ -326,7 +374,7 @@ class StateEstimator:
     def _scalar_update(self, H, innovation, R):
         """Kalman update with the scalar measurement row ``H``; Joseph-free, symmetrised."""
         P = self._P
-        PH = [P[i][0] * H[0] + P[i][1] * H[1] + P[i][2] * H[2] for i in range(3)]
+        PH = [P[i][0] * H[0] + P[i][1] * H[1] + P[i][2] * H[2] for i in range(4)]
         S = H[0] * PH[0] + H[1] * PH[1] + H[2] * PH[2] + R
         if not S > 0.0:
             return
@@ -334,20 +382,32 @@ class StateEstimator:
         self._tw += K[0] * innovation
         self._tt += K[1] * innovation
         self._xi = min(1.0, max(0.0, self._xi + K[2] * innovation))
-        for i in range(3):
-            for j in range(i, 3):
+        self._bias += K[3] * innovation
+        for i in range(4):
+            for j in range(i, 4):
                 v = P[i][j] - K[i] * PH[j]
                 P[i][j] = v
                 P[j][i] = v
-        for i in range(3):   # keep the diagonal positive against round-off
+        for i in range(4):   # keep the diagonal positive against round-off
             if P[i][i] < 1e-12:
                 P[i][i] = 1e-12
+
+    def _anchor(self, temperature, variance):
+        """Remember the reversal the branch is anchored at: the logistic there, the variance
+        of its temperature (an error of it moves the branch: `_correct_branch`)."""
+        kin = self._kin
+        z = kin.k * (temperature - kin.c_a) if kin.branch == HEATING else \
+            -kin.k * (temperature - kin.c_m)
+        self._anchor_g = _logistic(z)
+        self._anchor_var = variance
 
     def _correct_angle(self, angle):
         h = self._angle_slope(self._xi)
         self._scalar_update((0.0, 0.0, h), angle - self.angle_of(self._xi), self._r_angle)
 
     def _correct_branch(self):
+        if not self._on_branch:
+            return
         kin = self._kin
         xi = self._xi
         t_b = self._branch_temperature(xi)
@@ -356,9 +416,17 @@ class StateEstimator:
         slope = kin.slope(t_b)
         if abs(slope) < self.config.min_branch_slope:
             return
+        # The branch moves with its anchor's error by dT_b/dT_anchor = (1 - g_a) / (1 - g_b)
+        # (g the branch's logistic; 1 in its exponential tail, 0 anchored on a saturated end).
+        g_b = (xi if kin.branch == HEATING else 1.0 - xi) / kin.scale
+        w = (1.0 - self._anchor_g) / (1.0 - g_b) if g_b < 1.0 else 1.0
+        w = min(1.0, max(0.0, w))
+        # The branch's error is a bias, not white: over its correlation time the samples tell
+        # what one does (the update is spread over them).
+        spread = max(1.0, self.config.hysteresis_correlation_s / self._dt) if self._dt else 1.0
+        r = (self.config.hysteresis_std_k ** 2 + w * w * self._anchor_var) * spread
         # 0 = T_w - T_b(xi), linearised at the updated xi: H = [1, 0, -dT_b/dxi].
-        self._scalar_update((1.0, 0.0, -1.0 / slope), t_b - self._tw,
-                            self.config.hysteresis_std_k ** 2)
+        self._scalar_update((1.0, 0.0, -1.0 / slope), t_b - self._tw, r)
 
     def _branch_temperature(self, xi):
         """T (degC) at which the active branch has ``xi``; None where it has not."""
@@ -382,7 +450,8 @@ class StateEstimator:
             tube_temperature=self._tt if two else math.nan,
             tube_temperature_variance=P[1][1] if two else math.nan,
             martensite_fraction=self._xi, martensite_fraction_variance=P[2][2],
-            branch=self._kin.branch, branch_slope=self._kin.slope(self._tw),
+            branch=self._kin.branch,
+            branch_slope=self._kin.slope(self._tw) if self._on_branch else 0.0,
             heating_power=self._power)
 
 
