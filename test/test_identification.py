@@ -347,3 +347,15 @@ def test_the_bag_fields_identify_reads_are_those_rclpy_decodes():
         state.header.stamp.sec = k
         assert servo_state_fields(serialize_message(state)) == (
             k * 10 ** 9, state.duty_applied, state.supply_voltage)
+
+
+def test_every_trial_point_inside_the_fit_bounds_is_a_valid_device():
+    base = TruthParameters()
+    specs = ident.fitted_parameters(base)
+    rng = np.random.default_rng(3)
+    corners = [[ident._to_z(s, s.low) for s in specs],
+               [ident._to_z(s, s.high) for s in specs]]
+    for z in corners + [[ident._to_z(s, rng.uniform(s.low, s.high)) for s in specs]
+                        for _ in range(200)]:
+        params = ident._params_of(base, specs, z)   # raises ParameterError if not
+        assert params.austenite_centre_temperature > params.martensite_centre_temperature

@@ -61,14 +61,16 @@ class FitParameter:
     bare_only: bool = False
 
 
+# The bounds lie inside the plant's own (PLANT_BOUNDS, TRUTH_BOUNDS): every trial point is a
+# valid device.
 FIT_PARAMETERS = (
-    FitParameter('wire_specific_heat', True, 300.0, 2500.0, 0.01),
-    FitParameter('tube_specific_heat', True, 300.0, 3000.0, 0.01, tube_only=True),
+    FitParameter('wire_specific_heat', True, 400.0, 1700.0, 0.01),
+    FitParameter('tube_specific_heat', True, 500.0, 2500.0, 0.01, tube_only=True),
     FitParameter('wire_tube_conductance', True, 0.01, 1.0, 0.01, tube_only=True),
     FitParameter('heat_transfer_coefficient', True, 20.0, 500.0, 0.01, tube_only=True),
     FitParameter('bare_wire_heat_transfer_coefficient', True, 20.0, 500.0, 0.01,
                  bare_only=True),
-    FitParameter('latent_heat', True, 2000.0, 60000.0, 0.01),
+    FitParameter('latent_heat', True, 2000.0, 50000.0, 0.01),
     FitParameter('austenite_centre_temperature', False, 30.0, 130.0, 0.05),
     FitParameter('martensite_centre_temperature', False, 10.0, 110.0, 0.05),
     FitParameter('transformation_steepness', True, 0.1, 3.0, 0.01),
@@ -188,11 +190,23 @@ def _to_z(spec, value):
 
 
 def _from_z(spec, z):
-    return math.exp(z) if spec.log else float(z)
+    value = math.exp(z) if spec.log else float(z)
+    return min(spec.high, max(spec.low, value))   # exp(ln(x)) may round past a bound
+
+
+MIN_HYSTERESIS = 1.0   # K: C_M is held at least this far below C_A (a plant needs C_A > C_M)
 
 
 def _params_of(initial, specs, z):
-    return initial.with_values(**{s.name: _from_z(s, v) for s, v in zip(specs, z)})
+    values = {s.name: _from_z(s, v) for s, v in zip(specs, z)}
+    c_a = values.get('austenite_centre_temperature', initial.austenite_centre_temperature)
+    c_m = values.get('martensite_centre_temperature', initial.martensite_centre_temperature)
+    if c_m > c_a - MIN_HYSTERESIS:   # a trial point projected onto the valid side
+        if 'martensite_centre_temperature' in values:
+            values['martensite_centre_temperature'] = c_a - MIN_HYSTERESIS
+        else:
+            values['austenite_centre_temperature'] = c_m + MIN_HYSTERESIS
+    return initial.with_values(**values)
 
 
 def simulate_one(params, grid):
