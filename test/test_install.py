@@ -10,7 +10,7 @@ from ament_index_python.packages import get_package_share_directory
 
 from conftest import executable, TOP
 
-NODES = ['simulator', 'controller', 'hardware_interface']
+NODES = ['simulator', 'controller', 'hardware_interface', 'estimator']
 # Nodes that need an argument to start (a bag to play, a directory to record to) are started
 # by their own tests.
 OTHER_NODES = ['bag_recorder', 'bag_player', 'excite']

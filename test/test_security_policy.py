@@ -235,6 +235,7 @@ def test_the_running_nodes_use_exactly_what_the_policy_grants(ros, process, tmp_
                                     '-p', 'autostart:=true', '-p', 'use_sim_time:=true'),
         'bag_recorder': start('bag_recorder', '-p', f'output:={tmp_path / "bag"}',
                               '-p', 'use_sim_time:=true'),
+        'estimator': start('estimator', '-p', 'use_sim_time:=true'),
     }
     probe = ros.node('security_probe')
     # The recorder subscribes to the stack topics that are published: joint_command too.

@@ -11,6 +11,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ServoState.msg"
   "msg/ControllerState.msg"
   "msg/PlantTruth.msg"
+  "msg/ServoEstimate.msg"
   DEPENDENCIES builtin_interfaces std_msgs
 )
 

@@ -34,6 +34,7 @@ setup(
             'simulator = bowden_servo_ros.nodes.simulator_node:main',
             'controller = bowden_servo_ros.nodes.controller_node:main',
             'excite = bowden_servo_ros.nodes.excite_node:main',
+            'estimator = bowden_servo_ros.nodes.estimator_node:main',
             'identify = bowden_servo_ros.tools.identify:main',
             'characterise = bowden_servo_ros.tools.characterise:main',
             'lpv_table = bowden_servo_ros.tools.lpv_table:main',

@@ -81,12 +81,15 @@ NODES = {
     'excite': (
         _all(PUBLISH, ('servo/heater_command', '/diagnostics'))
         + _all(SUBSCRIBE, ('joint_states', 'servo/state', 'simulator/truth')) + (SIM_TIME,)),
+    'estimator': (
+        _all(PUBLISH, ('servo/estimate', '/diagnostics'))
+        + _all(SUBSCRIBE, ('joint_states', 'servo/state')) + (SIM_TIME,)),
 }
 MANAGED_NODES = frozenset({'hardware_interface'})
 # The nodes of a servo in use. The player (it may publish every topic it plays,
 # servo/heater_command included) and the identification experiment (it drives the heater open
 # loop) get keys of their own, in the replay policy, so a production keystore can leave them out.
-SERVO_NODES = ('simulator', 'controller', 'hardware_interface', 'bag_recorder')
+SERVO_NODES = ('simulator', 'controller', 'hardware_interface', 'bag_recorder', 'estimator')
 REPLAY_NODES = ('bag_player', 'excite')
 
 _NAMESPACE = re.compile(r'^(/|(/[A-Za-z_][A-Za-z0-9_]*)+)$')
