@@ -106,13 +106,25 @@ def figures(out, t_from=0.0):
     }
 
 
-def recovery_time(out, band=RECOVERY_BAND_K):
-    """s from the start until |T error| stays within ``band`` K (NaN if it never does)."""
-    bad = np.nonzero(np.abs(out['Te'] - out['T']) >= band)[0]
+def recovery_time(out, band=RECOVERY_BAND_K, reference=None):
+    """s from the start until the T error stays within ``band`` K (NaN if it never does).
+
+    With ``reference`` (the same run started right) the error is the difference of the two
+    estimates: how long the wrong start is remembered, whatever the filter's own error.
+    """
+    base = out['T'] if reference is None else reference['Te']
+    bad = np.nonzero(np.abs(out['Te'] - base) >= band)[0]
     if not len(bad):
         return 0.0
     last = bad[-1]
     return math.nan if last == len(out['t']) - 1 else float(out['t'][last + 1])
+
+
+def recoveries(move, case=None, seed=0):
+    """(s to within 3 K of the truth, s to within 1 K of the right start), from +20 K."""
+    right = run(move, case, seed=seed)
+    wrong = run(move, case, seed=seed, start_offset_k=20.0)
+    return right, recovery_time(wrong), recovery_time(wrong, 1.0, right)
 
 
 def cost_us(repeats=9, samples=2000):
@@ -147,15 +159,15 @@ def main():
     if args.quick:
         moves = moves[2:4]
     head = (f'{"move":<26} {"RMS T K":>8} {"max T K":>8} {"RMS xi":>8} {"max xi":>8} '
-            f'{"NEES T":>7} {"NEES xi":>8} {"in 2sd":>6} {"recov s":>8}')
+            f'{"NEES T":>7} {"NEES xi":>8} {"in 2sd":>6} {"to 3 K":>7} {"forget":>7}')
     print('\nStandard moves (nominal truth plant), scored after the lead-in; recovery from +20 K')
     print(head)
     for move in moves:
-        f = figures(run(move, seed=args.seed), move.lead_in)
-        rec = recovery_time(run(move, seed=args.seed, start_offset_k=20.0))
+        out, rec, forget = recoveries(move, seed=args.seed)
+        f = figures(out, move.lead_in)
         print(f'{move.name:<26} {f["rms_T"]:8.2f} {f["max_T"]:8.2f} {f["rms_xi"]:8.4f} '
               f'{f["max_xi"]:8.4f} {f["nees_T"]:7.2f} {f["nees_xi"]:8.2f} '
-              f'{f["within_2sd_T"]:6.2f} {rec:8.2f}')
+              f'{f["within_2sd_T"]:6.2f} {rec:7.2f} {forget:7.2f}')
     print('\nRobustness cases (closed_loop.robustness_cases), staircase move, after the lead-in')
     print(head.replace('move', 'case'))
     stair = [m for m in standard_moves() if m.name == 'staircase'][0]
@@ -163,11 +175,11 @@ def main():
     if args.quick:
         cases = cases[:4]
     for case in cases:
-        f = figures(run(stair, case, seed=args.seed), stair.lead_in)
-        rec = recovery_time(run(stair, case, seed=args.seed, start_offset_k=20.0))
+        out, rec, forget = recoveries(stair, case, seed=args.seed)
+        f = figures(out, stair.lead_in)
         print(f'{case.name[:26]:<26} {f["rms_T"]:8.2f} {f["max_T"]:8.2f} {f["rms_xi"]:8.4f} '
               f'{f["max_xi"]:8.4f} {f["nees_T"]:7.2f} {f["nees_xi"]:8.2f} '
-              f'{f["within_2sd_T"]:6.2f} {rec:8.2f}')
+              f'{f["within_2sd_T"]:6.2f} {rec:7.2f} {forget:7.2f}')
     us = cost_us()
     print(f'\ncost: {us:.1f} us per update (best of 9 x 2000), {us * 200 / 1e4:.2f} % of a core '
           f'at 200 Hz; load average {os.getloadavg()[0]:.2f}')

@@ -8,8 +8,9 @@ Per feedback sample a controller (or the estimator node) calls::
 ``duty`` is the duty applied over the interval that ends at this sample (ServoState's
 ``duty_applied`` of the previous sample: the heater ran at it since then).
 
-The filter: an extended Kalman filter on ``(T_w, T_t, xi)``, the DESIGN model's physics
-(`PlantParameters`, what the controller uses) split into two thermal nodes.
+The filter: an extended Kalman filter on ``(T_w, T_t, xi, b)``, the DESIGN model's physics
+(`PlantParameters`, what the controller uses) split into two thermal nodes, with ``b`` (W) a
+bias of the heat balance.
 
 * Why two nodes: the lumped model has one heat capacity, ``C_w + C_t`` = 0.70 J/K, so its
   temperature moves at the tube's pace (~6 s). The wire alone, 0.053 J/K, runs ahead of the tube
@@ -18,33 +19,62 @@ The filter: an extended Kalman filter on ``(T_w, T_t, xi)``, the DESIGN model's 
   ``h A_s``, the capacities sum to its ``heat_capacity_sensible``) and adds the one number the
   lumped model merges, ``wire_tube_conductance`` (default 0.3 W/K: the truth plant's CALIBRATED
   value, inside the physical 0.028-0.43 W/K of an air gap to a wire on the PTFE wall,
-  `truth.TRUTH_BOUNDS`). Latent heat sits on the wire node (``m_w dH |dxi/dT|``).
+  `truth.TRUTH_BOUNDS`). Latent heat sits on the wire node (``m_w dH |dxi/dT|``). With one
+  node (``wire_tube_conductance`` 0) the same filter is 8.6 K RMS off on the 30 deg steps with
+  a NEES of 12 (two nodes: 0.6 K).
 * Why an EKF and not a UKF: the thermal part is linear for a frozen power and capacity (solved
   exactly over each sample, as the plant does), and the measurement is a smooth monotone map of
   xi; the one strong nonlinearity is the hysteresis, which neither a first- nor a second-order
   expansion handles: it is treated by its memory (below) and by linearising its inverse at the
   measured xi, not at the predicted temperature, so that a start 20 K off is not a far-off
-  linearisation point. A UKF would cost ~7x the sigma-point propagations for no gain here.
-* The kinetics: the design model's `PhaseKinetics` (eqs. 2-3, the scale re-anchored at each
-  reversal of the wire temperature's rate, which the filter predicts from the power and the
-  two nodes). Predict: ``xi += xi_b(T_w') - xi_b(T_w)`` on the active branch ``b``.
+  linearisation point. A UKF would cost ~9x the propagations (2n + 1 sigma points) for no gain.
+  The structure is the brief's second option in one filter: xi is measured almost directly
+  by the angle, and T is told by the branch only where it is steep.
+* The kinetics: the design model's `PhaseKinetics` (eqs. 2-3) along the branch the filter
+  predicts from the sign of the wire's temperature change. Predict: ``xi += xi_b(T_w') -
+  xi_b(T_w)`` on the active branch ``b``. A reversal counts (re-anchors the branch's scale at the
+  extreme reached, as the design model does at every one) only once the wire has come back
+  ``reversal_band_k`` (2 K) from that extreme; inside that band xi is held (the gap) and past the
+  extreme again it goes on along the same branch. Reason: the SMC's power changes every sample,
+  the wire's temperature reverses by hundredths of a K many times a second, and re-anchoring at
+  each put the branch through the estimate itself: the branch then "confirmed" a temperature
+  5 K off with a 0.4 K sd (the staircase down, the sines). The truth's return-point memory
+  closes such loops; the band is the design model's stand-in for it.
+* The heat bias ``b`` (W, into the tube node; the wire's for the bare wire): what the design
+  model's loss and ambient get wrong (h x2 costs 3.6 W at 30 K over ambient, ambient +23 K
+  2.8 W), a random walk of ``heat_bias_rate_w`` from ``heat_bias_std_w``. It is learned while
+  the branch tells T and carries that through the gap: on 'h x2' and 'ambient 45 degC' it cut
+  the RMS error from 12.5 and 14.1 K to 2.2 and 3.7 K. Its price: a shift of the transformation
+  temperatures is taken for a bias (+8 K: 3.5 -> 6.3 K RMS), the two being told apart only by
+  the gap's dynamics.
 * Measurements, per sample:
   1. the angle: ``angle = angle_at_rest + x_eq(xi) / r`` (the static map,
      `SmaServoPlant.equilibrium_contraction`: the mechanics, ~2000 rad/s, is quasi-static at the
      thermal pace), noise the potentiometer's (noise and quantisation) plus ``mechanics_std_rad``
      for what the static map leaves out (Coulomb friction's dead band, the damping lag);
   2. the branch, as a pseudo-measurement ``0 = T_w - T_b(xi)`` with ``T_b`` the inverse of the
-     active branch, linearised at the updated xi (``H = [1, 0, -1/slope]``), noise
-     ``hysteresis_std_k``: what the design kinetics leaves out (the stress's shift of the
-     transformation with the position, return-point memory inside minor loops). Used only where
-     the branch is steep (``|dxi/dT| >= min_branch_slope``): there the angle measures T; in the
+     active branch, linearised at the updated xi (``H = [1, 0, -1/slope, 0]``), noise
+     ``hysteresis_std_k`` (3 K, CALIBRATED: the NEES against the truth plant on the benchmark's
+     moves, ``bench_estimator.py``): what the design kinetics leaves out (the stress's shift of
+     the transformation with the position, return-point memory inside minor loops), plus the
+     anchor's own temperature variance times ``dT_b/dT_anchor`` (an error of the anchor moves
+     the whole branch). That error is a bias, not white, so it is spread over its correlation
+     time ``hysteresis_correlation_s``: 100 samples tell what one does. Used only where the
+     branch is steep (``|dxi/dT| >= min_branch_slope``): there the angle measures T; in the
      hysteresis gap and on the saturated ends T is carried by the thermal model alone and its
      variance grows by the process noise.
-* Process noise (stated as bias sizes, not tuned in silence): an error of the heating power of
-  ``power_error`` (relative) and of the loss to ambient of ``loss_error`` (relative) and
-  ``ambient_std_k`` (K), each turned into the white noise whose stationary spread through the
-  node's own relaxation is the steady offset that bias would cause (``sigma / G``); xi gets
-  ``kinetics_error`` of its predicted increment and a floor ``xi_rate_std`` (1/sqrt(s)).
+* xi's row of the Jacobian has no temperature columns: the rate at which xi follows T is the
+  least sure part of the model, and at 200 Hz it told T to 0.05 K (and wrongly).
+* Process noise (stated as bias sizes): an error of the heating power of ``power_error``
+  (relative) and of the loss to ambient of ``loss_error`` (relative) and ``ambient_std_k`` (K),
+  each turned into the white noise whose stationary spread through the node's own relaxation
+  is the steady offset that bias would cause (``sigma / G``); xi gets ``kinetics_error`` of its
+  predicted increment and a floor ``xi_rate_std`` (1/sqrt(s)).
+
+Measured (``bench_estimator.py``, SMC in closed loop on the truth plant, after the lead-in):
+RMS error 0.4-1.8 K and 0.001 in xi on the standard moves, NEES of T 0.01-0.3 (the variances
+are conservative on the nominal plant, sized for the perturbed ones); recovery from a start
+20 K off within 3 K in ~7 s at rest; ~60 us per update (1.2 % of a core at 200 Hz).
 
 `Estimate` carries the variances; ``test/test_estimator.py`` checks their consistency (NEES)
 against the truth plant and ``test/benchmarks/bench_estimator.py`` prints the errors.
@@ -140,11 +170,6 @@ class Estimate:
     branch: int                     # HEATING (+1) or COOLING (-1)
     branch_slope: float             # dxi/dT on the active branch at the estimate, 1/K
     heating_power: float            # W, over the last interval (model)
-
-
-def start_on(tw, extreme, heating):
-    """True if ``tw`` is at (or past) the branch's extreme: xi moves with it there."""
-    return tw >= extreme if heating else tw <= extreme
 
 
 class StateEstimator:
