@@ -10,7 +10,8 @@ the largest error, the NEES (mean of e^2 / variance: ~1 is honest, > 1 overconfi
 recovery time from a start 20 K too hot (first time after which |T error| stays < 3 K), and
 the cost of one update (us, best of N, % of a core at 200 Hz).
 
-Usage: ``bench_estimator.py [--quick] [--cases SUBSTRING] [--seed S]``.
+Usage: ``bench_estimator.py [--quick] [--cases SUBSTRING] [--seed S] [--node]`` (``--node``:
+the estimator node's CPU share at 200 Hz, beside the simulator and the controller).
 """
 
 import argparse
@@ -147,12 +148,40 @@ def cost_us(repeats=9, samples=2000):
     return best * 1e6
 
 
+def node_cost(seconds=20.0):
+    """% of a core of the estimator node at 1x real time (200 Hz joint_states), its process'
+    CPU time over ``seconds`` of wall time, with the simulator and the controller running."""
+    from _common import cpu_seconds, start_servo
+    import conftest
+    sim, ctl = start_servo()
+    est = conftest.Process([conftest.executable('estimator'), '--ros-args', '--params-file',
+                            conftest.TOP / 'config/estimator.yaml'])
+    try:
+        if est.wait_for_line(lambda line: 'estimating' in line, 30) is None:
+            raise RuntimeError(est.output())
+        time.sleep(3.0)   # past the start-up
+        c0, w0 = cpu_seconds(est.popen.pid), time.monotonic()
+        time.sleep(seconds)
+        c1, w1 = cpu_seconds(est.popen.pid), time.monotonic()
+        return 100.0 * (c1 - c0) / (w1 - w0)
+    finally:
+        for p in (est, ctl, sim):
+            p.stop()
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--quick', action='store_true', help='two moves, four cases')
     ap.add_argument('--cases', default='', help='only cases whose name contains this')
     ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--node', action='store_true', help='only the node\'s CPU share')
     args = ap.parse_args()
+    if args.node:
+        shares = [node_cost() for _ in range(3)]
+        print(f'estimator node: {min(shares):.1f} % of a core (best of 3 x 20 s; '
+              f'{", ".join(f"{x:.1f}" for x in shares)}) at 200 Hz beside the simulator and '
+              f'the controller; load average {os.getloadavg()[0]:.2f}')
+        return
     print(f'load average {os.getloadavg()[0]:.2f}; SMC in closed loop on the truth plant, '
           'estimator on the design model (two nodes, G_wt 0.3 W/K)')
     moves = standard_moves()
