@@ -29,7 +29,6 @@ from bowden_servo_ros.core.control.laws import ALGORITHMS, ControllerConfig, mak
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
 from bowden_servo_ros.core.model.plant import PlantParameters, PotentiometerParameters, \
     reachable_stroke
-from bowden_servo_ros.core.model.truth import design_parameters, TruthParameters
 from bowden_servo_ros.core.control.supervisor import Mode, Supervisor, SupervisorConfig, \
     TIMEOUT_ACTIONS
 from bowden_servo_ros.ros import conversions
@@ -37,12 +36,9 @@ from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import publisher, subscription
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
     joint_name_spec
-from bowden_servo_ros.ros.plant_parameters import plant_specs, potentiometer_specs
+from bowden_servo_ros.ros.plant_parameters import DESIGN_MODEL, plant_specs, potentiometer_specs
 from bowden_servo_ros.ros.spinning import spin_ticked
 
-# The device the design assumes by default: the design model the one rule derives from the
-# truth plant the simulator runs (core.model.truth.design_parameters).
-DESIGN_MODEL = design_parameters(TruthParameters())
 # s: the largest heating lag of the robustness cases (bench_robustness.py), the design's default.
 HEATING_LAG_BUDGET = 0.1
 # How long the last heater command of duty 0 waits for its subscribers' acknowledgement, s.

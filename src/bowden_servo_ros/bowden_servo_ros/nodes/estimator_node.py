@@ -22,18 +22,14 @@ from bowden_servo_msgs.msg import ServoEstimate, ServoState
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
 from bowden_servo_ros.core.model.estimator import EstimatorConfig, StateEstimator
 from bowden_servo_ros.core.model.plant import PlantParameters, PotentiometerParameters
-from bowden_servo_ros.core.model.truth import design_parameters, TruthParameters
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import publisher, subscription
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
     joint_name_spec
-from bowden_servo_ros.ros.plant_parameters import plant_specs, potentiometer_specs
+from bowden_servo_ros.ros.plant_parameters import DESIGN_MODEL, plant_specs, potentiometer_specs
 from bowden_servo_ros.ros.spinning import spin_ticked
 
-# The controller's default design model (nodes/controller_node.py): the one rule's lumped model
-# of the truth plant the simulator runs.
-DESIGN_MODEL = design_parameters(TruthParameters())
 DEFAULTS = EstimatorConfig(plant=DESIGN_MODEL)
 # servo/state's supply above it is not a reading (as the controller's check).
 MAX_SUPPLY_VOLTAGE = 60.0

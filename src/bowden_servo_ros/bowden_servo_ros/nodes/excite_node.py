@@ -12,9 +12,9 @@ that message's stamp as ``source_stamp``, as the controller does: against
 It ends by itself: at the end of the program with the heater off (exit status 0), or at once on
 a fault, heater off (status 1, the reason logged): a fault flag that servo/state raises after
 the start (THERMAL_BUDGET_SPENT, a potentiometer fault, OVER_TEMPERATURE, LINK_LOST, a reset)
-or a heater it reports disabled, ``joint_states`` that stop for ``feedback_timeout`` or that the sensor cannot
-give, a supply below ``min_supply_voltage``. SIGINT stops it the same way. The bag is closed in
-every case; what was recorded stays.
+or a heater it reports disabled, ``joint_states`` that stop for ``feedback_timeout`` or that
+the sensor cannot give, a supply below ``min_supply_voltage``. SIGINT stops it the same way.
+The bag is closed in every case; what was recorded stays.
 """
 
 from dataclasses import dataclass
@@ -36,17 +36,15 @@ from bowden_servo_ros.core.errors import BagError, BowdenServoError, ExperimentE
     ParameterError
 from bowden_servo_ros.core.ident.excitation import Excitation, ExcitationConfig, Phase
 from bowden_servo_ros.core.model.plant import PlantParameters, PotentiometerParameters
-from bowden_servo_ros.core.model.truth import design_parameters, TruthParameters
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.bag_topics import topic_info
 from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS, publisher, subscription
 from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
     joint_name_spec
-from bowden_servo_ros.ros.plant_parameters import plant_specs, potentiometer_specs
+from bowden_servo_ros.ros.plant_parameters import DESIGN_MODEL, plant_specs, potentiometer_specs
 from bowden_servo_ros.ros.spinning import spin_ticked
 
-DESIGN_MODEL = design_parameters(TruthParameters())
 # servo/state faults that end the experiment once raised after its start. Not the duty cap
 # (a lower cap of the hardware's is no danger, only a smaller excitation) nor a watchdog trip
 # on its own: a command that came late left the heater off for a while, which the recorded

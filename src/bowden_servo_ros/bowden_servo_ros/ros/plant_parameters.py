@@ -13,8 +13,12 @@ import math
 
 from bowden_servo_ros.core.model.plant import (PLANT_BOUNDS, PlantParameters,
                                                PotentiometerParameters)
-from bowden_servo_ros.core.model.truth import TRUTH_BOUNDS, TruthParameters
+from bowden_servo_ros.core.model.truth import design_parameters, TRUTH_BOUNDS, TruthParameters
 from bowden_servo_ros.ros.parameters import ParameterSpec
+
+# The device ``model.*`` assumes by default (the controller's, the estimator's, excite's): the
+# design model the one rule derives from the truth plant the simulator runs.
+DESIGN_MODEL = design_parameters(TruthParameters())
 
 # Unit and meaning of each plant parameter; the defaults are PlantParameters'.
 PLANT_DOCS = {

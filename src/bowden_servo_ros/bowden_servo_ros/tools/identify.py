@@ -149,9 +149,10 @@ def main(argv=None):
         records = [read_record(b, args.namespace, args.joint) for b in args.bag]
         holdouts = [read_record(b, args.namespace, args.joint) for b in args.holdout]
         read = time.perf_counter() - started
+        count = len(ident.fitted_parameters(initial, args.fix))
         print(f'identify: {len(records)} bag(s), {sum(r.duration for r in records):.0f} s of '
-              f'data ({read:.1f} s to read); fitting {len(ident.fitted_parameters(initial, args.fix))} '
-              f'parameters at a {args.step * 1e3:g} ms step')
+              f'data ({read:.1f} s to read); fitting {count} parameters at a '
+              f'{args.step * 1e3:g} ms step')
         result = ident.fit(records, initial, dt=args.step, workers=args.workers or None,
                            fixed=args.fix)
     except BowdenServoError as error:
