@@ -109,3 +109,24 @@ def test_a_stamp_is_a_time_or_refused():
         conversions.stamp_to_ns(stamp(0, 2 ** 32 - 1), 'joint_states')
     with pytest.raises(CommandError, match='sec -1 is negative'):
         conversions.stamp_to_ns(stamp(-1, 0), 'joint_command')
+
+
+def test_an_estimate_becomes_a_servo_estimate_field_for_field():
+    from dataclasses import fields
+    from rclpy.serialization import deserialize_message, serialize_message
+    from bowden_servo_msgs.msg import ServoEstimate
+    from bowden_servo_ros.core.model.estimator import Estimate
+    estimate = Estimate(time=1.5, temperature=81.25, temperature_variance=0.5,
+                        tube_temperature=float('nan'), tube_temperature_variance=float('nan'),
+                        martensite_fraction=0.375, martensite_fraction_variance=1e-4,
+                        branch=-1, branch_slope=-0.0625, heating_power=2.5)
+    msg = deserialize_message(serialize_message(conversions.servo_estimate_to_ros(
+        'j', stamp(1, 500_000_000), estimate)), ServoEstimate)
+    assert msg.joint_name == 'j' and conversions.stamp_to_ns(msg.header.stamp, 'x') == 1.5e9
+    wire = {'temperature': 'wire_temperature',
+            'temperature_variance': 'wire_temperature_variance'}
+    for f in fields(Estimate):
+        if f.name == 'time':   # the stamp's
+            continue
+        mine, theirs = getattr(estimate, f.name), getattr(msg, wire.get(f.name, f.name))
+        assert mine == theirs or (math.isnan(mine) and math.isnan(theirs)), f.name

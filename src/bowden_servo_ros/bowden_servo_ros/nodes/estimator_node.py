@@ -155,16 +155,8 @@ class EstimatorNode(Node):
             self.get_logger().warn(f'{error}; measurement ignored', throttle_duration_sec=1.0)
             return
         self.last = e
-        out = ServoEstimate(
-            joint_name=cfg.joint_name, wire_temperature=e.temperature,
-            wire_temperature_variance=e.temperature_variance,
-            tube_temperature=e.tube_temperature,
-            tube_temperature_variance=e.tube_temperature_variance,
-            martensite_fraction=e.martensite_fraction,
-            martensite_fraction_variance=e.martensite_fraction_variance,
-            branch=int(e.branch), branch_slope=e.branch_slope, heating_power=e.heating_power)
-        out.header.stamp = msg.header.stamp
-        self.estimate_pub.publish(out)
+        self.estimate_pub.publish(conversions.servo_estimate_to_ros(cfg.joint_name,
+                                                                    msg.header.stamp, e))
         self.published += 1
 
     def _publish_diagnostics(self):

@@ -6,7 +6,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 
-from bowden_servo_msgs.msg import ControllerState, HeaterCommand, ServoState
+from bowden_servo_msgs.msg import ControllerState, HeaterCommand, ServoEstimate, ServoState
 
 from bowden_servo_ros.core.errors import CommandError
 
@@ -176,6 +176,23 @@ def servo_sample_to_ros(joint_name, stamp_ns, sample, command_latency=math.nan):
                      heater_enabled=bool(sample.heater_enabled),
                      fault_flags=int(sample.fault_flags), command_latency=float(command_latency))
     msg.header.stamp = time_from_ns(stamp_ns)
+    return msg
+
+
+def servo_estimate_to_ros(joint_name, stamp, estimate):
+    """Convert a `core.model.estimator.Estimate` to bowden_servo_msgs/ServoEstimate stamped
+    ``stamp`` (a builtin_interfaces/Time: the joint_states sample it estimates)."""
+    e = estimate
+    msg = ServoEstimate(
+        joint_name=joint_name, wire_temperature=float(e.temperature),
+        wire_temperature_variance=float(e.temperature_variance),
+        tube_temperature=float(e.tube_temperature),
+        tube_temperature_variance=float(e.tube_temperature_variance),
+        martensite_fraction=float(e.martensite_fraction),
+        martensite_fraction_variance=float(e.martensite_fraction_variance),
+        branch=int(e.branch), branch_slope=float(e.branch_slope),
+        heating_power=float(e.heating_power))
+    msg.header.stamp = stamp
     return msg
 
 
