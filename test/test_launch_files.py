@@ -20,7 +20,8 @@ NODE_MODULES = NODES
 # Parameters every rclpy node declares itself.
 STANDARD_PARAMETERS = {'use_sim_time'}
 CONTRACT_TOPICS = {'joint_command', 'joint_states', 'servo/heater_command', 'servo/state',
-                   'controller/state', 'simulator/truth', '/diagnostics', '/clock'}
+                   'servo/estimate', 'controller/state', 'simulator/truth', '/diagnostics',
+                   '/clock'}
 
 
 def resolve(text, arguments):
@@ -86,3 +87,6 @@ def test_every_argument_is_described_and_recording_is_opt_in(path):
     for node in root.iter('node'):
         if node.get('exec') == 'bag_recorder':
             assert node.get('if') == '$(var record)', f'{path.name}: the recorder is opt-in'
+        if node.get('exec') == 'estimator':
+            assert node.get('if') == '$(var estimate)', f'{path.name}: the estimator is opt-in'
+            assert root.find("arg[@name='estimate']").get('default') == 'false', path.name

@@ -1,6 +1,6 @@
 <launch>
   <!-- The real servo: hardware_interface (managed; autostart configures and activates it)
-       + controller (+ bag recorder with record:=true).
+       + controller (+ bag recorder with record:=true, estimator with estimate:=true).
        ros2 launch bowden_servo_ros real_servo.launch.xml port:=/dev/serial/by-id/usb-...
        With the emulator instead of hardware: run mcu_emulator with its link option set to /tmp/bowden_servo_tty
        and pass port:=/tmp/bowden_servo_tty. -->
@@ -13,6 +13,8 @@
   <arg name="hardware_params" default="$(find-pkg-share bowden_servo_ros)/config/hardware_interface.yaml" description="Parameter file of hardware_interface (keyed /**/hardware_interface, so it applies in any namespace)"/>
   <arg name="controller_params" default="$(find-pkg-share bowden_servo_ros)/config/controller.yaml" description="Parameter file of the controller (keyed /**/controller, so it applies in any namespace)"/>
   <arg name="recorder_params" default="$(find-pkg-share bowden_servo_ros)/config/bag_recorder.yaml" description="Parameter file of bag_recorder, used with record:=true"/>
+  <arg name="estimate" default="false" description="Run the estimator too (opt-in): the wire temperature and phase fraction on servo/estimate"/>
+  <arg name="estimator_params" default="$(find-pkg-share bowden_servo_ros)/config/estimator.yaml" description="Parameter file of the estimator, used with estimate:=true"/>
   <group>
     <push-ros-namespace namespace="$(var namespace)"/>
     <node pkg="bowden_servo_ros" exec="hardware_interface" name="hardware_interface" ros_args="--enclave $(var enclave)/hardware_interface" output="screen">
@@ -24,6 +26,11 @@
     </node>
     <node pkg="bowden_servo_ros" exec="controller" name="controller" ros_args="--enclave $(var enclave)/controller" output="screen">
       <param from="$(var controller_params)"/>
+      <param name="joint_name" value="$(var joint_name)"/>
+      <param name="use_sim_time" value="$(var use_sim_time)"/>
+    </node>
+    <node pkg="bowden_servo_ros" exec="estimator" name="estimator" ros_args="--enclave $(var enclave)/estimator" output="screen" if="$(var estimate)">
+      <param from="$(var estimator_params)"/>
       <param name="joint_name" value="$(var joint_name)"/>
       <param name="use_sim_time" value="$(var use_sim_time)"/>
     </node>
