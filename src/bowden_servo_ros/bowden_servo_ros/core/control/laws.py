@@ -96,10 +96,13 @@ import collections
 import math
 
 from bowden_servo_ros.core.errors import ParameterError
+from bowden_servo_ros.core.model.estimator import EstimatorConfig, StateEstimator
 from bowden_servo_ros.core.model.lpv import (
-    HoldCurve, KNEE_DEAD_ZONES, design_controller, observer_noise, potentiometer_count)
+    DEFAULT_FRACTIONS, HoldCurve, KNEE_DEAD_ZONES, design_controller, lpv_table, observer_noise,
+    potentiometer_count)
 from bowden_servo_ros.core.model.plant import (
-    COOLING, HEATING, PlantParameters, PotentiometerParameters)
+    COOLING, DerivedConstants, HEATING, PlantParameters, PotentiometerParameters,
+    wire_resistance)
 
 ALGORITHMS = ('smc', 'pid')
 FAST_RATE_NOISE_SD = 10.0   # the fast observer's rate is used above this many noise sd
@@ -108,6 +111,11 @@ LATENCY_WINDOW_S = 5.0      # s: the loop latency is the largest one seen over t
 HOLD_ENTER_COUNTS = 1.5   # enter: as close as the one-count flicker of a still angle allows
 HOLD_LEAVE_COUNTS = 6.0   # leave: 0.5 deg, the steady-error goal of issue 11 part 4
 HOLD_CREEP_COUNTS = 1.5   # creep: more than the one-count flicker a still angle shows
+# Gain scheduling (`GainSchedule`): the scheduled rate gain is at most this many times the
+# peak-snapshot one, so an estimate wrong by the whole table (the plant at its peak gain while
+# the estimate says an end of the transformation) puts the rate loop at Gamma times this,
+# inside the (0, 4] the sampled rate loop tolerates at the default Gamma of 1.
+SCHEDULE_MAX_RATIO = 4.0
 
 
 @dataclass(frozen=True)
@@ -139,7 +147,10 @@ class ControllerConfig:
     * ``min_supply_voltage_v``: below it the heater cannot work: duty 0, integrators held, V;
     * ``hold_band_rad``: the hold band's entry half-width, rad (< 0: 1.5 ADC counts; 0: no
       hold band); it is left at 6 counts or twice that (see the module doc, "Hold band");
-    * ``pid_kp_w_per_rad``, ``pid_ti_s``, ``pid_td_s``: PID gains (0: LPV/SIMC design).
+    * ``pid_kp_w_per_rad``, ``pid_ti_s``, ``pid_td_s``: PID gains (0: LPV/SIMC design);
+    * ``gain_scheduling``: SMC only: the rate gain ``Gamma / b`` follows the operating point a
+      `StateEstimator` on the loop's own measurements gives (`GainSchedule`), instead of the
+      LPV peak snapshot's ``Gamma / b_max`` (see the module doc, "Gain scheduling").
     """
 
     plant: PlantParameters = field(default_factory=PlantParameters)
@@ -163,6 +174,7 @@ class ControllerConfig:
     pid_kp_w_per_rad: float = 0.0
     pid_ti_s: float = 0.0
     pid_td_s: float = 0.0
+    gain_scheduling: bool = False
 
     def __post_init__(self):
         if not isinstance(self.plant, PlantParameters):
@@ -170,9 +182,9 @@ class ControllerConfig:
         if not isinstance(self.potentiometer, PotentiometerParameters):
             raise ParameterError('potentiometer', self.potentiometer,
                                  'must be a PotentiometerParameters')
-        if not isinstance(self.reference_feedforward, bool):
-            raise ParameterError('reference_feedforward', self.reference_feedforward,
-                                 'must be a bool')
+        for name in ('reference_feedforward', 'gain_scheduling'):
+            if not isinstance(getattr(self, name), bool):
+                raise ParameterError(name, getattr(self, name), 'must be a bool')
         for f in fields(self):
             value = getattr(self, f.name)
             if f.type in (float, 'float') and not (isinstance(value, (int, float))
@@ -316,6 +328,58 @@ class LatencyEstimate:
         n = len(ordered)
         self.typical = ordered[n // 2] if n % 2 else 0.5 * (ordered[n // 2 - 1] + ordered[n // 2])
         return self.value
+
+
+class GainSchedule:
+    """The SMC's rate gain (W per rad/s) at an operating point, from the LPV snapshot table.
+
+    The input gain ``b(xi, branch)`` (angle rate per heating watt, rad/s/W) is what varies most
+    across the table: ten times from the middle of the transformation (the peak ``b_max`` the
+    fixed design takes) to its ends. ``gain(xi, branch) = Gamma / b`` with ``b`` interpolated
+    linearly in xi between the snapshots of that branch of the major loop (held at the end
+    snapshots beyond them), and ``b`` not below ``b_max / max_ratio``: the scheduled gain lies
+    in ``[Gamma / b_max, max_ratio Gamma / b_max]``, never below the fixed design's.
+    """
+
+    __slots__ = ('rate_loop_gain', 'peak', 'floor', '_xi', '_b')
+
+    def __init__(self, params, rate_loop_gain=1.0, table=None, max_ratio=None):
+        max_ratio = SCHEDULE_MAX_RATIO if max_ratio is None else max_ratio
+        if not max_ratio >= 1.0:
+            raise ParameterError('max_ratio', max_ratio, 'must be >= 1')
+        table = table if table is not None else lpv_table(params)
+        c = DerivedConstants.of(params)
+        v2 = params.supply_voltage ** 2
+        self.rate_loop_gain = rate_loop_gain
+        self._xi, self._b = {}, {}
+        for branch, name in ((HEATING, 'heating'), (COOLING, 'cooling')):
+            rows = sorted((s for s in table if s.branch == name),
+                          key=lambda s: s.martensite_fraction)
+            if len(rows) < 2:
+                raise ParameterError('table', name, 'needs two snapshots per branch')
+            self._xi[branch] = [s.martensite_fraction for s in rows]
+            # rad/s per W: duty = P R / V^2 (independent of the supply)
+            self._b[branch] = [s.rate_gain * wire_resistance(c, s.martensite_fraction) / v2
+                               for s in rows]
+        self.peak = max(max(b) for b in self._b.values())
+        self.floor = self.peak / max_ratio
+
+    def input_gain(self, xi, branch):
+        """``b`` (rad/s per W) at phase fraction ``xi`` on ``branch`` (HEATING or COOLING),
+        interpolated, before the floor."""
+        xs, bs = self._xi[HEATING if branch == HEATING else COOLING], \
+            self._b[HEATING if branch == HEATING else COOLING]
+        if not xi > xs[0]:
+            return bs[0]
+        if xi >= xs[-1]:
+            return bs[-1]
+        i = bisect.bisect_right(xs, xi)
+        w = (xi - xs[i - 1]) / (xs[i] - xs[i - 1])
+        return bs[i - 1] + w * (bs[i] - bs[i - 1])
+
+    def gain(self, xi, branch):
+        """The rate gain ``Gamma / max(b, floor)`` in W per rad/s."""
+        return self.rate_loop_gain / max(self.input_gain(xi, branch), self.floor)
 
 
 class _Controller:
@@ -645,7 +709,44 @@ class SlidingModeController(_Controller):
         d = self.design
         self.knee = KNEE_DEAD_ZONES * self.reversal_dead_zone
         self.gain = d.gain   # K / Phi, W per rad/s
+        self.schedule = self.estimator = None
+        if config.gain_scheduling:
+            self.schedule = GainSchedule(config.plant, config.rate_loop_gain)
+            self.estimator = StateEstimator(EstimatorConfig(plant=config.plant,
+                                                            potentiometer=config.potentiometer))
+        self.estimate = None       # the estimator's last `Estimate` (scheduling only)
+        self._applied_duty = 0.0   # the duty this law sent last: what heated since
         self._latency_changed()
+
+    def reset(self, position_rad, time_s):
+        super().reset(position_rad, time_s)
+        self.gain = self.design.gain
+        if self.estimator is not None:
+            self.estimator.reset()
+            self.estimate = None
+        self._applied_duty = 0.0
+
+    def _step(self, time_s, position_rad, reference_rad, supply_voltage_v):
+        out = super()._step(time_s, position_rad, reference_rad, supply_voltage_v)
+        if self.estimator is not None:
+            self._schedule(time_s, position_rad, supply_voltage_v)
+        self._applied_duty = out.duty if math.isfinite(out.duty) else 0.0
+        return out
+
+    def _schedule(self, time_s, position, supply_voltage_v):
+        """Gain scheduling: the estimator on this loop's own measurement and the duty it sent
+        over the interval that ends here, then the rate gain at the estimated xi and branch
+        (`GainSchedule`) for the next step (the estimate moves at the thermal pace, seconds:
+        one sample late costs nothing). A reset of the law (in `_step`) reset the estimate."""
+        t, angle, volt = float(time_s), float(position), float(supply_voltage_v)
+        last = self.estimate.time if self.estimate is not None else None
+        if not (math.isfinite(t) and math.isfinite(angle)) or (last is not None and t == last):
+            return   # a repeated sample (`_step` repeats its output): nothing new to fold in
+        self.estimate = self.estimator.update(t, angle, self._applied_duty,
+                                              volt if math.isfinite(volt) else 0.0)
+        gain = self.schedule.gain(self.estimate.martensite_fraction, self.estimate.branch)
+        # A non-finite estimate must not reach the law: the fixed design's gain then.
+        self.gain = gain if math.isfinite(gain) else self.design.gain
 
     def _latency_changed(self):
         """The surface's slopes for the stop delay plus the latency (unless configured)."""
