@@ -254,7 +254,7 @@ def test_the_running_nodes_use_exactly_what_the_policy_grants(ros, process, tmp_
     for name in ('bag_recorder', 'hardware_interface', 'controller', 'simulator'):
         assert procs[name].stop(signal.SIGINT) == 0, procs[name].output()[-3000:]
 
-    # The player, on the bag of that run (all seven stack topics): once publishing /clock,
+    # The player, on the bag of that run (all eight stack topics): once publishing /clock,
     # once following it; the two together use every grant of its enclave.
     key = (NS, 'bag_player')
     path, allowed = replay[key]
@@ -263,7 +263,7 @@ def test_the_running_nodes_use_exactly_what_the_policy_grants(ros, process, tmp_
     for option, expected in runs.items():
         proc = start('bag_player', '-p', f'bag:={tmp_path / "bag"}', '-p', option,
                      '-p', 'start_paused:=true')
-        assert proc.wait_for_line(lambda line: '7 topic(s)' in line, 30), proc.output()
+        assert proc.wait_for_line(lambda line: '8 topic(s)' in line, 30), proc.output()
         seen = wait_graph(ros, probe, {key: expected})
         assert seen[key] is not None and not differences(seen[key], expected), (
             option, seen[key] and differences(seen[key], expected))
