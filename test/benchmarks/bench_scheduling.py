@@ -13,8 +13,11 @@ Figures: RMS tracking error (deg) of the 0.05 and 0.1 Hz +/-20 deg sines of `sta
 limit cycle, overshoot, steady error, goals met (limit cycle < 0.5 deg, overshoot < 1.5 deg,
 |steady error| < 0.5 deg), for both.
 
-Usage: ``bench_scheduling.py [--full] [--seed S] [--cases SUBSTRING] [--ratio R]``; quick mode
-(20 s holds) is the default, ``--full`` holds 60 s.
+The sines are scored on the mean RMS over ``--seeds`` potentiometer-noise seeds (default 3):
+one seed's RMS moves by +/-20 % from seed to seed at 0.1 Hz, as much as the goal.
+
+Usage: ``bench_scheduling.py [--full] [--seed S] [--seeds N] [--cases SUBSTRING] [--ratio R]
+[--no-cases]``; quick mode (20 s holds) is the default, ``--full`` holds 60 s.
 """
 
 import argparse
@@ -70,10 +73,24 @@ def case_row(case, move, design, truth, scheduled, seed, limits):
     return r
 
 
+def update_cost_us(design, scheduled, n=2000, repeats=5):
+    """Best-of-``repeats`` mean time (us) of one SMC update on a slow ramp (open loop)."""
+    best = math.inf
+    for _ in range(repeats):
+        ctl = make_controller('smc', config(design, scheduled))
+        ctl.reset(0.0, 0.0)
+        t0 = time.perf_counter()
+        for k in range(1, n + 1):
+            ctl.update(k * 0.005, 1e-4 * k, 0.1, design.supply_voltage)
+        best = min(best, (time.perf_counter() - t0) / n)
+    return 1e6 * best
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--full', action='store_true', help='60 s holds (default 20 s)')
     parser.add_argument('--seed', type=int, default=1)
+    parser.add_argument('--seeds', type=int, default=3, help='seeds the sine RMS is averaged on')
     parser.add_argument('--cases', default='', help='only cases whose name contains this')
     parser.add_argument('--ratio', type=float, default=laws.SCHEDULE_MAX_RATIO,
                         help='cap of the scheduled gain over the fixed one')
@@ -86,19 +103,26 @@ def main(argv=None):
     print(f'SMC, node design (heating lag budget {NODE_HEATING_LAG_S} s, hold band), designed '
           f'on the design model, run on the truth plant; schedule cap {args.ratio:g}x; load '
           f'average {os.getloadavg()[0]:.2f}')
-    print('\n== sines (RMS deg after the lead-in) ==')
+    seeds = range(args.seed, args.seed + max(1, args.seeds))
+    print(f'\n== sines (RMS deg after the lead-in; per seed {list(seeds)}, then the mean) ==')
     print(f'{"move":26} {"fixed":>7} {"sched":>7} {"change":>8}  goal (>= 20 % lower)')
     sines_ok = True
     for move in standard_moves():
         if not move.is_sine:
             continue
-        fixed = sine_rms(move, design, truth, False, args.seed)
-        sched = sine_rms(move, design, truth, True, args.seed)
+        fixed = [sine_rms(move, design, truth, False, s) for s in seeds]
+        sched = [sine_rms(move, design, truth, True, s) for s in seeds]
+        for s, f, g in zip(seeds, fixed, sched):
+            print(f'{move.name + " seed " + str(s):26} {f:7.3f} {g:7.3f} {100 * (g / f - 1):+7.1f} %')
+        fixed, sched = sum(fixed) / len(fixed), sum(sched) / len(sched)
         change = sched / fixed - 1.0
         ok = change <= -SINE_GOAL
         sines_ok = sines_ok and ok
-        print(f'{move.name:26} {fixed:7.3f} {sched:7.3f} {100 * change:+7.1f} %  '
+        print(f'{move.name + " mean":26} {fixed:7.3f} {sched:7.3f} {100 * change:+7.1f} %  '
               f'{"met" if ok else "NOT met"}', flush=True)
+    fixed_us, sched_us = update_cost_us(design, False), update_cost_us(design, True)
+    print(f'\nupdate cost (best of 5, load average {os.getloadavg()[0]:.2f}): fixed '
+          f'{fixed_us:.0f} us, scheduled {sched_us:.0f} us')
     if args.no_cases:
         return 0
     move = hold_move(60.0 if args.full else 20.0)
