@@ -9,9 +9,12 @@ on the design model (the controller's ``model.*``) and run on the truth plant. T
 
 Figures: RMS tracking error (deg) of the 0.05 and 0.1 Hz +/-20 deg sines of `standard_moves`
 (after their lead-in), goal: scheduled at least 20 % lower; then each robustness case of
-`closed_loop.robustness_cases` on the holds of `bench_robustness` (15, 0, 10 deg): stable,
-limit cycle, overshoot, steady error, goals met (limit cycle < 0.5 deg, overshoot < 1.5 deg,
-|steady error| < 0.5 deg), for both.
+`closed_loop.robustness_cases` on the holds of `bench_robustness` (15, 0, 10 deg): stable
+(every hold settles into its band, 2 % of the step or 0.25 deg, before its limit-cycle window),
+limit cycle, overshoot, steady error, goals met as bench_robustness scores them (limit cycle
+< 0.5 deg, overshoot < 1.5 deg, |steady error| < 0.5 deg), for both. A case is lost when the
+schedule misses goals the fixed gain meets, fails to settle where it settles, or shows a limit
+cycle of 0.5 deg or more that the fixed gain does not.
 
 The sines are scored on the mean RMS over ``--seeds`` potentiometer-noise seeds (default 3):
 one seed's RMS moves by +/-20 % from seed to seed at 0.1 Hz, as much as the goal.
@@ -69,7 +72,9 @@ def case_row(case, move, design, truth, scheduled, seed, limits):
     r = {'stable': bool(f['stable']), 'limit_cycle': DEG(f['limit_cycle']),
          'overshoot': DEG(f['overshoot']), 'steady_error': DEG(f['steady_error']),
          'settle_ratio': f['settle_ratio']}
-    r['met'] = r['stable'] and all(r[k] < v for k, v in GOALS.items())
+    # The goals as bench_robustness scores them (the three figures); 'stable' (every hold
+    # settles into its band, 2 % or 0.25 deg, before the limit-cycle window) apart.
+    r['met'] = all(r[k] < v for k, v in GOALS.items())
     return r
 
 
@@ -131,6 +136,7 @@ def main(argv=None):
     print(f'{"case":50} {"fixed: cycle":>12} {"ov":>5} {"ss":>5} {"st":>3} {"goals":>7} | '
           f'{"sched: cycle":>12} {"ov":>5} {"ss":>5} {"st":>3} {"goals":>7}')
     tally = {False: 0, True: 0}
+    settled = {False: 0, True: 0}
     lost = []
     cases = [c for c in robustness_cases() if args.cases.lower() in c.name.lower()]
     for case in cases:
@@ -142,15 +148,19 @@ def main(argv=None):
             r = case_row(case, move, design, truth, scheduled, args.seed, limits)
             rows[scheduled] = r
             tally[scheduled] += r['met']
+            settled[scheduled] += r['stable']
             line += (f' {r["limit_cycle"]:12.2f} {r["overshoot"]:5.2f} {r["steady_error"]:5.2f} '
                      f'{"y" if r["stable"] else "NO":>3} {"met" if r["met"] else "NOT":>7}'
                      + (' |' if not scheduled else ''))
-        if (rows[False]['met'] and not rows[True]['met']) or \
-                (rows[False]['stable'] and not rows[True]['stable']):
+        fixed, sched = rows[False], rows[True]
+        if (fixed['met'] and not sched['met']) or (fixed['stable'] and not sched['stable']) \
+                or (sched['limit_cycle'] >= GOALS['limit_cycle'] > fixed['limit_cycle']):
             lost.append(case.name)
         print(line, flush=True)
     print(f'\ngoals met: fixed {tally[False]}/{len(cases)}, scheduled {tally[True]}/{len(cases)}'
-          f'; cases the schedule loses: {", ".join(lost) or "none"}')
+          f'; stable: fixed {settled[False]}/{len(cases)}, scheduled {settled[True]}/'
+          f'{len(cases)}; cases the schedule loses (goals, stability or a limit cycle the fixed '
+          f'gain has not): {", ".join(lost) or "none"}')
     verdict = sines_ok and not lost
     print(f'decision: gain scheduling {"pays" if verdict else "does not pay"} '
           f'({"sine goal met" if sines_ok else "sine goal NOT met"}, '

@@ -81,6 +81,21 @@ Transport lengthens the rate loop's delay as well as the stop delay: the fast ro
 is scheduled on the typical (median) latency (a quarter of the rate of one sample plus
 the transport).
 
+Gain scheduling (``gain_scheduling``, off by default; `GainSchedule`): the SMC runs a
+`StateEstimator` on its own measurements (the angle, the duty it sent over the interval, the
+supply) and takes the rate gain ``Gamma / b(xi, branch)`` from the LPV table at the estimated
+xi and branch (linear in xi between the snapshots of that branch) instead of the peak
+snapshot's ``Gamma / b_max``, for the next step. ``b`` is what varies most across the table
+(ten times, from the middle of the transformation to its ends); the scheduled gain is never
+below the fixed one and at most `SCHEDULE_MAX_RATIO` times it. Everything else (the slopes and
+the lag budget, the approach-rate cap, the hold band, the clamps) is the fixed design's.
+Measured (``bench_scheduling.py``, node design, truth plant): the moves of the issue live in xi
+0.26-0.70, where ``b`` is within 25 % of its peak, so the schedule is in effect a gain 1.1-1.25
+times the fixed one; it does not meet the 20 % goal on the sines (0.05 Hz -3 %, 0.1 Hz -20 %
+mean of five seeds, one seed +23 %; a fixed ``Gamma`` of 1.15 does as well: -6 % and -18 %)
+and it spends the delay margin the peak-gain design keeps (a 1.05 deg limit cycle on
+'lag 30 ms + 2 periods + noise x3', cases that no longer settle into 0.25 deg). Hence off.
+
 PID (`PidController`): ISA form on the same observer, derivative on the measurement, static
 bias (the model's hold power at the start, bumpless), with ``reference_feedforward`` the SMC's
 reference feed-forward (``k r'`` and the turn anticipation, so the baseline is fair),
