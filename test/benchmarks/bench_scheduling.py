@@ -118,7 +118,8 @@ def main(argv=None):
         fixed = [sine_rms(move, design, truth, False, s) for s in seeds]
         sched = [sine_rms(move, design, truth, True, s) for s in seeds]
         for s, f, g in zip(seeds, fixed, sched):
-            print(f'{move.name + " seed " + str(s):26} {f:7.3f} {g:7.3f} {100 * (g / f - 1):+7.1f} %')
+            label = f'{move.name} seed {s}'
+            print(f'{label:26} {f:7.3f} {g:7.3f} {100 * (g / f - 1):+7.1f} %')
         fixed, sched = sum(fixed) / len(fixed), sum(sched) / len(sched)
         change = sched / fixed - 1.0
         ok = change <= -SINE_GOAL

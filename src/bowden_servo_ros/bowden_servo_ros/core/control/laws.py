@@ -91,10 +91,11 @@ below the fixed one and at most `SCHEDULE_MAX_RATIO` times it. Everything else (
 the lag budget, the approach-rate cap, the hold band, the clamps) is the fixed design's.
 Measured (``bench_scheduling.py``, node design, truth plant): the moves of the issue live in xi
 0.26-0.70, where ``b`` is within 25 % of its peak, so the schedule is in effect a gain 1.1-1.25
-times the fixed one; it does not meet the 20 % goal on the sines (0.05 Hz -3 %, 0.1 Hz -20 %
-mean of five seeds, one seed +23 %; a fixed ``Gamma`` of 1.15 does as well: -6 % and -18 %)
-and it spends the delay margin the peak-gain design keeps (a 1.05 deg limit cycle on
-'lag 30 ms + 2 periods + noise x3', cases that no longer settle into 0.25 deg). Hence off.
+times the fixed one; it does not meet the 20 % goal on the sines (mean RMS of seeds 1-5:
+0.05 Hz -3 %, 0.1 Hz -20 %, one seed +23 %; a fixed ``Gamma`` of 1.15 does as well: -6 % and
+-18 %) and it spends the delay margin the peak-gain design keeps: with 60 s holds goals 17/18
+against 18/18, settled 12/18 against 16/18, a 0.55 deg limit cycle on 'pot noise x3' (1.05 deg
+on 'lag 30 ms + 2 periods + noise x3' with 20 s holds). Hence off.
 
 PID (`PidController`): ISA form on the same observer, derivative on the measurement, static
 bias (the model's hold power at the start, bumpless), with ``reference_feedforward`` the SMC's
