@@ -168,10 +168,12 @@ class ExciteNode(Node):
             self.writer.poll()
 
     def _receiver(self, name, msg_type):
+        """The callback of a raw subscription: record the bytes, then act on the message."""
+        handler = {'joint_states': self._on_joint_states,
+                   'servo/state': self._on_servo_state}.get(name)
+
         def receive(data):
             self._record(name, data)
-            handler = {'joint_states': self._on_joint_states,
-                       'servo/state': self._on_servo_state}.get(name)
             if handler is not None:
                 handler(deserialize_message(data, msg_type))
         return receive

@@ -3,8 +3,9 @@
     identify --bag DIR [--bag DIR ...] --output FILE.yaml [--holdout DIR] [--namespace NS]
              [--initial FILE.yaml] [--fix NAME ...] [--step S] [--workers N] [--plot FILE.png]
 
-Reads ``joint_states`` (the measured angle), ``servo/state`` (the applied duty and the measured
-supply) and ``servo/heater_command`` of one servo from each bag, fits `core.ident.fit`'s
+Reads ``joint_states`` (the measured angle) and ``servo/state`` (the applied duty, after the
+servo's own guards, and the measured supply) of one servo from each bag, which must also hold
+its ``servo/heater_command`` (a run that heated), fits `core.ident.fit`'s
 parameters by bounded least squares, and prints each estimate with its 95 % interval, the pairs
 the data cannot separate, the fit's RMS and largest angle error on the training bags and on
 ``--holdout``, and the time it took. Writes FILE.yaml for the simulator (``plant.*``) and the
