@@ -5,13 +5,23 @@ from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.parameter import Parameter
 
 
+# A service is "ready" once the server's request reader has matched the client; its response
+# writer may match the client's reader a moment later, and a response sent before that is lost
+# (seen once in CI: a bag_player's get_parameters never answered in 10 s). A request is
+# therefore sent again every RETRY_PERIOD until one is answered; reads and sets are idempotent.
+RETRY_PERIOD = 2.0
+
+
 def _call(ros, node, srv_type, service, request, timeout=20):
     client = node.create_client(srv_type, service)
     try:
         assert ros.spin_until(client.service_is_ready, timeout), f'{service} not served'
-        future = client.call_async(request)
-        assert ros.spin_until(future.done, 10), f'{service} did not answer'
-        return future.result()
+        for _ in range(int(timeout / RETRY_PERIOD)):
+            future = client.call_async(request)
+            if ros.spin_until(future.done, RETRY_PERIOD):
+                return future.result()
+            client.remove_pending_request(future)
+        raise AssertionError(f'{service} did not answer in {timeout} s')
     finally:
         node.destroy_client(client)
 
