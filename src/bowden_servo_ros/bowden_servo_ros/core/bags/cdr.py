@@ -11,10 +11,8 @@ import struct
 
 from bowden_servo_ros.core.errors import BagError
 
-_LITTLE = {'i': struct.Struct('<i'), 'I': struct.Struct('<I'), 'd': struct.Struct('<d'),
-           'B': struct.Struct('<B')}
-_BIG = {'i': struct.Struct('>i'), 'I': struct.Struct('>I'), 'd': struct.Struct('>d'),
-        'B': struct.Struct('>B')}
+_LITTLE = {'i': struct.Struct('<i'), 'I': struct.Struct('<I'), 'd': struct.Struct('<d')}
+_BIG = {'i': struct.Struct('>i'), 'I': struct.Struct('>I'), 'd': struct.Struct('>d')}
 
 
 class CdrReader:
@@ -49,9 +47,6 @@ class CdrReader:
 
     def float64(self):
         return self._read('d', 8)
-
-    def boolean(self):
-        return self._read('B', 1) != 0
 
     def string(self):
         n = self.uint32()

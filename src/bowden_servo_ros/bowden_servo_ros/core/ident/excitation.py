@@ -199,7 +199,6 @@ class ExcitationStep:
     duty: float
     phase: Phase
     segment: Segment
-    power: float          # W asked (before the duty cap and the supply)
 
 
 class Excitation:
@@ -224,40 +223,40 @@ class Excitation:
         """Duty for the measurement ``angle`` (rad) at ``t`` (s) with the supply (V)."""
         cfg = self.config
         if self.finished:
-            return ExcitationStep(0.0, self.phase, Segment.COOL, 0.0)
+            return ExcitationStep(0.0, self.phase, Segment.COOL)
         if not (math.isfinite(t) and math.isfinite(angle)):
             self.stop(f'measurement not finite (t={t!r}, angle={angle!r})')
-            return ExcitationStep(0.0, self.phase, Segment.COOL, 0.0)
+            return ExcitationStep(0.0, self.phase, Segment.COOL)
         if not (math.isfinite(supply_voltage) and supply_voltage >= cfg.min_supply_voltage):
             self.stop(f'supply {supply_voltage!r} V is below min_supply_voltage '
                       f'({cfg.min_supply_voltage:g} V): the heater cannot work')
-            return ExcitationStep(0.0, self.phase, Segment.COOL, 0.0)
+            return ExcitationStep(0.0, self.phase, Segment.COOL)
         if self.start is None:
             self.start = t
             self.phase = Phase.RUNNING
         elapsed = t - self.start
         if elapsed < 0.0:
             self.stop(f'time ran back by {-elapsed:.3f} s')
-            return ExcitationStep(0.0, self.phase, Segment.COOL, 0.0)
+            return ExcitationStep(0.0, self.phase, Segment.COOL)
         piece = self.program.piece(elapsed)
         if elapsed >= self.program.duration:
             self.phase = Phase.DONE
-            return ExcitationStep(0.0, self.phase, piece.segment, 0.0)
+            return ExcitationStep(0.0, self.phase, piece.segment)
         top = cfg.position_max - cfg.position_margin
         if self.phase == Phase.RUNNING and angle > top:
             self.phase = Phase.BACKING_OFF
             self.backed_off += 1
         elif self.phase == Phase.BACKING_OFF and angle < top - cfg.position_margin:
             self.phase = Phase.RUNNING
-        power = self.program.power(elapsed)
         if self.phase == Phase.BACKING_OFF:
-            return ExcitationStep(0.0, self.phase, piece.segment, power)
+            return ExcitationStep(0.0, self.phase, piece.segment)
+        power = self.program.power(elapsed)
         # The model's resistance at this angle gives the programmed power; the thermal cap is
         # taken at the lowest resistance, so that no phase fraction gives more than P_max.
         v2 = supply_voltage * supply_voltage
         duty = min(power * self.program.curve.resistance_at(angle),
                    self.program.max_power * self.program.resistance_min) / v2
-        return ExcitationStep(min(cfg.duty_max, duty), self.phase, piece.segment, power)
+        return ExcitationStep(min(cfg.duty_max, duty), self.phase, piece.segment)
 
     def stop(self, reason):
         """A fault: the program ends with the heater off."""
