@@ -17,6 +17,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 
 from conftest import executable, TOP
+from helpers.ros_params import RETRY_PERIOD
 
 NS = '/svc_test'
 
@@ -110,6 +111,14 @@ def test_enable_requests_over_and_over_leave_the_controller_running(ros, process
     node = ros.node('enable_hammer')
     enable = node.create_client(SetBool, f'{NS}/controller/enable')
     assert ros.spin_until(enable.service_is_ready, 30), ctl.output()
+    # Until a first answer comes, a response may be lost to discovery (helpers/ros_params.py):
+    # the first request is sent again until answered; from then on the path stands.
+    for _ in range(10):
+        future = enable.call_async(SetBool.Request(data=True))
+        if ros.spin_until(future.done, RETRY_PERIOD):
+            break
+        enable.remove_pending_request(future)
+    assert future.done() and future.result().success, ctl.output()
     # One after the other: the service's queue keeps the last 10 requests, as DDS does.
     for k in range(60):
         future = enable.call_async(SetBool.Request(data=k % 3 != 0))
