@@ -12,6 +12,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ControllerState.msg"
   "msg/PlantTruth.msg"
   "msg/ServoEstimate.msg"
+  "msg/HeaterCommandArray.msg"
+  "msg/ServoStateArray.msg"
+  "msg/PlantTruthArray.msg"
+  "msg/ControllerStateArray.msg"
   DEPENDENCIES builtin_interfaces std_msgs
 )
 

@@ -2,7 +2,7 @@
 <?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
 <package format="3">
   <name>bowden_servo_msgs</name>
-  <version>0.3.0</version>
+  <version>0.4.0</version>
   <description>Messages of the Bowden-tube SMA servo stack: heater command, servo state, controller state and simulator ground truth.</description>
   <maintainer email="dev@bowden-servo.invalid">bowden_servo developers</maintainer>
   <license>Apache-2.0</license>
