@@ -31,13 +31,12 @@ from std_srvs.srv import Trigger
 
 from bowden_servo_ros.core.bags import bag
 from bowden_servo_ros.core.errors import BagError, ParameterError
-from bowden_servo_ros.nodes.bag_recorder_node import message_class, string_list, \
-    StringArraySpec
+from bowden_servo_ros.nodes.bag_recorder_node import message_class, string_list
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.endpoints import subscription
 from bowden_servo_ros.ros.node_main import run_node, running, stop_requested, \
     use_realtime_scheduling
-from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
+from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, StringArraySpec
 from bowden_servo_ros.ros.spinning import FastLane, guard_services
 
 # How often the executor serves services and parameters, s; and the gap before a message

@@ -38,7 +38,7 @@ from bowden_servo_ros.core.errors import BagError, ParameterError
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.bag_topics import message_class, qos_from_rclpy, type_hash_from_share
 from bowden_servo_ros.ros.node_main import run_node, running, use_realtime_scheduling
-from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable
+from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, StringArraySpec
 from bowden_servo_ros.ros.spinning import guard_services
 
 # How often the executor serves services and parameters between messages, s.
@@ -51,19 +51,6 @@ BATCH_PERIOD = 0.005
 # raised to the last one written, so that the file stays in log-time order, ns. Larger jumps
 # back (a simulation restarted, a bag replayed in a loop) are kept.
 REORDER_TOLERANCE = 10_000_000
-
-
-class StringArraySpec(ParameterSpec):
-    """A string-array parameter whose default may be empty.
-
-    rclpy types an empty default as a byte array and would then refuse strings, so the
-    descriptor allows dynamic typing; the config builder checks the type instead.
-    """
-
-    def descriptor(self):
-        d = super().descriptor()
-        d.dynamic_typing = True
-        return d
 
 
 def string_list(name, value):

@@ -83,6 +83,19 @@ class ParameterSpec:
         return value
 
 
+class StringArraySpec(ParameterSpec):
+    """A string-array parameter whose default may be empty.
+
+    rclpy types an empty default as a byte array and would then refuse strings, so the
+    descriptor allows dynamic typing; the config builder checks the type instead.
+    """
+
+    def descriptor(self):
+        d = super().descriptor()
+        d.dynamic_typing = True
+        return d
+
+
 def _kind(value):
     """The parameter type a value has: bool, int, float, str or list (None if none)."""
     for kind in (bool, int, float, str):
@@ -205,6 +218,7 @@ class RefusedParameter(ParameterError):
 
     def __init__(self, settings, reason):
         ParameterError.__init__(self, settings[0][0], settings[0][1], reason)
+        self.settings = list(settings)
         shown = ', '.join(f'{name}={shown_value(value)}' for name, value in settings)
         self.args = (f'parameter {shown} refused: {reason}',)
 
