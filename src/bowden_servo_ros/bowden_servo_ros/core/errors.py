@@ -24,6 +24,16 @@ class CommandError(BowdenServoError, ValueError):
         super().__init__(f'{what} refused: {reason}')
 
 
+class TrajectoryError(CommandError):
+    """A trajectory is refused as a whole; ``point`` (index) and ``joint`` (name) say where,
+    None when the fault is not at one point or one joint."""
+
+    def __init__(self, reason, point=None, joint=None):
+        self.point = point
+        self.joint = joint
+        super().__init__('trajectory', reason)
+
+
 class ProtocolError(BowdenServoError):
     """A frame on the serial link is malformed, corrupted or of the wrong version."""
 
