@@ -234,10 +234,14 @@ def test_a_trajectory_beginning_earlier_discards_later_pending_ones():
     assert state(f, 7.0, 'a') == pytest.approx((-0.5, 0.8))   # from the held last point
 
 
-def test_a_stamp_in_the_past_begins_now_mid_trajectory():
-    f = follow(Trajectory(['a'], [P(0.0, (0.0,)), P(2.0, (0.4,))], 9.0, LIMITS), now=10.0)
+def test_a_stamp_in_the_past_drops_the_points_before_now():
+    traj = Trajectory(['a'], [P(0.0, (0.0,)), P(2.0, (0.4,)), P(3.0, (0.2,))], 9.0, LIMITS)
+    f = follow(traj, now=10.0, references={'a': -0.1})
     assert f.sample(9.5) == {}
-    assert state(f, 10.0, 'a') == pytest.approx((0.2, 0.2))
+    assert state(f, 10.0, 'a') == pytest.approx((-0.1, 0.5))   # from the reference now
+    assert state(f, 11.0, 'a') == pytest.approx((0.4, -0.2))
+    f = follow(traj, now=11.0, references={'a': -0.1})          # a point now: no first segment
+    assert state(f, 11.0, 'a') == pytest.approx((0.4, -0.2))
 
 
 def test_end_hands_one_joint_to_its_set_point():

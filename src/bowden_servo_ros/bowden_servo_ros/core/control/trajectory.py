@@ -34,8 +34,10 @@ state has position, velocity and acceleration). After the last point: its positi
 Sampling exactly at a point gives that point (segments are closed on the left).
 
 The follower and the replacement rule (`TrajectoryFollower`). A trajectory begins at its start
-time, or now (``now_s`` of `submit`) when that is earlier or None; a trajectory that ends before
-``now_s`` is refused (as the JTC does). Per joint, the follower keeps a plan: the trajectory that
+time, or now (``now_s`` of `submit`) when that is earlier or None. Points before its beginning
+are dropped (a stamp in the past: the first point still ahead is reached from the state now) and
+a trajectory whose points are all in the past is refused, as the JTC's trajectory replacement
+does it. Per joint, the follower keeps a plan: the trajectory that
 began last owns the joint. A new trajectory takes over the joints it names from its beginning,
 discarding for them every trajectory that would begin at or after it; the old one runs until
 then, and the new one starts from the old one's state (position, velocity, acceleration) at that
@@ -262,23 +264,24 @@ class _Run:
     """One submitted trajectory on the follower's clock: the trajectory, its beginning (s), the
     segment from the start state (or None) and the joints still following it."""
 
-    __slots__ = ('trajectory', 'begin_s', 'knots_s', 'first', 'column', 'owned', 'final',
-                 '_cache_t', '_cache')
+    __slots__ = ('trajectory', 'begin_s', 'k0', 'knots_s', 'first', 'column', 'owned',
+                 'final', '_cache_t', '_cache')
 
     def __init__(self, trajectory, begin_s, start_pos, start_vel, start_acc):
-        self.trajectory = trajectory
+        tr = self.trajectory = trajectory
         self.begin_s = begin_s
-        t0 = begin_s if trajectory.start_time_s is None else trajectory.start_time_s
-        self.knots_s = [t0 + t for t in trajectory.times_s.tolist()]
+        t0 = begin_s if tr.start_time_s is None else tr.start_time_s
+        knots = [t0 + t for t in tr.times_s.tolist()]
+        k0 = self.k0 = bisect.bisect_left(knots, begin_s)   # points before the beginning: out
+        self.knots_s = knots[k0:]
         self.first = None
         duration = self.knots_s[0] - begin_s
         if duration > 0.0:
-            tr = trajectory
             self.first = segment_coefficients(
-                duration, tr.degree(-1, 0), start_pos, start_vel, start_acc,
-                tr.positions[0], tr.velocities[0], tr.accelerations[0])
+                duration, tr.degree(-1, k0), start_pos, start_vel, start_acc,
+                tr.positions[k0], tr.velocities[k0], tr.accelerations[k0])
             _check_spline(self.first, duration, tr.joint_names, tr.low, tr.high,
-                          'from the start state to point 0', 0)
+                          f'from the start state to point {k0}', k0)
         self.column = {name: j for j, name in enumerate(trajectory.joint_names)}
         self.owned = set(trajectory.joint_names)
         zeros = np.zeros(len(trajectory.joint_names))
@@ -294,12 +297,12 @@ class _Run:
         if t >= knots[-1]:
             out = self.final
         elif t < knots[0]:
-            tr = self.trajectory
+            tr, k0 = self.trajectory, self.k0
             out = evaluate(self.first, max(t - self.begin_s, 0.0)) if self.first is not None \
-                else (tr.positions[0], tr.velocities[0], tr.accelerations[0])
+                else (tr.positions[k0], tr.velocities[k0], tr.accelerations[k0])
         else:
             k = bisect.bisect_right(knots, t) - 1
-            out = evaluate(self.trajectory.coefficients[k], t - knots[k])
+            out = evaluate(self.trajectory.coefficients[k + self.k0], t - knots[k])
         self._cache_t, self._cache = t, out
         return out
 
