@@ -22,6 +22,14 @@ Version 3 makes the MCU's protection a last line the host cannot loosen: compile
 asking for more is refused against (`AckResult.ABOVE_CEILING`), a thermal budget that counts
 heating energy (duty x V^2 / R from the measured supply) against what the device sheds, and
 SET_DUTY frames that must be newer than the last one taken.
+
+Version 4 drives up to `MAX_CHANNELS` heater channels from one microcontroller (issue 13 calls
+it "version 3"; that number was taken). A one-channel board speaks version 3's frames byte for
+byte (HELLO_ACK gains only its ``channels`` field). A board with N = 2..6 channels uses
+SET_DUTY_N (every channel's duty in one frame, sent `SET_DUTY_COPIES` times under one seq),
+FEEDBACK_N (every channel's record in one frame, sent once with `PARITY_BYTES` of
+Reed-Solomon parity, `core.link.fec`, that corrects up to 3 corrupted bytes), SET_CONFIG_N
+and CLEAR_FAULT_N (one channel or all).
 """
 
 from dataclasses import astuple, dataclass, fields
@@ -31,9 +39,10 @@ import struct
 from typing import ClassVar
 
 from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError, ProtocolError
+from bowden_servo_ros.core.link.fec import PARITY_BYTES, rs_correct, rs_parity, UncorrectableError
 from bowden_servo_ros.core.link.framing import cobs_decode, cobs_encode, crc16, FramingError
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 BAUD_RATE = 250000                # bit/s, 8N1; exact on a 16 MHz AVR (UBRR 7 with U2X)
 FEEDBACK_COPIES = 3               # each FEEDBACK frame is sent this many times (version 2)
 BITS_PER_BYTE = 10                # 8N1: start + 8 data + stop
@@ -47,8 +56,15 @@ FEEDBACK_RATE_MAX_HZ = 200        # three FEEDBACK copies at 200 Hz: 59 % of 250
 MAX_LINK_UTILISATION = 0.6        # of the baud rate, per direction, at the largest rates allowed
 HEADER_SIZE = 3                   # opcode u8 + seq u16
 CRC_SIZE = 2
-MAX_RAW_FRAME = 32                # bytes before COBS; every frame is smaller
-MAX_ENCODED_FRAME = MAX_RAW_FRAME + 1  # COBS adds one byte per 254
+MAX_CHANNELS = 6                  # heater channels on one ATmega328P (six PWM outputs)
+ALL_CHANNELS = 0xFF               # SET_CONFIG_N / CLEAR_FAULT_N: every channel
+DUTY_KEEP = 0xFFFF                # SET_DUTY_N: no new duty for this channel (no watchdog feed)
+SET_DUTY_COPIES = 2               # each SET_DUTY_N is sent this many times under one seq (v4)
+THERMAL_LOAD_N_FULL_SCALE = 250   # FEEDBACK_N thermal_load counts with the wire at its limit
+FEC_PARITY_WIRE = PARITY_BYTES + 1   # COBS of the 6 parity bytes
+MAX_RAW_FRAME = 51                # bytes before COBS: FEEDBACK_N of 6 channels, the largest
+# The longest run between delimiters: FEEDBACK_N of 6 channels, COBS + its COBS-coded parity.
+MAX_ENCODED_FRAME = MAX_RAW_FRAME + 1 + FEC_PARITY_WIRE
 
 # Compiled ceilings of the firmware (firmware/src/device.h): no SET_CONFIG can raise them.
 WATCHDOG_CEILING_MS = 250         # longest link watchdog
@@ -72,9 +88,13 @@ class Opcode(enum.IntEnum):
     SET_CONFIG = 0x03    # host -> MCU: safety limits and feedback rate (answered by ACK)
     SET_ENABLE = 0x04    # host -> MCU: enable or disable the heater (answered by ACK)
     CLEAR_FAULT = 0x05   # host -> MCU: clear latched faults whose cause is gone (ACK)
+    SET_DUTY_N = 0x06    # host -> MCU: every channel's duty (version 4, N >= 2 channels)
+    SET_CONFIG_N = 0x07  # host -> MCU: one channel's (or all) limits (ACK)
+    CLEAR_FAULT_N = 0x08  # host -> MCU: clear one channel's (or all) latched faults (ACK)
     HELLO_ACK = 0x81     # MCU -> host: protocol version and firmware identity
     FEEDBACK = 0x82      # MCU -> host: the periodic measurement and status frame
     ACK = 0x83           # MCU -> host: result of SET_CONFIG, SET_ENABLE or CLEAR_FAULT
+    FEEDBACK_N = 0x84    # MCU -> host: every channel's feedback, with Reed-Solomon parity
 
 
 HOST_TO_MCU = frozenset(op for op in Opcode if not op & 0x80)
@@ -223,10 +243,20 @@ class Frame:
     def _from_body_values(cls, seq, values):
         return cls(seq, *values)
 
+    def _pack_body(self):
+        return self.BODY.pack(*self._body_values())
+
+    @classmethod
+    def _unpack_body(cls, seq, body):
+        if len(body) != cls.BODY.size:
+            raise FrameFormatError(cls.__name__, f'body of {len(body)} bytes, expected '
+                                   f'{cls.BODY.size}')
+        return cls._from_body_values(seq, cls.BODY.unpack(body))
+
     def to_payload(self):
         """Return the frame before COBS: opcode, seq, body and CRC (bytes)."""
         try:
-            body = self.BODY.pack(*self._body_values())
+            body = self._pack_body()
         except struct.error as exc:
             raise FrameFormatError(type(self).__name__, str(exc)) from exc
         head = struct.pack('<BH', self.OPCODE, self.seq) + body
@@ -237,23 +267,81 @@ class Frame:
         return cobs_encode(self.to_payload()) + b'\x00'
 
     @classmethod
-    def decode(cls, data):
-        """Decode one wire frame (with or without its delimiters) of this class or any."""
-        frame = decode_payload(cobs_decode(bytes(data).strip(b'\x00')))
+    def decode(cls, data, channels=None):
+        """Decode one wire frame (with or without its delimiters) of this class or any.
+
+        A FEEDBACK_N run is corrected by its parity if need be (`decode_run`); ``channels``
+        as there.
+        """
+        frame, _ = decode_run(bytes(data).strip(b'\x00'), channels)
         if cls is not Frame and not isinstance(frame, cls):
             raise FrameFormatError(cls.__name__, f'got a {type(frame).__name__} frame')
         return frame
 
     @classmethod
-    def wire_size(cls):
+    def body_size(cls, channels=None):
+        """Body bytes (``channels`` only matters for the frames of version 4's N channels)."""
+        return cls.BODY.size
+
+    @classmethod
+    def raw_size(cls, channels=None):
+        """Bytes before COBS: opcode, seq, body and CRC."""
+        return HEADER_SIZE + cls.body_size(channels) + CRC_SIZE
+
+    @classmethod
+    def wire_size(cls, channels=None):
         """Bytes on the wire: COBS overhead (one byte up to 254) and the delimiter included."""
-        raw = HEADER_SIZE + cls.BODY.size + CRC_SIZE
+        raw = cls.raw_size(channels)
         return raw + (raw + 253) // 254 + 1
 
 
 def _check_uint(name, value, bits):
     if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < (1 << bits):
         raise FrameFormatError(name, f'{value!r} is not an unsigned {bits}-bit integer')
+
+
+def fec_run_channels(length, channels=None):
+    """N if a run of ``length`` bytes between delimiters is FEEDBACK_N's FEC form, else None.
+
+    With ``channels`` known (HELLO_ACK) only that N's length counts (none for one channel);
+    before the handshake (None) N is inferred from the length, 23 + 6 N for N of 2 to 6.
+    """
+    fixed = HEADER_SIZE + FeedbackN.BODY.size + CRC_SIZE + 1 + FEC_PARITY_WIRE   # 23
+    count, rest = divmod(length - fixed, ChannelFeedback.RECORD.size)
+    if rest or not 2 <= count <= MAX_CHANNELS:
+        return None
+    if channels is not None and count != channels:
+        return None
+    return count
+
+
+def decode_run(run, channels=None):
+    """Decode the bytes between two delimiters; return ``(frame, corrected)``.
+
+    A run of FEEDBACK_N's FEC length (`fec_run_channels`) is first decoded as it is; if that
+    fails, its parity corrects up to 3 byte errors and the CRC is checked again, so a
+    mis-correction is rejected like any corrupted frame. ``corrected`` says the parity was
+    needed. Raises the `ProtocolError` of the uncorrected try when correction is impossible.
+    """
+    if fec_run_channels(len(run), channels) is None:
+        return decode_payload(cobs_decode(run)), False
+    split = len(run) - FEC_PARITY_WIRE
+    code = run[:split]
+    try:
+        return decode_payload(cobs_decode(code)), False
+    except ProtocolError as exc:
+        uncorrected = exc
+    try:
+        parity = cobs_decode(run[split:])
+        if len(parity) != PARITY_BYTES:
+            raise FramingError(f'{len(parity)} parity bytes, expected {PARITY_BYTES}')
+        corrected, _ = rs_correct(code + parity)
+    except (FramingError, UncorrectableError):
+        raise uncorrected from None
+    frame = decode_payload(cobs_decode(corrected[:split]))
+    if not isinstance(frame, FeedbackN):
+        raise FrameFormatError('opcode', f'{frame.OPCODE.name} in the FEC form of FEEDBACK_N')
+    return frame, True
 
 
 def decode_payload(payload):
@@ -268,11 +356,7 @@ def decode_payload(payload):
     cls = _FRAME_TYPES.get(opcode)
     if cls is None:
         raise FrameFormatError('opcode', f'0x{opcode:02x} is unknown')
-    body = head[HEADER_SIZE:]
-    if len(body) != cls.BODY.size:
-        raise FrameFormatError(cls.__name__, f'body of {len(body)} bytes, expected '
-                               f'{cls.BODY.size}')
-    return cls._from_body_values(seq, cls.BODY.unpack(body))
+    return cls._unpack_body(seq, head[HEADER_SIZE:])
 
 
 @dataclass(frozen=True)
@@ -290,7 +374,7 @@ class HelloAck(Frame):
     """MCU -> host: the answer to `Hello`."""
 
     OPCODE: ClassVar[Opcode] = Opcode.HELLO_ACK
-    BODY: ClassVar[struct.Struct] = struct.Struct('<BH8sBHH')
+    BODY: ClassVar[struct.Struct] = struct.Struct('<BH8sBHHB')
 
     protocol_version: int = PROTOCOL_VERSION
     firmware_version: int = 0        # major << 8 | minor
@@ -298,6 +382,7 @@ class HelloAck(Frame):
     reset_cause: int = 0             # ResetCause: MCUSR at boot
     pwm_frequency_hz: int = 0        # heater PWM carrier
     supply_full_scale_mv: int = 0    # supply voltage (mV) at ADC_FULL_SCALE supply counts
+    channels: int = 1                # heater channels, 1..MAX_CHANNELS (version 4)
 
     def __post_init__(self):
         super().__post_init__()
@@ -305,19 +390,23 @@ class HelloAck(Frame):
         if (not isinstance(name, str) or len(name) > 8 or not name.isascii()
                 or name.endswith('\x00')):
             raise FrameFormatError('firmware_name', f'{name!r} is not up to 8 ASCII characters')
+        if (not isinstance(self.channels, int) or isinstance(self.channels, bool)
+                or not 1 <= self.channels <= MAX_CHANNELS):
+            raise FrameFormatError('channels', f'{self.channels!r} outside [1, {MAX_CHANNELS}]')
 
     def _body_values(self):
         return (self.protocol_version, self.firmware_version, self.firmware_name.encode('ascii'),
-                self.reset_cause, self.pwm_frequency_hz, self.supply_full_scale_mv)
+                self.reset_cause, self.pwm_frequency_hz, self.supply_full_scale_mv,
+                self.channels)
 
     @classmethod
     def _from_body_values(cls, seq, values):
-        version, fw_version, name, cause, pwm, full_scale = values
+        version, fw_version, name, cause, pwm, full_scale, channels = values
         try:
             text = name.rstrip(b'\x00').decode('ascii')
         except UnicodeDecodeError as exc:
             raise FrameFormatError('firmware_name', 'not ASCII') from exc
-        return cls(seq, version, fw_version, text, cause, pwm, full_scale)
+        return cls(seq, version, fw_version, text, cause, pwm, full_scale, channels)
 
     @property
     def reset_cause_flags(self):
@@ -456,6 +545,231 @@ class Ack(Frame):
         return self.result == AckResult.OK
 
 
+# ---- version 4: frames of a board with N = 2..MAX_CHANNELS channels
+
+
+def _check_channel_count(what, count):
+    if not 2 <= count <= MAX_CHANNELS:
+        raise FrameFormatError(what, f'{count} channels, expected 2 to {MAX_CHANNELS} (a '
+                               f'one-channel board uses the frames of version 3)')
+
+
+def _needs_channels(cls, channels):
+    if channels is None:
+        raise FrameFormatError(cls.__name__, 'its size depends on the channel count: give '
+                               'channels')
+    _check_channel_count(cls.__name__, channels)
+    return channels
+
+
+def fec_encode_payload(payload):
+    """The FEC wire form of a raw frame: ``COBS(raw) | COBS(parity) 0x00`` (FEEDBACK_N).
+
+    The parity is Reed-Solomon over the COBS bytes, so a corrupted COBS code byte is one
+    byte error like any other.
+    """
+    code = cobs_encode(payload)
+    return code + cobs_encode(rs_parity(code)) + b'\x00'
+
+
+@dataclass(frozen=True)
+class SetDutyN(Frame):
+    """Host -> MCU: every channel's duty in one frame, sent `SET_DUTY_COPIES` times.
+
+    An entry of `DUTY_KEEP` leaves that channel's duty as it is and does not feed its
+    watchdog. The MCU takes the first whole copy and counts the second as a duplicate.
+    """
+
+    OPCODE: ClassVar[Opcode] = Opcode.SET_DUTY_N
+    BODY: ClassVar[struct.Struct] = struct.Struct('<H')   # one entry; N of them
+
+    duty_counts: tuple = ()   # per channel: 1/10000 of full on (0..10000) or DUTY_KEEP
+
+    def __post_init__(self):
+        super().__post_init__()
+        counts = tuple(self.duty_counts)
+        object.__setattr__(self, 'duty_counts', counts)
+        _check_channel_count(type(self).__name__, len(counts))
+        for i, value in enumerate(counts):
+            if (not isinstance(value, int) or isinstance(value, bool)
+                    or not (0 <= value <= DUTY_FULL_SCALE or value == DUTY_KEEP)):
+                raise FrameFormatError(f'duty_counts[{i}]', f'{value!r} outside '
+                                       f'[0, {DUTY_FULL_SCALE}] and not DUTY_KEEP')
+
+    def _pack_body(self):
+        return struct.pack(f'<{len(self.duty_counts)}H', *self.duty_counts)
+
+    @classmethod
+    def _unpack_body(cls, seq, body):
+        count, odd = divmod(len(body), 2)
+        if odd or not 2 <= count <= MAX_CHANNELS:
+            raise FrameFormatError(cls.__name__, f'body of {len(body)} bytes is not 2 N bytes '
+                                   f'for N of 2 to {MAX_CHANNELS}')
+        return cls(seq, struct.unpack(f'<{count}H', body))
+
+    @classmethod
+    def body_size(cls, channels=None):
+        return 2 * _needs_channels(cls, channels)
+
+    @property
+    def channel_count(self):
+        return len(self.duty_counts)
+
+    @classmethod
+    def from_fractions(cls, seq, duties):
+        """Build from duty fractions in [0, 1] (None: keep); `CommandError` if out of range."""
+        return cls(seq, tuple(DUTY_KEEP if d is None else duty_to_counts(d) for d in duties))
+
+    @property
+    def duties(self):
+        """Duty fractions per channel, None where the entry keeps the channel's duty."""
+        return tuple(None if c == DUTY_KEEP else c / DUTY_FULL_SCALE for c in self.duty_counts)
+
+
+@dataclass(frozen=True)
+class ChannelFeedback:
+    """One channel's record in `FeedbackN`."""
+
+    RECORD: ClassVar[struct.Struct] = struct.Struct('<HHBB')
+
+    pot_counts: int = 0       # potentiometer, 12-bit oversampled counts
+    duty_counts: int = 0      # duty applied now, 1/10000
+    faults: int = 0           # FaultFlags of this channel (bits 0-5)
+    thermal_load: int = 0     # the wire's modelled rise, 1/250 of its limit (250 = spent)
+
+    def __post_init__(self):
+        for f, bits in zip(fields(self), (16, 16, 8, 8)):
+            _check_uint(f.name, getattr(self, f.name), bits)
+
+    @property
+    def duty(self):
+        """Applied duty as a fraction of full on."""
+        return self.duty_counts / DUTY_FULL_SCALE
+
+    @property
+    def fault_flags(self):
+        return FaultFlags(self.faults)
+
+    @property
+    def thermal_fraction(self):
+        """Thermal budget used (the wire's modelled rise over its limit), 1 = spent."""
+        return self.thermal_load / THERMAL_LOAD_N_FULL_SCALE
+
+
+def _channel_record(value):
+    if isinstance(value, ChannelFeedback):
+        return value
+    if isinstance(value, dict):
+        return ChannelFeedback(**value)
+    return ChannelFeedback(*value)
+
+
+@dataclass(frozen=True)
+class FeedbackN(Frame):
+    """MCU -> host at the feedback rate: the board's status and one record per channel.
+
+    Sent once, in the FEC wire form (`fec_encode_payload`): the receiver corrects up to 3
+    corrupted bytes (`decode_run`).
+    """
+
+    OPCODE: ClassVar[Opcode] = Opcode.FEEDBACK_N
+    BODY: ClassVar[struct.Struct] = struct.Struct('<IHBBH')   # the board's part; records follow
+
+    mcu_time_us: int = 0      # MCU clock at the sample, us since boot, wraps at 2^32
+    supply_counts: int = 0    # heater supply through the divider, 12-bit counts (once)
+    status: int = 0           # StatusFlags (board-wide; HEATER_ON: any channel heating)
+    rx_errors: int = 0        # bad frames the MCU received, wraps at 256
+    last_duty_seq: int = 0    # seq of the newest SET_DUTY_N taken, or of the session's HELLO
+    channels: tuple = ()      # ChannelFeedback per channel (tuples or dicts are converted)
+
+    def __post_init__(self):
+        super().__post_init__()
+        records = tuple(_channel_record(c) for c in self.channels)
+        object.__setattr__(self, 'channels', records)
+        _check_channel_count(type(self).__name__, len(records))
+
+    def _pack_body(self):
+        record = ChannelFeedback.RECORD
+        return self.BODY.pack(self.mcu_time_us, self.supply_counts, self.status,
+                              self.rx_errors, self.last_duty_seq) + b''.join(
+            record.pack(*astuple(c)) for c in self.channels)
+
+    @classmethod
+    def _unpack_body(cls, seq, body):
+        record = ChannelFeedback.RECORD
+        count, rest = divmod(len(body) - cls.BODY.size, record.size)
+        if rest or not 2 <= count <= MAX_CHANNELS:
+            raise FrameFormatError(cls.__name__, f'body of {len(body)} bytes is not '
+                                   f'{cls.BODY.size} + {record.size} N for N of 2 to '
+                                   f'{MAX_CHANNELS}')
+        head = cls.BODY.unpack_from(body)
+        records = tuple(ChannelFeedback(*record.unpack_from(body, cls.BODY.size + i * record.size))
+                        for i in range(count))
+        return cls(seq, *head, records)
+
+    def encode(self):
+        """The FEC wire form: COBS(raw) | COBS(parity) | 0x00."""
+        return fec_encode_payload(self.to_payload())
+
+    @classmethod
+    def body_size(cls, channels=None):
+        return cls.BODY.size + ChannelFeedback.RECORD.size * _needs_channels(cls, channels)
+
+    @classmethod
+    def wire_size(cls, channels=None):
+        """COBS(raw) (raw + 1), COBS(parity) (7) and the delimiter."""
+        return cls.raw_size(channels) + 1 + FEC_PARITY_WIRE + 1
+
+    @property
+    def channel_count(self):
+        return len(self.channels)
+
+    @property
+    def status_flags(self):
+        return StatusFlags(self.status)
+
+
+@dataclass(frozen=True)
+class SetConfigN(Frame):
+    """Host -> MCU: one channel's limits (or every channel's, `ALL_CHANNELS`); `Ack` answers.
+
+    The fields after ``channel`` are SET_CONFIG's. feedback_rate_hz is board-wide: the last
+    one set wins.
+    """
+
+    OPCODE: ClassVar[Opcode] = Opcode.SET_CONFIG_N
+    BODY: ClassVar[struct.Struct] = struct.Struct('<B6H')
+
+    channel: int = ALL_CHANNELS
+    watchdog_timeout_ms: int = 100
+    duty_cap_counts: int = DUTY_FULL_SCALE
+    thermal_limit_dk: int = THERMAL_LIMIT_CEILING_DK
+    feedback_rate_hz: int = DEFAULT_FEEDBACK_RATE_HZ
+    pot_open_below: int = 16
+    pot_shorted_above: int = 4079
+
+    @property
+    def config(self):
+        """The values as a `McuConfig`."""
+        return McuConfig(*astuple(self)[2:])
+
+    @classmethod
+    def from_config(cls, seq, channel, config):
+        """Build from a channel index (or `ALL_CHANNELS`) and a `McuConfig`."""
+        return cls(seq, channel, *astuple(config))
+
+
+@dataclass(frozen=True)
+class ClearFaultN(Frame):
+    """Host -> MCU: clear one channel's (or all, `ALL_CHANNELS`) latched faults in ``mask``."""
+
+    OPCODE: ClassVar[Opcode] = Opcode.CLEAR_FAULT_N
+    BODY: ClassVar[struct.Struct] = struct.Struct('<BB')
+
+    channel: int = ALL_CHANNELS
+    mask: int = int(LATCHED_FAULTS)
+
+
 def duty_to_counts(duty):
     """Duty fraction in [0, 1] to wire counts, rounded; `CommandError` if not finite/outside."""
     if not isinstance(duty, (int, float)) or not math.isfinite(duty):
@@ -573,6 +887,7 @@ class DecoderStats:
     framing_errors: int = 0    # bad COBS, frame too short or too long
     format_errors: int = 0     # unknown or unexpected opcode, wrong body length, bad field
     resyncs: int = 0           # valid frames that followed one or more errors
+    fec_corrected: int = 0     # FEEDBACK_N frames delivered after Reed-Solomon correction
 
     @property
     def errors(self):
@@ -582,9 +897,14 @@ class DecoderStats:
 class FrameDecoder:
     """Turns arbitrary byte chunks into valid frames, resynchronising on 0x00 after errors."""
 
-    def __init__(self, opcodes=None):
-        """Accept only ``opcodes`` (e.g. `MCU_TO_HOST`) if given; others count as errors."""
+    def __init__(self, opcodes=None, channels=None):
+        """Accept only ``opcodes`` (e.g. `MCU_TO_HOST`) if given; others count as errors.
+
+        ``channels``: the board's channel count once known (`HelloAck.channels`; settable),
+        which fixes the length of an FEC-coded FEEDBACK_N run; None infers it from the run.
+        """
         self.opcodes = None if opcodes is None else frozenset(opcodes)
+        self.channels = channels
         self.stats = DecoderStats()
         self._buffer = bytearray()
         self._overflow = False
@@ -622,7 +942,7 @@ class FrameDecoder:
                 raise FramingError(f'more than {MAX_ENCODED_FRAME} bytes without a delimiter')
             if not self._buffer:
                 return None   # idle delimiter
-            frame = decode_payload(cobs_decode(bytes(self._buffer)))
+            frame, corrected = decode_run(bytes(self._buffer), self.channels)
             if self.opcodes is not None and frame.OPCODE not in self.opcodes:
                 raise FrameFormatError('opcode', f'{frame.OPCODE.name} not expected here')
         except ProtocolError as exc:
@@ -634,6 +954,8 @@ class FrameDecoder:
             self._buffer.clear()
             self._overflow = False
         self.stats.frames += 1
+        if corrected:
+            self.stats.fec_corrected += 1
         if self._in_error:
             self.stats.resyncs += 1
             self._in_error = False
@@ -648,9 +970,9 @@ class FrameDecoder:
             self.stats.format_errors += 1
 
 
-def iter_frames(chunks, opcodes=None):
+def iter_frames(chunks, opcodes=None, channels=None):
     """Yield the valid frames in an iterable of byte chunks."""
-    decoder = FrameDecoder(opcodes)
+    decoder = FrameDecoder(opcodes, channels)
     for chunk in chunks:
         yield from decoder.feed(chunk)
 
@@ -666,6 +988,7 @@ class LinkBudget:
     mcu_to_host_bps: float
     host_to_mcu_bps: float
     baud_rate: int
+    channels: int = 1
 
     @property
     def mcu_to_host_utilisation(self):
@@ -681,18 +1004,27 @@ class LinkBudget:
 
 
 def link_budget(feedback_rate_hz=DEFAULT_FEEDBACK_RATE_HZ, command_rate_hz=None,
-                baud_rate=BAUD_RATE, other_rate_hz=10.0):
+                baud_rate=BAUD_RATE, other_rate_hz=10.0, channels=1):
     """Bits per second each way at the given frame rates (8N1, COBS and delimiter included).
 
     ``command_rate_hz`` (SET_DUTY, default: the feedback rate) and ``other_rate_hz`` (an
     allowance for SET_CONFIG / SET_ENABLE / CLEAR_FAULT and their ACKs, counted at the size of
-    the largest such frame).
+    the largest such frame). ``channels`` = 1 is version 3's traffic (FEEDBACK in
+    `FEEDBACK_COPIES`, one SET_DUTY); 2..6 is FEEDBACK_N once with its parity and SET_DUTY_N
+    in `SET_DUTY_COPIES`.
     """
     if command_rate_hz is None:
         command_rate_hz = feedback_rate_hz
-    up = (feedback_rate_hz * FEEDBACK_COPIES * Feedback.wire_size()
-          + other_rate_hz * max(Ack.wire_size(), HelloAck.wire_size())) * BITS_PER_BYTE
-    down = (command_rate_hz * SetDuty.wire_size()
-            + other_rate_hz * max(SetConfig.wire_size(), SetEnable.wire_size(),
-                                  ClearFault.wire_size(), Hello.wire_size())) * BITS_PER_BYTE
-    return LinkBudget(float(up), float(down), baud_rate)
+    other_up = max(Ack.wire_size(), HelloAck.wire_size())
+    other_down = max(SetConfig.wire_size(), SetEnable.wire_size(), ClearFault.wire_size(),
+                     Hello.wire_size())
+    if channels == 1:
+        feedback = FEEDBACK_COPIES * Feedback.wire_size()
+        command = SetDuty.wire_size()
+    else:
+        feedback = FeedbackN.wire_size(channels)
+        command = SET_DUTY_COPIES * SetDutyN.wire_size(channels)
+        other_down = max(other_down, SetConfigN.wire_size(), ClearFaultN.wire_size())
+    up = (feedback_rate_hz * feedback + other_rate_hz * other_up) * BITS_PER_BYTE
+    down = (command_rate_hz * command + other_rate_hz * other_down) * BITS_PER_BYTE
+    return LinkBudget(float(up), float(down), baud_rate, channels)
