@@ -8,6 +8,10 @@
 /**/simulator:  # any namespace: /simulator, /left/simulator, ...
   ros__parameters:
     joint_name: servo_joint          # shared by every node of one servo
+    joints: []                       # several servos in one node: [thumb, index, ...], each
+                                     # its own plant; <joint>: {plant: {...}, seed: 3, ...}
+                                     # overrides plant.*, potentiometer.*, safety.*,
+                                     # initial_temperature and seed for that joint
     feedback_rate: 200.0             # Hz, joint_states and servo/state (the MCU's rate)
     physics_rate: 1000.0             # Hz, plant integration step; a multiple of feedback_rate
     time_scale: 1.0                  # sim s per wall s; != 1 publishes /clock (use_sim_time)

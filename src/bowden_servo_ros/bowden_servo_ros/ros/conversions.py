@@ -1,5 +1,6 @@
 """Every conversion between ROS messages and the core's plain values lives here."""
 
+from array import array
 import math
 
 from builtin_interfaces.msg import Time
@@ -7,6 +8,7 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ControllerState, HeaterCommand, ServoEstimate, ServoState
+from bowden_servo_msgs.msg import PlantTruth, PlantTruthArray, ServoStateArray
 
 from bowden_servo_ros.core.errors import CommandError
 
@@ -236,3 +238,139 @@ def link_health_values(health):
         'position (rad)': health.position,
         'last error': health.last_error or 'none',
     }
+
+
+# Several joints: simulator side
+#
+# A node serving N joints publishes three messages of N entries per tick. Building them afresh
+# (N ServoState and N PlantTruth objects, their headers, the name list) was the largest cost
+# of a tick beside the plants (test/benchmarks/bench_simulator_node.py --breakdown), so these
+# build each message once for a fixed list of joints and refill its fields in place; publish
+# serialises the present values, so one object serves every tick.
+
+
+class JointStatesOut:
+    """One sensor_msgs/JointState for a fixed list of joints, refilled each tick.
+
+    ``msg.position`` (rad) and ``msg.velocity`` (rad/s) are double arrays in ``names`` order;
+    `fill` writes them (and the stamp) in place.
+    """
+
+    def __init__(self, names):
+        self.msg = JointState()
+        self.msg.name = list(names)
+        self.msg.position = array('d', bytes(8 * len(names)))
+        self.msg.velocity = array('d', bytes(8 * len(names)))
+        self.msg.effort = array('d')
+
+    def fill(self, stamp, positions, velocities):
+        """Stamp (builtin_interfaces/Time) and every joint's position and velocity."""
+        msg = self.msg
+        msg.header.stamp = stamp
+        msg.position[:] = array('d', positions)
+        msg.velocity[:] = array('d', velocities)
+        return msg
+
+
+class ServoStatesOut:
+    """One bowden_servo_msgs/ServoStateArray for a fixed list of joints, refilled each tick."""
+
+    def __init__(self, names, full_scales):
+        """``full_scales``: each joint's potentiometer full scale (counts)."""
+        self.msg = ServoStateArray()
+        self.msg.servos = [ServoState(joint_name=name, potentiometer_full_scale=int(scale),
+                                      heater_enabled=True, command_latency=math.nan)
+                           for name, scale in zip(names, full_scales)]
+        self._entries = list(self.msg.servos)
+
+    def fill(self, index, stamp, counts, position, duty_applied, duty_commanded,
+             supply_voltage, fault_flags, command_latency):
+        """Entry ``index``: counts, angle (rad), duties in [0, 1], supply (V), the fault flags
+        (ServoState.FAULT_*) and the latency (s, NaN for none) of the command in effect."""
+        entry = self._entries[index]
+        entry.header.stamp = stamp
+        entry.potentiometer_counts = int(counts)
+        entry.position = float(position)
+        entry.duty_applied = float(duty_applied)
+        entry.duty_commanded = float(duty_commanded)
+        entry.supply_voltage = float(supply_voltage)
+        entry.fault_flags = int(fault_flags)
+        entry.command_latency = float(command_latency)
+
+    def publishable(self, stamp):
+        """The message with its own stamp ``stamp``, every entry filled this tick."""
+        self.msg.header.stamp = stamp
+        return self.msg
+
+
+class PlantTruthsOut:
+    """One bowden_servo_msgs/PlantTruthArray for a fixed list of joints, refilled each tick."""
+
+    def __init__(self, names):
+        self.msg = PlantTruthArray()
+        self.msg.joints = [PlantTruth(joint_name=name) for name in names]
+        self._entries = list(self.msg.joints)
+
+    def fill(self, index, stamp, wire_temperature, tube_temperature, wire_stress,
+             martensite_fraction, branch, position, velocity, heating_power, wire_resistance,
+             load_torque):
+        """Entry ``index``, in PlantTruth's units (degC, Pa, rad, rad/s, W, ohm, N m); NaN
+        tube temperature for a bare wire."""
+        entry = self._entries[index]
+        entry.header.stamp = stamp
+        entry.wire_temperature = float(wire_temperature)
+        entry.tube_temperature = float(tube_temperature)
+        entry.wire_stress = float(wire_stress)
+        entry.martensite_fraction = float(martensite_fraction)
+        entry.branch = int(branch)
+        entry.position = float(position)
+        entry.velocity = float(velocity)
+        entry.heating_power = float(heating_power)
+        entry.wire_resistance = float(wire_resistance)
+        entry.load_torque = float(load_torque)
+
+    def publishable(self, stamp):
+        self.msg.header.stamp = stamp
+        return self.msg
+
+
+def heater_duties_from_ros(msg, names):
+    """The duties a HeaterCommandArray gives the joints ``names`` (a node's own).
+
+    Returns ``(duties, refused)``: ``duties`` {joint: duty} for each of ``names`` the message
+    names (entries for other joints are another node's and are ignored), ``refused`` a list
+    of (joint, reason) whose entry applies 0 (heater off): a duty not finite or outside
+    [0, 1], a joint named twice. A message whose stamps are not times, or whose arrays differ
+    in length, is no command for any joint it names: all of ours in it are refused.
+    """
+    own = set(names)
+    named = [n for n in msg.joint_names if n in own]
+    if not named:
+        return {}, []
+    reason = None
+    try:
+        stamp_to_ns(msg.header.stamp, 'heater command')
+        _check_source_stamp(msg.source_stamp)
+    except CommandError as error:
+        reason = str(error)
+    if reason is None and len(msg.duty) != len(msg.joint_names):
+        reason = (f'heater command has {len(msg.joint_names)} joint_names but '
+                  f'{len(msg.duty)} duties')
+    if reason is not None:
+        return dict.fromkeys(named, 0.0), [(n, reason) for n in dict.fromkeys(named)]
+    times = {}
+    for name in named:
+        times[name] = times.get(name, 0) + 1
+    duties, refused = {}, []
+    for name, duty in zip(msg.joint_names, msg.duty):
+        if name not in own or name in duties:
+            continue
+        if times[name] > 1:
+            duties[name] = 0.0
+            refused.append((name, f'heater command names {name!r} {times[name]} times'))
+        elif math.isfinite(duty) and 0.0 <= duty <= 1.0:
+            duties[name] = float(duty)
+        else:
+            duties[name] = 0.0
+            refused.append((name, f'heater command duty {duty} of {name!r} is not in [0, 1]'))
+    return duties, refused
