@@ -157,7 +157,7 @@ class SimulatorSetConfig:
         return self.joints[0]
 
     @classmethod
-    def from_values(cls, values, specs):
+    def from_values(cls, values):
         joints = joint_list(values.get('joints'), SPECS)
         if not joints:
             return cls((SimulatorConfig.from_values(values),), False)
@@ -167,7 +167,7 @@ class SimulatorSetConfig:
                 if f'{joint}.seed' not in values:   # its own noise: seed + its index
                     own = {**own, 'seed': (own['seed'] + index) % (SEED_MAX + 1)}
                 return SimulatorConfig.from_values(own)
-            configs.append(build_joint(build, values, joint, PER_JOINT, specs))
+            configs.append(build_joint(build, values, joint, PER_JOINT, SPECS))
         return cls(tuple(configs), True)
 
 
@@ -237,9 +237,8 @@ class SimulatorNode(Node):
         super().__init__('simulator')
         given = _overrides(self)
         specs = node_specs(given)
-        self.parameters = ParameterTable(
-            self, specs, lambda values: SimulatorSetConfig.from_values(values, specs),
-            self._apply_config)
+        self.parameters = ParameterTable(self, specs, SimulatorSetConfig.from_values,
+                                         self._apply_config)
         config = self.parameters.config
         cfg = config.node
         self.arrays = config.arrays
