@@ -8,11 +8,19 @@
 /**/hardware_interface:  # any namespace: /hardware_interface, /left/hardware_interface, ...
   ros__parameters:
     joint_name: servo_joint          # shared by every node of one servo
+    # One MCU's heater channels: joint i on channel i (at most 6; the board's HELLO_ACK must
+    # count as many). [] = the single joint joint_name. With joints, servo/state is a
+    # ServoStateArray and servo/heater_command a HeaterCommandArray (entries of other joints
+    # are ignored), and the per-channel values below (timeouts.heater_command, velocity_filter,
+    # mcu.*, limits.*, calibration.*) may be set per joint:
+    #   joints: [thumb, index]
+    #   thumb: {calibration: {zero_counts: 2010.0}, limits: {position_max: 0.6}}
+    joints: []
     autostart: false                 # true: configure and activate at start (launch files);
                                      # false: wait for lifecycle transitions
     # Your board's stable name: ls /dev/serial/by-id/ (a ttyACM number can change on replug).
     port: /dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00
-    baud: 250000                     # bit/s, 8N1: what the firmware runs (protocol version 2)
+    baud: 250000                     # bit/s, 8N1: what the firmware runs (protocol version 4)
     feedback_rate: 200.0             # Hz, asked of the MCU (10-200, whole); joint_states and
                                      # servo/state follow it; 200 Hz uses 44 % of the line
     velocity_filter: 0.02            # s, live: low-pass on the differentiated angle; 1 count

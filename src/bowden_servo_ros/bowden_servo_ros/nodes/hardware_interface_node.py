@@ -13,10 +13,21 @@ carries the link's health, the thermal budget, the calibration and the faults. T
 reconnects by itself; the rules are in core/link/hardware_link.py, with the calibration procedure
 (`Calibration`).
 
-The safety parameters (`SAFETY_PARAMETERS`) are bounded by the firmware's compiled ceilings
-and read-only while the node is active. No request ends the node: a lifecycle transition that
-is not possible from the current state is refused (ChangeState answers success false) and
-logged, where rclpy would let its RCLError escape the spin.
+With ``joints: [a, b, ...]`` the node serves one microcontroller's heater channels, joint i
+on channel i (the MCU must count at least that many; configure fails otherwise): one
+``joint_states`` with its joints, ``servo/state`` as a ServoStateArray, ``servo/heater_command``
+as a HeaterCommandArray of which it takes its own joints' entries (a robot of 12 joints has
+two boards, two nodes), and on ``/diagnostics`` one status for the link and one per joint.
+The per-channel parameters (`PER_JOINT`) may be set per joint (``<joint>.<parameter>``). A
+channel whose potentiometer reads open or shorted is cut by the MCU and flagged in its
+ServoState; its joint leaves joint_states (its angle is meaningless) while the other joints go
+on. A lost link turns every channel off.
+
+The safety parameters (`SAFETY_PARAMETERS`, and their per-joint copies) are bounded by the
+firmware's compiled ceilings and read-only while the node is active. No request ends the
+node: a lifecycle transition that is not possible from the current state is refused
+(ChangeState answers success false) and logged, where rclpy would let its RCLError escape the
+spin.
 """
 
 from dataclasses import dataclass
@@ -29,22 +40,25 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 
-from bowden_servo_msgs.msg import HeaterCommand, ServoState
+from bowden_servo_msgs.msg import HeaterCommand, HeaterCommandArray, ServoState, \
+    ServoStateArray
 
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
 from bowden_servo_ros.core.link.calibration import Calibration
 from bowden_servo_ros.core.link.hardware_link import (
-    HardwareLink, HardwareLinkConfig, HOST_TIMEOUT_CEILING, THERMAL_LIMIT_CEILING,
-    WATCHDOG_CEILING)
-from bowden_servo_ros.core.link.link_health import assess, fault_names
+    ChannelConfig, HardwareLink, HardwareLinkConfig, HOST_TIMEOUT_CEILING, MAX_CHANNELS,
+    THERMAL_LIMIT_CEILING, WATCHDOG_CEILING)
+from bowden_servo_ros.core.link.link_health import assess, assess_channel, fault_names
 from bowden_servo_ros.core.model.plant import PotentiometerParameters
 from bowden_servo_ros.core.link.protocol import (
-    ADC_FULL_SCALE, BAUD_RATE, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ, POT_RAIL_MARGIN)
+    ADC_FULL_SCALE, BAUD_RATE, FaultFlags, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ,
+    LATCHED_FAULTS, POT_RAIL_MARGIN)
 from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.joints import build_joint, joint_list, joints_spec, per_joint_specs
 from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS, publisher, subscription
-from bowden_servo_ros.ros.parameters import grouped, joint_name_spec, ParameterSpec, \
-    ParameterTable
+from bowden_servo_ros.ros.parameters import _overrides, grouped, joint_name_spec, \
+    ParameterSpec, ParameterTable
 from bowden_servo_ros.ros.spinning import spin_ticked
 
 # The shipped calibration is the emulator's potentiometer; a real servo must be calibrated.
@@ -55,6 +69,7 @@ POSITION_GUARD_RAD = 1.2     # rad, the widest angle guard (about 69 deg)
 
 SPECS = [
     joint_name_spec(),
+    joints_spec(f'heater channel of the MCU (joint i on channel i, at most {MAX_CHANNELS})'),
     ParameterSpec('autostart', False, 'Configure and activate at start, as the launch files '
                   'do; false: wait for lifecycle transitions', read_only=True),
     ParameterSpec('port', PORT_EXAMPLE, 'Serial port of the servo MCU; a /dev/serial/by-id '
@@ -125,10 +140,45 @@ SPECS = [
 # Bounded by the firmware's ceilings, and read-only while active (a change needs deactivate).
 SAFETY_PARAMETERS = ('timeouts.heater_command', 'timeouts.feedback', 'timeouts.feedback_age',
                      'mcu.watchdog_timeout', 'mcu.duty_max', 'mcu.thermal_limit')
+# The parameters of one heater channel: <joint>.<name> sets one joint's own.
+PER_JOINT = frozenset((
+    'timeouts.heater_command', 'velocity_filter', 'mcu.watchdog_timeout', 'mcu.duty_max',
+    'mcu.thermal_limit', 'mcu.pot_open_below', 'mcu.pot_shorted_above', 'limits.position_min',
+    'limits.position_max', 'calibration.zero_counts', 'calibration.counts_per_radian',
+    'calibration.direction'))
 # Core fields that the parameter table cannot match to a parameter by name.
 FIELD_NAMES = {'command_timeout': 'timeouts.heater_command',
                'feedback_timeout': 'timeouts.feedback', 'feedback_age': 'timeouts.feedback_age',
                'handshake_timeout': 'timeouts.handshake'}
+# A channel reading these has no angle to publish: its joint leaves joint_states.
+POT_FAULTS = int(FaultFlags.POT_OPEN | FaultFlags.POT_SHORTED)
+LATCHED = int(LATCHED_FAULTS)
+
+
+def node_specs(overrides):
+    """SPECS with the per-joint overrides of ``joints`` given in ``overrides`` (files, -p)."""
+    joints = joint_list(overrides.get('joints'), SPECS)
+    return list(SPECS) + per_joint_specs(SPECS, joints, overrides, PER_JOINT)
+
+
+def _shared_name(name, joints):
+    """The shared parameter a name stands for: itself, or the one a joint's override sets."""
+    joint, _, rest = name.partition('.')
+    return rest if joint in joints and rest else name
+
+
+def _channel_config(values):
+    """One joint's `ChannelConfig` from its values (`joint_values`); a refusal names the
+    parameter, so that `build_joint` can name the joint's own."""
+    try:
+        return ChannelConfig(
+            joint=values['joint_name'], command_timeout=values['timeouts.heater_command'],
+            velocity_filter=values['velocity_filter'],
+            calibration=Calibration(**grouped(values, 'calibration')),
+            **grouped(values, 'mcu'), **grouped(values, 'limits'))
+    except ParameterError as error:
+        raise ParameterError(FIELD_NAMES.get(error.name, error.name), error.value,
+                             error.reason) from None
 
 
 def _said(callback):
@@ -153,6 +203,7 @@ class HardwareInterfaceConfig:
     """The node's parameters, validated."""
 
     joint_name: str
+    joints: tuple             # joint names, channel order; () = the single joint joint_name
     diagnostics_period: float
     link: HardwareLinkConfig
 
@@ -160,6 +211,12 @@ class HardwareInterfaceConfig:
     def from_values(cls, values):
         if not values['joint_name']:
             raise ParameterError('joint_name', values['joint_name'], 'must not be empty')
+        joints = joint_list(values.get('joints'), SPECS)
+        if len(joints) > MAX_CHANNELS:
+            raise ParameterError('joints', list(joints), f'one MCU drives at most '
+                                 f'{MAX_CHANNELS} channels: run a node per board')
+        channels = tuple(build_joint(_channel_config, values, joint, PER_JOINT, SPECS)
+                         for joint in joints)
         timeouts, reconnect = grouped(values, 'timeouts'), grouped(values, 'reconnect')
         link = HardwareLinkConfig(
             port=values['port'], baud=values['baud'], feedback_rate=values['feedback_rate'],
@@ -168,8 +225,13 @@ class HardwareInterfaceConfig:
             feedback_age=timeouts['feedback_age'], command_timeout=timeouts['heater_command'],
             backoff_min=reconnect['backoff_min'], backoff_max=reconnect['backoff_max'],
             calibration=Calibration(**grouped(values, 'calibration')),
-            **grouped(values, 'mcu'), **grouped(values, 'limits'))
-        return cls(values['joint_name'], values['diagnostics_period'], link)
+            joints=channels, **grouped(values, 'mcu'), **grouped(values, 'limits'))
+        return cls(values['joint_name'], joints, values['diagnostics_period'], link)
+
+    @property
+    def names(self):
+        """The joint of each channel, channel order."""
+        return self.joints or (self.joint_name,)
 
 
 class HardwareInterfaceNode(LifecycleNode):
@@ -181,19 +243,32 @@ class HardwareInterfaceNode(LifecycleNode):
         self.lifecycle_state = 'unconfigured'
         self.transitions_refused = 0
         self._guard_change_state()
-        self.parameters = ParameterTable(self, SPECS, self._build_config, self._apply_config,
-                                         names=FIELD_NAMES)
+        self.parameters = ParameterTable(self, node_specs(_overrides(self)), self._build_config,
+                                         self._apply_config, names=FIELD_NAMES)
         cfg = self.parameters.config
+        self.joint_names = cfg.names
+        self.several = bool(cfg.joints)
+        self._index = {name: i for i, name in enumerate(self.joint_names)}
         self.joint_pub = self.state_pub = None
         self.diagnostics_pub = publisher(self, DiagnosticArray, '/diagnostics', 10)
         # Created here, not in on_configure, so that spin_ticked can wait on it; commands
         # reach the heater only while active (HardwareLink.enable).
-        self.heater_sub = subscription(self, HeaterCommand, 'servo/heater_command',
-                                       self._on_heater_command, 10)
-        self.commands_refused = 0
-        self.command_latency = math.nan   # s, of the latest heater command (ServoState)
-        self.get_logger().info(f'hardware interface for joint {cfg.joint_name!r} on '
-                               f'{cfg.link.port}: configure to connect')
+        if self.several:
+            self.heater_sub = subscription(self, HeaterCommandArray, 'servo/heater_command',
+                                           self._on_heater_commands, 10)
+        else:
+            self.heater_sub = subscription(self, HeaterCommand, 'servo/heater_command',
+                                           self._on_heater_command, 10)
+        count = len(self.joint_names)
+        self.commands_refused = [0] * count
+        self.command_latency = [math.nan] * count  # s, of each joint's latest heater command
+        if self.several:
+            self.get_logger().info(f'hardware interface for joints {", ".join(cfg.joints)} '
+                                   f'(channels 0-{count - 1}) on {cfg.link.port}: configure '
+                                   'to connect')
+        else:
+            self.get_logger().info(f'hardware interface for joint {cfg.joint_name!r} on '
+                                   f'{cfg.link.port}: configure to connect')
 
     def _guard_change_state(self):
         """Refuse an impossible transition (wrong state, unknown id) instead of dying of it."""
@@ -216,17 +291,21 @@ class HardwareInterfaceNode(LifecycleNode):
 
     def _build_config(self, values):
         parameters = getattr(self, 'parameters', None)
+        joints = joint_list(values.get('joints'), SPECS)
         if parameters is not None and self.lifecycle_state == 'active':
-            for name in SAFETY_PARAMETERS:
-                if values[name] != parameters.values[name]:
-                    raise ParameterError(name, values[name], 'read-only while active: '
+            for name, value in values.items():
+                if (_shared_name(name, joints) in SAFETY_PARAMETERS
+                        and value != parameters.values[name]):
+                    raise ParameterError(name, value, 'read-only while active: '
                                          'deactivate first (a safety limit)')
         cfg = HardwareInterfaceConfig.from_values(values)
         hardware = getattr(self, 'hardware', None)
-        if (hardware is not None and hardware.heating_allowed
-                and cfg.link.calibration != hardware.config.calibration):
-            raise ParameterError('calibration', cfg.link.calibration,
-                                 'cannot change while active: deactivate first')
+        if hardware is not None and hardware.heating_allowed:
+            for new, old in zip(cfg.link.channels, hardware.config.channels):
+                if new.calibration != old.calibration:
+                    name = f'{new.joint}.calibration' if new.joint else 'calibration'
+                    raise ParameterError(name, new.calibration,
+                                         'cannot change while active: deactivate first')
         return cfg
 
     def _apply_config(self, cfg):
@@ -246,18 +325,25 @@ class HardwareInterfaceNode(LifecycleNode):
         """Open the port and shake hands: SUCCESS -> inactive, FAILURE -> unconfigured."""
         cfg = self.parameters.config
         self.joint_pub = publisher(self, JointState, 'joint_states', JOINT_STATES_QOS)
-        self.state_pub = publisher(self, ServoState, 'servo/state', 10)
-        self.hardware = HardwareLink(cfg.link, self._publish_sample, self._on_link_event)
+        self.state_pub = publisher(self, ServoStateArray if self.several else ServoState,
+                                   'servo/state', 10)
+        self.hardware = HardwareLink(
+            cfg.link, self._publish_samples if self.several else self._publish_sample,
+            self._on_link_event)
         try:
             hello = self.hardware.open()
         except BowdenServoError as error:
             self.get_logger().error(f'configure failed: {error}')
             self._release(None)   # nothing was opened
             return TransitionCallbackReturn.FAILURE
-        calibrated = cfg.link.calibration.is_calibrated
-        calibration = 'calibrated' if calibrated else 'NOT calibrated: activate is refused'
+        missing = [c.joint or cfg.joint_name for c in cfg.link.channels
+                   if not c.calibration.is_calibrated]
+        calibration = ('calibrated' if not missing else
+                       f'NOT calibrated ({", ".join(missing)}): activate is refused')
+        board = (f', {hello.channels} heater channel(s), joints on 0-{len(cfg.joints) - 1}'
+                 if self.several else '')
         self.get_logger().info(f'connected to {hello.firmware} on {cfg.link.port} (reset cause '
-                               f'{hello.reset_cause_flags.name}); {calibration}')
+                               f'{hello.reset_cause_flags.name}{board}); {calibration}')
         self.lifecycle_state = 'inactive'
         return TransitionCallbackReturn.SUCCESS
 
@@ -271,6 +357,13 @@ class HardwareInterfaceNode(LifecycleNode):
             self.get_logger().error(f'activate refused: {error}'
                                     + (f' (MCU faults: {", ".join(faults)})' if faults else ''))
             return TransitionCallbackReturn.FAILURE
+        if self.several:
+            cut = [f'{c.joint} ({", ".join(fault_names(c.fault_flags & LATCHED))})'
+                   for c in self.hardware.health().channels if c.fault_flags & LATCHED]
+            if cut:
+                self.get_logger().warning('active, but these channels stay cut by latched '
+                                          'faults until their cause is gone and the node is '
+                                          'activated again: ' + '; '.join(cut))
         self.get_logger().info('active: heater enabled, waiting for fresh feedback')
         self.lifecycle_state = 'active'
         return TransitionCallbackReturn.SUCCESS
@@ -333,12 +426,33 @@ class HardwareInterfaceNode(LifecycleNode):
         if hardware is None:
             return
         duty, refused = conversions.heater_duty_or_off(msg, self.get_logger())
-        self.commands_refused += refused
+        self.commands_refused[0] += refused
         hardware.command(duty)
         source_ns = conversions.time_to_ns(msg.source_stamp)
         if source_ns:
-            self.command_latency = max(0.0, (self.get_clock().now().nanoseconds - source_ns)
-                                       * 1e-9) + hardware.serial_latency
+            self.command_latency[0] = max(0.0, (self.get_clock().now().nanoseconds - source_ns)
+                                          * 1e-9) + hardware.serial_latency
+
+    def _on_heater_commands(self, msg):
+        """A HeaterCommandArray: the entries of this node's joints, others ignored."""
+        hardware = self.hardware
+        if hardware is None:
+            return
+        duties, refused = conversions.heater_duties_from_ros(msg, self.joint_names)
+        if not duties:
+            return
+        for name, reason in refused:
+            self.get_logger().warning(f'{reason}; heater of {name!r} off',
+                                      throttle_duration_sec=1.0)
+            self.commands_refused[self._index[name]] += 1
+        channels = {self._index[name]: duty for name, duty in duties.items()}
+        hardware.command_channels(channels)
+        source_ns = conversions.time_to_ns(msg.source_stamp)
+        if source_ns:
+            latency = max(0.0, (self.get_clock().now().nanoseconds - source_ns) * 1e-9) \
+                + hardware.serial_latency
+            for index in channels:
+                self.command_latency[index] = latency
 
     def _publish_sample(self, sample):
         """From the serial reader thread, once per FEEDBACK frame."""
@@ -350,7 +464,30 @@ class HardwareInterfaceNode(LifecycleNode):
             self.joint_pub.publish(conversions.joint_state_to_ros(
                 cfg.joint_name, stamp_ns, sample.position, sample.velocity))
         self.state_pub.publish(conversions.servo_sample_to_ros(cfg.joint_name, stamp_ns,
-                                                               sample, self.command_latency))
+                                                               sample, self.command_latency[0]))
+
+    def _publish_samples(self, samples):
+        """From the serial reader thread, once per FEEDBACK frame: every joint's sample.
+
+        joint_states carries the joints with an angle: calibrated, from a frame (not the
+        LINK_LOST notice) and with a potentiometer that reads (an open or shorted one's angle
+        is meaningless, so that joint's feedback stops and its controller cuts its heater).
+        """
+        if not self.context.ok() or self.state_pub is None:
+            return
+        stamp_ns = self.get_clock().now().nanoseconds
+        names, positions, velocities = [], [], []
+        for name, sample in zip(self.joint_names, samples):
+            if (sample.feedback is not None and sample.position == sample.position
+                    and not sample.fault_flags & POT_FAULTS):
+                names.append(name)
+                positions.append(sample.position)
+                velocities.append(sample.velocity)
+        if names:
+            self.joint_pub.publish(conversions.joint_states_to_ros(names, stamp_ns, positions,
+                                                                   velocities))
+        self.state_pub.publish(conversions.servo_samples_to_ros(
+            self.joint_names, stamp_ns, samples, self.command_latency))
 
     def _on_link_event(self, level, text):
         # Not throttled: the link reports transitions only, never once per frame. One call
@@ -365,35 +502,71 @@ class HardwareInterfaceNode(LifecycleNode):
     def publish_diagnostics(self):
         cfg = self.parameters.config
         hardware = self.hardware
-        values = {'lifecycle state': self.lifecycle_state,
-                  'calibrated': cfg.link.calibration.is_calibrated,
-                  'calibration zero (counts)': cfg.link.calibration.zero_counts,
-                  'calibration gain (counts/rad)': cfg.link.calibration.counts_per_radian,
-                  'calibration direction': cfg.link.calibration.direction,
-                  'thermal limit (K above ambient)': cfg.link.thermal_limit,
-                  'duty max': cfg.link.duty_max,
-                  'heater commands refused': self.commands_refused,
-                  'lifecycle transitions refused': self.transitions_refused}
+        health = hardware.health() if hardware is not None else None
+        statuses = [self._link_status(cfg, health)]
+        if self.several:
+            statuses += [self._joint_status(cfg, i, health) for i in range(len(cfg.joints))]
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = statuses
+        self.diagnostics_pub.publish(array)
+
+    def _joint_status(self, cfg, index, health):
+        """One joint's (one channel's) status: its calibration, faults, duties, commands."""
+        channel = cfg.link.channels[index]
+        values = {'channel': index, 'lifecycle state': self.lifecycle_state,
+                  'heater commands refused': self.commands_refused[index]}
+        values.update(conversions.channel_config_values(channel))
         level, message = 'ok', 'port closed'
-        if hardware is not None:
-            health = hardware.health()
-            values.update(conversions.link_health_values(health))
+        if not channel.calibration.is_calibrated:
+            level, message = 'warn', 'not calibrated'
+        if health is not None:
+            values.update(conversions.channel_health_values(health.channels[index]))
+            level, message = assess_channel(health.channels[index], channel, health)
+        level = {'ok': DiagnosticStatus.OK, 'warn': DiagnosticStatus.WARN}.get(
+            level, DiagnosticStatus.ERROR)
+        return conversions.diagnostic_status(
+            f'{self.get_fully_qualified_name()}: hardware interface: joint {channel.joint}',
+            f'{cfg.link.port} channel {index}', level, f'{self.lifecycle_state}: {message}',
+            values)
+
+    def _link_status(self, cfg, health):
+        """The board's status: the link; in the single-joint form also the one joint's."""
+        values = {'lifecycle state': self.lifecycle_state,
+                  'calibrated': all(c.calibration.is_calibrated for c in cfg.link.channels),
+                  'heater commands refused': sum(self.commands_refused),
+                  'lifecycle transitions refused': self.transitions_refused}
+        if self.several:
+            values['joints'] = ' '.join(cfg.joints)
+        else:
+            values.update({
+                'calibration zero (counts)': cfg.link.calibration.zero_counts,
+                'calibration gain (counts/rad)': cfg.link.calibration.counts_per_radian,
+                'calibration direction': cfg.link.calibration.direction,
+                'thermal limit (K above ambient)': cfg.link.thermal_limit,
+                'duty max': cfg.link.duty_max})
+        level, message = 'ok', 'port closed'
+        if health is not None:
+            values.update(conversions.board_health_values(health) if self.several
+                          else conversions.link_health_values(health))
             values.update({
                 'stale feedback dropped (MCU clock)': health.stale_feedback,
                 'stale frames dropped (sequence)': health.stale_frames,
                 'feedback age (ms)': 1e3 * health.feedback_age,
                 'MCU watchdog trips during link outages': health.outage_watchdog_trips})
-            level, message = assess(health, cfg.link)
-        if level == 'ok' and not cfg.link.calibration.is_calibrated:
+            if self.several:
+                values.update({'MCU heater channels': health.mcu_channels,
+                               'FEEDBACK_N frames corrected (FEC)': health.fec_corrected})
+                level, message = assess(health, cfg.link, board_only=True)
+            else:
+                level, message = assess(health, cfg.link)
+        if level == 'ok' and not values['calibrated']:
             level, message = 'warn', 'not calibrated'
         level = {'ok': DiagnosticStatus.OK, 'warn': DiagnosticStatus.WARN}.get(
             level, DiagnosticStatus.ERROR)
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status = [conversions.diagnostic_status(
+        return conversions.diagnostic_status(
             f'{self.get_fully_qualified_name()}: hardware interface', cfg.link.port, level,
-            f'{self.lifecycle_state}: {message}', values)]
-        self.diagnostics_pub.publish(array)
+            f'{self.lifecycle_state}: {message}', values)
 
 
 def spin(node):

@@ -374,3 +374,77 @@ def heater_duties_from_ros(msg, names):
             duties[name] = 0.0
             refused.append((name, f'heater command duty {duty} of {name!r} is not in [0, 1]'))
     return duties, refused
+
+
+# Several joints: hardware interface
+#
+# One board's channels (core.link.hardware_link, `joints`): its ServoStateArray and
+# joint_states per FEEDBACK frame, and the per-joint values of its diagnostics.
+
+# LinkHealth values of one channel (channel 0's in a LinkHealth), left out of a board's status.
+_CHANNEL_KEYS = ('thermal load (fraction of budget)', 'fault flags', 'faults',
+                 'heater commands received', 'heater command timeouts',
+                 'heater command age (s)', 'heater enabled', 'duty applied', 'duty commanded',
+                 'position (rad)')
+
+
+def joint_states_to_ros(names, stamp_ns, positions, velocities):
+    """sensor_msgs/JointState of several joints: positions (rad), velocities (rad/s)."""
+    msg = JointState()
+    msg.header.stamp = time_from_ns(stamp_ns)
+    msg.name = list(names)
+    msg.position = [float(p) for p in positions]
+    msg.velocity = [float(v) for v in velocities]
+    return msg
+
+
+def servo_samples_to_ros(names, stamp_ns, samples, command_latencies):
+    """bowden_servo_msgs/ServoStateArray of one board: joint ``names[i]`` is ``samples[i]``
+    (a `ServoSample`), with ``command_latencies[i]`` (s, NaN if unknown)."""
+    msg = ServoStateArray()
+    msg.header.stamp = time_from_ns(stamp_ns)
+    msg.servos = [servo_sample_to_ros(name, stamp_ns, sample, latency)
+                  for name, sample, latency in zip(names, samples, command_latencies)]
+    return msg
+
+
+def board_health_values(health):
+    """A `LinkHealth` as the board's DiagnosticStatus values: the link, without the values
+    of one channel (each joint's status has its own, `channel_health_values`)."""
+    values = link_health_values(health)
+    for key in _CHANNEL_KEYS:
+        values.pop(key, None)
+    return values
+
+
+def channel_health_values(channel):
+    """A `core.link.link_health.ChannelHealth` as DiagnosticStatus values, units in keys."""
+    from bowden_servo_ros.core.link.link_health import fault_names
+    return {
+        'potentiometer counts': channel.pot_counts,
+        'position (rad)': channel.position,
+        'thermal load (fraction of budget)': channel.thermal_load,
+        'fault flags': channel.fault_flags,
+        'faults': ' '.join(fault_names(channel.fault_flags)) or 'none',
+        'watchdog trips': channel.watchdog_trips,
+        'heater commands received': channel.commands,
+        'heater command timeouts': channel.command_timeouts,
+        'heater command age (s)': channel.command_age,
+        'heater enabled': channel.heater_enabled,
+        'duty applied': channel.duty_applied,
+        'duty commanded': channel.duty_commanded,
+    }
+
+
+def channel_config_values(channel):
+    """A `core.link.hardware_link.ChannelConfig`'s calibration and limits as values."""
+    return {
+        'calibrated': channel.calibration.is_calibrated,
+        'calibration zero (counts)': channel.calibration.zero_counts,
+        'calibration gain (counts/rad)': channel.calibration.counts_per_radian,
+        'calibration direction': channel.calibration.direction,
+        'thermal limit (K above ambient)': channel.thermal_limit,
+        'duty max': channel.duty_max,
+        'heater command timeout (s)': channel.command_timeout,
+        'position limits (rad)': f'{channel.position_min:g} .. {channel.position_max:g}',
+    }

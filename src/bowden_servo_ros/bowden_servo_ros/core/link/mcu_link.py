@@ -4,6 +4,11 @@
 ``read``/``write``/``in_waiting``): handshake, ACKed requests, the duty stream, and feedback
 with its statistics (lost and duplicate frames, MCU resets, round-trip latency).
 
+It speaks to boards of one channel (SET_DUTY, FEEDBACK: version 3's frames) and of 2-6
+(SET_DUTY_N in `SET_DUTY_COPIES` copies, FEEDBACK_N with its parity, SET_CONFIG_N,
+CLEAR_FAULT_N) alike, by the channel count of the HELLO_ACK: `send_duties`, `configure` and
+`clear_fault` pick the frame, and `channel_readings` gives any FEEDBACK's per-channel part.
+
 Freshness: a frame whose sequence number is not newer than the last one taken (a replay, or
 one reordered) is dropped and counted, unless it shows the MCU rebooted; and, given
 ``max_feedback_age``, a FEEDBACK frame older than that by the MCU's own clock (`FeedbackClock`)
@@ -17,12 +22,49 @@ import math
 import select
 import time
 
+from bowden_servo_ros.core.errors import CommandError
 from bowden_servo_ros.core.link.protocol import (
-    Ack, BAUD_RATE, ClearFault, CommandRefusedError, DecoderStats, duty_to_counts, FaultFlags,
-    Feedback, FrameDecoder, Hello, HelloAck, LATCHED_FAULTS, LinkDownError, LinkTimeoutError,
-    MCU_TO_HOST, McuConfig, PROTOCOL_VERSION, SetConfig, SetDuty, SetEnable, StatusFlags,
-    VersionMismatchError,
+    Ack, BAUD_RATE, ClearFault, ClearFaultN, CommandRefusedError, DecoderStats, duty_to_counts,
+    FaultFlags, Feedback, FeedbackN, FrameDecoder, Hello, HelloAck, LATCHED_FAULTS,
+    LinkDownError, LinkTimeoutError, MCU_TO_HOST, McuConfig, PROTOCOL_VERSION, SET_DUTY_COPIES,
+    SetConfig, SetConfigN, SetDuty, SetDutyN, SetEnable, StatusFlags, VersionMismatchError,
 )
+
+FEEDBACK_FRAMES = (Feedback, FeedbackN)
+
+
+def is_feedback(frame):
+    """Whether ``frame`` is a FEEDBACK of either form (one channel, or N)."""
+    return isinstance(frame, FEEDBACK_FRAMES)
+
+
+def channel_readings(frame):
+    """The per-channel part of a FEEDBACK frame, channel 0 first.
+
+    Each item has ``pot_counts``, ``duty_counts``, ``duty``, ``faults`` and
+    ``thermal_fraction``: a one-channel `Feedback` is its own single reading, a `FeedbackN`
+    has its `ChannelFeedback` records.
+    """
+    if isinstance(frame, FeedbackN):
+        return frame.channels
+    return (frame,)
+
+
+def board_faults(frame):
+    """The FaultFlags of every channel of a FEEDBACK frame, OR-ed."""
+    if isinstance(frame, FeedbackN):
+        faults = 0
+        for reading in frame.channels:
+            faults |= reading.faults
+        return faults
+    return frame.faults
+
+
+def duty_frame_sizes(channels):
+    """Wire bytes of one FEEDBACK and of one copy of SET_DUTY on a board of ``channels``."""
+    if channels <= 1:
+        return Feedback.wire_size(), SetDuty.wire_size()
+    return FeedbackN.wire_size(channels), SetDutyN.wire_size(channels)
 
 
 @dataclass
@@ -165,15 +207,23 @@ class McuLink:
 
     # Sending
 
+    @property
+    def channels(self):
+        """Heater channels of the board (its HELLO_ACK; 1 before the handshake)."""
+        return self.hello.channels if self.hello is not None else 1
+
     def _next_seq(self):
         seq = self._seq
         self._seq = (self._seq + 1) & 0xFFFF
         return seq
 
-    def send(self, frame_type, **values):
-        """Send a host frame of ``frame_type`` with the next sequence number; return it."""
+    def send(self, frame_type, copies=1, **values):
+        """Send a host frame of ``frame_type`` with the next sequence number; return it.
+
+        ``copies``: the frame goes out this many times back to back under its one seq.
+        """
         frame = frame_type(self._next_seq(), **values)
-        data = frame.encode()
+        data = frame.encode() * copies
         try:
             self.stream.write(data)
         except OSError as exc:   # serial.SerialException is an OSError
@@ -183,9 +233,26 @@ class McuLink:
         return frame
 
     def send_duty(self, duty):
-        """Send heater duty (fraction in [0, 1]); return its sequence number."""
-        counts = duty_to_counts(duty)
-        frame = self.send(SetDuty, duty_counts=counts)
+        """Send heater duty (fraction in [0, 1]) to channel 0; return its sequence number."""
+        return self.send_duties((duty,))
+
+    def send_duties(self, duties):
+        """Send the heater duties (fractions in [0, 1]) of channels 0, 1, ...; return the seq.
+
+        A one-channel board gets SET_DUTY; one of N channels SET_DUTY_N in `SET_DUTY_COPIES`
+        copies, with duty 0 for the channels beyond ``duties`` (the host drives none there).
+        """
+        counts = [duty_to_counts(d) for d in duties]
+        channels = self.channels
+        if channels == 1:
+            if len(counts) != 1:
+                raise CommandError('duties', f'{len(counts)} of them for a one-channel board')
+            frame = self.send(SetDuty, duty_counts=counts[0])
+        else:
+            if len(counts) > channels:
+                raise CommandError('duties', f'{len(counts)} of them for {channels} channels')
+            counts += [0] * (channels - len(counts))
+            frame = self.send(SetDutyN, copies=SET_DUTY_COPIES, duty_counts=tuple(counts))
         self._duty_sent[frame.seq] = self.clock()
         if len(self._duty_sent) > 256:
             for seq in list(self._duty_sent)[:128]:
@@ -202,6 +269,7 @@ class McuLink:
         # An answer to an earlier HELLO may predate a reset of the MCU: only fresh ones count.
         self._inbox = deque(f for f in self._inbox if not isinstance(f, HelloAck))
         self._handshaking = True      # a rebooted MCU numbers its frames from 0 again
+        self.decoder.channels = None  # until the HELLO_ACK says: inferred from the run length
         try:
             while True:
                 sent = self.send(Hello, protocol_version=PROTOCOL_VERSION)
@@ -217,6 +285,7 @@ class McuLink:
         if ack.protocol_version != PROTOCOL_VERSION:
             raise VersionMismatchError(PROTOCOL_VERSION, ack.protocol_version, ack.firmware)
         self.hello = ack
+        self.decoder.channels = ack.channels   # the length of its FEEDBACK_N runs
         return ack
 
     def request(self, frame_type, timeout=0.25, retries=2, check=True, **values):
@@ -236,18 +305,30 @@ class McuLink:
         raise LinkTimeoutError(self.port, f'ACK to {frame_type.OPCODE.name}',
                                timeout * (retries + 1))
 
-    def configure(self, config, timeout=0.25, retries=2, check=True):
-        """Send a `McuConfig`; return the `Ack` (`CommandRefusedError` if refused)."""
+    def configure(self, config, timeout=0.25, retries=2, check=True, channel=None):
+        """Send a `McuConfig`; return the `Ack` (`CommandRefusedError` if refused).
+
+        ``channel`` None: SET_CONFIG, which every channel takes; an index: SET_CONFIG_N.
+        """
         values = {f.name: getattr(config, f.name) for f in fields(McuConfig)}
-        return self.request(SetConfig, timeout, retries, check, **values)
+        if channel is None:
+            return self.request(SetConfig, timeout, retries, check, **values)
+        return self.request(SetConfigN, timeout, retries, check, channel=channel, **values)
 
     def set_enabled(self, enabled, timeout=0.25, retries=2, check=True):
         """Enable or disable the heater; return the `Ack`."""
         return self.request(SetEnable, timeout, retries, check, enable=1 if enabled else 0)
 
-    def clear_fault(self, mask=LATCHED_FAULTS, timeout=0.25, retries=2, check=True):
-        """Clear latched faults whose cause is gone; return the `Ack`."""
-        return self.request(ClearFault, timeout, retries, check, mask=int(mask) & 0xFF)
+    def clear_fault(self, mask=LATCHED_FAULTS, timeout=0.25, retries=2, check=True,
+                    channel=None):
+        """Clear latched faults whose cause is gone; return the `Ack`.
+
+        ``channel`` None: CLEAR_FAULT, on every channel; an index: CLEAR_FAULT_N, that one.
+        """
+        if channel is None:
+            return self.request(ClearFault, timeout, retries, check, mask=int(mask) & 0xFF)
+        return self.request(ClearFaultN, timeout, retries, check, channel=channel,
+                            mask=int(mask) & 0xFF)
 
     # Receiving
 
@@ -264,7 +345,7 @@ class McuLink:
 
     def read_feedback(self, timeout=0.1):
         """Return the next `Feedback` within ``timeout`` s, or None; other frames are dropped."""
-        return self._take(lambda f: isinstance(f, Feedback), self.clock() + timeout)
+        return self._take(is_feedback, self.clock() + timeout)
 
     def _take(self, match, deadline):
         """Remove and return the first frame that matches, waiting until ``deadline``."""
@@ -310,18 +391,19 @@ class McuLink:
 
     def _account(self, frame, now):
         """Count ``frame``; False for a copy, a stale frame or a stale sample (all dropped)."""
-        if frame.seq == self._rx_seq and isinstance(frame, Feedback):
+        feedback = is_feedback(frame)
+        if frame.seq == self._rx_seq and feedback:
             self.stats.duplicate_frames += 1
             return False
         prev = self.latest_feedback
-        rebooted = isinstance(frame, Feedback) and prev is not None and (
-            (frame.faults & FaultFlags.RESET_BROWN_OUT
-             and not prev.faults & FaultFlags.RESET_BROWN_OUT)
+        reset = int(FaultFlags.RESET_BROWN_OUT)
+        faults = board_faults(frame) if feedback else 0
+        rebooted = feedback and prev is not None and (
+            (faults & reset and not board_faults(prev) & reset)
             or (frame.mcu_time_us < prev.mcu_time_us
                 and not _clock_wrapped(prev.mcu_time_us, frame.mcu_time_us)))
         restarted = rebooted and frame.mcu_time_us < prev.mcu_time_us and (
-            frame.faults & FaultFlags.RESET_BROWN_OUT
-            or not frame.status & StatusFlags.CONNECTED)
+            faults & reset or not frame.status & StatusFlags.CONNECTED)
         if (self._rx_seq is not None and not seq_newer(frame.seq, self._rx_seq)
                 and not restarted
                 and not (self._handshaking and isinstance(frame, HelloAck))):
@@ -336,7 +418,7 @@ class McuLink:
         self._rx_seq = frame.seq
         if isinstance(frame, HelloAck):
             self.feedback_clock.reset()    # a new session: judge ages afresh
-        if not isinstance(frame, Feedback):
+        if not feedback:
             return True
         self.stats.feedback_frames += 1
         if rebooted:
@@ -371,7 +453,7 @@ class McuLink:
         """
         base, last, freshest = self._mcu_time_base, self._mcu_time_last, None
         for frame in frames:
-            if not isinstance(frame, Feedback):
+            if not is_feedback(frame):
                 continue
             if last is not None and _clock_wrapped(last, frame.mcu_time_us):
                 base += 1 << 32
