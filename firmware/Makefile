@@ -4,13 +4,16 @@
 #   make flash PORT=/dev/ttyACM0 [PROGRAMMER=arduino] [UPLOAD_BAUD=115200]
 #   make sim              test build (BSP_TEST_HOOKS) and the simavr harness bsv_sim
 #   make host             libbsp_host.so: protocol + safety for the host-side tests
+#   make cycles           time the FEEDBACK_N encoder and the safety tick in simavr (cycles)
 #   make BUILD=/tmp/x ... put every output in another directory
+#   make CHANNELS=6 ...   a board of 1..6 heater channels (default 1: the single-channel frames)
 #
 # Packages: gcc-avr avr-libc (firmware); simavr libsimavr-dev (sim); avrdude (flash).
 
 MCU := atmega328p
 F_CPU := 16000000UL
 BUILD ?= build
+CHANNELS ?= 1
 PORT ?= /dev/ttyACM0
 PROGRAMMER ?= arduino
 # Uno (Optiboot) 115200; an old-bootloader Nano needs UPLOAD_BAUD=57600
@@ -29,7 +32,7 @@ HOSTCC ?= gcc
 SRC := src/main.c src/bsp_protocol.c src/safety.c
 HDR := $(wildcard src/*.h)
 CFLAGS := -mmcu=$(MCU) -DF_CPU=$(F_CPU) -Os -std=gnu99 -Wall -Wextra -Werror \
-          -ffunction-sections -fdata-sections -flto
+          -ffunction-sections -fdata-sections -flto -DBSP_CHANNELS=$(CHANNELS)
 LDFLAGS := -mmcu=$(MCU) -Wl,--gc-sections -flto
 
 ELF := $(BUILD)/bowden_servo.elf
@@ -37,17 +40,22 @@ SIM_ELF := $(BUILD)/bowden_servo_sim.elf
 SIM_HARNESS := $(BUILD)/bsv_sim
 HOST_LIB := $(BUILD)/libbsp_host.so
 
-.PHONY: all size flash sim host clean
+.PHONY: all size flash sim host cycles clean FORCE
+
+# CHANNELS of the last build in this directory: another value rebuilds everything.
+STAMP := $(BUILD)/channels.stamp
+$(STAMP): FORCE | $(BUILD)
+	@echo $(CHANNELS) | cmp -s - $@ || echo $(CHANNELS) > $@
 
 all: $(BUILD)/bowden_servo.hex size
 
 $(BUILD):
 	mkdir -p $(BUILD)
 
-$(ELF): $(SRC) $(HDR) | $(BUILD)
+$(ELF): $(SRC) $(HDR) $(STAMP) | $(BUILD)
 	$(CC) $(CFLAGS) $(SRC) $(LDFLAGS) -o $@
 
-$(SIM_ELF): $(SRC) $(HDR) | $(BUILD)
+$(SIM_ELF): $(SRC) $(HDR) $(STAMP) | $(BUILD)
 	$(CC) $(CFLAGS) -DBSP_TEST_HOOKS $(SRC) $(LDFLAGS) -o $@
 
 $(BUILD)/bowden_servo.hex: $(ELF)
@@ -72,9 +80,18 @@ $(SIM_HARNESS): sim/bsv_sim.c | $(BUILD)
 
 host: $(HOST_LIB)
 
-$(HOST_LIB): src/bsp_protocol.c src/safety.c $(HDR) | $(BUILD)
-	$(HOSTCC) -O2 -std=c99 -Wall -Wextra -Werror -fPIC -shared -o $@ src/bsp_protocol.c \
-	  src/safety.c
+$(HOST_LIB): src/bsp_protocol.c src/safety.c $(HDR) $(STAMP) | $(BUILD)
+	$(HOSTCC) -O2 -std=c99 -Wall -Wextra -Werror -fPIC -shared -DBSP_CHANNELS=$(CHANNELS) \
+	  -o $@ src/bsp_protocol.c src/safety.c
+
+# Cycle counts on the 16 MHz AVR (sim/cycles.c), exact under simavr; "cycles NAME N" lines.
+CYCLES_ELF := $(BUILD)/cycles.elf
+cycles: $(CYCLES_ELF)
+	@simavr -m $(MCU) -f 16000000 $(CYCLES_ELF) 2>&1 | sed 's/\x1b\[[0-9;]*m//g' \
+	  | grep -E '^(cycles|channels|raw|wire_len)'
+
+$(CYCLES_ELF): sim/cycles.c src/bsp_protocol.c src/safety.c $(HDR) $(STAMP) | $(BUILD)
+	$(CC) $(CFLAGS) sim/cycles.c src/bsp_protocol.c src/safety.c $(LDFLAGS) -o $@
 
 clean:
 	rm -rf $(BUILD)

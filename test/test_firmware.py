@@ -26,9 +26,10 @@ from bowden_servo_ros.core.link.mcu_emulator import FirmwareSafety
 from bowden_servo_ros.core.link.mcu_link import McuLink
 from bowden_servo_ros.core.link import protocol
 from bowden_servo_ros.core.link.protocol import (
-    Ack, AckResult, ADC_FULL_SCALE, ClearFault, cobs_encode, crc16, FaultFlags,
-    Feedback, Frame, FrameDecoder, Hello, HelloAck, McuConfig, POT_RAIL_MARGIN, ResetCause,
-    SetConfig, SetDuty, SetEnable, StatusFlags, THERMAL_LIMIT_CEILING_DK, WATCHDOG_CEILING_MS,
+    Ack, AckResult, ADC_FULL_SCALE, ChannelFeedback, ClearFault, ClearFaultN, cobs_encode, crc16,
+    FaultFlags, Feedback, FeedbackN, Frame, FrameDecoder, Hello, HelloAck, McuConfig,
+    POT_RAIL_MARGIN, ResetCause, SetConfig, SetConfigN, SetDuty, SetDutyN, SetEnable,
+    StatusFlags, THERMAL_LIMIT_CEILING_DK, WATCHDOG_CEILING_MS,
 )
 from hypothesis import given, settings, strategies as st
 import pytest
@@ -40,6 +41,7 @@ REQUIRE = os.environ.get('BOWDEN_REQUIRE_FIRMWARE_TESTS') == '1'
 FLASH_LIMIT = 16384   # bytes; the ATmega328P has 32768, Optiboot takes 512
 RAM_LIMIT = 1024      # bytes of .data + .bss; the ATmega328P has 2048
 WAIT = 2.0            # s
+u8, u16, u32 = st.integers(0, 0xFF), st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF)
 
 
 def need(condition, reason):
@@ -113,7 +115,8 @@ class CFeedback(ctypes.Structure):
 class CHelloAck(ctypes.Structure):
     _fields_ = [('protocol_version', c_uint8), ('firmware_version', c_uint16),
                 ('firmware_name', c_char * 8), ('reset_cause', c_uint8),
-                ('pwm_frequency_hz', c_uint16), ('supply_full_scale_mv', c_uint16)]
+                ('pwm_frequency_hz', c_uint16), ('supply_full_scale_mv', c_uint16),
+                ('channels', c_uint8)]
 
 
 class CSafety(ctypes.Structure):
@@ -124,11 +127,23 @@ class CSafety(ctypes.Structure):
                 ('rise_limit_mk', c_uint32), ('pot_low', c_uint8), ('pot_high', c_uint8)]
 
 
-@pytest.fixture(scope='module')
-def lib(build_dir):
-    need(shutil.which('gcc'), 'gcc not installed: the C codec cannot be tested on the host')
-    make(build_dir, 'host')
-    lib = ctypes.CDLL(str(build_dir / 'libbsp_host.so'))
+class CChannelFeedback(ctypes.Structure):
+    _fields_ = [('pot_counts', c_uint16), ('duty_counts', c_uint16), ('faults', c_uint8),
+                ('thermal_load', c_uint8)]
+
+
+def c_feedback_n(channels):
+    """struct bsp_feedback_n of a build with ``channels`` channels."""
+    class CFeedbackN(ctypes.Structure):
+        _fields_ = [('mcu_time_us', c_uint32), ('supply_counts', c_uint16), ('status', c_uint8),
+                    ('rx_errors', c_uint8), ('last_duty_seq', c_uint16),
+                    ('ch', CChannelFeedback * channels)]
+    return CFeedbackN
+
+
+def load_host_lib(path):
+    """The host build of bsp_protocol.c and safety.c, with its prototypes."""
+    lib = ctypes.CDLL(str(path))
     lib.bsp_crc16.restype = c_uint16
     lib.bsp_crc16.argtypes = [ctypes.c_char_p, c_uint8, c_uint16]
     lib.bsp_cobs_encode.restype = c_uint8
@@ -151,7 +166,32 @@ def lib(build_dir):
     lib.safety_tick.argtypes = [ctypes.POINTER(CSafety), c_uint32]
     lib.safety_output.restype = c_uint16
     lib.safety_thermal_load.restype = c_uint16
+    lib.bsp_pack_feedback_n.restype = c_uint8
+    lib.bsp_rs_parity.argtypes = [ctypes.c_char_p, c_uint8, ctypes.c_void_p]
+    lib.bsp_frame_encode_fec.restype = c_uint8
+    lib.bsp_frame_encode_fec.argtypes = [c_uint8, c_uint16, ctypes.c_char_p, c_uint8,
+                                         ctypes.c_void_p]
     return lib
+
+
+@pytest.fixture(scope='module')
+def host_libs(build_dir):
+    """host_libs(n): the host library built with CHANNELS=n (each built once)."""
+    need(shutil.which('gcc'), 'gcc not installed: the C codec cannot be tested on the host')
+    built = {}
+
+    def get(channels):
+        if channels not in built:
+            out = build_dir / f'host{channels}'
+            make(out, 'host', f'CHANNELS={channels}')
+            built[channels] = load_host_lib(out / 'libbsp_host.so')
+        return built[channels]
+    return get
+
+
+@pytest.fixture(scope='module')
+def lib(host_libs):
+    return host_libs(1)
 
 
 def c_encode(lib, opcode, seq, body):
@@ -179,7 +219,7 @@ def c_pack(lib, frame):
     elif isinstance(frame, HelloAck):
         values = CHelloAck(frame.protocol_version, frame.firmware_version,
                            frame.firmware_name.encode('ascii'), frame.reset_cause,
-                           frame.pwm_frequency_hz, frame.supply_full_scale_mv)
+                           frame.pwm_frequency_hz, frame.supply_full_scale_mv, frame.channels)
         n = lib.bsp_pack_hello_ack(ctypes.byref(values), body)
     elif isinstance(frame, SetConfig):
         values = CConfig(*(getattr(frame, name) for name, _ in CConfig._fields_))
@@ -191,34 +231,152 @@ def c_pack(lib, frame):
     return body.raw[:n]
 
 
-def test_c_matches_shared_vectors(lib):
+def vector_channels(case):
+    """The channel count a vector frame needs of the C build (1 for the single-channel ones)."""
+    if case['type'] == 'SetDutyN':
+        return len(bytes.fromhex(case['body'])) // 2
+    return 6 if case['type'].endswith('N') else 1
+
+
+def c_pack_feedback_n(lib, frame):
+    values = c_feedback_n(frame.channel_count)(
+        frame.mcu_time_us, frame.supply_counts, frame.status, frame.rx_errors,
+        frame.last_duty_seq, (CChannelFeedback * frame.channel_count)(
+            *(CChannelFeedback(c.pot_counts, c.duty_counts, c.faults, c.thermal_load)
+              for c in frame.channels)))
+    body = ctypes.create_string_buffer(64)
+    n = lib.bsp_pack_feedback_n(ctypes.byref(values), body)
+    return body.raw[:n]
+
+
+def c_encode_fec(lib, seq, body):
+    out = ctypes.create_string_buffer(64)
+    n = lib.bsp_frame_encode_fec(protocol.Opcode.FEEDBACK_N, seq, body, len(body), out)
+    return out.raw[:n]
+
+
+def c_rs_parity(lib, data):
+    parity = ctypes.create_string_buffer(6)
+    lib.bsp_rs_parity(data, len(data), parity)
+    return parity.raw
+
+
+def test_c_matches_shared_vectors(host_libs):
+    lib = host_libs(1)
     for case in VECTORS['crc16']:
         data = bytes.fromhex(case['data'])
         assert lib.bsp_crc16(data, len(data), 0xFFFF) == case['crc']
     for case in VECTORS['cobs']:
         data, encoded = bytes.fromhex(case['data']), bytes.fromhex(case['encoded'])
         if len(encoded) > 255:
-            continue   # the C API takes uint8_t lengths; frames are at most 33 bytes
+            continue   # the C API takes uint8_t lengths; frames are at most 60 bytes
         out = ctypes.create_string_buffer(300)
         n = lib.bsp_cobs_encode(data, len(data), out)
         assert out.raw[:n] == encoded
     for case in VECTORS['frames']:
+        lib = host_libs(vector_channels(case))
         body, wire = bytes.fromhex(case['body']), bytes.fromhex(case['wire'])
         seq = case['fields']['seq']
         assert c_encode(lib, case['opcode'], seq, body) == wire
-        assert c_decode(lib, wire)[0] == [(case['opcode'], seq, body)]
+        assert c_decode(lib, wire)[0] == [(case['opcode'], seq, body)], case['type']
         frame = Frame.decode(wire)
         packed = c_pack(lib, frame)
         if packed is not None:
             assert packed == body, case['type']
+    for case in VECTORS['fec_frames']:
+        lib = host_libs(case['channels'])
+        frame = Frame.decode(bytes.fromhex(case['wire']))
+        body = c_pack_feedback_n(lib, frame)
+        assert body.hex() == case['body']
+        assert c_encode_fec(lib, case['fields']['seq'], body).hex() == case['wire']
+        assert c_rs_parity(lib, bytes.fromhex(case['code'])).hex() == case['parity']
+    rs = VECTORS['reed_solomon']
+    assert (rs['primitive_polynomial'], rs['parity_bytes']) == (0x11D, 6)
+    for case in rs['cases']:
+        assert c_rs_parity(lib, bytes.fromhex(case['message'])).hex() == case['parity']
 
 
-u8, u16, u32 = st.integers(0, 0xFF), st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF)
+def test_c_single_channel_build_knows_no_n_frames(host_libs):
+    """CHANNELS=1 keeps version 3's frames: the _N opcodes are unknown to its decoder."""
+    for frame in (SetDutyN(1, (0, 0)), SetConfigN(2, 0), ClearFaultN(3, 0)):
+        got, decoder = c_decode(host_libs(1), frame.encode())
+        assert got == [] and decoder.format_errors == 1
+
+
+# ---- Reed-Solomon, checked against the spec's own definition (no codec shared)
+
+
+def _gf_tables():
+    exp, log, x = [0] * 255, [0] * 256, 1
+    for i in range(255):
+        exp[i], log[x] = x, i
+        x = (x << 1) ^ (0x11D if x & 0x80 else 0)
+    return exp, log
+
+
+GF_EXP, GF_LOG = _gf_tables()
+
+
+def gf_syndrome(word, root_power):
+    """The word as a polynomial (first byte highest degree) evaluated at alpha^root_power."""
+    value = 0
+    for byte in word:
+        if value:
+            value = GF_EXP[(GF_LOG[value] + root_power) % 255]
+        value ^= byte
+    return value
+
+
+def test_c_rs_codewords_have_zero_syndromes_for_every_single_byte(lib):
+    # Every feedback byte value and every table entry it reaches, at every parity position.
+    for byte in range(256):
+        word = bytes([byte]) + c_rs_parity(lib, bytes([byte]))
+        assert [gf_syndrome(word, j) for j in range(6)] == [0] * 6, byte
+        assert c_rs_parity(lib, bytes([byte, 0, 0])) == c_rs_parity(lib, bytes([byte]) + b'\0\0')
+
+
+@settings(derandomize=True, max_examples=300)
+@given(st.binary(min_size=1, max_size=249))
+def test_c_rs_codewords_have_zero_syndromes(lib, data):
+    word = data + c_rs_parity(lib, data)
+    assert [gf_syndrome(word, j) for j in range(6)] == [0] * 6
+    # and a single changed byte is seen by every syndrome
+    bad = bytes([word[0] ^ 0x5A]) + word[1:]
+    assert all(gf_syndrome(bad, j) for j in range(6))
+
+
+channel_records = st.builds(ChannelFeedback, u16, u16, u8, u8)
+
+
+@st.composite
+def feedback_n_frames(draw):
+    n = draw(st.integers(2, 6))
+    return FeedbackN(draw(u16), draw(u32), draw(u16), draw(u8), draw(u8), draw(u16),
+                     tuple(draw(channel_records) for _ in range(n)))
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(feedback_n_frames(), st.data())
+def test_c_feedback_n_is_the_codecs_and_survives_three_byte_errors(host_libs, frame, data):
+    lib = host_libs(frame.channel_count)
+    body = c_pack_feedback_n(lib, frame)
+    wire = c_encode_fec(lib, frame.seq, body)
+    assert wire == frame.encode() and len(wire) == FeedbackN.wire_size(frame.channel_count)
+    # Up to 3 bytes of the run replaced by other non-zero values (a 0x00 would split it):
+    # the host's decoder corrects them back to the frame.
+    run = bytearray(wire[:-1])
+    for i in data.draw(st.sets(st.integers(0, len(run) - 1), min_size=1, max_size=3)):
+        run[i] = data.draw(st.integers(1, 255).filter(lambda v, old=run[i]: v != old))
+    decoder = FrameDecoder(channels=frame.channel_count)
+    assert decoder.feed(bytes(run) + b'\0') == [frame]
+    assert decoder.stats.frames == 1
+
+
 mcu_frames = st.one_of(
     st.builds(Feedback, u16, u32, u16, u16, u16, u8, u8, u16, u16, u8),
     st.builds(HelloAck, u16, u8, u16,
               st.text(st.characters(min_codepoint=1, max_codepoint=127), max_size=8),
-              u8, u16, u16),
+              u8, u16, u16, st.integers(1, 6)),
     st.builds(Ack, u16, u8, u16, u8),
     st.builds(SetConfig, u16, u16, u16, u16, u16, u16, u16),
 )
@@ -409,7 +567,8 @@ def session(link, config):
 
 def test_sim_handshake_and_feedback_rate(sim_link):
     hello = sim_link.handshake(timeout=WAIT)
-    assert hello.firmware == 'bsv-fw 3.0' and hello.reset_cause == ResetCause.POWER_ON
+    assert hello.firmware == 'bsv-fw 4.0' and hello.reset_cause == ResetCause.POWER_ON
+    assert hello.channels == 1 and hello.protocol_version == 4
     assert hello.pwm_frequency_hz == 8000 and hello.supply_full_scale_mv == 28488
     frames = [wait_feedback(sim_link, lambda f: f.status & StatusFlags.CONNECTED)]
     # Opening the port can catch the MCU mid-frame: that first fragment may fail its CRC.

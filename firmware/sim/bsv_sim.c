@@ -7,8 +7,12 @@
  * /dev/ttyACM0); --link also makes PATH a symlink to it. Reads commands on stdin, one a line:
  *   pot MV       set the potentiometer wiper voltage (A0), mV
  *   supply MV    set the supply-divider voltage (A1), mV at the pin
+ *   adc N MV     set ADC input N (0..7), mV; every pot input starts at --pot-mv, A1 at
+ *                --supply-mv
  *   pwm          answer "pwm duty=D frequency=F connected=C ocr=O top=T": the heater output
  *                on PB1 (OC1A) as the Timer1 registers define it (see report_pwm)
+ *   pwm PIN      the same for any of the six compare-output pins, PIN one of PB1 PB2 PB3 PD3
+ *                PD5 PD6, with "pin=PIN" first and "output=1" if its DDR bit makes it drive
  *   quit         exit (so does EOF on stdin, SIGINT or SIGTERM)
  * The simulation is paced to the wall clock so that the firmware's timeouts mean what they
  * say to the host. Exit status 0 on quit, 1 on a setup error, 2 if the AVR crashed.
@@ -118,6 +122,86 @@ static void report_pwm(void)
     fflush(stdout);
 }
 
+/*
+ * The six compare outputs by the datasheet (ATmega328P, "8-bit Timer/Counter0 with PWM",
+ * "16-bit Timer/Counter1", "8-bit Timer/Counter2"): data-space addresses of the control,
+ * compare and port registers, and the bits that connect the pin. 16-bit registers have their
+ * high byte at the next address.
+ */
+struct oc_pin {
+    const char *name;
+    int timer;                  /* 0, 1 or 2 */
+    unsigned tccra, tccrb, ocr, icr;   /* icr only for Timer1 */
+    uint8_t com1;               /* COMnx1: non-inverting PWM on this pin */
+    unsigned ddr, port;
+    uint8_t bit;
+};
+
+static const struct oc_pin oc_pins[] = {
+    {"PD6", 0, 0x44, 0x45, 0x47, 0, 0x80, 0x2A, 0x2B, 0x40},   /* OC0A */
+    {"PD5", 0, 0x44, 0x45, 0x48, 0, 0x20, 0x2A, 0x2B, 0x20},   /* OC0B */
+    {"PB1", 1, 0x80, 0x81, 0x88, 0x86, 0x80, 0x24, 0x25, 0x02},   /* OC1A */
+    {"PB2", 1, 0x80, 0x81, 0x8A, 0x86, 0x20, 0x24, 0x25, 0x04},   /* OC1B */
+    {"PB3", 2, 0xB0, 0xB1, 0xB3, 0, 0x80, 0x24, 0x25, 0x08},   /* OC2A */
+    {"PD3", 2, 0xB0, 0xB1, 0xB4, 0, 0x20, 0x2A, 0x2B, 0x08},   /* OC2B */
+};
+
+/* Prescaler of a clock-select value: Timers 0 and 1 share one table, Timer2 has its own;
+   0 = stopped or an external clock. */
+static unsigned prescaler(int timer, unsigned cs)
+{
+    static const unsigned sync[8] = {0, 1, 8, 64, 256, 1024, 0, 0};
+    static const unsigned async[8] = {0, 1, 8, 32, 64, 128, 256, 1024};
+    return timer == 2 ? async[cs & 7] : sync[cs & 7];
+}
+
+/*
+ * Non-inverting fast PWM on one pin from its timer's registers (the firmware's modes: 8-bit
+ * mode 3, TOP 0xFF; Timer1 mode 14, TOP ICR1): duty (OCR + 1) / (TOP + 1) while COMnx1 is
+ * set and the clock runs, else the PORT level. Any other mode reports mode=-1.
+ */
+static void report_pin_pwm(const char *name)
+{
+    const uint8_t *d = avr->data;
+    const struct oc_pin *p = NULL;
+    for (size_t i = 0; i < sizeof(oc_pins) / sizeof(oc_pins[0]); i++) {
+        if (!strcmp(oc_pins[i].name, name)) {
+            p = &oc_pins[i];
+        }
+    }
+    if (!p) {
+        printf("pwm pin=%s unknown\n", name);
+        fflush(stdout);
+        return;
+    }
+    unsigned wgm = (d[p->tccra] & 3) | ((d[p->tccrb] >> 1) & (p->timer == 1 ? 0x0C : 0x04));
+    unsigned top, ocr;
+    int mode_ok;
+    if (p->timer == 1) {
+        top = d[p->icr] | (unsigned)d[p->icr + 1] << 8;
+        ocr = d[p->ocr] | (unsigned)d[p->ocr + 1] << 8;
+        mode_ok = wgm == 14;
+    } else {
+        top = 0xFF;
+        ocr = d[p->ocr];
+        mode_ok = wgm == 3;
+    }
+    unsigned scale = prescaler(p->timer, d[p->tccrb]);
+    int connected = mode_ok && (d[p->tccra] & p->com1) && scale != 0;
+    int output = (d[p->ddr] & p->bit) != 0;
+    double duty;
+    if (connected) {
+        duty = ocr >= top ? 1.0 : (ocr + 1.0) / (top + 1.0);
+    } else {
+        duty = output && (d[p->port] & p->bit) ? 1.0 : 0.0;
+    }
+    double frequency = scale ? 16e6 / scale / (top + 1.0) : 0.0;
+    printf("pwm pin=%s duty=%.4f frequency=%.1f connected=%d ocr=%u top=%u output=%d "
+           "mode=%d\n", p->name, duty, frequency, connected, ocr, top, output,
+           mode_ok ? (int)wgm : -1);
+    fflush(stdout);
+}
+
 static void set_adc(int channel, uint32_t mv)
 {
     avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, channel), mv);
@@ -125,8 +209,13 @@ static void set_adc(int channel, uint32_t mv)
 
 static int handle_command(char *line)
 {
-    unsigned long value;
-    if (sscanf(line, "pot %lu", &value) == 1) {
+    unsigned long value, input;
+    char pin[8];
+    if (sscanf(line, "adc %lu %lu", &input, &value) == 2 && input < 8) {
+        set_adc(ADC_IRQ_ADC0 + (int)input, (uint32_t)value);
+    } else if (sscanf(line, "pwm %7s", pin) == 1) {
+        report_pin_pwm(pin);
+    } else if (sscanf(line, "pot %lu", &value) == 1) {
         set_adc(ADC_IRQ_ADC0, (uint32_t)value);
     } else if (sscanf(line, "supply %lu", &value) == 1) {
         set_adc(ADC_IRQ_ADC1, (uint32_t)value);
@@ -228,8 +317,9 @@ int main(int argc, char **argv)
                             on_uart_xon, NULL);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF),
                             on_uart_xoff, NULL);
-    set_adc(ADC_IRQ_ADC0, (uint32_t)pot_mv);
-    set_adc(ADC_IRQ_ADC1, (uint32_t)supply_mv);
+    for (int input = 0; input < 8; input++) {   /* A0, A2..A7: the channels' pots */
+        set_adc(ADC_IRQ_ADC0 + input, (uint32_t)(input == 1 ? supply_mv : pot_mv));
+    }
 
     char line[256];
     size_t line_len = 0;

@@ -104,6 +104,21 @@ uint8_t safety_set_enabled(struct safety *s, uint8_t enable, uint32_t now_ms)
     return BSP_OK;
 }
 
+void safety_enable_latched(struct safety *s, uint32_t now_ms)
+{
+    s->duty_cmd = 0;
+    update_capped(s);
+    s->enabled = 1;
+    s->last_cmd_ms = now_ms;
+}
+
+void safety_link_lost(struct safety *s)
+{
+    if (s->enabled && !(s->faults & BSP_FAULTS_LATCHED)) {
+        trip(s, BSP_FAULT_WATCHDOG_TRIPPED);
+    }
+}
+
 uint8_t safety_command(struct safety *s, uint16_t duty_counts, uint32_t now_ms)
 {
     if (duty_counts > BSP_DUTY_FULL_SCALE) {
@@ -239,4 +254,9 @@ uint16_t safety_thermal_load(const struct safety *s)
     /* rise / (100 x limit_dk) in counts of 10000; limit_dk >= 10, rise < 2^32 / 100. */
     uint32_t load = s->wire_rise_mk * 100u / s->cfg.thermal_limit_dk;
     return load > BSP_THERMAL_FULL_SCALE ? (uint16_t)BSP_THERMAL_FULL_SCALE : (uint16_t)load;
+}
+
+uint8_t safety_thermal_load_n(const struct safety *s)
+{
+    return (uint8_t)(safety_thermal_load(s) / (BSP_THERMAL_FULL_SCALE / BSP_THERMAL_N_FULL_SCALE));
 }

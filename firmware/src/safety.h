@@ -48,6 +48,15 @@ uint8_t safety_configure(struct safety *s, const struct bsp_config *c);
 /* Enable (refused with BSP_FAULT_ACTIVE while a latched fault is present) or disable. */
 uint8_t safety_set_enabled(struct safety *s, uint8_t enable, uint32_t now_ms);
 
+/* Boards of N > 1 channels, where SET_ENABLE is board-wide: enable this channel even with a
+ * latched fault (the fault keeps it cut until a clear; the board refuses the enable only
+ * while RESET_BROWN_OUT is latched). The watchdog runs from now. */
+void safety_enable_latched(struct safety *s, uint32_t now_ms);
+
+/* The board's link watchdog (N > 1): no valid SET_DUTY_N at all for the timeout. Trips
+ * WATCHDOG_TRIPPED as the channel's own watchdog would, if it is running. */
+void safety_link_lost(struct safety *s);
+
 /* A heater command; return 1 if it was accepted (in range), which feeds the watchdog. */
 uint8_t safety_command(struct safety *s, uint16_t duty_counts, uint32_t now_ms);
 
@@ -68,5 +77,8 @@ uint16_t safety_output(const struct safety *s);
 
 /* The wire's modelled rise as a fraction of the limit in force, counts of 10000 (saturates). */
 uint16_t safety_thermal_load(const struct safety *s);
+
+/* The same in FEEDBACK_N's 0..250 (BSP_THERMAL_N_FULL_SCALE): 250 only once spent. */
+uint8_t safety_thermal_load_n(const struct safety *s);
 
 #endif /* SAFETY_H */
