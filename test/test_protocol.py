@@ -3,6 +3,7 @@
 import json
 import math
 from pathlib import Path
+import random
 import re
 import struct
 import subprocess
@@ -10,23 +11,27 @@ import sys
 
 from bowden_servo_ros.core.errors import CommandError, LinkError, ParameterError, ProtocolError
 from bowden_servo_ros.core.link.mcu_link import FeedbackClock, McuLink
+from bowden_servo_ros.core.link import fec
 from bowden_servo_ros.core.link.protocol import (
-    Ack, AckResult, BAUD_RATE, ClearFault, cobs_decode, cobs_encode, CommandRefusedError,
-    CONFIG_LIMITS, config_problem, crc16, CrcError, decode_payload, DEFAULT_CONFIG,
-    DUTY_FULL_SCALE, FaultFlags, Feedback, FEEDBACK_COPIES, FEEDBACK_RATE_MAX_HZ, Frame,
-    FrameDecoder, FrameFormatError, FramingError, Hello, HelloAck, HOST_TO_MCU, iter_frames,
-    LATCHED_FAULTS, link_budget, LinkDownError, LinkTimeoutError, MAX_ENCODED_FRAME,
-    MAX_LINK_UTILISATION, MCU_TO_HOST, McuConfig, Opcode, PROTOCOL_VERSION, SetConfig, SetDuty,
-    SetEnable, StatusFlags, THERMAL_LIMIT_CEILING_DK, VersionMismatchError,
-    WATCHDOG_CEILING_MS,
+    Ack, AckResult, ALL_CHANNELS, BAUD_RATE, ChannelFeedback, ClearFault, ClearFaultN,
+    cobs_decode, cobs_encode, CommandRefusedError, CONFIG_LIMITS, config_problem, crc16,
+    CrcError, decode_payload, decode_run, DEFAULT_CONFIG, DUTY_FULL_SCALE, DUTY_KEEP,
+    FaultFlags, fec_run_channels, Feedback, FEEDBACK_COPIES, FEEDBACK_RATE_MAX_HZ, FeedbackN,
+    Frame, FrameDecoder, FrameFormatError, FramingError, Hello, HelloAck, HOST_TO_MCU,
+    iter_frames, LATCHED_FAULTS, link_budget, LinkDownError, LinkTimeoutError, MAX_CHANNELS,
+    MAX_ENCODED_FRAME, MAX_LINK_UTILISATION, MAX_RAW_FRAME, MCU_TO_HOST, McuConfig, Opcode,
+    PROTOCOL_VERSION, SET_DUTY_COPIES, SetConfig, SetConfigN, SetDuty, SetDutyN, SetEnable,
+    StatusFlags, THERMAL_LIMIT_CEILING_DK, VersionMismatchError, WATCHDOG_CEILING_MS,
 )
+from helpers.serial_proxy import corrupt_bytes
 from hypothesis import given, settings, strategies as st
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 VECTORS = json.loads((REPO / 'firmware' / 'test' / 'vectors.json').read_text())
 FRAME_TYPES = {cls.__name__: cls for cls in (Hello, SetDuty, SetConfig, SetEnable, ClearFault,
-                                             HelloAck, Feedback, Ack)}
+                                             HelloAck, Feedback, Ack, SetDutyN, SetConfigN,
+                                             ClearFaultN, FeedbackN)}
 
 u8 = st.integers(0, 0xFF)
 u16 = st.integers(0, 0xFFFF)
@@ -34,18 +39,48 @@ u32 = st.integers(0, 0xFFFFFFFF)
 names = st.text(st.characters(min_codepoint=1, max_codepoint=127), max_size=8)
 
 
-def frames():
-    """Every frame type with any field values the wire can carry."""
+channel_counts = st.integers(2, MAX_CHANNELS)
+duty_entries = st.one_of(st.integers(0, DUTY_FULL_SCALE), st.just(DUTY_KEEP))
+
+
+def feedback_n(count=channel_counts):
+    records = st.builds(ChannelFeedback, u16, u16, u8, u8)
+    return st.builds(FeedbackN, u16, u32, u16, u8, u8, u16,
+                     count.flatmap(lambda n: st.lists(records, min_size=n, max_size=n)))
+
+
+def single_channel_frames():
+    """The frames of a one-channel board (version 3's, HELLO_ACK with channels)."""
     return st.one_of(
         st.builds(Hello, u16, u8),
         st.builds(SetDuty, u16, st.integers(0, DUTY_FULL_SCALE)),
         st.builds(SetConfig, u16, u16, u16, u16, u16, u16, u16),
         st.builds(SetEnable, u16, u8),
         st.builds(ClearFault, u16, u8),
-        st.builds(HelloAck, u16, u8, u16, names, u8, u16, u16),
+        st.builds(HelloAck, u16, u8, u16, names, u8, u16, u16, st.integers(1, MAX_CHANNELS)),
         st.builds(Feedback, u16, u32, u16, u16, u16, u8, u8, u16, u16, u8),
         st.builds(Ack, u16, u8, u16, u8),
     )
+
+
+def plain_frames():
+    """Every frame sent without FEC: all but FEEDBACK_N."""
+    return st.one_of(
+        single_channel_frames(),
+        st.builds(SetDutyN, u16, channel_counts.flatmap(
+            lambda n: st.lists(duty_entries, min_size=n, max_size=n))),
+        st.builds(SetConfigN, u16, u8, u16, u16, u16, u16, u16, u16),
+        st.builds(ClearFaultN, u16, u8, u8),
+    )
+
+
+def frames():
+    """Every frame type with any field values the wire can carry."""
+    return st.one_of(plain_frames(), feedback_n())
+
+
+def wire_size(frame):
+    return type(frame).wire_size(getattr(frame, 'channel_count', None))
 
 
 # ---- CRC, COBS and the shared vectors
@@ -64,11 +99,39 @@ def test_shared_vectors_match_python():
         data = bytes.fromhex(case['data'])
         assert cobs_encode(data).hex() == case['encoded']
         assert cobs_decode(bytes.fromhex(case['encoded'])) == data
-    for case in VECTORS['frames']:
+    for case in VECTORS['frames'] + VECTORS['fec_frames']:
         frame = FRAME_TYPES[case['type']](**case['fields'])
         assert frame.encode().hex() == case['wire']
         assert int(frame.OPCODE) == case['opcode']
         assert Frame.decode(bytes.fromhex(case['wire'])) == frame
+        assert frame.to_payload()[3:-2].hex() == case['body']
+    for case in VECTORS['fec_frames']:
+        frame = FeedbackN(**case['fields'])
+        code = bytes.fromhex(case['code'])
+        assert code == cobs_encode(bytes.fromhex(case['payload']))
+        assert fec.rs_parity(code).hex() == case['parity']
+        assert case['wire'] == case['code'] + case['parity_wire'] + '00'
+        for wire in case['corrected']:
+            decoder = FrameDecoder(channels=case['channels'])
+            assert decoder.feed(bytes.fromhex(wire)) == [frame]
+        for wire in case['rejected']:
+            decoder = FrameDecoder(channels=case['channels'])
+            assert decoder.feed(bytes.fromhex(wire)) == [] and decoder.stats.errors == 1
+    rs = VECTORS['reed_solomon']
+    assert (rs['primitive_polynomial'], rs['parity_bytes']) == (0x11D, 6)
+    assert tuple(rs['generator']) == fec.GENERATOR
+    for case in rs['cases']:
+        message = bytes.fromhex(case['message'])
+        assert fec.rs_parity(message).hex() == case['parity']
+        for bad in case['with_errors']:
+            assert fec.rs_correct(bytes.fromhex(bad['received'])) == (
+                message + bytes.fromhex(case['parity']), bad['errors'])
+
+
+def test_the_vectors_file_is_what_its_generator_writes():
+    result = subprocess.run([sys.executable, str(REPO / 'firmware' / 'test' / 'make_vectors.py'),
+                             '--check'], capture_output=True, text=True, cwd=REPO)
+    assert result.returncode == 0, result.stdout + result.stderr
 
 
 @settings(derandomize=True, max_examples=300)
@@ -94,7 +157,8 @@ def test_cobs_rejects_malformed(bad):
 def test_round_trip(frame):
     wire = frame.encode()
     assert wire.endswith(b'\x00') and 0 not in wire[:-1]
-    assert len(wire) == type(frame).wire_size()
+    assert len(wire) == wire_size(frame)
+    assert len(frame.to_payload()) <= MAX_RAW_FRAME and len(wire) - 1 <= MAX_ENCODED_FRAME
     assert Frame.decode(wire) == frame
     assert type(frame).decode(wire) == frame
     assert decode_payload(frame.to_payload()) == frame
@@ -109,7 +173,7 @@ def _corruptions(wire):
 
 
 @settings(derandomize=True, max_examples=300)
-@given(frames(), st.data())
+@given(plain_frames(), st.data())
 def test_any_single_byte_corruption_is_rejected(frame, data):
     wire = frame.encode()
     i = data.draw(st.integers(0, len(wire) - 1), label='position')
@@ -130,6 +194,28 @@ def test_every_single_byte_corruption_is_rejected_exhaustively(frame):
     for corrupted in _corruptions(frame.encode()):
         decoder = FrameDecoder()
         assert decoder.feed(corrupted + b'\x00') == [], corrupted.hex()
+
+
+@pytest.mark.parametrize('channels, step', [(2, 1), (6, 7)])
+def test_every_single_byte_corruption_of_feedback_n_is_corrected_or_rejected(channels, step):
+    # Every substitution at N = 2; every 7th value (and 0x00) at every position at N = 6.
+    frame = FeedbackN(77, 0x01020304, 1437, 7, 3, 500,
+                      [(2000 + i, 100 * i, i, 25 * i) for i in range(channels)])
+    wire = frame.encode()
+    code = len(wire) - 1 - 7           # COBS(raw); the parity's COBS and the delimiter follow
+    for i in range(len(wire)):
+        for value in sorted({0, *range(i % step, 256, step)} - {wire[i]}):
+            corrupted = wire[:i] + bytes([value]) + wire[i + 1:]
+            decoder = FrameDecoder(MCU_TO_HOST)
+            got = decoder.feed(corrupted + b'\x00')
+            if value == 0 or i == len(wire) - 1:
+                # The run is cut or merged: never a different frame, and no correction of
+                # pieces of the wrong length.
+                assert got in ([], [frame]) and decoder.stats.fec_corrected == 0, (i, value)
+            else:
+                # Anywhere in C or in the parity: delivered, corrected if it was in C.
+                assert got == [frame], (i, value)
+                assert decoder.stats.fec_corrected == (1 if i < code else 0), (i, value)
 
 
 def test_decode_errors_are_typed():
@@ -217,7 +303,7 @@ def test_the_ceilings_are_refused_with_their_own_result():
 # ---- the stream decoder
 
 
-@settings(derandomize=True, max_examples=200)
+@settings(derandomize=True, max_examples=200, deadline=None)
 @given(st.lists(frames(), min_size=1, max_size=8), st.binary(max_size=64), st.data())
 def test_resynchronises_after_garbage(frame_list, garbage, data):
     stream = garbage + b''.join(f.encode() for f in frame_list)
@@ -258,7 +344,7 @@ def test_decoder_counts_each_error_kind():
 def test_baud_budget():
     budget = link_budget()   # 200 Hz each way, 10/s of other frames
     assert budget.baud_rate == BAUD_RATE == 250000
-    assert budget.mcu_to_host_bps == (200 * FEEDBACK_COPIES * 24 + 10 * 23) * 10
+    assert budget.mcu_to_host_bps == (200 * FEEDBACK_COPIES * 24 + 10 * 24) * 10
     assert budget.host_to_mcu_bps == (200 * 9 + 10 * 19) * 10
     assert link_budget(FEEDBACK_RATE_MAX_HZ).worst_utilisation < MAX_LINK_UTILISATION
     # Three copies do not fit 115200 baud, which is why versions 2 and 3 run 250000.
@@ -266,6 +352,20 @@ def test_baud_budget():
     # At the default rate the FEEDBACK copies fit their period with room for an ACK.
     assert (FEEDBACK_COPIES * Feedback.wire_size() + Ack.wire_size()) * 10 / BAUD_RATE \
         < 0.7 * (1 / 200)
+
+
+def test_the_six_channel_budget_at_250000_baud():
+    budget = link_budget(channels=6)
+    assert (FeedbackN.wire_size(6), SetDutyN.wire_size(6)) == (60, 19)
+    assert budget.mcu_to_host_bps == 200 * 60 * 10 + 10 * 24 * 10 == 122400
+    assert budget.host_to_mcu_bps == 200 * SET_DUTY_COPIES * 19 * 10 + 10 * 20 * 10 == 78000
+    assert round(100 * budget.mcu_to_host_utilisation, 1) == 49.0
+    assert round(100 * budget.host_to_mcu_utilisation, 1) == 31.2
+    for channels in range(2, MAX_CHANNELS + 1):
+        assert link_budget(FEEDBACK_RATE_MAX_HZ, channels=channels).worst_utilisation \
+            < MAX_LINK_UTILISATION
+    # The FEEDBACK_N of 6 channels and an ACK fit a 5 ms period with room to spare.
+    assert (60 + Ack.wire_size()) * 10 / BAUD_RATE < 0.6 * (1 / 200)
 
 
 def test_protocol_md_size_table():
@@ -277,8 +377,24 @@ def test_protocol_md_size_table():
     for name, opcode, body, raw, wire in rows:
         cls = by_opcode[Opcode[name]]
         assert int(opcode, 16) == cls.OPCODE
-        assert (int(body), int(raw), int(wire)) == (cls.BODY.size, cls.BODY.size + 5,
-                                                    cls.wire_size())
+        channels = MAX_CHANNELS if name.endswith('_N') else None   # the table's N frames: 6
+        assert (int(body), int(raw), int(wire)) == (
+            cls.body_size(channels), cls.body_size(channels) + 5, cls.wire_size(channels))
+    # The table by channel count: SET_DUTY_N wire, FEEDBACK_N raw, wire and run length.
+    by_n = re.findall(r'^\| ([2-6]) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \|$', text,
+                      re.MULTILINE)
+    assert [int(row[0]) for row in by_n] == list(range(2, MAX_CHANNELS + 1))
+    for n, duty_wire, body, raw, wire, run in (map(int, row) for row in by_n):
+        assert (duty_wire, body, raw, wire, run) == (
+            SetDutyN.wire_size(n), FeedbackN.body_size(n), FeedbackN.raw_size(n),
+            FeedbackN.wire_size(n), FeedbackN.wire_size(n) - 1)
+        assert fec_run_channels(run) == n
+    six = link_budget(channels=6)
+    assert f'{six.mcu_to_host_bps:,.0f}'.replace(',', ' ') in text
+    assert f'{six.host_to_mcu_bps:,.0f}'.replace(',', ' ') in text
+    assert f'{100 * six.mcu_to_host_utilisation:.1f} %' in text
+    assert f'{100 * six.host_to_mcu_utilisation:.1f} %' in text
+    assert 'version 4' in text and '"version 3"' in text
     budget = link_budget()
     assert f'{budget.mcu_to_host_bps:,.0f}'.replace(',', ' ') in text
     assert f'{100 * budget.mcu_to_host_utilisation:.1f} %' in text
@@ -477,3 +593,47 @@ def test_core_imports_without_rclpy():
             'bowden_servo_ros.tools.mcu_emulator')
     subprocess.run([sys.executable, '-c', code], check=True, cwd=REPO,
                    env={'PYTHONPATH': str(REPO / 'src' / 'bowden_servo_ros')})
+
+
+# ---- delivery at 1 % byte corruption (seeded streams; bench_protocol.py prints the figures)
+
+
+def _six_channel_feedback(seq):
+    return FeedbackN(seq, 5000 * seq, 1437, 7, 0, seq,
+                     [((seq * 7 + 300 * i) % 4096, (seq * 13 + 1000 * i) % 10001, 0,
+                       (seq + i) % 251) for i in range(6)])
+
+
+def _delivered(wires, rate, seed, decoder):
+    """The frames ``decoder`` delivers from the concatenated ``wires`` with bytes corrupted."""
+    stream, changed = corrupt_bytes(b''.join(wires), rate, random.Random(seed))
+    got = []
+    for start in range(0, len(stream), 64):   # in chunks, as a port delivers them
+        got += decoder.feed(stream[start:start + 64])
+    return got, changed
+
+
+def test_feedback_n_delivery_at_one_percent_byte_corruption():
+    sent = [_six_channel_feedback(seq) for seq in range(4000)]
+    decoder = FrameDecoder(MCU_TO_HOST, channels=6)
+    got, changed = _delivered([f.encode() for f in sent], 0.01, 13, decoder)
+    assert changed == pytest.approx(0.01 * 4000 * 60, rel=0.05)
+    by_seq = {f.seq: f for f in sent}
+    assert all(by_seq[f.seq] == f for f in got)   # nothing corrupted gets through
+    delivered = len({f.seq for f in got}) / len(sent)
+    assert delivered >= 0.95
+    # The parity did the work: without it only 0.99^59 = 55 % would arrive whole.
+    assert decoder.stats.fec_corrected > 0.3 * len(sent)
+
+
+def test_set_duty_n_delivery_at_one_percent_byte_corruption():
+    sent = [SetDutyN(seq, [(seq * 17 + 1000 * i) % 10001 for i in range(6)])
+            for seq in range(4000)]
+    decoder = FrameDecoder(HOST_TO_MCU)
+    got, _ = _delivered([f.encode() * SET_DUTY_COPIES for f in sent], 0.01, 14, decoder)
+    by_seq = {f.seq: f for f in sent}
+    assert all(by_seq[f.seq] == f for f in got)
+    delivered = len({f.seq for f in got}) / len(sent)
+    assert delivered >= 0.95
+    # One copy alone would fall short: 0.99^19 = 83 %.
+    assert len(got) < 1.9 * len(sent)

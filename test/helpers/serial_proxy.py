@@ -53,6 +53,21 @@ class DirectionStats:
     bytes_lost: int = 0       # the destination pty was full, or unplugged
 
 
+def corrupt_bytes(data, rate, rng):
+    """Replace each byte (delimiters too) with probability ``rate`` by another value.
+
+    Returns ``(bytes, how many changed)``. The proxy corrupts with it, and the seeded
+    delivery tests (test_protocol.py) and bench_protocol.py feed the decoder its output.
+    """
+    out = bytearray(data)
+    changed = 0
+    for i in range(len(out)):
+        if rng.random() < rate:
+            out[i] = (out[i] + rng.randrange(1, 256)) & 0xFF
+            changed += 1
+    return bytes(out), changed
+
+
 class _Direction:
     def __init__(self):
         self.pending = bytearray()
@@ -313,12 +328,8 @@ class SerialProxy:
             d.stats.dropped += 1
             return
         if d.corrupt_rate:
-            out = bytearray(frame)
-            for i in range(len(out)):
-                if self._random.random() < d.corrupt_rate:
-                    out[i] = (out[i] + self._random.randrange(1, 256)) & 0xFF
-                    d.stats.bytes_corrupted += 1
-            frame = bytes(out)
+            frame, changed = corrupt_bytes(frame, d.corrupt_rate, self._random)
+            d.stats.bytes_corrupted += changed
         self._write(direction, frame)
         d.stats.frames_out += 1
 
