@@ -1,7 +1,8 @@
 """Conversions of the nodes serving several joints, simulator side (ros/conversions.py).
 
-Each reused message goes through CDR (serialize, deserialize) as publish sends it, filled
-twice: the second tick's values arrive whole, nothing of the first left over.
+Each reused message goes through CDR as publish sends it (the JointState serialised, the
+arrays kept as their serialised bytes and deserialised here), filled twice: the second tick's
+values arrive whole, nothing of the first left over.
 """
 
 import math
@@ -39,8 +40,8 @@ def test_servo_states_field_for_field():
         for i in range(3):
             out.fill(i, stamp, 100 * i + tick, 0.1 * i - tick, 0.25 * i, 0.5, 10.0 + i,
                      i if tick else 0, math.nan if i == 0 else 0.001 * i)
-    back = wire(out.publishable(stamp))
-    assert isinstance(back, ServoStateArray) and c.time_to_ns(back.header.stamp) == 2_000_000_007
+    back = deserialize_message(out.publishable(stamp), ServoStateArray)
+    assert c.time_to_ns(back.header.stamp) == 2_000_000_007
     assert [s.joint_name for s in back.servos] == NAMES
     for i, s in enumerate(back.servos):
         assert (s.potentiometer_counts, s.potentiometer_full_scale) == (100 * i + 1,
@@ -59,8 +60,8 @@ def test_plant_truths_field_for_field():
     for i in range(3):
         out.fill(i, stamp, 30.0 + i, math.nan if i == 1 else 25.0, 4e7, 0.9 - 0.1 * i,
                  (-1) ** i, 0.01 * i, -0.5, 1.5 * i, 19.0 + i, -0.01 * i)
-    back = wire(out.publishable(stamp))
-    assert isinstance(back, PlantTruthArray) and [t.joint_name for t in back.joints] == NAMES
+    back = deserialize_message(out.publishable(stamp), PlantTruthArray)
+    assert [t.joint_name for t in back.joints] == NAMES
     for i, t in enumerate(back.joints):
         assert (t.wire_temperature, t.wire_stress, t.martensite_fraction, t.branch) == (
             30.0 + i, 4e7, 0.9 - 0.1 * i, (-1) ** i)

@@ -2,15 +2,17 @@
 
 from array import array
 import math
+import struct
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ControllerState, HeaterCommand, ServoEstimate, ServoState
 from bowden_servo_msgs.msg import PlantTruth, PlantTruthArray, ServoStateArray
 
-from bowden_servo_ros.core.errors import CommandError
+from bowden_servo_ros.core.errors import BowdenServoError, CommandError
 
 
 def time_to_ns(stamp):
@@ -242,18 +244,81 @@ def link_health_values(health):
 
 # Several joints: simulator side
 #
-# A node serving N joints publishes three messages of N entries per tick. Building them afresh
-# (N ServoState and N PlantTruth objects, their headers, the name list) was the largest cost
-# of a tick beside the plants (test/benchmarks/bench_simulator_node.py --breakdown), so these
-# build each message once for a fixed list of joints and refill its fields in place; publish
-# serialises the present values, so one object serves every tick.
+# A node serving N joints publishes three messages of N entries per tick. rclpy's conversion of
+# a message with nested messages (ServoStateArray, PlantTruthArray) costs ~20-30 us an entry on
+# this machine, more than stepping the plant (bench_simulator_node.py --breakdown), so those two
+# are kept as their serialised (CDR) bytes, built once for a fixed list of joints (the names
+# and the lengths never change, so neither does the layout), with each numeric field packed in
+# place by one struct per message and published as bytes (rclpy's Publisher.publish takes
+# serialised messages). The field offsets are found by serialising the message itself with
+# each field changed (rmw's own layout, not a restatement of the CDR rules).
+
+_PROBES = {1: (b'\x11', b'\x22'), 4: (b'\x11' * 4, b'\x22' * 4), 8: (b'\x11' * 8, b'\x22' * 8)}
+
+
+class _PackedMessage:
+    """A message of fixed layout as its serialised bytes, its numeric fields packed in place.
+
+    ``fields``: [(obj, attribute, struct code)], ``obj`` the message or a message inside it;
+    ``values`` holds the fields' present values in that order, `pack` returns the bytes.
+    """
+
+    def __init__(self, msg, fields):
+        base = serialize_message(msg)
+        order = '<' if base[1] & 1 else '>'    # the encapsulation: CDR_LE or CDR_BE
+        offsets = []
+        for obj, attribute, code in fields:
+            size = struct.calcsize(code)
+            old = getattr(obj, attribute)
+            images = []
+            for probe in _PROBES[size]:
+                setattr(obj, attribute, struct.unpack(order + code, probe)[0])
+                images.append(serialize_message(msg))
+            setattr(obj, attribute, old)
+            # Where the two images hold the two probes (rmw leaves padding bytes as they were
+            # in memory: they may differ too).
+            a, b = images
+            found = [k for k, (x, y) in enumerate(zip(a, b)) if x != y
+                     and a[k:k + size] == _PROBES[size][0] and b[k:k + size] == _PROBES[size][1]]
+            if len(a) != len(base) or len(b) != len(base) or len(found) != 1:
+                raise BowdenServoError(f'{type(msg).__name__}.{attribute}: no fixed place in '
+                                       'the serialised message')
+            offsets.append(found[0])
+        # One struct per run of adjacent fields: the bytes between runs (string lengths,
+        # sequence counts, padding) are the template's and stay as they are.
+        self._runs = []
+        for i in sorted(range(len(fields)), key=offsets.__getitem__):
+            size = struct.calcsize(fields[i][2])
+            if self._runs and self._runs[-1][1] == offsets[i]:
+                run = self._runs[-1]
+                run[1] += size
+                run[2].append(i)
+                run[3] += fields[i][2]
+            else:
+                self._runs.append([offsets[i], offsets[i] + size, [i], fields[i][2]])
+        self._runs = [(struct.Struct(order + codes), start, indices)
+                      for start, _, indices, codes in self._runs]
+        self._buffer = bytearray(base)
+        self.values = [getattr(obj, attribute) for obj, attribute, _ in fields]
+
+    def pack(self):
+        values, buffer = self.values, self._buffer
+        for packer, start, indices in self._runs:
+            packer.pack_into(buffer, start, *[values[i] for i in indices])
+        return bytes(self._buffer)
+
+
+def _stamped_fields(msg, codes):
+    return [(msg.header.stamp, 'sec', 'i'), (msg.header.stamp, 'nanosec', 'I')] + [
+        (msg, name, code) for name, code in codes]
 
 
 class JointStatesOut:
     """One sensor_msgs/JointState for a fixed list of joints, refilled each tick.
 
     ``msg.position`` (rad) and ``msg.velocity`` (rad/s) are double arrays in ``names`` order;
-    `fill` writes them (and the stamp) in place.
+    `fill` writes them (and the stamp) in place. (A JointState of plain arrays converts fast:
+    no packing.)
     """
 
     def __init__(self, names):
@@ -272,66 +337,73 @@ class JointStatesOut:
         return msg
 
 
+_SERVO_FIELDS = (('potentiometer_counts', 'I'), ('position', 'd'), ('duty_applied', 'd'),
+                 ('duty_commanded', 'd'), ('supply_voltage', 'd'), ('fault_flags', 'I'),
+                 ('command_latency', 'd'))
+_TRUTH_FIELDS = (('wire_temperature', 'd'), ('tube_temperature', 'd'), ('wire_stress', 'd'),
+                 ('martensite_fraction', 'd'), ('branch', 'b'), ('position', 'd'),
+                 ('velocity', 'd'), ('heating_power', 'd'), ('wire_resistance', 'd'),
+                 ('load_torque', 'd'))
+
+
 class ServoStatesOut:
-    """One bowden_servo_msgs/ServoStateArray for a fixed list of joints, refilled each tick."""
+    """bowden_servo_msgs/ServoStateArray for a fixed list of joints, as serialised bytes."""
 
     def __init__(self, names, full_scales):
         """``full_scales``: each joint's potentiometer full scale (counts)."""
-        self.msg = ServoStateArray()
-        self.msg.servos = [ServoState(joint_name=name, potentiometer_full_scale=int(scale),
-                                      heater_enabled=True, command_latency=math.nan)
-                           for name, scale in zip(names, full_scales)]
-        self._entries = list(self.msg.servos)
+        msg = ServoStateArray()
+        msg.servos = [ServoState(joint_name=name, potentiometer_full_scale=int(scale),
+                                 heater_enabled=True, command_latency=math.nan)
+                      for name, scale in zip(names, full_scales)]
+        fields = _stamped_fields(msg, ())
+        for entry in msg.servos:
+            fields += _stamped_fields(entry, _SERVO_FIELDS)
+        self._packed = _PackedMessage(msg, fields)
+        self._width = 2 + len(_SERVO_FIELDS)
 
     def fill(self, index, stamp, counts, position, duty_applied, duty_commanded,
              supply_voltage, fault_flags, command_latency):
         """Entry ``index``: counts, angle (rad), duties in [0, 1], supply (V), the fault flags
         (ServoState.FAULT_*) and the latency (s, NaN for none) of the command in effect."""
-        entry = self._entries[index]
-        entry.header.stamp = stamp
-        entry.potentiometer_counts = int(counts)
-        entry.position = float(position)
-        entry.duty_applied = float(duty_applied)
-        entry.duty_commanded = float(duty_commanded)
-        entry.supply_voltage = float(supply_voltage)
-        entry.fault_flags = int(fault_flags)
-        entry.command_latency = float(command_latency)
+        at = 2 + self._width * index
+        self._packed.values[at:at + self._width] = (
+            stamp.sec, stamp.nanosec, int(counts), float(position), float(duty_applied),
+            float(duty_commanded), float(supply_voltage), int(fault_flags),
+            float(command_latency))
 
     def publishable(self, stamp):
-        """The message with its own stamp ``stamp``, every entry filled this tick."""
-        self.msg.header.stamp = stamp
-        return self.msg
+        """The serialised message with its own stamp ``stamp``, as filled this tick."""
+        self._packed.values[0:2] = (stamp.sec, stamp.nanosec)
+        return self._packed.pack()
 
 
 class PlantTruthsOut:
-    """One bowden_servo_msgs/PlantTruthArray for a fixed list of joints, refilled each tick."""
+    """bowden_servo_msgs/PlantTruthArray for a fixed list of joints, as serialised bytes."""
 
     def __init__(self, names):
-        self.msg = PlantTruthArray()
-        self.msg.joints = [PlantTruth(joint_name=name) for name in names]
-        self._entries = list(self.msg.joints)
+        msg = PlantTruthArray()
+        msg.joints = [PlantTruth(joint_name=name) for name in names]
+        fields = _stamped_fields(msg, ())
+        for entry in msg.joints:
+            fields += _stamped_fields(entry, _TRUTH_FIELDS)
+        self._packed = _PackedMessage(msg, fields)
+        self._width = 2 + len(_TRUTH_FIELDS)
 
     def fill(self, index, stamp, wire_temperature, tube_temperature, wire_stress,
              martensite_fraction, branch, position, velocity, heating_power, wire_resistance,
              load_torque):
         """Entry ``index``, in PlantTruth's units (degC, Pa, rad, rad/s, W, ohm, N m); NaN
         tube temperature for a bare wire."""
-        entry = self._entries[index]
-        entry.header.stamp = stamp
-        entry.wire_temperature = float(wire_temperature)
-        entry.tube_temperature = float(tube_temperature)
-        entry.wire_stress = float(wire_stress)
-        entry.martensite_fraction = float(martensite_fraction)
-        entry.branch = int(branch)
-        entry.position = float(position)
-        entry.velocity = float(velocity)
-        entry.heating_power = float(heating_power)
-        entry.wire_resistance = float(wire_resistance)
-        entry.load_torque = float(load_torque)
+        at = 2 + self._width * index
+        self._packed.values[at:at + self._width] = (
+            stamp.sec, stamp.nanosec, float(wire_temperature), float(tube_temperature),
+            float(wire_stress), float(martensite_fraction), int(branch), float(position),
+            float(velocity), float(heating_power), float(wire_resistance), float(load_torque))
 
     def publishable(self, stamp):
-        self.msg.header.stamp = stamp
-        return self.msg
+        """The serialised message with its own stamp ``stamp``, as filled this tick."""
+        self._packed.values[0:2] = (stamp.sec, stamp.nanosec)
+        return self._packed.pack()
 
 
 def heater_duties_from_ros(msg, names):
