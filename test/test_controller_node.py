@@ -26,6 +26,11 @@ TIME_SCALE = 4.0   # the simulator publishes /clock; the controller runs on sim 
 MOVE_TIME = 5.2
 
 
+def stamp(msg):
+    """A message's header stamp, s."""
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
 def start_pair(process, *controller_args, time_scale=TIME_SCALE, lockstep=False):
     sim = process([executable('simulator'), '--ros-args', '--params-file',
                    TOP / 'config/simulator.yaml', '-r', f'__ns:={NS}', '-p',
@@ -74,21 +79,30 @@ def test_a_joint_command_moves_the_servo_to_the_target(ros, process):
     # loaded 2-core CI machine alone slowed the move and left a 0.75 deg limit cycle.
     sim, ctl = start_pair(process, '-p', 'command_timeout:=1.0', lockstep=True)
     loop = Loop(ros)
+    truth = []
+    loop.node.create_subscription(PlantTruth, f'{NS}/simulator/truth', truth.append, 1000)
     assert loop.state[-1].mode == ControllerState.MODE_IDLE
     assert loop.heater[-1].duty == 0.0, 'no command yet: heater off'
-    start = loop.sim_time()
     loop.target = 0.0
     assert ros.spin_until(lambda: abs(loop.angle()) < math.radians(0.5), 60)
-    elapsed = loop.sim_time() - start
+    # By stamps, from the controller taking the command: on a loaded machine the test's own
+    # command and callbacks take wall time, which the lockstep does not wait for.
+    arrived = stamp(loop.joint[-1])
+    assert ros.spin_until(lambda: loop.state[-1].mode == ControllerState.MODE_TRACKING, 10)
+    elapsed = arrived - min(stamp(s) for s in loop.state
+                            if s.mode == ControllerState.MODE_TRACKING)
     assert elapsed < 1.5 * MOVE_TIME, f'{elapsed:.2f} s of sim time'
-    assert loop.state[-1].mode == ControllerState.MODE_TRACKING
-    # It stays there: no limit cycle beyond 0.5 deg over the next 2 s.
+    # It stays there: no limit cycle beyond 0.5 deg over the next 2 s. Judged on the true
+    # angle (simulator/truth): the hold band freezes the power while the error filtered at the
+    # motion bandwidth is within 6 counts (0.5 deg), so a hold 5 counts off is the design, and
+    # its raw readings (0.5-count noise sd, 1 count = 0.083 deg) flicker to 7 counts, 0.58 deg:
+    # that, not the lockstep (its one timeout on a loaded machine is at start-up, before the
+    # move), failed a CI run.
+    # By stamp, and waited for on truth's own stamps: the test's reliable subscription lags
+    # the simulation by seconds on a loaded machine (the test process takes 800 messages/s).
     hold_start = loop.sim_time()
-    ros.spin_until(lambda: loop.sim_time() > hold_start + 2.0, 30)
-    # By stamp: on a loaded machine the test's best-effort subscription drops samples, and the
-    # last N messages received can reach back into the approach.
-    recent = [m.position[0] for m in loop.joint
-              if m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec > hold_start + 0.5]
+    assert ros.spin_until(lambda: truth and stamp(truth[-1]) > hold_start + 2.0, 60)
+    recent = [m.position for m in truth if stamp(m) > hold_start + 0.5]
     assert len(recent) > 50, len(recent)
     assert max(abs(p) for p in recent) < math.radians(0.5), (
         f'duty {[round(h.duty, 2) for h in loop.heater[-20:]]}\n' + ctl.output())
