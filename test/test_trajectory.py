@@ -1,13 +1,18 @@
-"""Trajectories (core/control/trajectory.py): interpolation, refusals, the replacement rule."""
+"""Trajectories (core/control/trajectory.py): interpolation, refusals, the replacement rule,
+and one closed-loop check on the truth plant."""
 
 import math
 
 import numpy as np
 import pytest
 
+from bowden_servo_ros.core.control.closed_loop import simulate
+from bowden_servo_ros.core.control.laws import ControllerConfig, make_controller
 from bowden_servo_ros.core.control.trajectory import (
-    CUBIC, LINEAR, QUINTIC, Trajectory, TrajectoryFollower, TrajectoryPoint)
+    CUBIC, LINEAR, QUINTIC, Trajectory, TrajectoryFollower, TrajectoryMove, TrajectoryPoint)
 from bowden_servo_ros.core.errors import CommandError, TrajectoryError
+from bowden_servo_ros.core.model.bangbang import BangBangRunner, plan_move
+from bowden_servo_ros.core.model.truth import TruthParameters, TruthPlant, design_parameters
 
 LIMITS = {'a': (-0.8, 0.8), 'b': (-0.8, 0.8), 'c': (-0.8, 0.8)}
 P = TrajectoryPoint
@@ -253,3 +258,59 @@ def test_end_hands_one_joint_to_its_set_point():
     assert state(f, 7.0, 'a') == pytest.approx((-0.1, 0.3))   # from the set-point's reference
     f.clear()
     assert f.sample(8.0) == {} and f.joints() == set()
+
+
+# -- closed loop -----------------------------------------------------------------------------
+
+def dead_time_after_rise(truth, low, high, dt=1e-3):
+    """Seconds the truth plant's angle stays within 1 % of a bang-bang move from ``high`` down
+    to ``low`` after rising to ``high``: the hysteresis gap it crosses before it turns."""
+    plant = TruthPlant(truth)
+    for target, seconds in ((low, 5.0), (high, 5.0)):
+        runner = BangBangRunner(plan_move(plant, target, 1.0, dt))
+        for _ in range(int(seconds / dt)):
+            plant.step(runner.duty(plant), dt)
+    start = plant.angle
+    for n in range(1, int(5.0 / dt)):
+        plant.step(0.0, dt)
+        if start - plant.angle > 0.01 * (start - low):
+            return n * dt
+    return math.inf
+
+
+@pytest.mark.parametrize('seed', [1, 2, 3])
+def test_a_feasible_trajectory_is_tracked_in_closed_loop(seed):
+    """The node's default design (SMC, 0.1 s heating-lag budget) on the truth plant follows
+    0 -> +15 deg (3 s) -> -10 deg (5 s), at rest at both, peak 9.4 deg/s, a third of the
+    plant's cooling rate (bench_trajectory.py). Bounds:
+
+    * RMS error below the RMS lag v(t) / alpha of the same surface without the reference
+      feed-forward (sigma = -y' + alpha e = 0 on a ramp gives e = v / alpha): the trajectory's
+      velocity must buy something;
+    * max error below v_peak (d + 1 / alpha): at the turn the angle stays for the plant's
+      dead time d while the wire crosses its hysteresis gap, and the reference moves on at
+      most v_peak meanwhile, on top of that lag;
+    * after the end, the steady-error (0.5 deg) and overshoot (1.5 deg) goals of issue 11.
+    """
+    truth = TruthParameters()
+    traj = Trajectory(['j'], [P(3.0, (math.radians(15.0),), (0.0,), (0.0,)),
+                              P(8.0, (math.radians(-10.0),), (0.0,), (0.0,))], None,
+                      {'j': (-0.785, 0.698)})
+    move = TrajectoryMove(traj, 'j', 0.0, lead_in_s=5.0, tail_s=3.0)
+    ctl = make_controller('smc', ControllerConfig(plant=design_parameters(truth),
+                                                  heating_lag_s=0.1))
+    trace = simulate(move, ctl, params=truth, plant_factory=TruthPlant, seed=seed)
+    during = trace.window(move.begin_s, move.end_s)
+    velocity = np.array([move.rate(t) for t in trace.times[during]])
+    error = trace.reference - trace.angle
+    v_peak = float(np.max(np.abs(velocity)))
+    assert math.radians(9.0) < v_peak < math.radians(10.0)
+    d = dead_time_after_rise(truth, 0.0, math.radians(15.0))
+    assert 0.05 < d < 2.0
+    rms = float(np.sqrt(np.mean(error[during] ** 2)))
+    assert rms < float(np.sqrt(np.mean(velocity ** 2))) / ctl.alpha
+    assert float(np.max(np.abs(error[during]))) < v_peak * (d + 1.0 / ctl.alpha)
+    last = trace.window(move.duration - 1.0, move.duration)
+    assert abs(float(np.mean(error[last]))) < math.radians(0.5)
+    after = trace.window(move.end_s, move.duration)
+    assert math.radians(-10.0) - float(np.min(trace.angle[after])) < math.radians(1.5)

@@ -80,8 +80,9 @@ class TrajectoryPoint:
 def segment_coefficients(duration_s, degree, p0, v0, a0, p1, v1, a1):
     """Polynomial coefficients ``c[0..5]`` (arrays over joints) of one segment in the time
     ``tau`` since its start: ``p(tau) = sum c[k] tau^k``, from the end states (arrays, rad,
-    rad/s, rad/s^2) over ``duration_s`` s; ``degree`` LINEAR, CUBIC or QUINTIC."""
-    T = float(duration_s)
+    rad/s, rad/s^2) over ``duration_s`` s (a number, or an array broadcasting with them: many
+    segments at once); ``degree`` LINEAR, CUBIC or QUINTIC."""
+    T = duration_s
     h = p1 - p0
     c = np.zeros((6,) + np.shape(p0))
     c[0] = p0
@@ -102,29 +103,42 @@ def segment_coefficients(duration_s, degree, p0, v0, a0, p1, v1, a1):
 
 
 def evaluate(c, tau):
-    """Position, velocity and acceleration (arrays over joints) of coefficients ``c`` at
-    ``tau`` s (Horner)."""
-    p = c[5] * tau + c[4]
-    p = ((p * tau + c[3]) * tau + c[2]) * tau
-    v = (((5.0 * c[5] * tau + 4.0 * c[4]) * tau + 3.0 * c[3]) * tau + 2.0 * c[2]) * tau + c[1]
-    a = ((20.0 * c[5] * tau + 12.0 * c[4]) * tau + 6.0 * c[3]) * tau + 2.0 * c[2]
-    return (p + c[1]) * tau + c[0], v, a
+    """Position, velocity and acceleration (lists over joints) of coefficients ``c`` (6 x
+    joints) at ``tau`` s: one product with the power basis (small arrays: numpy's overhead
+    per operation, not the arithmetic, is the cost)."""
+    t2 = tau * tau
+    t3 = t2 * tau
+    basis = ((1.0, tau, t2, t3, t3 * tau, t3 * t2),
+             (0.0, 1.0, 2.0 * tau, 3.0 * t2, 4.0 * t3, 5.0 * t3 * tau),
+             (0.0, 0.0, 2.0, 6.0 * tau, 12.0 * t2, 20.0 * t3))
+    return np.dot(basis, c).tolist()
 
 
-def _check_spline(c, duration_s, names, low, high, where, point):
-    """Refuse a segment whose samples leave the limits (arrays over joints)."""
-    if not np.any(c[2:]):
+def _positions(c, taus):
+    """Positions of segments ``c`` (segments x 6 x joints) at ``taus`` (segments x samples):
+    an array segments x samples x joints."""
+    powers = taus[:, :, None] ** np.arange(6)            # segments x samples x 6
+    return np.einsum('msk,mkj->msj', powers, c)
+
+
+def _check_spline(c, durations, names, low, high, where, first_point):
+    """Refuse segments ``c`` (segments x 6 x joints, ``durations`` s each) whose samples leave
+    the limits (arrays over joints); ``where(k)`` names segment ``k`` (its end point
+    ``first_point + k``)."""
+    curved = np.flatnonzero(np.any(c[:, 2:] != 0.0, axis=(1, 2)))
+    if not curved.size:
         return   # linear: its ends are the checked points
-    taus = np.linspace(0.0, duration_s, LIMIT_CHECK_SAMPLES + 1)[1:-1]
-    for tau in taus:
-        p = evaluate(c, tau)[0]
-        bad = np.flatnonzero((p < low - LIMIT_TOLERANCE_RAD) | (p > high + LIMIT_TOLERANCE_RAD))
-        if bad.size:
-            j = int(bad[0])
-            raise TrajectoryError(
-                f'the spline {where} leaves the limits of joint {names[j]!r}: '
-                f'{p[j]:.4f} rad at {tau:.3f} s into it, outside [{low[j]:.4f}, {high[j]:.4f}]',
-                point=point, joint=names[j])
+    frac = np.linspace(0.0, 1.0, LIMIT_CHECK_SAMPLES + 1)[1:-1]
+    taus = np.asarray(durations, dtype=float)[curved, None] * frac
+    p = _positions(c[curved], taus)
+    bad = (p < low - LIMIT_TOLERANCE_RAD) | (p > high + LIMIT_TOLERANCE_RAD)
+    if bad.any():
+        m, i, j = (int(x) for x in np.argwhere(bad)[0])
+        k = int(curved[m])
+        raise TrajectoryError(
+            f'the spline {where(k)} leaves the limits of joint {names[j]!r}: '
+            f'{p[m, i, j]:.4f} rad at {taus[m, i]:.3f} s into it, outside '
+            f'[{low[j]:.4f}, {high[j]:.4f}]', point=first_point + k, joint=names[j])
 
 
 _SINGULAR = {'positions': 'position', 'velocities': 'velocity', 'accelerations': 'acceleration'}
@@ -244,12 +258,15 @@ class Trajectory:
         self.duration_s = float(times[-1])
         self.degrees = [self.degree(i, i + 1) for i in range(n_points - 1)]
         coefficients = np.zeros((max(n_points - 1, 1), 6, len(names)))
-        for k, degree in enumerate(self.degrees):
-            coefficients[k] = segment_coefficients(
-                times[k + 1] - times[k], degree, pos[k], vel[k], acc[k],
-                pos[k + 1], vel[k + 1], acc[k + 1])
-            _check_spline(coefficients[k], times[k + 1] - times[k], names, low, high,
-                          f'between points {k} and {k + 1}', k + 1)
+        durations = np.diff(times)[:, None]
+        for degree in (LINEAR, CUBIC, QUINTIC):
+            k = np.flatnonzero(np.asarray(self.degrees, dtype=int) == degree)
+            if k.size:   # all the segments of one degree at once
+                coefficients[k] = np.moveaxis(segment_coefficients(
+                    durations[k], degree, pos[k], vel[k], acc[k],
+                    pos[k + 1], vel[k + 1], acc[k + 1]), 0, 1)
+        _check_spline(coefficients[:n_points - 1], durations[:, 0], names, low, high,
+                      lambda k: f'between points {k} and {k + 1}', 1)
         self.coefficients = coefficients
 
     def degree(self, a, b):
@@ -280,17 +297,17 @@ class _Run:
             self.first = segment_coefficients(
                 duration, tr.degree(-1, k0), start_pos, start_vel, start_acc,
                 tr.positions[k0], tr.velocities[k0], tr.accelerations[k0])
-            _check_spline(self.first, duration, tr.joint_names, tr.low, tr.high,
-                          f'from the start state to point {k0}', k0)
+            _check_spline(self.first[None], [duration], tr.joint_names, tr.low, tr.high,
+                          lambda _: f'from the start state to point {k0}', k0)
         self.column = {name: j for j, name in enumerate(trajectory.joint_names)}
         self.owned = set(trajectory.joint_names)
-        zeros = np.zeros(len(trajectory.joint_names))
-        self.final = (trajectory.positions[-1], zeros, zeros)
+        zeros = [0.0] * len(trajectory.joint_names)
+        self.final = (trajectory.positions[-1].tolist(), zeros, zeros)
         self._cache_t = None
         self._cache = None
 
     def state(self, t):
-        """Position, velocity, acceleration arrays over the trajectory's joints at ``t`` s."""
+        """Position, velocity, acceleration lists over the trajectory's joints at ``t`` s."""
         if t == self._cache_t:
             return self._cache
         knots = self.knots_s
@@ -299,7 +316,8 @@ class _Run:
         elif t < knots[0]:
             tr, k0 = self.trajectory, self.k0
             out = evaluate(self.first, max(t - self.begin_s, 0.0)) if self.first is not None \
-                else (tr.positions[k0], tr.velocities[k0], tr.accelerations[k0])
+                else (tr.positions[k0].tolist(), tr.velocities[k0].tolist(),
+                      tr.accelerations[k0].tolist())
         else:
             k = bisect.bisect_right(knots, t) - 1
             out = evaluate(self.trajectory.coefficients[k + self.k0], t - knots[k])
@@ -384,5 +402,34 @@ class TrajectoryFollower:
                 continue   # pending: the joint keeps its set-point until then
             p, v, _ = run.state(t_s)
             col = run.column[name]
-            out[name] = (float(p[col]), float(v[col]))
+            out[name] = (p[col], v[col])
         return out
+
+
+class TrajectoryMove:
+    """One joint of a trajectory as a reference move for `closed_loop.simulate` (its `Move`
+    duck interface): ``start_rad`` for ``lead_in_s`` s, then the trajectory, submitted at the
+    end of the lead-in from that reference, then ``tail_s`` s of its hold. ``rate(t)`` is the
+    trajectory's desired velocity (rad/s, 0 outside it)."""
+
+    is_sine = True   # no step segments: simulate scores nothing per segment
+
+    def __init__(self, trajectory, joint, start_rad, lead_in_s=10.0, tail_s=5.0, name=None):
+        self.name = name or f'trajectory {joint}'
+        self.joint = joint
+        self.start = float(start_rad)
+        self.lead_in = float(lead_in_s)
+        self.follower = TrajectoryFollower()
+        self.begin_s = self.follower.submit(trajectory, self.lead_in, {joint: self.start})
+        self.end_s = self.follower.end_time(joint)
+        self.duration = self.end_s + float(tail_s)
+
+    def state(self, t):
+        """(position rad, velocity rad/s) at ``t`` s; non-decreasing ``t`` (the follower's)."""
+        return self.follower.sample(t).get(self.joint, (self.start, 0.0))
+
+    def reference(self, t):
+        return self.state(t)[0]
+
+    def rate(self, t):
+        return self.state(t)[1]
