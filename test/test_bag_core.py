@@ -256,6 +256,68 @@ def test_written_bags_read_back_in_log_time_order_by_every_reader(tmp_path, comp
                 [bag.QosProfile()]
 
 
+@pytest.mark.parametrize('compression', ['none', 'zstd'])
+def test_the_records_check_out_crcs_message_indexes_and_statistics(tmp_path, compression):
+    # What no reader above checks on its own: every chunk's CRC, that each message index
+    # entry points at a message of its channel with its log time, the statistics, the
+    # chunk indexes' offsets and sizes, and the summary CRC.
+    import struct
+    import zlib
+    from mcap.records import Chunk, ChunkIndex, Footer, MessageIndex, Statistics
+    from mcap.stream_reader import get_chunk_data_stream, StreamReader
+    samples = sample_messages(900)
+    path = tmp_path / 'bag'
+    writer = bag.BagWriter(path, bag.BagWriterConfig(chunk_size=4096, compression=compression))
+    topics = {}
+    for k, (topic, t, msg) in enumerate(samples):
+        if topic not in topics:
+            topics[topic] = writer.add_topic(bag.TopicInfo(
+                topic, type_name(msg), (bag.QosProfile(),), '',
+                bag.message_definition(type_name(msg), READ_MSG)))
+        writer.write(topics[topic], t, cdr(msg), t - 1000 * k)
+        if k == 450:   # a topic that appears later, into the open chunk
+            late = writer.add_topic(bag.TopicInfo('/late', 'sensor_msgs/msg/JointState'))
+    writer.write(late, samples[-1][1], cdr(JointState()))
+    writer.close()
+    file = path / 'bag_0.mcap'
+    raw = file.read_bytes()
+    chunks, indexes, chunk_indexes, stats, footer = {}, [], [], None, None
+    with open(file, 'rb') as f:
+        for record in StreamReader(f, emit_chunks=True, validate_crcs=True).records:
+            if isinstance(record, Chunk):
+                stream, size = get_chunk_data_stream(record, validate_crc=True)
+                chunks[len(chunks)] = (record, stream.read(size))
+            elif isinstance(record, MessageIndex):
+                indexes.append((len(chunks) - 1, record))
+            elif isinstance(record, ChunkIndex):
+                chunk_indexes.append(record)
+            elif isinstance(record, Statistics):
+                stats = record
+            elif isinstance(record, Footer):
+                footer = record
+    entries = 0
+    for k, index in indexes:
+        chunk, data = chunks[k]
+        for log_time, offset in index.records:
+            opcode, _, channel, _, logged, published = struct.unpack_from('<BQHIQQ', data,
+                                                                          offset)
+            assert (opcode, channel, logged) == (5, index.channel_id, log_time)
+            assert chunk.message_start_time <= log_time <= chunk.message_end_time
+            entries += 1
+    assert entries == stats.message_count == 901 and stats.chunk_count == len(chunks) > 20
+    assert stats.channel_message_counts[late + 1] == 1, 'channel ids are topic index + 1'
+    assert (stats.message_start_time, stats.message_end_time) == (T0, samples[-1][1])
+    for index in chunk_indexes:
+        assert raw[index.chunk_start_offset] == 6
+        assert raw[index.chunk_start_offset + index.chunk_length] == 7, 'its message indexes'
+    crc = zlib.crc32(raw[footer.summary_start:len(raw) - 8 - 4])
+    assert crc == footer.summary_crc
+    with bag.BagReader(path) as reader:
+        got = list(reader.messages())
+    assert [(m.log_time, m.publish_time) for m in got[:901]] == \
+        [(t, t - 1000 * k) for k, (_, t, _) in enumerate(samples)] + [(samples[-1][1],) * 2]
+
+
 def test_metadata_yaml_is_rosbag2_version_9(tmp_path):
     path = tmp_path / 'bag'
     write_bag(path, sample_messages(60), qos={'/joint_states': (

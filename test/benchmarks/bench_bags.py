@@ -3,8 +3,8 @@
     .ci/ros python test/benchmarks/bench_bags.py [--seconds 60] [--only writer,recorder,player]
 
 Prints:
-- writer: msgs/s of the core writer against mcap_ros2's and rosbags' writers on the same
-  messages (one run each);
+- writer: msgs/s of the core writer against rosbags' (zstd and uncompressed) and mcap_ros2's
+  writers on the same messages, interleaved repeats in one run, medians;
 - recorder: 10 topics at 500 Hz (5 kHz) for --seconds from another process: messages lost
   (counted against the publishers) and the recorder's CPU share (goal: 0 lost, < 30 %);
 - player: inter-message timing error at rate 1.0 as received in another process, median and
@@ -39,7 +39,9 @@ def stack_messages(n):
 
 # -- writer throughput ----------------------------------------------------------------------
 
-def bench_writers(n=100_000):
+def bench_writers(n=100_000, repeats=5):
+    """Each writer ``repeats`` times on the same ``n`` messages, interleaved; the medians."""
+    import statistics
     from mcap_ros2.writer import Writer as McapRos2Writer
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
     from rosbags.rosbag2 import Writer as RosbagsWriter
@@ -53,38 +55,50 @@ def bench_writers(n=100_000):
     t0 = 1_700_000_000_000_000_000
     times = [t0 + i * 200_000 for i in range(n)]
     top = pathlib.Path(tempfile.mkdtemp(prefix='bench_writers_'))
-    results = {}
-    try:
-        for compression in ('zstd', 'none'):
-            start = time.perf_counter()
-            writer = bag.BagWriter(top / f'core_{compression}',
-                                   bag.BagWriterConfig(compression=compression))
-            index = {}
-            for (k, msg), raw, name, t in zip(messages, data, names, times):
-                if k not in index:
-                    index[k] = writer.add_topic(bag.TopicInfo(
-                        f'/t{k}', name, (bag.QosProfile(),), '',
-                        bag.message_definition(name, READ_MSG)))
-                writer.write(index[k], t, raw)
-            writer.close()
-            results[f'core writer, {compression}, raw CDR'] = n / (time.perf_counter() - start)
+    store = get_typestore(Stores.ROS2_JAZZY)
+    for name in set(names):
+        if name.startswith('bowden_servo_msgs'):
+            store.register(get_types_from_msg(READ_MSG(name), name))
 
-        store = get_typestore(Stores.ROS2_JAZZY)
-        for name in set(names):
-            if name.startswith('bowden_servo_msgs'):
-                store.register(get_types_from_msg(READ_MSG(name), name))
-        start = time.perf_counter()
-        writer = RosbagsWriter(top / 'rosbags', version=9, storage_plugin=StoragePlugin.MCAP)
-        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    # Both write raw CDR into zstd chunks of 1 MiB (rosbags' fixed size, the core's default)
+    # and finish with the summary and metadata.yaml; the core also CRCs each chunk.
+    def core(path, compression):
+        writer = bag.BagWriter(path, bag.BagWriterConfig(compression=compression))
+        index = {}
+        for (k, msg), raw, name, t in zip(messages, data, names, times):
+            if k not in index:
+                index[k] = writer.add_topic(bag.TopicInfo(
+                    f'/t{k}', name, (bag.QosProfile(),), '',
+                    bag.message_definition(name, READ_MSG)))
+            writer.write(index[k], t, raw)
+        writer.close()
+
+    def rosbags(path, compression):
+        writer = RosbagsWriter(path, version=9, storage_plugin=StoragePlugin.MCAP)
+        if compression == 'zstd':
+            writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         with writer:
             conns = {}
             for (k, msg), raw, name, t in zip(messages, data, names, times):
                 if k not in conns:
                     conns[k] = writer.add_connection(f'/t{k}', name, typestore=store)
                 writer.write(conns[k], t, raw)
-        results['rosbags Writer, zstd, raw CDR'] = n / (time.perf_counter() - start)
 
-        plain = [_Fields(m) for _, m in messages]
+    runs = {('core writer', 'zstd'): core, ('rosbags Writer', 'zstd'): rosbags,
+            ('core writer', 'none'): core, ('rosbags Writer', 'none'): rosbags}
+    rates = {key: [] for key in runs}
+    try:
+        for r in range(repeats):
+            for (name, compression), fn in runs.items():
+                path = top / f'{name.split()[0]}_{compression}_{r}'
+                start = time.perf_counter()
+                fn(path, compression)
+                rates[(name, compression)].append(n / (time.perf_counter() - start))
+                shutil.rmtree(path)
+
+        # mcap_ros2 encodes message objects (30x slower): once, on a tenth of the messages.
+        m = n // 10
+        plain = [_Fields(msg) for _, msg in messages[:m]]
         start = time.perf_counter()
         with open(top / 'mcap_ros2.mcap', 'wb') as f:
             writer = McapRos2Writer(f)
@@ -95,12 +109,21 @@ def bench_writers(n=100_000):
                         name, bag.message_definition(name, READ_MSG))
                 writer.write_message(f'/t{k}', schemas[name], msg, log_time=t)
             writer.finish()
-        results['mcap_ros2 Writer, zstd, encodes objects'] = n / (time.perf_counter() - start)
+        mcap_ros2 = m / (time.perf_counter() - start)
     finally:
         shutil.rmtree(top, ignore_errors=True)
-    print(f'writer throughput, {n} stack messages (one run each)')
-    for name, rate in results.items():
-        print(f'  {name:42s} {rate / 1000:8.1f} k msgs/s')
+    mean_size = sum(map(len, data)) / n
+    print(f'writer throughput, {n} stack messages ({mean_size:.0f} B of CDR on average), '
+          f'{repeats} interleaved repeats in this run: median [min-max]')
+    for (name, compression), values in rates.items():
+        print(f'  {name + ", " + compression + ", raw CDR":32s} {statistics.median(values) / 1e3:7.1f} k '
+              f'msgs/s  [{min(values) / 1e3:.0f}-{max(values) / 1e3:.0f}]')
+    for compression in ('zstd', 'none'):
+        ratio = statistics.median(rates[('core writer', compression)]) / statistics.median(
+            rates[('rosbags Writer', compression)])
+        print(f'  core / rosbags, {compression}: {ratio:.2f}x')
+    print(f'  mcap_ros2 Writer, zstd, encodes objects {mcap_ros2 / 1e3:7.1f} k msgs/s '
+          f'(once, {m} messages)')
 
 
 # -- recorder under load --------------------------------------------------------------------

@@ -26,7 +26,7 @@ ROS_DISTRO = 'jazzy'
 DEFINITION_SEPARATOR = '=' * 80
 COMPRESSIONS = {'none': CompressionType.NONE, 'zstd': CompressionType.ZSTD,
                 'lz4': CompressionType.LZ4}
-LIBRARY = 'bowden_servo bag writer (mcap-python)'
+LIBRARY = 'bowden_servo bag writer'
 NS_PER_S = 1_000_000_000
 # Shortest time between two rewrites of metadata.yaml for new counts, s.
 METADATA_PERIOD = 1.0
@@ -37,6 +37,16 @@ MESSAGE_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
 MESSAGE_FIELDS = struct.Struct('<HIQQ')
 RECORD_HEAD = struct.Struct('<BQ')
 CHUNK_HEAD = struct.Struct('<QQQI')
+
+
+# libyaml's emitter where PyYAML has it: metadata.yaml is rewritten on every new topic and
+# file, and the pure-Python emitter took longer for ten topics than writing 100 k messages.
+_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
+
+
+def dump_yaml(data, **options):
+    """``yaml.safe_dump`` of ``data`` in the given key order, with libyaml if available."""
+    return yaml.dump(data, Dumper=_DUMPER, sort_keys=False, **options)
 
 
 def bag_os_error(action, path, error):
@@ -106,8 +116,7 @@ def qos_profiles_to_yaml(profiles):
     """The channel metadata text of ``offered_qos_profiles`` ('' for none)."""
     if not profiles:
         return ''
-    return yaml.safe_dump([p.to_dict() for p in profiles], sort_keys=False,
-                          default_flow_style=False).strip()
+    return dump_yaml([p.to_dict() for p in profiles], default_flow_style=False).strip()
 
 
 def qos_profiles_from_yaml(text):

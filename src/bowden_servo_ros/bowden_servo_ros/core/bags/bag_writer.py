@@ -18,14 +18,12 @@ import pathlib
 import shutil
 import time
 
-from mcap.exceptions import McapError
-from mcap.writer import Writer
-import yaml
-
 from bowden_servo_ros.core.bags.bag_format import (
-    bag_os_error, COMPRESSIONS, LIBRARY, MESSAGE_ENCODING, MESSAGE_OVERHEAD, METADATA_PERIOD,
-    NS_PER_S, PROFILE, PROVISIONAL_END, qos_profiles_to_yaml, ROS_DISTRO, ROSBAG2_VERSION,
-    SCHEMA_ENCODING,
+    bag_os_error, COMPRESSIONS, dump_yaml, LIBRARY, MESSAGE_ENCODING, METADATA_PERIOD, NS_PER_S,
+    PROFILE, PROVISIONAL_END, qos_profiles_to_yaml, ROS_DISTRO, ROSBAG2_VERSION, SCHEMA_ENCODING,
+)
+from bowden_servo_ros.core.bags.mcap_file import (
+    MESSAGE, MESSAGE_FIELDS_SIZE, MESSAGE_HEAD, McapFile,
 )
 from bowden_servo_ros.core.errors import BagError, ParameterError
 
@@ -155,21 +153,16 @@ class _Committed:
 
 
 class _BagFile:
-    """One MCAP file of a bag with its schemas, channels and counts."""
+    """One MCAP file of a bag with its schemas, channels and counts.
+
+    Channel ids are the bag's topic indexes + 1: every file registers every topic, in order.
+    """
 
     def __init__(self, path, config):
         self.path = path
         self.stream = _CommittedFile(path)
-        # The writer never closes a chunk itself: BagWriter decides, so that every closed
-        # chunk is committed at once.
-        self.writer = Writer(self.stream, chunk_size=2 ** 62,
-                             compression=COMPRESSIONS[config.compression])
-        self.writer.start(profile=PROFILE, library=LIBRARY)
+        self.mcap = McapFile(self.stream, config.compression, PROFILE, LIBRARY)
         self.schemas = {}
-        self.channels = {}
-        self.message_count = 0
-        self.start_ns = None
-        self.end_ns = None
         self.committed = _Committed()
         self.stream.commit()
 
@@ -177,14 +170,12 @@ class _BagFile:
         schema = self.schemas.get(topic.type)
         if schema is None:
             encoding = SCHEMA_ENCODING if topic.definition else ''
-            schema = self.writer.register_schema(topic.type, encoding,
-                                                 topic.definition.encode())
+            schema = self.mcap.add_schema(topic.type, encoding, topic.definition.encode())
             self.schemas[topic.type] = schema
         metadata = {'offered_qos_profiles': qos_profiles_to_yaml(topic.offered_qos_profiles)}
         if topic.type_hash:
             metadata['topic_type_hash'] = topic.type_hash
-        self.channels[index] = self.writer.register_channel(topic.name, MESSAGE_ENCODING,
-                                                            schema, metadata)
+        self.mcap.add_channel(topic.name, MESSAGE_ENCODING, schema, metadata)  # id index + 1
 
 
 class BagWriter:
@@ -194,6 +185,11 @@ class BagWriter:
     tens of ms (``flush_deadline`` says by when) so chunks are committed on time; ``close``
     finishes the file (summary, indexes) and metadata.yaml. Every failure to create or write a
     file raises BagError with the path and the reason; the writer then refuses more messages.
+
+    `write` is the recorder's hot path (tens of thousands of calls a second), so it does as
+    little as it can per message: one range check of the log time routes every rare case (a
+    closed or failed writer, a new file's first message, a file split due, a time before the
+    file's start) to `_out_of_range`; counts and time spans are taken per chunk.
     """
 
     def __init__(self, directory, config=None, clock=time.monotonic):
@@ -209,16 +205,21 @@ class BagWriter:
         if occupied:
             raise BagError(f'cannot create bag {self.directory}: it exists and is not empty')
         self.topics = []
-        self.counts = []
         self.committed_counts = []   # per topic, of the committed chunks
+        self._finished_counts = []   # per topic, of the files finished before this one
         self.committed = _Committed()
         self.files = []
-        self.message_count = 0
-        self.start_ns = None
-        self.end_ns = None
         self._file = None
         self._failed = None
-        self._pending_bytes = 0
+        self._chunk_size = self.config.chunk_size
+        self._duration_ns = round(self.config.max_file_duration * NS_PER_S)
+        # write() takes log times in [_low, _split_at) without a second look: _low is the
+        # file's earliest log time (inf before its first message), _split_at where a
+        # max_file_duration split is due (-inf: the writer must look, see _out_of_range).
+        self._low = math.inf
+        self._split_at = -math.inf
+        self._chunk = None           # the open file's McapFile.chunk and .index
+        self._index = None
         self._chunk_started = None
         self._split_due = False
         self._metadata_due = False
@@ -239,45 +240,55 @@ class BagWriter:
         """The BagError that stopped the writer, or None."""
         return self._failed
 
+    @property
+    def counts(self):
+        """Messages written per topic index, committed or not."""
+        if self._file is None:
+            return list(self.committed_counts)
+        return [c + len(ix) // 2 for c, ix in zip(self.committed_counts, self._index)]
+
+    @property
+    def message_count(self):
+        """Messages written, committed or not."""
+        pending = self._file.mcap.pending_messages() if self._file else 0
+        return self.committed.message_count + pending
+
     def add_topic(self, topic):
         """Register a topic (TopicInfo); returns its index for `write`."""
         self._check()
         index = len(self.topics)
         self.topics.append(topic)
-        self.counts.append(0)
         self.committed_counts.append(0)
+        self._finished_counts.append(0)
         self._guard(self._file.add_topic, index, topic)
         self._write_metadata()
         return index
 
     def write(self, topic, log_time_ns, data, publish_time_ns=None):
         """Add one message of topic index ``topic``: CDR bytes received at ``log_time_ns``."""
-        self._check()
-        f = self._file
-        cfg = self.config
-        if self._split_due or (cfg.max_file_duration and f.start_ns is not None
-                               and log_time_ns - f.start_ns
-                               >= cfg.max_file_duration * NS_PER_S):
-            self.split()
-            f = self._file
-        self._guard(f.writer.add_message, f.channels[topic], log_time_ns, data,
-                    log_time_ns if publish_time_ns is None else publish_time_ns)
-        self.counts[topic] += 1
-        self.message_count += 1
-        f.message_count += 1
-        if f.start_ns is None or log_time_ns < f.start_ns:
-            f.start_ns = log_time_ns
-        if f.end_ns is None or log_time_ns > f.end_ns:
-            f.end_ns = log_time_ns
-        if self.start_ns is None or log_time_ns < self.start_ns:
-            self.start_ns = log_time_ns
-        if self.end_ns is None or log_time_ns > self.end_ns:
-            self.end_ns = log_time_ns
-        self._pending_bytes += len(data) + MESSAGE_OVERHEAD
+        if not self._low <= log_time_ns < self._split_at:
+            self._out_of_range(log_time_ns)
+        index = self._index[topic]
+        chunk = self._chunk
+        index.append(log_time_ns)
+        index.append(len(chunk))
+        chunk += MESSAGE_HEAD.pack(
+            MESSAGE, MESSAGE_FIELDS_SIZE + len(data), topic + 1, 0, log_time_ns,
+            log_time_ns if publish_time_ns is None else publish_time_ns)
+        chunk += data
         if self._chunk_started is None:
             self._chunk_started = self._clock()
-        if self._pending_bytes >= cfg.chunk_size:
+        if len(chunk) >= self._chunk_size:
             self._commit_chunk()
+
+    def _out_of_range(self, log_time_ns):
+        """The rare cases of `write`: refuse, split, or take a new earliest time."""
+        self._check()
+        if self._split_due or log_time_ns >= self._split_at > self._low:
+            self.split()
+        if log_time_ns < self._low:
+            self._low = log_time_ns
+        self._split_at = self._low + self._duration_ns if self._duration_ns else math.inf
 
     def flush_deadline(self):
         """Clock time by which `poll` must run to keep the chunk_interval promise, or None."""
@@ -322,7 +333,8 @@ class BagWriter:
         finally:
             if self._file is not None:
                 self._file.stream.close()
-                self._file = None
+                self._file = self._chunk = self._index = None
+                self._split_at = -math.inf
 
     def _check(self):
         if self._failed:
@@ -330,40 +342,45 @@ class BagWriter:
         if self._file is None:
             raise BagError(f'bag {self.directory} is closed')
 
+    def _fail(self, error):
+        """Stop the writer with ``error`` (a BagError); returns it."""
+        self._failed = error
+        self._split_at = -math.inf   # write() then looks, and raises it
+        return error
+
     def _guard(self, fn, *args):
         try:
             return fn(*args)
         except BagError as error:
-            self._failed = error
-            raise
-        except (OSError, McapError) as error:
-            self._failed = bag_os_error('write', self.path, error)
-            raise self._failed from None
+            raise self._fail(error)
+        except OSError as error:
+            raise self._fail(bag_os_error('write', self.path, error)) from None
 
     def _commit_chunk(self):
         f = self._file
-        self._guard(f.writer.flush)
+        self._guard(f.mcap.close_chunk)
         self._guard(f.stream.commit)
         self._take_committed(f)
-        self._pending_bytes = 0
         self._chunk_started = None
         self._metadata_due = True
         if self.config.max_file_size and f.stream.committed >= self.config.max_file_size:
             self._split_due = True
+            self._split_at = -math.inf
 
     def _open_file(self):
         name = f'{self.directory.name}_{len(self.files)}.mcap'
         try:
             f = _BagFile(self.directory / name, self.config)
         except BagError as error:
-            self._failed = error
-            raise
-        except (OSError, McapError) as error:
-            self._failed = bag_os_error('write', self.directory / name, error)
-            raise self._failed from None
+            raise self._fail(error)
+        except OSError as error:
+            raise self._fail(bag_os_error('write', self.directory / name, error)) from None
         self._file = f
         self.files.append(f)
+        self._chunk, self._index = f.mcap.chunk, f.mcap.index
         self._split_due = False
+        self._low, self._split_at = math.inf, -math.inf
+        self._finished_counts = list(self.committed_counts)
         for index, topic in enumerate(self.topics):
             self._guard(f.add_topic, index, topic)
         self._write_metadata()
@@ -372,23 +389,31 @@ class BagWriter:
         f = self._file
         if self._chunk_started is not None:
             self._commit_chunk()   # so the summary's metadata record counts the last chunk
-        self._guard(f.writer.add_metadata, 'rosbag2',
-                    {'serialized_metadata': yaml.safe_dump(
-                        self._metadata()['rosbag2_bagfile_information'], sort_keys=False)})
-        self._guard(f.writer.finish)
+        self._guard(f.mcap.add_metadata, 'rosbag2',
+                    {'serialized_metadata': dump_yaml(
+                        self._metadata()['rosbag2_bagfile_information'])})
+        self._guard(f.mcap.finish)
         self._guard(f.stream.commit, True)
         self._take_committed(f)
         f.stream.close()
-        self._file = None
-        self._pending_bytes = 0
+        f.mcap = None  # its records (the summary's) are written
+        self._file = self._chunk = self._index = None
+        self._low, self._split_at = math.inf, -math.inf
         self._chunk_started = None
         self._write_metadata()
 
     def _take_committed(self, f):
-        # Everything written so far is in the file now.
-        f.committed.take(f.message_count, f.start_ns, f.end_ns)
-        self.committed.take(self.message_count, self.start_ns, self.end_ns)
-        self.committed_counts = list(self.counts)
+        # Everything closed into chunks so far is in the file now.
+        m = f.mcap
+        f.committed.take(m.message_count, m.start_ns, m.end_ns)
+        done = [g.committed for g in self.files if g.committed.start_ns is not None]
+        self.committed.take(sum(c.message_count for c in done),
+                            min((c.start_ns for c in done), default=None),
+                            max((c.end_ns for c in done), default=None))
+        counts = list(self._finished_counts)
+        for k, n in enumerate(m.channel_counts):
+            counts[k] += n
+        self.committed_counts = counts
 
     def _metadata(self):
         def span(start, end):
@@ -428,11 +453,10 @@ class BagWriter:
         path = self.directory / 'metadata.yaml'
         temporary = self.directory / '.metadata.yaml.tmp'
         try:
-            temporary.write_text(yaml.safe_dump(self._metadata(), sort_keys=False))
+            temporary.write_text(dump_yaml(self._metadata()))
             os.replace(temporary, path)
         except OSError as error:
-            self._failed = bag_os_error('write', path, error)
-            raise self._failed from None
+            raise self._fail(bag_os_error('write', path, error)) from None
         self._metadata_due = False
         self._metadata_time = self._clock()
 
