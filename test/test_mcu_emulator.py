@@ -9,12 +9,15 @@ import time
 
 from bowden_servo_ros.core.errors import LinkError, ParameterError
 from bowden_servo_ros.core.link.mcu_emulator import (
-    EmulatorFaults, FirmwareSafety, McuEmulator, POWER_CEILING_UNITS, POWER_FRACTION_BITS,
-    SUPPLY_FULL_SCALE_MV,
+    BoardSafety, EmulatorFaults, FirmwareSafety, McuEmulator, POWER_CEILING_UNITS,
+    POWER_FRACTION_BITS, SUPPLY_FULL_SCALE_MV,
 )
 from bowden_servo_ros.core.link.mcu_link import McuLink
+from bowden_servo_ros.core.link.framing import cobs_encode, crc16
 from bowden_servo_ros.core.link.protocol import (
-    ADC_FULL_SCALE, AckResult, ClearFault, CommandRefusedError,
+    Ack, ADC_FULL_SCALE, AckResult, ALL_CHANNELS, BAUD_RATE, ClearFaultN, DUTY_KEEP,
+    FeedbackN, FrameDecoder, Hello, HelloAck, MCU_TO_HOST, PROTOCOL_VERSION, SET_DUTY_COPIES,
+    SetConfigN, SetDutyN, SetEnable, ClearFault, CommandRefusedError,
     DEVICE_AMBIENT_CONDUCTANCE_UW_PER_K, DEVICE_RESISTANCE_MOHM,
     DEVICE_TUBE_HEAT_CAPACITY_UJ_PER_K, DEVICE_WIRE_HEAT_CAPACITY_UJ_PER_K,
     DEVICE_WIRE_TUBE_CONDUCTANCE_UW_PER_K, DUTY_FULL_SCALE, FaultFlags, LinkDownError,
@@ -23,6 +26,7 @@ from bowden_servo_ros.core.link.protocol import (
 )
 from hypothesis import given, settings, strategies as st
 import pytest
+import serial
 
 REPO = Path(__file__).resolve().parents[1]
 WAIT = 2.0   # s, the longest any event below may take
@@ -75,8 +79,8 @@ def make(faults=None, **kwargs):
 
 def test_handshake(link):
     hello = link.handshake(timeout=WAIT)
-    assert hello.firmware_name == 'bsv-emu' and hello.firmware == 'bsv-emu 3.0'
-    assert hello.reset_cause == ResetCause.POWER_ON
+    assert hello.firmware_name == 'bsv-emu' and hello.firmware == 'bsv-emu 4.0'
+    assert hello.reset_cause == ResetCause.POWER_ON and hello.channels == 1
     assert hello.supply_full_scale_mv == SUPPLY_FULL_SCALE_MV == 28488
     frame = wait_feedback(link, lambda f: f.status & StatusFlags.CONNECTED)
     assert frame.fault_flags == FaultFlags.RESET_BROWN_OUT
@@ -598,3 +602,285 @@ def test_safety_duty_never_exceeds_cap_and_budget_holds(ops):
         assert s.output() * s.power_full <= POWER_CEILING_UNITS * DUTY_FULL_SCALE
         if s.faults & 0x3D or not s.enabled:
             assert s.output() == 0
+
+
+# ---- many channels (protocol version 4)
+
+
+class Board:
+    """A bare host for an N-channel board: the codec over pyserial on the emulator's pty."""
+
+    def __init__(self, port):
+        self.serial = serial.Serial(port, baudrate=BAUD_RATE, timeout=0.01)
+        self.decoder = FrameDecoder(MCU_TO_HOST)
+        self.seq = 0
+        self.feedback = []          # every FeedbackN received
+        self.acks = {}              # acked seq -> Ack
+        self.hello = None
+
+    def close(self):
+        self.serial.close()
+
+    def send(self, frame_type, copies=1, **values):
+        frame = frame_type(self.seq, **values)
+        self.seq = (self.seq + 1) & 0xFFFF
+        self.serial.write(frame.encode() * copies)
+        return frame.seq
+
+    def duty(self, counts):
+        """SET_DUTY_N in its copies; the seq."""
+        return self.send(SetDutyN, copies=SET_DUTY_COPIES, duty_counts=tuple(counts))
+
+    def poll(self):
+        for frame in self.decoder.feed(self.serial.read(4096)):
+            if isinstance(frame, FeedbackN):
+                self.feedback.append(frame)
+            elif isinstance(frame, Ack):
+                self.acks[frame.acked_seq] = frame
+            elif isinstance(frame, HelloAck):
+                self.hello = frame
+
+    def wait(self, predicate, timeout=WAIT, keep=None):
+        """The first new FeedbackN satisfying ``predicate``; ``keep()`` runs every 10 ms."""
+        deadline = time.monotonic() + timeout
+        seen = len(self.feedback)
+        while time.monotonic() < deadline:
+            if keep is not None:
+                keep()
+            self.poll()
+            for frame in self.feedback[seen:]:
+                if predicate(frame):
+                    return frame
+            seen = len(self.feedback)
+        pytest.fail(f'no matching FEEDBACK_N within {timeout} s '
+                    f'(last {self.feedback[-1] if self.feedback else None})')
+
+    def request(self, frame_type, **values):
+        seq = self.send(frame_type, **values)
+        deadline = time.monotonic() + WAIT
+        while time.monotonic() < deadline:
+            self.poll()
+            if seq in self.acks:
+                return self.acks[seq].result
+        pytest.fail(f'no ACK to {frame_type.__name__}')
+
+    def handshake(self):
+        deadline = time.monotonic() + WAIT
+        while self.hello is None and time.monotonic() < deadline:
+            self.send(Hello)
+            end = time.monotonic() + 0.1
+            while self.hello is None and time.monotonic() < end:
+                self.poll()
+        assert self.hello is not None, 'no HELLO_ACK'
+        self.decoder.channels = self.hello.channels
+        return self.hello
+
+    def start(self, **config):
+        """Handshake, configure every channel, clear the boot faults and enable."""
+        hello = self.handshake()
+        if config:
+            assert self.request(SetConfigN, channel=ALL_CHANNELS, **config) == AckResult.OK
+        assert self.request(ClearFaultN, channel=ALL_CHANNELS, mask=0x3D) == AckResult.OK
+        assert self.request(SetEnable, enable=1) == AckResult.OK
+        return hello
+
+
+@pytest.fixture
+def board4():
+    emu = McuEmulator(seed=3, channels=4)
+    emu.start()
+    board = Board(emu.port)
+    yield emu, board
+    board.close()
+    emu.stop()
+
+
+def test_a_four_channel_board_announces_its_channels_and_streams_feedback_n(board4):
+    emu, board = board4
+    hello = board.handshake()
+    assert hello.channels == 4 and hello.protocol_version == PROTOCOL_VERSION
+    first = board.wait(lambda f: f.status & StatusFlags.CONNECTED)
+    assert first.channel_count == 4
+    # RESET_BROWN_OUT is set in every channel after boot.
+    assert all(c.faults == FaultFlags.RESET_BROWN_OUT for c in first.channels)
+    t0, count = time.monotonic(), len(board.feedback)
+    board.wait(lambda f: time.monotonic() - t0 > 1.0, timeout=2.0)
+    rate = (len(board.feedback) - count) / (time.monotonic() - t0)
+    assert rate == pytest.approx(200.0, rel=0.15)
+    # Four pots of four plants alike at rest: the same angle, each pot with its own noise.
+    pots = [c.pot_counts for c in board.feedback[-1].channels]
+    assert max(pots) - min(pots) <= 6
+    assert any(f.channels[0].pot_counts != f.channels[1].pot_counts for f in board.feedback)
+
+
+def test_each_channel_takes_its_own_entry_and_keep_leaves_it(board4):
+    emu, board = board4
+    board.start(duty_cap_counts=8000)
+    seq = board.duty((3000, 0, 9000, 1500))
+    frame = board.wait(lambda f: f.last_duty_seq == seq)
+    assert [c.duty_counts for c in frame.channels] == [3000, 0, 8000, 1500]
+    assert [c.faults for c in frame.channels] == [0, 0, int(FaultFlags.DUTY_CAPPED), 0]
+    assert frame.status_flags == (StatusFlags.CONNECTED | StatusFlags.ENABLED
+                                  | StatusFlags.HEATER_ON)
+    seq = board.duty((DUTY_KEEP, 2000, DUTY_KEEP, 0))
+    frame = board.wait(lambda f: f.last_duty_seq == seq)
+    assert [c.duty_counts for c in frame.channels] == [3000, 2000, 8000, 0]
+    # The second copy of each SET_DUTY_N is a duplicate, not an error.
+    stats = emu.call(lambda: (emu.stats.duty_taken, emu.stats.duty_duplicates))
+    assert stats == (2, 2) and frame.rx_errors == 0
+    # An older seq is refused and counted; so is an entry out of range (the whole frame).
+    board.serial.write(SetDutyN(seq - 1, (5000,) * 4).encode())
+    bad = SetDutyN(board.seq, (1000,) * 4).to_payload()
+    board.seq += 1
+    bad = bad[:3] + bytes([0x11, 0x27]) + bad[5:-2]          # channel 0: 10001
+    board.serial.write(cobs_encode(bad + crc16(bad).to_bytes(2, 'little')) + b'\x00')
+    frame = board.wait(lambda f: f.rx_errors == 2)
+    assert [c.duty_counts for c in frame.channels] == [3000, 2000, 8000, 0]
+    # The plants heat by their own channel's duty only.
+    temperatures = emu.call(lambda: [p.state.temperature for p in emu.plants])
+    assert temperatures[2] > temperatures[3]
+
+
+def test_link_loss_turns_every_heater_off_at_once(board4):
+    emu, board = board4
+    board.start(watchdog_timeout_ms=50)
+    seq = board.duty((2000, 3000, 4000, 5000))
+    board.wait(lambda f: f.last_duty_seq == seq and all(c.duty_counts for c in f.channels))
+    t0 = time.monotonic()
+    frame = board.wait(lambda f: any(c.faults & FaultFlags.WATCHDOG_TRIPPED for c in f.channels))
+    assert time.monotonic() - t0 < 0.2
+    # All channels in the same frame: one global watchdog, not four that happen to agree.
+    assert all(c.faults & FaultFlags.WATCHDOG_TRIPPED and c.duty_counts == 0
+               for c in frame.channels)
+    assert not frame.status & StatusFlags.HEATER_ON
+    assert emu.call(lambda: emu.board.outputs()) == [0, 0, 0, 0]
+
+
+def test_a_channel_never_fed_trips_alone(board4):
+    emu, board = board4
+    board.start(watchdog_timeout_ms=60)
+    state = {'next': 0.0}
+
+    def keep():   # a keepalive every 10 ms feeding channels 0, 2 and 3, never channel 1
+        if time.monotonic() >= state['next']:
+            board.duty((2000, DUTY_KEEP, 2000, 2000))
+            state['next'] = time.monotonic() + 0.01
+
+    frame = board.wait(lambda f: f.channels[1].faults & FaultFlags.WATCHDOG_TRIPPED, keep=keep)
+    frame = board.wait(lambda f: True, keep=keep)
+    assert [bool(c.faults & FaultFlags.WATCHDOG_TRIPPED) for c in frame.channels] == [
+        False, True, False, False]
+    assert [c.duty_counts for c in frame.channels] == [2000, 0, 2000, 2000]
+
+
+def test_an_open_pot_cuts_its_channel_and_the_others_keep_heating(board4):
+    emu, board = board4
+    board.start(watchdog_timeout_ms=100)
+    state = {'next': 0.0}
+
+    def keep():
+        if time.monotonic() >= state['next']:
+            board.duty((2500,) * 4)
+            state['next'] = time.monotonic() + 0.01
+
+    board.wait(lambda f: all(c.duty_counts == 2500 for c in f.channels), keep=keep)
+    emu.set_pot_fault('open', channel=2)
+    frame = board.wait(lambda f: f.channels[2].faults & FaultFlags.POT_OPEN, keep=keep)
+    assert frame.channels[2].duty_counts == 0 and frame.channels[2].pot_counts < 16
+    frame = board.wait(lambda f: True, keep=keep)
+    assert [c.duty_counts for c in frame.channels] == [2500, 2500, 0, 2500]
+    assert [c.faults for c in frame.channels] == [0, 0, int(FaultFlags.POT_OPEN), 0]
+    # Clearing it while the pot is still open fails; once repaired, the channel comes back.
+    assert board.request(ClearFaultN, channel=2, mask=0x3D) == AckResult.FAULT_PERSISTS
+    emu.set_pot_fault(None, channel=2)
+    board.wait(lambda f: f.channels[2].pot_counts > 1000, keep=keep)
+    assert board.request(ClearFaultN, channel=2, mask=0x3D) == AckResult.OK
+    frame = board.wait(lambda f: f.channels[2].duty_counts == 2500, keep=keep)
+    assert all(c.faults == 0 for c in frame.channels)
+
+
+def test_per_channel_config_and_refusals(board4):
+    emu, board = board4
+    board.handshake()
+    assert board.request(SetConfigN, channel=1, duty_cap_counts=1000) == AckResult.OK
+    assert board.request(SetConfigN, channel=4) == AckResult.INVALID_VALUE
+    assert board.request(SetConfigN, channel=0, watchdog_timeout_ms=5000) == \
+        AckResult.ABOVE_CEILING
+    assert board.request(ClearFaultN, channel=7, mask=0x3D) == AckResult.INVALID_VALUE
+    caps = emu.call(lambda: [s.config.duty_cap_counts for s in emu.board.channels])
+    assert caps == [DUTY_FULL_SCALE, 1000, DUTY_FULL_SCALE, DUTY_FULL_SCALE]
+    # SET_ENABLE is board-wide and refused while any channel still shows the reset.
+    assert board.request(ClearFaultN, channel=0, mask=0x3D) == AckResult.OK
+    assert board.request(SetEnable, enable=1) == AckResult.FAULT_ACTIVE
+    assert board.request(ClearFault, mask=0x3D) == AckResult.OK     # every channel
+    assert board.request(SetEnable, enable=1) == AckResult.OK
+    seq = board.duty((5000,) * 4)
+    frame = board.wait(lambda f: f.last_duty_seq == seq)
+    assert [c.duty_counts for c in frame.channels] == [5000, 1000, 5000, 5000]
+    # SET_CONFIG applies to every channel; the board's one-channel frames are refused.
+    assert board.request(SetConfig, duty_cap_counts=4000) == AckResult.OK
+    board.serial.write(SetDuty(board.seq, 100).encode())
+    board.seq += 1
+    seq = board.duty((5000,) * 4)
+    frame = board.wait(lambda f: f.last_duty_seq == seq)
+    assert [c.duty_counts for c in frame.channels] == [4000] * 4 and frame.rx_errors == 1
+
+
+def test_feedback_n_corrupted_on_the_way_is_corrected():
+    emu = McuEmulator(seed=4, channels=6, faults=EmulatorFaults(corrupt_rate=0.5))
+    emu.start()
+    board = Board(emu.port)
+    try:
+        board.wait(lambda f: len(board.feedback) >= 100, timeout=3.0)
+        corrupted = emu.call(lambda: emu.stats.corrupted)
+        assert corrupted > 20
+        # One byte error per corrupted frame: all of them put right by the parity.
+        assert board.decoder.stats.fec_corrected >= corrupted - 2
+        assert board.decoder.stats.errors <= 1
+    finally:
+        board.close()
+        emu.stop()
+
+
+def test_board_safety_global_watchdog_in_ms():
+    board = BoardSafety(3, after_reset=False)
+    for i in range(3):
+        assert board.configure(i, McuConfig(watchdog_timeout_ms=20 + 10 * i)) == AckResult.OK
+    assert board.set_enabled(True, 0) == AckResult.OK
+    assert board.command((1000, DUTY_KEEP, 1000), 5)
+    for now in range(6, 26):
+        board.tick(now)
+    # 20 ms after the last SET_DUTY_N (the shortest timeout of the live channels): all trip.
+    assert [bool(s.faults & FaultFlags.WATCHDOG_TRIPPED) for s in board.channels] == [False] * 3
+    board.tick(26)
+    assert [bool(s.faults & FaultFlags.WATCHDOG_TRIPPED) for s in board.channels] == [True] * 3
+    assert board.outputs() == [0, 0, 0]
+    # A frame with one entry out of range is refused whole.
+    assert board.clear(ALL_CHANNELS, 0x3D, 30) == AckResult.OK
+    assert not board.command((1000, 10001, 1000), 31)
+    assert not board.command((1000, 1000), 31)       # the wrong channel count
+    assert board.outputs() == [0, 0, 0]
+
+
+def test_executable_emulates_six_channels(tmp_path):
+    port_link = str(tmp_path / 'ttyBSV6')
+    proc = run_tool('--link', port_link, '--channels', '6', '--pot-fault', 'shorted',
+                    '--pot-fault-channel', '5')
+    try:
+        assert proc.stdout.readline().strip().startswith('/dev/pts/')
+        board = Board(port_link)
+        try:
+            assert board.handshake().channels == 6
+            frame = board.wait(lambda f: f.channels[5].faults & FaultFlags.POT_SHORTED)
+            assert frame.channel_count == 6
+            assert not any(c.faults & FaultFlags.POT_SHORTED for c in frame.channels[:5])
+        finally:
+            board.close()
+        proc.terminate()
+        assert proc.wait(timeout=WAIT) == 0
+    finally:
+        proc.kill()
+        proc.wait()
+    for bad in (('--channels', '7'), ('--channels', '2', '--pot-fault-channel', '2')):
+        proc = run_tool(*bad)
+        assert proc.wait(timeout=WAIT) == 2, bad

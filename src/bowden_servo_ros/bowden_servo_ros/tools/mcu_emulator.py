@@ -4,6 +4,10 @@ Prints the port's path as the first line of stdout (and again after each replug)
 hardware_interface node opens it like the real /dev/ttyACM0. With ``--link PATH`` the path is
 also a symlink to the port, removed on exit, so stopping and starting the emulator again with
 the same link is an unplug and a replug. Exits cleanly on SIGINT and SIGTERM.
+
+``--channels N`` (1..6) emulates a board with N heater channels (protocol version 4), each with
+its own plant (the same parameters) and potentiometer; ``--pot-fault-channel`` picks the
+channel whose potentiometer ``--pot-fault`` breaks.
 """
 
 import argparse
@@ -13,6 +17,7 @@ import threading
 
 from bowden_servo_ros.core.errors import BowdenServoError
 from bowden_servo_ros.core.link.mcu_emulator import EmulatorFaults, McuEmulator
+from bowden_servo_ros.core.link.protocol import MAX_CHANNELS
 from bowden_servo_ros.core.model.plant import Potentiometer, PotentiometerParameters
 from bowden_servo_ros.core.model.truth import TruthParameters, TruthPlant
 
@@ -31,6 +36,13 @@ def _seconds(text):
     return value
 
 
+def _channels(text):
+    value = int(text)
+    if not 1 <= value <= MAX_CHANNELS:
+        raise argparse.ArgumentTypeError(f'{text} is not a channel count in [1, {MAX_CHANNELS}]')
+    return value
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog='mcu_emulator',
@@ -38,6 +50,9 @@ def build_parser():
     parser.add_argument('--link', metavar='PATH',
                         help='also make PATH a symlink to the port (removed on exit)')
     parser.add_argument('--seed', type=int, default=0, help='random seed of noise and faults')
+    parser.add_argument('--channels', type=_channels, default=1, metavar='N',
+                        help=f'heater channels, 1..{MAX_CHANNELS} (default %(default)s; 2 or '
+                        'more speak SET_DUTY_N and FEEDBACK_N)')
     plant = parser.add_argument_group('plant')
     plant.add_argument('--supply-voltage', type=float, default=TruthParameters.supply_voltage,
                        metavar='V', help='heater supply voltage (default %(default)s V)')
@@ -71,6 +86,8 @@ def build_parser():
                         help='the potentiometer reads open or shorted ...')
     faults.add_argument('--pot-fault-after', type=_seconds, default=0.0, metavar='S',
                         help='... from S seconds on (default %(default)s)')
+    faults.add_argument('--pot-fault-channel', type=int, default=0, metavar='I',
+                        help='... on channel I (default %(default)s)')
     return parser
 
 
@@ -88,7 +105,11 @@ def main(argv=None):
             freeze_after=args.freeze_after, freeze_for=args.freeze_for,
             reset_after=args.reset_after, unplug_after=args.unplug_after,
             replug_after=args.replug_after, pot_fault=args.pot_fault,
-            pot_fault_after=args.pot_fault_after)
+            pot_fault_after=args.pot_fault_after, pot_fault_channel=args.pot_fault_channel)
+        if args.pot_fault_channel >= args.channels:
+            print(f'mcu_emulator: --pot-fault-channel {args.pot_fault_channel} is not a channel '
+                  f'of {args.channels}', file=sys.stderr)
+            return 2
     except BowdenServoError as exc:
         print(f'mcu_emulator: {exc}', file=sys.stderr)
         return 2
@@ -105,7 +126,7 @@ def main(argv=None):
     signal.signal(signal.SIGTERM, on_signal)
     emulator = McuEmulator(plant=TruthPlant(params), potentiometer=potentiometer,
                            faults=faults, link_path=args.link, seed=args.seed,
-                           on_port=announce)
+                           on_port=announce, channels=args.channels)
     try:
         emulator.run(stop_event=stop)
     except OSError as exc:

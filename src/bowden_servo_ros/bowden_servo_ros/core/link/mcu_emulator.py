@@ -11,8 +11,14 @@ frame handling mirrors firmware/src/main.c (a SET_DUTY must be newer than the la
 Faults can be injected on a schedule (`EmulatorFaults`) or at run time: garbage bytes, dropped
 or corrupted frames, a frozen MCU, a reset, unplugging and replugging the port, and an open or
 shorted potentiometer. No ROS here: the ``mcu_emulator`` executable wraps this class.
+
+With ``channels`` N of 2..6 it is the multi-channel board of protocol version 4: one plant and
+one potentiometer per channel, `BoardSafety` (a `FirmwareSafety` per channel and the global
+link watchdog), SET_DUTY_N (its second copy a duplicate), SET_CONFIG_N and CLEAR_FAULT_N, and
+FEEDBACK_N once with its Reed-Solomon parity. One channel is version 3's single-channel board.
 """
 
+import copy
 from dataclasses import dataclass, fields
 import errno
 import math
@@ -29,17 +35,18 @@ from bowden_servo_ros.core.errors import LinkError, ParameterError
 from bowden_servo_ros.core.model.plant import Potentiometer
 from bowden_servo_ros.core.model.truth import TruthPlant
 from bowden_servo_ros.core.link.protocol import (
-    Ack, AckResult, ADC_FULL_SCALE, ClearFault, config_problem, DEFAULT_CONFIG,
-    DEVICE_AMBIENT_CONDUCTANCE_UW_PER_K, DEVICE_RESISTANCE_MOHM,
+    Ack, AckResult, ADC_FULL_SCALE, ALL_CHANNELS, ClearFault, ClearFaultN, config_problem,
+    DEFAULT_CONFIG, DEVICE_AMBIENT_CONDUCTANCE_UW_PER_K, DEVICE_RESISTANCE_MOHM,
     DEVICE_TUBE_HEAT_CAPACITY_UJ_PER_K, DEVICE_WIRE_HEAT_CAPACITY_UJ_PER_K,
-    DEVICE_WIRE_TUBE_CONDUCTANCE_UW_PER_K, DUTY_FULL_SCALE,
-    FEEDBACK_COPIES, FaultFlags, Feedback, FrameDecoder, Hello, HelloAck, HOST_TO_MCU,
-    LATCHED_FAULTS, McuConfig, POWER_CEILING_MW, PROTOCOL_VERSION, ResetCause, SetConfig,
-    SetDuty, SetEnable, StatusFlags, THERMAL_FULL_SCALE,
+    DEVICE_WIRE_TUBE_CONDUCTANCE_UW_PER_K, DUTY_FULL_SCALE, DUTY_KEEP,
+    FEEDBACK_COPIES, FaultFlags, Feedback, FeedbackN, FrameDecoder, Hello, HelloAck,
+    HOST_TO_MCU, LATCHED_FAULTS, MAX_CHANNELS, McuConfig, POWER_CEILING_MW, PROTOCOL_VERSION,
+    ResetCause, SetConfig, SetConfigN, SetDuty, SetDutyN, SetEnable, StatusFlags,
+    THERMAL_FULL_SCALE, THERMAL_LOAD_N_FULL_SCALE,
 )
 
 FIRMWARE_NAME = 'bsv-emu'
-FIRMWARE_VERSION = 0x0300
+FIRMWARE_VERSION = 0x0400
 PWM_FREQUENCY_HZ = 8000
 # As firmware/src/board.h: 5 V AVCC, 47k / 10k divider, mV at 4095 counts (integer arithmetic).
 SUPPLY_FULL_SCALE_MV = 5000 * 4095 // 4096 * 57 // 10
@@ -220,6 +227,113 @@ class FirmwareSafety:
         """The wire's modelled rise in counts of `THERMAL_FULL_SCALE` of its limit (saturates)."""
         return min(THERMAL_FULL_SCALE, self.wire_rise_mk * 100 // self.config.thermal_limit_dk)
 
+    def thermal_load_n(self):
+        """FEEDBACK_N's thermal_load: the rise in 1/250 of the limit, rounded down, saturating.
+
+        rise_mk / (limit_dk x 100) x 250 = rise_mk x 5 / (2 limit_dk).
+        """
+        return min(THERMAL_LOAD_N_FULL_SCALE,
+                   self.wire_rise_mk * 5 // (2 * self.config.thermal_limit_dk))
+
+
+_WATCHDOG = int(FaultFlags.WATCHDOG_TRIPPED)
+_BROWN_OUT = int(FaultFlags.RESET_BROWN_OUT)
+
+
+class BoardSafety:
+    """The safety of a board with N channels (protocol version 4), as the firmware's.
+
+    One `FirmwareSafety` per channel (its own watchdog, duty cap, thermal budget, pot checks
+    and latched faults: a fault cuts that channel only) and, over them, the global link
+    watchdog: no valid SET_DUTY_N at all for the shortest watchdog timeout of any channel
+    trips every channel's watchdog at once. SET_ENABLE is board-wide; with N > 1 it
+    is refused only while RESET_BROWN_OUT is latched (in any channel), and a channel with
+    another latched fault stays cut until it is cleared.
+    """
+
+    def __init__(self, channels, after_reset=True):
+        self.channels = [FirmwareSafety(after_reset) for _ in range(channels)]
+        self.enabled = False
+        self.last_frame_ms = 0     # the last valid SET_DUTY_N (or the enable)
+
+    def __len__(self):
+        return len(self.channels)
+
+    def _addressed(self, channel):
+        if channel == ALL_CHANNELS:
+            return self.channels
+        if 0 <= channel < len(self.channels):
+            return [self.channels[channel]]
+        return None
+
+    def configure(self, channel, values):
+        """Apply a config to one channel or all (`ALL_CHANNELS`); an `AckResult`."""
+        addressed = self._addressed(channel)
+        if addressed is None:
+            return AckResult.INVALID_VALUE
+        problem = config_problem(values)
+        if problem is not None:
+            return problem[3]
+        for safety in addressed:
+            safety.configure(values)
+        return AckResult.OK
+
+    def set_enabled(self, enable, now_ms):
+        """SET_ENABLE for the whole board; an `AckResult`."""
+        if enable and any(s.faults & _BROWN_OUT for s in self.channels):
+            enable_result = AckResult.FAULT_ACTIVE
+            enable = False
+        else:
+            enable_result = AckResult.OK
+        for safety in self.channels:
+            safety.duty_cmd = 0
+            safety.enabled = bool(enable)
+            safety.last_cmd_ms = now_ms
+            safety._update_capped()
+        self.enabled = bool(enable)
+        self.last_frame_ms = now_ms
+        return enable_result
+
+    def command(self, duty_counts, now_ms):
+        """One SET_DUTY_N's entries; True if taken (all in range). KEEP feeds no watchdog."""
+        if len(duty_counts) != len(self.channels) or any(
+                d > DUTY_FULL_SCALE and d != DUTY_KEEP for d in duty_counts):
+            return False
+        for safety, duty in zip(self.channels, duty_counts):
+            if duty != DUTY_KEEP:
+                safety.command(duty, now_ms)
+        self.last_frame_ms = now_ms
+        return True
+
+    def clear(self, channel, mask, now_ms):
+        """CLEAR_FAULT(_N) for one channel or all; an `AckResult`."""
+        addressed = self._addressed(channel)
+        if addressed is None:
+            return AckResult.INVALID_VALUE
+        results = [safety.clear(mask, now_ms) for safety in addressed]
+        if any(r != AckResult.OK for r in results):
+            return AckResult.FAULT_PERSISTS
+        return AckResult.OK
+
+    def supply_sample(self, counts):
+        for safety in self.channels:
+            safety.supply_sample(counts)
+
+    def tick(self, now_ms):
+        """One millisecond: every channel's tick, then the global link watchdog."""
+        for safety in self.channels:
+            safety.tick(now_ms)
+        if not self.enabled:
+            return
+        timeout = min(s.config.watchdog_timeout_ms for s in self.channels)
+        if ((now_ms - self.last_frame_ms) & _U32) > timeout:
+            for safety in self.channels:
+                if safety.enabled and not safety.faults & _LATCHED:
+                    safety._trip(FaultFlags.WATCHDOG_TRIPPED)
+
+    def outputs(self):
+        return [safety.output() for safety in self.channels]
+
 
 def _seq_newer(seq, reference):
     """Whether 16-bit ``seq`` comes after ``reference`` (less than half a turn on)."""
@@ -240,7 +354,8 @@ class EmulatorFaults:
     unplug_after: float = None     # the port vanishes and the MCU loses power
     replug_after: float = None     # s after the unplug: a new port, the MCU boots
     pot_fault: str = None          # 'open' or 'shorted' ...
-    pot_fault_after: float = 0.0   # ... from this time on
+    pot_fault_after: float = 0.0   # ... from this time on ...
+    pot_fault_channel: int = 0     # ... on this channel
 
     def __post_init__(self):
         for name in ('garbage_rate', 'drop_rate', 'corrupt_rate', 'rx_drop_rate'):
@@ -256,6 +371,10 @@ class EmulatorFaults:
             raise ParameterError('pot_fault', self.pot_fault, "must be 'open' or 'shorted'")
         if self.replug_after is not None and self.unplug_after is None:
             raise ParameterError('replug_after', self.replug_after, 'needs unplug_after')
+        if (not isinstance(self.pot_fault_channel, int)
+                or not 0 <= self.pot_fault_channel < MAX_CHANNELS):
+            raise ParameterError('pot_fault_channel', self.pot_fault_channel,
+                                 f'must be a channel index in [0, {MAX_CHANNELS - 1}]')
 
 
 @dataclass
@@ -269,6 +388,8 @@ class EmulatorStats:
     garbage_bursts: int = 0
     rx_dropped: int = 0
     bytes_lost: int = 0        # the pty was full (nobody reading)
+    duty_taken: int = 0        # SET_DUTY / SET_DUTY_N frames taken (a new seq, valid)
+    duty_duplicates: int = 0   # SET_DUTY_N copies with the seq last taken (not rx_errors)
     boots: int = 0
     unplugs: int = 0
 
@@ -277,14 +398,36 @@ class McuEmulator:
     """The emulated microcontroller; run it with `start` (a thread) or `run` (blocking)."""
 
     def __init__(self, plant=None, potentiometer=None, faults=None, link_path=None, seed=0,
-                 supply_noise_counts=1.0, on_port=None, clock=time.monotonic):
+                 supply_noise_counts=1.0, on_port=None, clock=time.monotonic, channels=1,
+                 plants=None, potentiometers=None):
         """Create the emulator (nothing opens until `start` or `run`).
 
         ``link_path``: also make this path a symlink to the pty (removed on unplug and exit).
         ``on_port``: called with the slave path at every plug (the executable prints it).
+        ``channels``: heater channels, 1..6. Each has a plant and a potentiometer: ``plants``
+        / ``potentiometers`` (one per channel), or copies of ``plant`` and potentiometers
+        with ``potentiometer``'s parameters seeded per channel. The supply is channel 0's
+        plant's.
         """
-        self.plant = plant or TruthPlant()
-        self.potentiometer = potentiometer or Potentiometer(seed=seed)
+        if (not isinstance(channels, int) or isinstance(channels, bool)
+                or not 1 <= channels <= MAX_CHANNELS):
+            raise ParameterError('channels', channels, f'must be an integer in [1, {MAX_CHANNELS}]')
+        self.channels = channels
+        if plants is None:
+            first = plant or TruthPlant()
+            plants = [first] + [copy.deepcopy(first) for _ in range(channels - 1)]
+        if potentiometers is None:
+            first = potentiometer or Potentiometer(seed=seed)
+            potentiometers = [first] + [Potentiometer(first.params, seed=seed + 1000 * i)
+                                        for i in range(1, channels)]
+        for name, items in (('plants', plants), ('potentiometers', potentiometers)):
+            if len(items) != channels:
+                raise ParameterError(name, len(items), f'needs one per channel ({channels})')
+        self.plants = list(plants)
+        self.potentiometers = list(potentiometers)
+        self.plant = self.plants[0]
+        self.potentiometer = self.potentiometers[0]
+        self.pot_faults = [None] * channels
         self.faults = faults or EmulatorFaults()
         self.link_path = link_path
         self.supply_noise_counts = supply_noise_counts
@@ -299,7 +442,6 @@ class McuEmulator:
         self._master = self._slave = None
         self.port = None             # slave path while plugged, else None
         self.frozen = False
-        self.pot_fault = None
         self.powered = False
         self.sim_ms = 0              # ms since the emulator started (plant time)
         self._boot(ResetCause.POWER_ON)
@@ -368,11 +510,23 @@ class McuEmulator:
         """Bring the port back (a new pty; the link path points to it) and boot the MCU."""
         self._actions.put(self._do_replug)
 
-    def set_pot_fault(self, kind):
-        """'open', 'shorted' or None: what the potentiometer input reads."""
+    def set_pot_fault(self, kind, channel=0):
+        """'open', 'shorted' or None: what the potentiometer input of ``channel`` reads."""
         if kind not in (None, 'open', 'shorted'):
             raise ParameterError('pot_fault', kind, "must be 'open', 'shorted' or None")
-        self._actions.put(lambda: setattr(self, 'pot_fault', kind))
+        if not isinstance(channel, int) or not 0 <= channel < self.channels:
+            raise ParameterError('channel', channel,
+                                 f'must be a channel index in [0, {self.channels - 1}]')
+        self._actions.put(lambda: self.pot_faults.__setitem__(channel, kind))
+
+    @property
+    def pot_fault(self):
+        """Channel 0's potentiometer fault (the one-channel board's)."""
+        return self.pot_faults[0]
+
+    @pot_fault.setter
+    def pot_fault(self, kind):
+        self.pot_faults[0] = kind
 
     def call(self, function, timeout=1.0):
         """Run ``function()`` in the emulator's thread and return its result (for tests)."""
@@ -443,15 +597,16 @@ class McuEmulator:
         self.powered = True
         self.frozen = False
         self.reset_cause = cause
-        self.safety = FirmwareSafety(after_reset=True)
-        self.decoder = FrameDecoder(HOST_TO_MCU)
+        self.board = BoardSafety(self.channels, after_reset=True)
+        self.safety = self.board.channels[0]   # the one-channel board's
+        self.decoder = FrameDecoder(HOST_TO_MCU, channels=1)   # no FEC towards the MCU
         self.connected = False
         self.tx_seq = 0
         self.last_duty_seq = 0       # newest SET_DUTY taken, or the session's HELLO
         self.invalid_commands = 0    # refused SET_DUTY: out of range, or not newer
         self.stale_commands = 0      # of which not newer (replayed or reordered)
         self.mcu_ms = 0
-        self.adc_pot = self._pot_counts()
+        self.adc_pots = [self._read_pot(i) for i in range(self.channels)]
         self.adc_supply = self._supply_counts()
         self.feedback_period_us = 1_000_000 // self.safety.config.feedback_rate_hz
         self.next_feedback_us = self.feedback_period_us
@@ -508,7 +663,11 @@ class McuEmulator:
         at(f.reset_after, lambda: self._boot(ResetCause.BROWN_OUT))
         at(f.unplug_after, lambda: self._do_unplug(f.replug_after))
         if f.pot_fault is not None:
-            at(f.pot_fault_after, lambda: setattr(self, 'pot_fault', f.pot_fault))
+            if f.pot_fault_channel >= self.channels:
+                raise ParameterError('pot_fault_channel', f.pot_fault_channel,
+                                     f'must be below the channel count {self.channels}')
+            at(f.pot_fault_after,
+               lambda: self.pot_faults.__setitem__(f.pot_fault_channel, f.pot_fault))
         return sorted(events, key=lambda e: e[0])
 
     def _run_schedule(self, events):
@@ -521,24 +680,34 @@ class McuEmulator:
             self._do_replug()
         return events
 
+    @property
+    def adc_pot(self):
+        """Channel 0's latest pot reading (the one-channel board's)."""
+        return self.adc_pots[0]
+
     def _tick(self):
-        """One millisecond of the firmware's main loop and of the plant."""
-        duty = 0
+        """One millisecond of the firmware's main loop and of the plants."""
+        duties = None
         if self.powered:
             self.mcu_ms = (self.mcu_ms + 1) & _U32
-            safety = self.safety
-            # The ADC alternates channels; FEEDBACK reports the latest reading of each, the one
-            # the safety logic saw (main.c: adc_pot, adc_supply).
+            board = self.board
+            # The ADC alternates inputs; FEEDBACK reports the latest reading of each, the one
+            # the safety logic saw (main.c: adc_pot, adc_supply). Every pot in the pot phase.
             phase = self.mcu_ms % ADC_PERIOD_MS
             if phase == 0:
-                self.adc_pot = self._pot_counts()
-                safety.pot_sample(self.adc_pot)
+                for i, safety in enumerate(board.channels):
+                    self.adc_pots[i] = self._read_pot(i)
+                    safety.pot_sample(self.adc_pots[i])
             elif phase == ADC_PERIOD_MS // 2:
                 self.adc_supply = self._supply_counts()
-                safety.supply_sample(self.adc_supply)
-            safety.tick(self.mcu_ms)
-            duty = safety.output()
-        self.plant.step(duty / DUTY_FULL_SCALE, TICK_S)
+                board.supply_sample(self.adc_supply)
+            if self.channels == 1:
+                self.safety.tick(self.mcu_ms)
+            else:
+                board.tick(self.mcu_ms)
+            duties = board.outputs()
+        for i, plant in enumerate(self.plants):
+            plant.step(duties[i] / DUTY_FULL_SCALE if duties else 0.0, TICK_S)
 
     def _send_due_feedback(self):
         """As main.c, once per pass of the loop: at most one FEEDBACK, stamped now.
@@ -554,14 +723,22 @@ class McuEmulator:
             if ((mcu_us - self.next_feedback_us) & _U32) < 0x80000000:
                 self.next_feedback_us = (mcu_us + self.feedback_period_us) & _U32
             if not self.frozen:
-                self._send_feedback(mcu_us, self.safety.output())
+                if self.channels == 1:
+                    self._send_feedback(mcu_us, self.safety.output())
+                else:
+                    self._send_feedback_n(mcu_us)
 
-    def _pot_counts(self):
-        if self.pot_fault == 'open':
+    def _read_pot(self, channel):
+        # The one-channel board's hook keeps its signature (subclasses override it).
+        return self._pot_counts() if self.channels == 1 else self._pot_counts(channel)
+
+    def _pot_counts(self, channel=0):
+        fault = self.pot_faults[channel]
+        if fault == 'open':
             return self._random.randint(0, 3)
-        if self.pot_fault == 'shorted':
+        if fault == 'shorted':
             return ADC_FULL_SCALE - self._random.randint(0, 3)
-        return self.potentiometer.read(self.plant.angle)
+        return self.potentiometers[channel].read(self.plants[channel].angle)
 
     def _supply_counts(self):
         counts = (self.plant.params.supply_voltage * 1000.0 / SUPPLY_FULL_SCALE_MV
@@ -581,6 +758,19 @@ class McuEmulator:
                    faults=s.faults, last_duty_seq=self.last_duty_seq,
                    thermal_load=s.thermal_load(), rx_errors=errors & 0xFF)
 
+    def _send_feedback_n(self, mcu_us):
+        board = self.board
+        duties = board.outputs()
+        status = ((StatusFlags.CONNECTED if self.connected else 0)
+                  | (StatusFlags.ENABLED if board.enabled else 0)
+                  | (StatusFlags.HEATER_ON if any(duties) else 0))
+        errors = self.decoder.stats.errors + self.invalid_commands
+        records = [(self.adc_pots[i], duties[i], s.faults, s.thermal_load_n())
+                   for i, s in enumerate(board.channels)]
+        self._send(FeedbackN, mcu_time_us=mcu_us, supply_counts=self.adc_supply,
+                   status=int(status), rx_errors=errors & 0xFF,
+                   last_duty_seq=self.last_duty_seq, channels=records)
+
     def _send(self, frame_type, **values):
         frame = frame_type(self.tx_seq, **values)
         self.tx_seq = (self.tx_seq + 1) & 0xFFFF
@@ -593,6 +783,8 @@ class McuEmulator:
         data = bytearray(wire)
         if f.corrupt_rate and rng.random() < f.corrupt_rate:
             i = rng.randrange(len(data) - 1)     # not the delimiter
+            if frame_type is FeedbackN:
+                i = rng.randrange(len(data) - 8)   # in C: the parity can put it right
             data[i] = (data[i] + rng.randrange(1, 256)) & 0xFF
             self.stats.corrupted += 1
         if f.garbage_rate and rng.random() < f.garbage_rate:
@@ -639,39 +831,66 @@ class McuEmulator:
 
     def _handle(self, frame):
         """As handle_frame() in firmware/src/main.c."""
-        s, now = self.safety, self.mcu_ms
+        s, board, now = self.safety, self.board, self.mcu_ms
+        single = self.channels == 1
         if isinstance(frame, Hello):
             self.connected = frame.protocol_version == PROTOCOL_VERSION
-            s.set_enabled(False, now)
+            if single:
+                s.set_enabled(False, now)
+            else:
+                board.set_enabled(False, now)
             self.last_duty_seq = frame.seq   # only SET_DUTY sent after this HELLO counts
             self._send(HelloAck, protocol_version=PROTOCOL_VERSION,
                        firmware_version=FIRMWARE_VERSION, firmware_name=FIRMWARE_NAME,
                        reset_cause=int(self.reset_cause), pwm_frequency_hz=PWM_FREQUENCY_HZ,
-                       supply_full_scale_mv=SUPPLY_FULL_SCALE_MV)
+                       supply_full_scale_mv=SUPPLY_FULL_SCALE_MV, channels=self.channels)
             return
         if not self.connected:
-            if not isinstance(frame, SetDuty):
+            if not isinstance(frame, (SetDuty, SetDutyN)):
                 self._ack(frame, AckResult.NOT_CONNECTED)
             return
-        if isinstance(frame, SetDuty):
-            # A replayed or reordered command neither heats nor feeds the watchdog.
-            if not _seq_newer(frame.seq, self.last_duty_seq):
-                self.stale_commands += 1
-                self.invalid_commands += 1
-            elif s.command(frame.duty_counts, now):
-                self.last_duty_seq = frame.seq
-            else:
-                self.invalid_commands += 1
-        elif isinstance(frame, SetConfig):
-            result = s.configure(frame)
-            if result == AckResult.OK:
+        if isinstance(frame, (SetDuty, SetDutyN)):
+            self._take_duty(frame, now)
+        elif isinstance(frame, (SetConfig, SetConfigN)):
+            channel = frame.channel if isinstance(frame, SetConfigN) else ALL_CHANNELS
+            result = board.configure(channel, frame)
+            if result == AckResult.OK:   # board-wide: the last one set wins
                 self.feedback_period_us = 1_000_000 // frame.feedback_rate_hz
             self._ack(frame, result)
         elif isinstance(frame, SetEnable):
-            self._ack(frame, AckResult.INVALID_VALUE if frame.enable > 1
-                      else s.set_enabled(bool(frame.enable), now))
-        elif isinstance(frame, ClearFault):
-            self._ack(frame, s.clear(frame.mask, now))
+            if frame.enable > 1:
+                result = AckResult.INVALID_VALUE
+            elif single:
+                result = s.set_enabled(bool(frame.enable), now)
+            else:
+                result = board.set_enabled(bool(frame.enable), now)
+            self._ack(frame, result)
+        elif isinstance(frame, (ClearFault, ClearFaultN)):
+            channel = frame.channel if isinstance(frame, ClearFaultN) else ALL_CHANNELS
+            self._ack(frame, board.clear(channel, frame.mask, now))
+
+    def _take_duty(self, frame, now):
+        """SET_DUTY on a one-channel board, SET_DUTY_N (all N entries) on an N-channel one."""
+        if isinstance(frame, SetDutyN) != (self.channels > 1):
+            self.invalid_commands += 1   # the other board's frame
+            return
+        if frame.seq == self.last_duty_seq and isinstance(frame, SetDutyN):
+            self.stats.duty_duplicates += 1   # the second copy: not newer, not an error
+            return
+        # A replayed or reordered command neither heats nor feeds the watchdog.
+        if not _seq_newer(frame.seq, self.last_duty_seq):
+            self.stale_commands += 1
+            self.invalid_commands += 1
+            return
+        if isinstance(frame, SetDuty):
+            taken = self.safety.command(frame.duty_counts, now)
+        else:
+            taken = self.board.command(frame.duty_counts, now)
+        if taken:
+            self.last_duty_seq = frame.seq
+            self.stats.duty_taken += 1
+        else:
+            self.invalid_commands += 1
 
     def _ack(self, frame, result):
         self._send(Ack, acked_opcode=int(frame.OPCODE), acked_seq=frame.seq, result=int(result))
