@@ -19,6 +19,7 @@ LAUNCH_FILES = sorted((SHARE / 'launch').glob('*.launch.xml'))
 NODE_MODULES = NODES
 # Parameters every rclpy node declares itself.
 STANDARD_PARAMETERS = {'use_sim_time'}
+SET_LAUNCH, SET_FILE = 'servo_set.launch.xml', 'servo_set.yaml'
 CONTRACT_TOPICS = {'joint_command', 'joint_states', 'servo/heater_command', 'servo/state',
                    'servo/estimate', 'controller/state', 'simulator/truth', '/diagnostics',
                    '/clock'}
@@ -44,9 +45,10 @@ def declared(exe):
     return {s.name for s in specs} | STANDARD_PARAMETERS
 
 
-def test_the_three_setups_are_installed():
+def test_the_setups_are_installed():
     names = {p.name for p in LAUNCH_FILES}
-    assert names == {'sim_servo.launch.xml', 'real_servo.launch.xml', 'replay.launch.xml'}
+    assert names == {'sim_servo.launch.xml', 'real_servo.launch.xml', 'replay.launch.xml',
+                     'servo_set.launch.xml'}
 
 
 @pytest.mark.parametrize('path', LAUNCH_FILES, ids=lambda p: p.name)
@@ -65,14 +67,15 @@ def test_launch_file_matches_the_package(path):
             if param.get('from') is not None:
                 file = pathlib.Path(resolve(param.get('from'), arguments))
                 assert file.is_file(), f'{path.name}: {file} does not exist'
-                assert file.name == f'{exe}.yaml', 'each node takes its own file'
+                assert file.name in (f'{exe}.yaml', SET_FILE), 'each node takes its own file'
             else:
                 assert param.get('name') in names, \
                     f'{path.name}: {exe} declares no parameter {param.get("name")!r}'
         for remap in node.iter('remap'):
             assert resolve(remap.get('to'), arguments) in CONTRACT_TOPICS, remap.attrib
     assert 'controller' in executables
-    for arg_name in ('namespace', 'joint_name', 'record', 'use_sim_time'):
+    one_joint = () if path.name == SET_LAUNCH else ('joint_name',)
+    for arg_name in ('namespace', *one_joint, 'record', 'use_sim_time'):
         assert root.find(f"arg[@name='{arg_name}']") is not None, f'no {arg_name} argument'
 
 
@@ -90,3 +93,41 @@ def test_every_argument_is_described_and_recording_is_opt_in(path):
         if node.get('exec') == 'estimator':
             assert node.get('if') == '$(var estimate)', f'{path.name}: the estimator is opt-in'
             assert root.find("arg[@name='estimate']").get('default') == 'false', path.name
+
+
+def flatten(tree, prefix=''):
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(flatten(value, f'{prefix}{key}.'))
+        else:
+            out[f'{prefix}{key}'] = value
+    return out
+
+
+def test_the_servo_set_file_gives_each_node_of_its_launch_file_valid_joints():
+    """Each key of servo_set.yaml is a node of servo_set.launch.xml; each simulator serves at
+    most one microcontroller's channels, none shares a joint; the controller serves them all;
+    every value is one the node declares (a joint's own values as the simulator takes them)."""
+    import yaml
+    from bowden_servo_ros.core.link.protocol import MAX_CHANNELS
+    from bowden_servo_ros.nodes.simulator_node import node_specs
+    tree = yaml.safe_load((SHARE / 'config' / SET_FILE).read_text())
+    nodes = {node.get('name'): node.get('exec') for node, _ in nodes_of(SHARE / 'launch' /
+                                                                        SET_LAUNCH)}
+    simulated = []
+    for key, body in tree.items():
+        name = key.removeprefix('/**/')
+        assert name in nodes, f'{key} names no node of {SET_LAUNCH}'
+        values = flatten(body['ros__parameters'])
+        if nodes[name] == 'simulator':
+            assert 1 <= len(values['joints']) <= MAX_CHANNELS, key
+            specs = {s.name for s in node_specs(values)}
+            assert set(values) <= specs, set(values) - specs
+            simulated += values['joints']
+        else:
+            assert set(values) <= declared(nodes[name]), key
+    assert len(set(simulated)) == len(simulated), 'a joint is simulated twice'
+    controlled = tree['/**/controller']['ros__parameters']['joints']
+    assert sorted(controlled) == sorted(simulated)
+    assert {exe for exe in nodes.values()} >= {'simulator', 'controller'}

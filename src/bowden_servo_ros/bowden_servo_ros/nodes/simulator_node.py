@@ -276,8 +276,9 @@ class SimulatorNode(Node):
         self.tick_statistics = TickStatistics()
         self.create_timer(cfg.diagnostics_period / cfg.time_scale, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
-        what = (f'{len(self.joints)} joints {", ".join(self.joint_names)} ('
-                f'{describe_overrides(given, self.joint_names)})'
+        own = [j for j in self.joint_names if any(k.startswith(j + '.') for k in given)]
+        what = (f'{len(self.joints)} joints {", ".join(self.joint_names)} (own values: '
+                f'{describe_overrides(given, own) if own else "none"})'
                 if self.arrays else f'joint {cfg.joint_name!r}')
         self.get_logger().info(
             f'simulating {what} ({"tube" if cfg.plant.has_tube else "bare"}'
