@@ -28,8 +28,10 @@ its approach-rate cap):
 
 Figures: RMS and max error over the trajectory, the final error (mean |error| over the last 2 s
 of the hold after it), the overshoot past its end (windup would show there), the lag (from the
-trajectory's end until the angle is within 0.5 deg of it) and the share of the descent with
-the heater off (saturated: nothing more a heating-only law can do).
+trajectory's end until the angle is within 0.5 deg of it), the share of the time the
+reference descends with the heater off (saturated: nothing more a heating-only law can do), and
+the angle's mean rate over 10-90 % of the descent from the top to the bottom (beside the SMC's
+approach-rate cap).
 
 The desired velocity as the laws' reference rate (instead of their filtered difference of the
 reference, a 10 ms lag at the 98 rad/s observer bandwidth) was tried (session 7, 5 seeds, the
@@ -217,7 +219,14 @@ def scores(move, trace):
     lag = trace.times[arrived[0]] - move.end_s if arrived.size else math.inf
     descent = trace.window(move.begin_s, move.end_s) & (np.gradient(trace.reference) < 0.0)
     off = float(np.mean(trace.duty[descent] <= 0.0)) if np.any(descent) else math.nan
-    return {'rms': DEG(metrics.rms_error(trace.reference[during], trace.angle[during])),
+    # the angle's mean rate over 10-90 % of the descent from the reference's top to its bottom
+    top_i = int(np.argmax(trace.reference * during - 1e3 * ~during))
+    top, bottom = trace.reference[top_i], float(np.min(trace.reference[during]))
+    later = trace.times >= trace.times[top_i]
+    t10, t90 = (trace.times[np.argmax(later & (trace.angle <= top - f * (top - bottom)))]
+                for f in (0.1, 0.9))
+    return {'descent': DEG(0.8 * (top - bottom) / (t90 - t10)) if t90 > t10 else math.nan,
+            'rms': DEG(metrics.rms_error(trace.reference[during], trace.angle[during])),
             'max': DEG(float(np.max(np.abs(error[during])))),
             'final': DEG(float(np.mean(np.abs(error[last])))),
             'overshoot': DEG(overshoot), 'lag': lag, 'off': off}
@@ -235,9 +244,13 @@ def tracking(seeds, laws):
         print(f'  {m.name:12s}: peak velocity {DEG(peak):6.1f} deg/s = {peak / cooling:5.2f} x '
               f'the mean cooling rate after a rise, {peak / fastest:5.2f} x the fastest '
               'cooling peak')
+    smc = make_controller('smc', ControllerConfig(plant=design, heating_lag_s=NODE_HEATING_LAG_S))
+    print(f'  the SMC\'s approach-rate cap (node design, knee (alpha + reaching slope), '
+          f'`laws.SlidingModeController.approach_rate`): {DEG(smc.approach_rate):.1f} deg/s')
     print(f'  {"trajectory":12s} {"law":9s} {"RMS":>6s} {"max":>6s} {"final":>6s} '
-          f'{"oversh":>6s} {"lag s":>6s} {"off %":>6s}   (deg; lag: to within {ARRIVED_DEG} '
-          'deg of the end; off: descent with the heater off)')
+          f'{"oversh":>6s} {"lag s":>6s} {"off %":>6s} {"down/s":>6s}   (deg; lag: to within '
+          f'{ARRIVED_DEG} deg of the end; off: heater off while the reference descends; '
+          'down: the angle\'s mean rate over 10-90 % of the descent)')
     for move, _ in moves:
         for label in laws:
             rows = [scores(move, track(move, design, truth, s, label))
@@ -246,7 +259,7 @@ def tracking(seeds, laws):
             worst = {k: float(np.max([r[k] for r in rows])) for k in rows[0]}
             print(f'  {move.name:12s} {label:9s} '
                   + ' '.join(f'{mean[k]:6.2f}' for k in ('rms', 'max', 'final', 'overshoot'))
-                  + f' {mean["lag"]:6.2f} {100 * mean["off"]:6.1f}'
+                  + f' {mean["lag"]:6.2f} {100 * mean["off"]:6.1f} {mean["descent"]:6.1f}'
                   + f'   worst: RMS {worst["rms"]:.2f} max {worst["max"]:.2f} final '
                   f'{worst["final"]:.2f} overshoot {worst["overshoot"]:.2f} lag '
                   f'{worst["lag"]:.2f}')
