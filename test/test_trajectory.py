@@ -173,6 +173,12 @@ def test_refusals_name_the_point_and_joint(case, args, reason, point, joint):
     assert info.value.joint == joint
 
 
+def test_without_limits_any_name_and_position_is_taken():
+    traj = Trajectory(['x'], [P(1.0, (5.0,), (1.0,))], None, None)
+    assert traj.joint_names == ('x',) and traj.low[0] == -math.inf
+    assert state(follow(traj, references={'x': 4.0}), 1.0, 'x') == pytest.approx((5.0, 0.0))
+
+
 def test_unknown_joints_can_be_ignored():
     traj = Trajectory(['x', 'b'], [P(1.0, (5.0, 0.2))], None, LIMITS, ignore_unknown_joints=True)
     assert traj.joint_names == ('b',)
@@ -256,8 +262,9 @@ def test_end_hands_one_joint_to_its_set_point():
     assert set(f.sample(1.0)) == {'b'} and set(f.sample(6.0)) == {'b'}   # pending one too
     f.submit(Trajectory(['a'], [P(1.0, (0.2,))], None, LIMITS), 7.0, {'a': -0.1})
     assert state(f, 7.0, 'a') == pytest.approx((-0.1, 0.3))   # from the set-point's reference
+    assert len(f) == 2 and f
     f.clear()
-    assert f.sample(8.0) == {} and f.joints() == set()
+    assert f.sample(8.0) == {} and f.joints() == set() and not f
 
 
 # -- closed loop -----------------------------------------------------------------------------

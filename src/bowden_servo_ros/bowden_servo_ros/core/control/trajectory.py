@@ -391,6 +391,10 @@ class TrajectoryFollower:
         """The joints with a trajectory in use or pending (a set)."""
         return set(self._plan)
 
+    def __len__(self):
+        """How many joints have a trajectory in use or pending (``if follower:`` is cheap)."""
+        return len(self._plan)
+
     def end_time(self, joint):
         """When the last trajectory planned for ``joint`` reaches its last point (s), or None."""
         runs = self._plan.get(joint)
