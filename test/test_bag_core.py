@@ -1,6 +1,7 @@
 """The bag core: rosbag2 MCAP that rosbags and mcap_ros2 read, crash safety, errors, timing."""
 
 import errno
+import math
 import os
 import pathlib
 import subprocess
@@ -19,7 +20,9 @@ from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 from sensor_msgs.msg import JointState
 import yaml
 
-from bowden_servo_msgs.msg import ControllerState, HeaterCommand, PlantTruth, ServoState
+from bowden_servo_msgs.msg import (ControllerState, ControllerStateArray, HeaterCommand,
+                                   HeaterCommandArray, PlantTruth, PlantTruthArray, ServoState,
+                                   ServoStateArray)
 from bowden_servo_ros.core.bags import bag
 from bowden_servo_ros.core.errors import BagError, ParameterError
 from conftest import TOP
@@ -103,6 +106,57 @@ def sample_messages(n, period_ns=1_000_000, prefix=''):
             msg_header.stamp.sec, msg_header.stamp.nanosec = divmod(t, 1_000_000_000)
         out.append((f'{prefix}/{topic}', t, msg))
     return out
+
+
+# The topics a simulator and a controller serving several joints publish at the feedback rate
+# (bowden_servo_msgs 0.4.0 arrays), and /diagnostics.
+JOINT_SET_TOPICS = ('joint_states', 'servo/state', 'simulator/truth', 'servo/heater_command',
+                    'controller/state')
+
+
+def joint_set_messages(i, t, joints=12):
+    """(relative topic, message) of tick ``i`` at ``t`` ns of a ``joints``-joint set.
+
+    Every field moves with the tick and the joint, as the nodes' would (so compression and
+    equality checks see real variety); the stamps are ``t``.
+    """
+    def stamped(msg):
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t, 1_000_000_000)
+        return msg
+
+    names = [f'joint_{k}' for k in range(joints)]
+    angle = [0.8 + 0.5 * math.sin(1e-2 * i + 0.3 * k) for k in range(joints)]
+    duty = [0.5 + 0.5 * math.cos(2e-2 * i + k) for k in range(joints)]
+    return [
+        ('joint_states', stamped(JointState(
+            name=names, position=angle, velocity=[1e-3 * (i % 50 - k) for k in range(joints)]))),
+        ('servo/state', stamped(ServoStateArray(servos=[stamped(ServoState(
+            joint_name=n, potentiometer_counts=int(a * 300) + k, potentiometer_full_scale=1023,
+            position=a, duty_applied=d, duty_commanded=d, supply_voltage=12.0 - 1e-4 * i,
+            heater_enabled=True, fault_flags=ServoState.FAULT_DUTY_CAPPED if d > 0.9 else 0,
+            command_latency=1e-4 * (k + 1)))
+            for k, (n, a, d) in enumerate(zip(names, angle, duty))]))),
+        ('simulator/truth', stamped(PlantTruthArray(joints=[stamped(PlantTruth(
+            joint_name=n, wire_temperature=40.0 + 30 * d, tube_temperature=25.0 + k,
+            wire_stress=1e8 * a, martensite_fraction=1 - d, branch=1 if i % 2 else -1,
+            position=a, velocity=1e-3 * k, heating_power=d * 3.0, wire_resistance=8.0 - a,
+            load_torque=1e-3)) for k, (n, a, d) in enumerate(zip(names, angle, duty))]))),
+        ('servo/heater_command', stamped(HeaterCommandArray(joint_names=names, duty=duty))),
+        ('controller/state', stamped(ControllerStateArray(joints=[stamped(ControllerState(
+            joint_name=n, algorithm='smc', mode=ControllerState.MODE_TRACKING, reference=a + 0.01,
+            position=a, error=0.01, error_rate=1e-3 * k, error_acceleration=-1e-3 * i % 7,
+            sliding_variable=0.02 * d, duty=d, saturated=d > 0.95))
+            for k, (n, a, d) in enumerate(zip(names, angle, duty))],
+            reference_velocity=[0.1 * k for k in range(joints)]))),
+    ]
+
+
+def joint_set_diagnostics(i, joints=12):
+    """A /diagnostics message with one status per joint, as the nodes send once a second."""
+    return DiagnosticArray(status=[DiagnosticStatus(
+        name=f'simulator: joint_{k}', message='ok', hardware_id=f'joint_{k}',
+        values=[KeyValue(key='tick', value=str(i)), KeyValue(key='duty', value='0.5')])
+        for k in range(joints)])
 
 
 def write_bag(path, samples, config=None, qos=None):

@@ -1,12 +1,16 @@
 """Bag recorder, writer and player: load, loss, CPU, throughput and timing.
 
-    .ci/ros python test/benchmarks/bench_bags.py [--seconds 60] [--only writer,recorder,player]
+    .ci/ros python test/benchmarks/bench_bags.py [--seconds 60]
+        [--only writer,recorder,joints,player]
 
 Prints:
 - writer: msgs/s of the core writer against rosbags' (zstd and uncompressed) and mcap_ros2's
   writers on the same messages, interleaved repeats in one run, medians;
 - recorder: 10 topics at 500 Hz (5 kHz) for --seconds from another process: messages lost
   (counted against the publishers) and the recorder's CPU share (goal: 0 lost, < 30 %);
+- joints: the recorder (default topics, in /set) on a 12-joint set's five array topics at
+  200 Hz and /diagnostics, for min(--seconds, 20): messages lost per topic (goal 0), its CPU,
+  whether rosbags decodes the bag and what analyse_bag makes of it;
 - player: inter-message timing error at rate 1.0 as received in another process, median and
   p99 (goal p99 < 1 ms), and the rates at which a 5 kHz bag still plays on time.
 """
@@ -116,8 +120,9 @@ def bench_writers(n=100_000, repeats=5):
     print(f'writer throughput, {n} stack messages ({mean_size:.0f} B of CDR on average), '
           f'{repeats} interleaved repeats in this run: median [min-max]')
     for (name, compression), values in rates.items():
-        print(f'  {name + ", " + compression + ", raw CDR":32s} {statistics.median(values) / 1e3:7.1f} k '
-              f'msgs/s  [{min(values) / 1e3:.0f}-{max(values) / 1e3:.0f}]')
+        label = f'{name}, {compression}, raw CDR'
+        print(f'  {label:32s} {statistics.median(values) / 1e3:7.1f} k msgs/s  '
+              f'[{min(values) / 1e3:.0f}-{max(values) / 1e3:.0f}]')
     for compression in ('zstd', 'none'):
         ratio = statistics.median(rates[('core writer', compression)]) / statistics.median(
             rates[('rosbags Writer', compression)])
@@ -195,6 +200,132 @@ def bench_recorder(seconds):
         print(f'  CPU: {share:.1f} % of one core (goal < 30 %)')
         print(f'  bag: {sum(f.stat().st_size for f in (top / "bag").glob("*.mcap")) / 1e6:.1f}'
               ' MB, zstd')
+    finally:
+        shutil.rmtree(top, ignore_errors=True)
+
+
+# -- recorder on a 12-joint set --------------------------------------------------------------
+
+SET_JOINTS = 12
+SET_RATE = 200.0      # Hz, the feedback rate
+SET_NAMESPACE = '/set'
+
+
+def run_set_publisher(seconds):
+    """Child process: a 12-joint set's five array topics at 200 Hz and /diagnostics at 1 Hz.
+
+    Publishes with the stack's QoS (joint_states reliable keep-last 10, the others depth 10)
+    once the recorder has subscribed to all six; prints 'start', then the counts as JSON.
+    """
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from test_bag_core import joint_set_diagnostics, joint_set_messages
+    from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS, publisher
+    rclpy.init()
+    node = rclpy.create_node('set_publisher', namespace=SET_NAMESPACE)
+    # Built beforehand (a second's worth, cycled; the outer stamps are set when sent): built
+    # on the fly, the 48 entries of a tick took this loaded machine up to a period.
+    ticks = [joint_set_messages(i, 0, SET_JOINTS) for i in range(int(SET_RATE))]
+    pubs = {topic: publisher(node, type(msg), topic,
+                             JOINT_STATES_QOS if topic == 'joint_states' else 10)
+            for topic, msg in ticks[0]}
+    pubs['/diagnostics'] = publisher(node, DiagnosticArray, '/diagnostics', 10)
+    deadline = time.monotonic() + 60
+    while not all(p.get_subscription_count() for p in pubs.values()):
+        if time.monotonic() > deadline:
+            raise SystemExit('no recorder subscribed')
+        time.sleep(0.05)
+    time.sleep(0.5)
+    counts = dict.fromkeys(pubs, 0)
+    late = []
+    print('start', flush=True)
+    start = time.monotonic()
+    for i in range(int(seconds * SET_RATE)):
+        due = start + i / SET_RATE
+        wait = due - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        late.append(time.monotonic() - due)
+        stamp = divmod(time.time_ns(), 1_000_000_000)
+        for topic, msg in ticks[i % len(ticks)]:
+            msg.header.stamp.sec, msg.header.stamp.nanosec = stamp
+            pubs[topic].publish(msg)
+            counts[topic] += 1
+        if i % int(SET_RATE) == 0:
+            pubs['/diagnostics'].publish(joint_set_diagnostics(i, SET_JOINTS))
+            counts['/diagnostics'] += 1
+    elapsed = time.monotonic() - start
+    print('done ' + json.dumps({'counts': counts, 'seconds': elapsed,
+                                'late_p99': percentile(late, 99)}), flush=True)
+    time.sleep(1.0)
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+def bench_joint_set(seconds):
+    """The recorder (default topics, types from the graph) on a 12-joint set: loss and CPU."""
+    import subprocess
+    from rosbags.rosbag2 import Reader as RosbagsReader
+    from rosbags.typesys import get_types_from_msg, get_typestore, Stores
+    from bowden_servo_ros.core.bags import bag
+    top = pathlib.Path(tempfile.mkdtemp(prefix='bench_set_'))
+    path = top / 'bag'
+    try:
+        rec = conftest.Process([conftest.executable('bag_recorder'), '--ros-args',
+                                '--params-file', conftest.TOP / 'config/bag_recorder.yaml',
+                                '-r', f'__ns:={SET_NAMESPACE}', '-p', f'output:={path}'])
+        pub = conftest.Process([sys.executable, __file__, '--publish-set', str(seconds)])
+        try:
+            if not pub.wait_for_line(lambda line: line == 'start', 90):
+                raise SystemExit('publisher did not start:\n' + pub.output() + rec.output())
+            cpu0, wall0 = cpu_seconds(rec.popen.pid), time.monotonic()
+            done = pub.wait_for_line(lambda line: line.startswith('done '), seconds + 60)
+            cpu1, wall1 = cpu_seconds(rec.popen.pid), time.monotonic()
+            if not done:
+                raise SystemExit('publisher did not finish:\n' + pub.output())
+            sent = json.loads(done[5:])
+            time.sleep(1.0)
+        finally:
+            status = rec.stop()
+            pub.stop()
+        with bag.BagReader(path) as reader:
+            got = {t.name: (t.type, t.message_count) for t in reader.topics}
+            complete = reader.complete
+        total = sum(sent['counts'].values())
+        print(f'recorder on a {SET_JOINTS}-joint set: 5 array topics at {SET_RATE:.0f} Hz and '
+              f'/diagnostics at 1 Hz for {sent["seconds"]:.1f} s (published {total}, '
+              f'{total / sent["seconds"]:.0f} msgs/s; publisher late p99 '
+              f'{sent["late_p99"] * 1e3:.1f} ms); recorder exit status {status}, bag '
+              f'{"indexed" if complete else "NOT indexed"}')
+        lost = 0
+        for topic, count in sent['counts'].items():
+            name = topic if topic.startswith('/') else f'{SET_NAMESPACE}/{topic}'
+            kind, recorded = got.get(name, ('not recorded', 0))
+            lost += count - recorded
+            print(f'  {name:26s} {kind:43s} published {count:6d} recorded {recorded:6d}')
+        print(f'  messages lost: {lost} of {total} (goal 0)')
+        print(f'  recorder CPU: {100.0 * (cpu1 - cpu0) / (wall1 - wall0):.1f} % of one core')
+        size = sum(f.stat().st_size for f in path.glob('*.mcap'))
+        print(f'  bag: {size / 1e6:.1f} MB zstd, {size / sent["seconds"] / 1e3:.0f} kB/s')
+
+        # Other readers: rosbags decodes every message with the schemas of the bag.
+        store = get_typestore(Stores.ROS2_JAZZY)
+        decoded = 0
+        with RosbagsReader(path) as reader:
+            for c in reader.connections:
+                store.register(get_types_from_msg(c.msgdef.data, c.msgtype))
+            for c, _, data in reader.messages():
+                msg = store.deserialize_cdr(data, c.msgtype)
+                decoded += 1
+                if c.msgtype.endswith('ServoStateArray'):
+                    assert len(msg.servos) == SET_JOINTS
+        print(f'  rosbags: {decoded} messages decoded')
+        # analyse_bag reads <ns>/controller/state, simulator/truth and servo/state.
+        result = subprocess.run([conftest.executable('analyse_bag'), str(path), '--namespace',
+                                 SET_NAMESPACE, '--output', str(top), '--no-progress'],
+                                capture_output=True, text=True, timeout=300)
+        tail = (result.stdout + result.stderr).strip().splitlines()[-3:]
+        print(f'  analyse_bag: exit status {result.returncode}; ' + ' | '.join(tail))
     finally:
         shutil.rmtree(top, ignore_errors=True)
 
@@ -369,12 +500,15 @@ def bench_player(seconds):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--seconds', type=float, default=60.0)
-    parser.add_argument('--only', default='writer,recorder,player')
+    parser.add_argument('--only', default='writer,recorder,joints,player')
     parser.add_argument('--publish', type=float, help=argparse.SUPPRESS)
+    parser.add_argument('--publish-set', type=float, help=argparse.SUPPRESS)
     parser.add_argument('--listen', nargs='+', help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.publish:
         return run_publisher(args.publish)
+    if args.publish_set:
+        return run_set_publisher(args.publish_set)
     if args.listen:
         return run_listener(args.listen[2:], args.listen[0], float(args.listen[1]))
     only = args.only.split(',')
@@ -383,6 +517,8 @@ def main():
         bench_writers()
     if 'recorder' in only:
         bench_recorder(args.seconds)
+    if 'joints' in only:
+        bench_joint_set(min(args.seconds, 20.0))
     if 'player' in only:
         bench_player(min(args.seconds, 30.0))
 
