@@ -363,9 +363,15 @@ def test_c_feedback_n_is_the_codecs_and_survives_three_byte_errors(host_libs, fr
     wire = c_encode_fec(lib, frame.seq, body)
     assert wire == frame.encode() and len(wire) == FeedbackN.wire_size(frame.channel_count)
     # Up to 3 bytes of the run replaced by other non-zero values (a 0x00 would split it):
-    # the host's decoder corrects them back to the frame.
+    # the host's decoder corrects them back to the frame. Not the code bytes of the parity's
+    # COBS: without them the parity is unreadable and only the uncorrected try counts.
     run = bytearray(wire[:-1])
-    for i in data.draw(st.sets(st.integers(0, len(run) - 1), min_size=1, max_size=3)):
+    codes, i = set(), len(run) - 7
+    while i < len(run):
+        codes.add(i)
+        i += run[i]
+    positions = [i for i in range(len(run)) if i not in codes]
+    for i in data.draw(st.sets(st.sampled_from(positions), min_size=1, max_size=3)):
         run[i] = data.draw(st.integers(1, 255).filter(lambda v, old=run[i]: v != old))
     decoder = FrameDecoder(channels=frame.channel_count)
     assert decoder.feed(bytes(run) + b'\0') == [frame]

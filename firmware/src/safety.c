@@ -229,7 +229,7 @@ void safety_tick(struct safety *s, uint32_t now_ms)
     /* The millisecond that ends now, on the two nodes (device.h): the wire and the tube
      * exchange heat across the gap, the tube sheds to the air, then the wire takes the Joule
      * heat P = d V^2 / R_A of the measured supply (rounded up). */
-    uint32_t rise_w = wire_rise_mk(s->heat_wire_uj);
+    uint32_t rise_w = s->wire_rise_mk;   /* = wire_rise_mk(heat_wire_uj): set below and at init */
     uint32_t rise_t = tube_rise_mk(s->heat_tube_uj);
     if (rise_w >= rise_t) {
         s->heat_tube_uj += take(&s->heat_wire_uj, ((rise_w - rise_t) * WIRE_TUBE_SCALE) >> 16);
