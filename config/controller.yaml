@@ -5,6 +5,9 @@
 /**/controller:  # any namespace: /controller, /left/controller, ...
   ros__parameters:
     joint_name: servo_joint          # the entry of joint_command and joint_states to use
+    joints: []                       # several servos in one node: [thumb, index, ...], each
+                                     # its own law; per-joint values as thumb: {limits: ...}
+                                     # (README, "Many servos"); empty = joint_name alone
     algorithm: smc                   # smc: second-order sliding mode (the paper's); pid
     control_rate: 200.0              # Hz, rate of joint_states the design assumes
     duty_max: 1.0                    # ceiling of the duty the law asks for (the hardware
@@ -41,6 +44,8 @@
     max_update_gap: 0.5              # s: a longer gap restarts the law bumplessly
     min_supply_voltage: 1.0          # V: below it the heater cannot work, duty 0
     diagnostics_period: 1.0          # s
+    model_file: ''                   # identify's fitted file: its model.* replace these
+                                     # (per joint: thumb: {model_file: thumb.yaml})
     model:                           # the device the LPV design assumes, lumped: by default
                                      # the design model of the simulator's truth plant
                                      # (core.model.truth.design_parameters), or your

@@ -1,14 +1,33 @@
-"""The `controller` node: second-order sliding-mode (or PID) position control of one servo.
+"""The `controller` node: second-order sliding-mode (or PID) position control of servos.
 
 Subscribes ``joint_command`` (sensor_msgs/JointState; the entry named ``joint_name``),
-``joint_states`` and ``servo/state`` (for the measured supply voltage); publishes
-``servo/heater_command``, ``controller/state`` and ``/diagnostics``; serves ``~/enable``
-(std_srvs/SetBool). The law runs once per ``joint_states`` message, so the heater command
-follows the measurement it answers with the least delay. A command stamped ahead of the latest
-joint_states takes effect at its stamp (core.control.command_schedule, which also says what a newer
-command does to held ones). A joint_states position the sensor cannot read is refused; a law
-whose state turns non-finite is restarted and reported (ERROR); full duty without progress
-stalls the servo to duty 0 (core.control.supervisor).
+``joint_states``, ``servo/state`` (for the measured supply voltage and the loop's latency) and
+``joint_trajectory`` (trajectory_msgs/JointTrajectory); publishes ``servo/heater_command``,
+``controller/state`` and ``/diagnostics``; serves ``~/enable`` (std_srvs/SetBool). The law runs
+once per ``joint_states`` message, so the heater command follows the measurement it answers
+with the least delay. A command stamped ahead of the latest joint_states takes effect at its
+stamp (core.control.command_schedule, which also says what a newer command does to held
+ones). A joint_states position the sensor cannot read is refused; a law whose state turns
+non-finite is restarted and reported (ERROR); full duty without progress stalls the servo to
+duty 0 (core.control.supervisor).
+
+With ``joints`` (a list of names) one node controls one servo per joint: each its own law,
+supervisor, command schedule, stall guard and parameters (``<joint>.<parameter>`` overrides of
+the per-joint ones, ros/joints.py; ``<joint>.model_file`` a fitted file for its model). It
+reads any subset of its joints from each joint_command and joint_states message (a set may
+span two hardware interfaces), servo/state as ServoStateArray, and answers each joint_states
+message with one HeaterCommandArray and one ControllerStateArray of that message's joints
+(stamped with its stamp as source_stamp): the same topics, array types. A fault of one joint
+(lost feedback, a refused reading, a stall, a law restart) is that joint's: its heater goes
+off, the others run on. ~/enable applies to every joint; /diagnostics has one status per joint.
+
+Trajectories (core.control.trajectory): a JointTrajectory naming some of the node's joints is
+validated as a whole (a refusal is logged with its reason and counted) and followed from its
+header stamp (0: now); a newer one replaces it from its start, joints it does not name keep
+their reference, and a joint_command for a joint ends that joint's trajectory. Each step the
+trajectory's position is the joint's reference, as a fresh command (so the command timeout
+runs from the trajectory's end); its desired velocity is ControllerStateArray's
+reference_velocity. A trajectory ends held commands of the joints it names.
 """
 
 from dataclasses import dataclass
@@ -21,21 +40,27 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
+from trajectory_msgs.msg import JointTrajectory
+import yaml
 
-from bowden_servo_msgs.msg import ControllerState, HeaterCommand, ServoState
+from bowden_servo_msgs.msg import ControllerState, ControllerStateArray, HeaterCommand, \
+    HeaterCommandArray, ServoState, ServoStateArray
 
 from bowden_servo_ros.core.control.command_schedule import CommandSchedule
 from bowden_servo_ros.core.control.laws import ALGORITHMS, ControllerConfig, make_controller
+from bowden_servo_ros.core.control.trajectory import Trajectory, TrajectoryFollower
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
 from bowden_servo_ros.core.model.plant import PlantParameters, PotentiometerParameters, \
     reachable_stroke
 from bowden_servo_ros.core.control.supervisor import Mode, Supervisor, SupervisorConfig, \
     TIMEOUT_ACTIONS
 from bowden_servo_ros.ros import conversions
+from bowden_servo_ros.ros.joints import build_joint, describe_overrides, joint_list, \
+    joints_spec, per_joint_specs
 from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import publisher, subscription
-from bowden_servo_ros.ros.parameters import ParameterSpec, ParameterTable, grouped, \
-    joint_name_spec
+from bowden_servo_ros.ros.parameters import _overrides, ParameterSpec, ParameterTable, \
+    grouped, joint_name_spec
 from bowden_servo_ros.ros.plant_parameters import DESIGN_MODEL, plant_specs, potentiometer_specs
 from bowden_servo_ros.ros.spinning import spin_ticked
 
@@ -49,6 +74,7 @@ MAX_SUPPLY_VOLTAGE = 60.0
 
 SPECS = [
     joint_name_spec(),
+    joints_spec('position controller'),
     ParameterSpec('algorithm', 'smc', 'Control law', choices=ALGORITHMS),
     ParameterSpec('control_rate', 200.0, 'Nominal rate of joint_states the design assumes',
                   'Hz', 1.0, 1000.0, read_only=True),
@@ -110,7 +136,41 @@ SPECS = [
                   0.0, 60.0),
     ParameterSpec('diagnostics_period', 1.0, 'Period of /diagnostics', 's', 0.1, 60.0,
                   read_only=True),
+    ParameterSpec('model_file', '', 'A fitted parameter file (identify\'s output) whose '
+                  'model.* replace these; empty = none', read_only=True),
 ] + plant_specs('model', defaults=DESIGN_MODEL) + potentiometer_specs('potentiometer')
+
+# What a joint of a set may have of its own (<joint>.<name>); the rest is node-wide.
+PER_JOINT = frozenset(s.name for s in SPECS if s.name.split('.', 1)[0] in (
+    'limits', 'gains', 'model', 'potentiometer') or s.name in (
+    'algorithm', 'duty_max', 'stall_timeout', 'stall_progress', 'command_timeout',
+    'command_timeout_action', 'feedback_timeout', 'assumed_latency', 'max_update_gap',
+    'min_supply_voltage', 'model_file'))
+
+
+def read_model_file(path):
+    """The ``model.*`` values of a fitted parameter file ({name: value}, any node key), or
+    ParameterError naming ``model_file``."""
+    try:
+        with open(path, encoding='utf-8') as f:
+            tree = yaml.safe_load(f)
+    except (OSError, yaml.YAMLError) as error:
+        raise ParameterError('model_file', path, f'cannot be read: {error}') from None
+    groups = [v['ros__parameters'].get('model') for v in (tree or {}).values()
+              if isinstance(v, dict) and isinstance(v.get('ros__parameters'), dict)]
+    groups = [g for g in groups if isinstance(g, dict)]
+    if not groups:
+        raise ParameterError('model_file', path, 'has no ros__parameters.model group')
+    known = {s.name for s in SPECS if s.name.startswith('model.')}
+    out = {}
+    for key, value in groups[0].items():
+        name = f'model.{key}'
+        if name not in known:
+            raise ParameterError('model_file', path, f'{name} is not a parameter of the model')
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ParameterError('model_file', path, f'{name}: {value!r} is not a number')
+        out[name] = float(value)
+    return out
 
 
 @dataclass(frozen=True)
@@ -127,6 +187,8 @@ class ControllerNodeConfig:
     def from_values(cls, v):
         if not v['joint_name']:
             raise ParameterError('joint_name', v['joint_name'], 'must not be empty')
+        if v['model_file']:
+            v = {**v, **read_model_file(v['model_file'])}
         gains = grouped(v, 'gains')
         control = ControllerConfig(
             plant=PlantParameters(**grouped(v, 'model')),
@@ -168,42 +230,216 @@ class ControllerNodeConfig:
                    supervisor=supervisor)
 
 
-class ControllerNode(Node):
-    """Position control of one servo, on the topics of the contract."""
 
-    # Period (s) of the check that turns the heater off when joint_states stop.
-    WATCHDOG_PERIOD = 0.02
+@dataclass(frozen=True)
+class ControllerSetConfig:
+    """The configs of the joints one node controls, in order; ``arrays``: the joints form
+    (array messages) rather than the single joint_name."""
 
-    def __init__(self):
-        super().__init__('controller')
-        self.parameters = ParameterTable(self, SPECS, ControllerNodeConfig.from_values,
-                                         self._apply_config)
-        cfg = self.parameters.config
+    joints: tuple
+    arrays: bool
+
+    @property
+    def node(self):
+        """The node-wide values (diagnostics_period, start_enabled...): any joint's."""
+        return self.joints[0]
+
+    @classmethod
+    def from_values(cls, values):
+        joints = joint_list(values.get('joints'), SPECS)
+        if not joints:
+            return cls((ControllerNodeConfig.from_values(values),), False)
+        return cls(tuple(build_joint(ControllerNodeConfig.from_values, values, joint,
+                                     PER_JOINT, SPECS) for joint in joints), True)
+
+
+def node_specs(overrides):
+    """SPECS with the per-joint ones of ``joints`` given in ``overrides`` (files, -p)."""
+    joints = joint_list(overrides.get('joints'), SPECS)
+    return list(SPECS) + per_joint_specs(SPECS, joints, overrides, PER_JOINT)
+
+
+class _Joint:
+    """One servo under control: its law, supervisor, command schedule and counters."""
+
+    def __init__(self, cfg, logger):
+        self.name = cfg.joint_name
+        self.cfg = cfg
+        self.logger = logger
         self.supervisor = Supervisor(cfg.supervisor)
         self.controller = make_controller(cfg.algorithm, cfg.control)
         self.supply_voltage = cfg.control.plant.supply_voltage  # until servo/state tells
         self.position = math.nan
         self.refused = 0
         self.feedback_refused = 0
-        self.law_resets = 0          # of every law this node ran
+        self.law_resets = 0          # of every law this joint ran
         self.reported_resets = 0     # law_resets at the last /diagnostics
-        self.last_state = None
         self.schedule = CommandSchedule()
-        self.feedback_ns = None     # stamp of the latest joint_states
+        self.feedback_ns = None      # stamp of the latest joint_states with this joint
+        # The last step: mode, law output (None: duty 0), reference (rad, NaN when the law did
+        # not run) and the trajectory's desired velocity (rad/s, 0 for a set-point).
+        self.mode = self.supervisor.mode
+        self.out = None
+        self.reference = math.nan
+        self.reference_velocity = 0.0
+        self.stepped = False         # whether a step ran at all
 
-        self.heater_pub = publisher(self, HeaterCommand, 'servo/heater_command', 10)
-        self.state_pub = publisher(self, ControllerState, 'controller/state', 10)
+    @property
+    def duty(self):
+        return self.out.duty if self.out is not None else 0.0
+
+    def configure(self, cfg, now):
+        self.cfg = cfg
+        self.supervisor.config = cfg.supervisor
+        self.controller = make_controller(cfg.algorithm, cfg.control)
+        if math.isfinite(self.position):
+            self.controller.reset(self.position, now)
+
+    def command(self, position, stamp_ns, now):
+        """A joint_command's position (rad) for this joint; raises BowdenServoError."""
+        position = self.supervisor.validate(position)
+        if not self.schedule.hold(stamp_ns, position, self.feedback_ns):
+            self.supervisor.command(position, now)
+
+    def refuse(self, reason):
+        self.refused += 1
+        self.logger.warn(f'{reason}; keeping the previous command of {self.name!r}',
+                         throttle_duration_sec=1.0)
+
+    def voltage(self, voltage, latency, now):
+        """servo/state's supply (V) and command latency (s) of this joint."""
+        if not (math.isfinite(voltage) and 0.0 <= voltage <= MAX_SUPPLY_VOLTAGE):
+            self.logger.warn(f'servo/state refused: supply_voltage {voltage} V of '
+                             f'{self.name!r} is not in [0, {MAX_SUPPLY_VOLTAGE:g}] V; keeping '
+                             f'{self.supply_voltage:.3g} V', throttle_duration_sec=1.0)
+            return
+        self.supply_voltage = voltage
+        self.controller.observe_latency(latency, now)
+
+    def feedback(self, position, stamp_ns, now):
+        """A sound joint_states reading (rad) of this joint: the held commands due, then the
+        supervisor notes it."""
+        self.feedback_ns = stamp_ns
+        self.position = position
+        for reference in self.schedule.due(stamp_ns):
+            try:   # checked again: the limits may have changed while it was held
+                self.supervisor.command(reference, now)
+            except BowdenServoError as error:
+                self.refused += 1
+                self.logger.warn(f'held {error}; keeping the previous command of '
+                                 f'{self.name!r}', throttle_duration_sec=1.0)
+        self.supervisor.feedback(now)
+
+    def control(self, now, position, source_ns):
+        """One step: the supervisor decides, the law runs or duty 0 goes out."""
+        decision = self.supervisor.step(now)
+        out = None
+        if decision.run_controller:
+            if decision.reset_controller:
+                self.controller.reset(position, source_ns * 1e-9)
+            resets = self.controller.law_resets
+            out = self.controller.update(source_ns * 1e-9, position, decision.reference,
+                                         self.supply_voltage)
+            if self.controller.law_resets != resets:
+                self.law_resets += 1
+                self.logger.error(
+                    f'the {self.cfg.algorithm} law\'s state of {self.name!r} became non-finite '
+                    f'at position {position:.6g} rad: duty 0, law restarted from the last sound '
+                    f'measurement ({self.law_resets} so far)', throttle_duration_sec=1.0)
+            stalls = self.supervisor.stall.count
+            if self.supervisor.observe(now, out.error, out.duty, self.cfg.control.duty_max):
+                out = None
+                if self.supervisor.stall.count != stalls:
+                    self.logger.error(f'{self.name}: {self.supervisor.stall.reason()}')
+        self.mode = decision.mode
+        self.out = out
+        self.reference = decision.reference
+        self.stepped = True
+
+    def status(self, node_name, extra):
+        """This joint's DiagnosticStatus."""
+        mode = self.supervisor.mode
+        message = mode.name.lower() if mode != Mode.FAULT else self.supervisor.reason
+        level = DiagnosticStatus.ERROR if mode == Mode.FAULT else DiagnosticStatus.OK
+        new_resets = self.law_resets - self.reported_resets
+        self.reported_resets = self.law_resets
+        if new_resets:
+            level = DiagnosticStatus.ERROR
+            message = (f'law restarted: its state became non-finite ({new_resets} times since '
+                       f'the last report); {message}')
+        out = self.out
+        return conversions.diagnostic_status(
+            f'{node_name}: position control', self.name, level, message, {
+                'algorithm': self.cfg.algorithm,
+                'reference (rad)': self.reference if self.stepped else math.nan,
+                'position (rad)': self.position,
+                'error (rad)': out.error if out is not None else math.nan,
+                'duty': self.duty,
+                'saturated': out.saturated if out is not None else False,
+                'supply voltage (V)': self.supply_voltage,
+                'loop latency (s)': self.controller.latency.value,
+                'commands refused': self.refused,
+                'joint_states refused': self.feedback_refused,
+                'commands held': len(self.schedule),
+                'commands dropped (schedule full)': self.schedule.dropped,
+                'held commands replaced': self.schedule.replaced,
+                'law resets (non-finite state)': self.law_resets,
+                'stalls': self.supervisor.stall.count,
+                **extra,
+            })
+
+
+class ControllerNode(Node):
+    """Position control of one servo, or of one per joint, on the topics of the contract."""
+
+    # Period (s) of the check that turns the heater off when joint_states stop.
+    WATCHDOG_PERIOD = 0.02
+
+    def __init__(self):
+        super().__init__('controller')
+        given = _overrides(self)
+        self.parameters = ParameterTable(self, node_specs(given), ControllerSetConfig.from_values,
+                                         self._apply_config)
+        config = self.parameters.config
+        cfg = config.node
+        self.arrays = config.arrays
+        logger = self.get_logger()
+        self.joints = [_Joint(c, logger) for c in config.joints]
+        self.joint_names = [j.name for j in self.joints]
+        self._index = {name: i for i, name in enumerate(self.joint_names)}
+        self.feedback_ns = None     # stamp of the latest joint_states
+        self.follower = TrajectoryFollower()
+        self.trajectories = 0           # accepted
+        self.trajectories_refused = 0
+        self._states_out = {}           # joint indices answered -> ControllerStatesOut
+
+        if self.arrays:
+            self.heater_pub = publisher(self, HeaterCommandArray, 'servo/heater_command', 10)
+            self.state_pub = publisher(self, ControllerStateArray, 'controller/state', 10)
+        else:
+            self.heater_pub = publisher(self, HeaterCommand, 'servo/heater_command', 10)
+            self.state_pub = publisher(self, ControllerState, 'controller/state', 10)
         self.diagnostics_pub = publisher(self, DiagnosticArray, '/diagnostics', 10)
         self.fast_subscriptions = [
             subscription(self, JointState, 'joint_states', self._on_joint_states,
                          qos_profile_sensor_data),
             subscription(self, JointState, 'joint_command', self._on_joint_command, 10),
-            subscription(self, ServoState, 'servo/state', self._on_servo_state, 10),
+            subscription(self, ServoStateArray if self.arrays else ServoState, 'servo/state',
+                         self._on_servo_state, 10),
         ]
+        # Rare and large: served by the executor, not the fast lane.
+        subscription(self, JointTrajectory, 'joint_trajectory', self._on_joint_trajectory, 10)
         self.create_service(SetBool, '~/enable', self._on_enable)
         self.create_timer(cfg.diagnostics_period, self._publish_diagnostics)
-        self.get_logger().info(f'{cfg.algorithm} control of joint {cfg.joint_name!r}: '
-                               f'{self.controller.describe()}')
+        if self.arrays:
+            self.get_logger().info(
+                f'control of {len(self.joints)} joints {", ".join(self.joint_names)} ('
+                f'{describe_overrides(given, self.joint_names)}): '
+                + '; '.join(f'{j.name}: {j.cfg.algorithm}, {j.controller.describe()}'
+                            for j in self.joints))
+        else:
+            self.get_logger().info(f'{cfg.algorithm} control of joint {cfg.joint_name!r}: '
+                                   f'{self.joints[0].controller.describe()}')
 
     def _now_ns(self):
         clock = self.get_clock()
@@ -217,152 +453,237 @@ class ControllerNode(Node):
     def _now(self):
         return self._now_ns() * 1e-9
 
-    def _apply_config(self, cfg):
-        self.supervisor.config = cfg.supervisor
-        self.controller = make_controller(cfg.algorithm, cfg.control)
-        if math.isfinite(self.position):
-            self.controller.reset(self.position, self._now())
-        self.get_logger().info(f'parameters changed: {cfg.algorithm}, '
-                               f'{self.controller.describe()}')
+    def _apply_config(self, config):
+        now = self._now()
+        for joint, cfg in zip(self.joints, config.joints):
+            joint.configure(cfg, now)
+        self._states_out.clear()   # the algorithms are in the messages' layout
+        self.get_logger().info('parameters changed: ' + '; '.join(
+            f'{j.name}: {j.cfg.algorithm}, {j.controller.describe()}' for j in self.joints))
+
+    # -- commands ----------------------------------------------------------------------------
 
     def _on_joint_command(self, msg):
-        cfg = self.parameters.config
+        now = None
         try:
-            position = self.supervisor.validate(
-                conversions.joint_position_from_ros(msg, cfg.joint_name))
             stamp_ns = conversions.stamp_to_ns(msg.header.stamp, 'joint_command')
-            if not self.schedule.hold(stamp_ns, position, self.feedback_ns):
-                self.supervisor.command(position, self._now())
         except BowdenServoError as error:
-            self.refused += 1
-            self.get_logger().warn(f'{error}; keeping the previous command',
-                                   throttle_duration_sec=1.0)
+            stamp_ns, refusal = None, str(error)
+        if self.arrays:
+            positions, refused = conversions.joint_positions_from_ros(msg, self.joint_names)
+            if stamp_ns is None:
+                refused += [(name, refusal) for name in positions]
+                positions = {}
+        else:
+            name = self.joint_names[0]
+            try:
+                positions = {name: conversions.joint_position_from_ros(msg, name)}
+                refused = [] if stamp_ns is not None else [(name, refusal)]
+            except BowdenServoError as error:
+                positions, refused = {}, [(name, str(error))]
+            if refused:
+                positions = {}
+        for name, reason in refused:
+            self.joints[self._index[name]].refuse(reason)
+        for name, position in positions.items():
+            joint = self.joints[self._index[name]]
+            now = self._now() if now is None else now
+            try:
+                joint.command(position, stamp_ns, now)
+            except BowdenServoError as error:
+                joint.refuse(str(error))
+                continue
+            self.follower.end(name)   # the latest command wins
+            joint.reference_velocity = 0.0
+
+    def _on_joint_trajectory(self, msg):
+        now = self._now()
+        try:
+            names, points, start_ns = conversions.trajectory_from_ros(msg)
+            limits = {j.name: (j.cfg.supervisor.position_min_rad,
+                               j.cfg.supervisor.position_max_rad) for j in self.joints}
+            trajectory = Trajectory(names, points, None if start_ns is None else start_ns * 1e-9,
+                                    limits)
+            references = {}
+            for name in trajectory.joint_names:
+                joint = self.joints[self._index[name]]
+                reference = joint.supervisor.reference
+                references[name] = reference if reference is not None else joint.position
+            begin = self.follower.submit(trajectory, now, references)
+        except BowdenServoError as error:
+            self.trajectories_refused += 1
+            self.get_logger().warn(f'{error}: the whole trajectory is refused '
+                                   f'({self.trajectories_refused} so far)')
+            return
+        for name in trajectory.joint_names:
+            self.joints[self._index[name]].schedule.clear()
+        self.trajectories += 1
+        self.get_logger().info(
+            f'trajectory of {len(trajectory.times_s)} points for {", ".join(trajectory.joint_names)}'
+            f' from {begin:.3f} s, {trajectory.duration_s:.3f} s long')
+
+    def _follow(self, t_s, now, joints):
+        """The trajectories' references at ``t_s`` (s) for ``joints``, as fresh commands."""
+        samples = self.follower.sample(t_s)
+        for joint in joints:
+            sample = samples.get(joint.name)
+            if sample is None:
+                continue
+            position, velocity = sample
+            try:   # checked again: the limits may have changed since it came
+                joint.supervisor.command(position, now)
+                joint.reference_velocity = velocity
+            except BowdenServoError as error:
+                joint.refuse(f'trajectory {error}')
+                self.follower.end(joint.name)
+                joint.reference_velocity = 0.0
+                continue
+            if t_s >= self.follower.end_time(joint.name):
+                self.follower.end(joint.name)   # reached: the command timeout runs from here
+                joint.reference_velocity = 0.0
+
+    # -- feedback ----------------------------------------------------------------------------
 
     def _on_servo_state(self, msg):
-        voltage = msg.supply_voltage
-        if not (math.isfinite(voltage) and 0.0 <= voltage <= MAX_SUPPLY_VOLTAGE):
-            self.get_logger().warn(f'servo/state refused: supply_voltage {voltage} V is not in '
-                                   f'[0, {MAX_SUPPLY_VOLTAGE:g}] V; keeping '
-                                   f'{self.supply_voltage:.3g} V', throttle_duration_sec=1.0)
-            return
-        self.supply_voltage = voltage
-        self.controller.observe_latency(msg.command_latency, self._now())
+        now = None
+        if self.arrays:
+            for entry in msg.servos:
+                i = self._index.get(entry.joint_name)
+                if i is not None:
+                    now = self._now() if now is None else now
+                    self.joints[i].voltage(entry.supply_voltage, entry.command_latency, now)
+        else:
+            self.joints[0].voltage(msg.supply_voltage, msg.command_latency, self._now())
 
     def _on_joint_states(self, msg):
-        cfg = self.parameters.config
         try:
-            position = self.supervisor.check_feedback(
-                conversions.joint_position_from_ros(msg, cfg.joint_name, 'joint_states'))
             stamp_ns = conversions.stamp_to_ns(msg.header.stamp, 'joint_states')
+            if self.arrays:
+                positions, refused = conversions.joint_positions_from_ros(
+                    msg, self.joint_names, 'joint_states')
+            else:
+                name = self.joint_names[0]
+                positions = {name: conversions.joint_position_from_ros(msg, name,
+                                                                       'joint_states')}
+                refused = []
         except BowdenServoError as error:
+            positions, refused = {}, [(n, str(error)) for n in (
+                self.joint_names if not self.arrays else
+                [n for n in msg.name if n in self._index])]
+        answered = []
+        for name, position in positions.items():
+            joint = self.joints[self._index[name]]
+            try:
+                positions[name] = joint.supervisor.check_feedback(position)
+                answered.append(joint)
+            except BowdenServoError as error:
+                refused.append((name, str(error)))
+        for name, reason in refused:
             # Nothing of it is used: without sound feedback the feedback timeout turns it off.
-            self.feedback_refused += 1
-            self.get_logger().warn(f'{error}; measurement ignored', throttle_duration_sec=1.0)
+            joint = self.joints[self._index[name]]
+            joint.feedback_refused += 1
+            self.get_logger().warn(f'{reason}; measurement of {name!r} ignored',
+                                   throttle_duration_sec=1.0)
+        if not answered:
             return
         self.feedback_ns = stamp_ns
         now = self._now()
-        self.position = position
-        for reference in self.schedule.due(self.feedback_ns):
-            try:   # checked again: the limits may have changed while it was held
-                self.supervisor.command(reference, now)
-            except BowdenServoError as error:
-                self.refused += 1
-                self.get_logger().warn(f'held {error}; keeping the previous command',
-                                       throttle_duration_sec=1.0)
-        self.supervisor.feedback(now)
-        self._control(now, position, self.feedback_ns)
+        if self.follower._plan:
+            self._follow(stamp_ns * 1e-9, now, answered)
+        if self.arrays:
+            answered.sort(key=lambda j: self._index[j.name])
+        for joint in answered:
+            joint.feedback(positions[joint.name], stamp_ns, now)
+            joint.control(now, positions[joint.name], stamp_ns)
+        self._publish(answered, stamp_ns)
 
-    def _control(self, now, position, source_ns):
-        """One step: the supervisor decides, the law runs or duty 0 goes out."""
-        decision = self.supervisor.step(now)
-        out = None
-        if decision.run_controller:
-            if decision.reset_controller:
-                self.controller.reset(position, source_ns * 1e-9)
-            resets = self.controller.law_resets
-            out = self.controller.update(source_ns * 1e-9, position, decision.reference,
-                                         self.supply_voltage)
-            if self.controller.law_resets != resets:
-                self.law_resets += 1
-                self.get_logger().error(
-                    f'the {self.parameters.config.algorithm} law\'s state became non-finite at '
-                    f'position {position:.6g} rad: duty 0, law restarted from the last sound '
-                    f'measurement ({self.law_resets} so far)', throttle_duration_sec=1.0)
-            stalls = self.supervisor.stall.count
-            if self.supervisor.observe(now, out.error, out.duty,
-                                       self.parameters.config.control.duty_max):
-                out = None
-                if self.supervisor.stall.count != stalls:
-                    self.get_logger().error(self.supervisor.stall.reason())
-        duty = out.duty if out is not None else 0.0
+    # -- output ------------------------------------------------------------------------------
+
+    def _publish(self, joints, source_ns):
+        """The heater command and the controller state of ``joints`` after their step."""
         stamp_ns = self._now_ns()
-        self.heater_pub.publish(conversions.heater_command_to_ros(stamp_ns, duty, source_ns))
-        self.last_state = conversions.controller_state_to_ros(
-            self.parameters.config.joint_name, self.parameters.config.algorithm, stamp_ns,
-            decision.mode.value, position, out, decision.reference)
-        self.state_pub.publish(self.last_state)
+        if not self.arrays:
+            joint = joints[0]
+            self.heater_pub.publish(conversions.heater_command_to_ros(stamp_ns, joint.duty,
+                                                                      source_ns))
+            self.state_pub.publish(conversions.controller_state_to_ros(
+                joint.name, joint.cfg.algorithm, stamp_ns, joint.mode.value, joint.position,
+                joint.out, joint.reference))
+            return
+        self.heater_pub.publish(conversions.heater_commands_to_ros(
+            [j.name for j in joints], stamp_ns, [j.duty for j in joints], source_ns))
+        key = tuple(self._index[j.name] for j in joints)
+        out = self._states_out.get(key)
+        if out is None:
+            out = self._states_out[key] = conversions.ControllerStatesOut(
+                [j.name for j in joints], [j.cfg.algorithm for j in joints])
+        stamp = conversions.time_from_ns(stamp_ns)
+        nan = math.nan
+        for i, joint in enumerate(joints):
+            o = joint.out
+            if o is None:
+                out.fill(i, stamp, joint.mode.value, joint.reference, joint.position, nan, nan,
+                         nan, nan, 0.0, False, joint.reference_velocity)
+            else:
+                out.fill(i, stamp, joint.mode.value, o.reference, joint.position, o.error,
+                         o.error_rate, o.error_acceleration, o.sliding_variable, o.duty,
+                         o.saturated, joint.reference_velocity)
+        self.state_pub.publish(out.publishable(stamp))
 
     def watchdog(self):
-        """Turn the heater off when joint_states have stopped (no message drives _control)."""
+        """Turn the heater off where joint_states have stopped (no message drives a step)."""
         now = self._now()
-        if self.supervisor.step(now).mode == Mode.FAULT and math.isfinite(self.position):
-            self._control(now, self.position, 0)
+        faulted = [j for j in self.joints
+                   if math.isfinite(j.position) and j.supervisor.step(now).mode == Mode.FAULT]
+        if faulted:
+            for joint in faulted:
+                joint.control(now, joint.position, 0)
+            self._publish(faulted, 0)
 
     def _on_enable(self, request, response):
         now = self._now()
-        if request.data:
-            self.supervisor.enable(now)
-        else:
-            self.supervisor.disable(now)
-            self.schedule.clear()
+        for joint in self.joints:
+            if request.data:
+                joint.supervisor.enable(now)
+            else:
+                joint.supervisor.disable(now)
+                joint.schedule.clear()
+        if not request.data:
+            self.follower.clear()
+            for joint in self.joints:
+                joint.reference_velocity = 0.0
         response.success = True
         response.message = 'enabled' if request.data else 'disabled: heater off'
         self.get_logger().info(response.message)
-        if not request.data and math.isfinite(self.position):
-            self._control(now, self.position, 0)
+        if not request.data:
+            off = [j for j in self.joints if math.isfinite(j.position)]
+            for joint in off:
+                joint.control(now, joint.position, 0)
+            if off:
+                self._publish(off, 0)
         return response
 
     def _publish_diagnostics(self):
-        cfg = self.parameters.config
-        mode = self.supervisor.mode
-        message = mode.name.lower() if mode != Mode.FAULT else self.supervisor.reason
-        level = DiagnosticStatus.ERROR if mode == Mode.FAULT else DiagnosticStatus.OK
-        new_resets = self.law_resets - self.reported_resets
-        self.reported_resets = self.law_resets
-        if new_resets:
-            level = DiagnosticStatus.ERROR
-            message = (f'law restarted: its state became non-finite ({new_resets} times since '
-                       f'the last report); {message}')
-        s = self.last_state
+        node_name = self.get_fully_qualified_name()
+        following = self.follower.joints()
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
-        array.status = [conversions.diagnostic_status(
-            f'{self.get_fully_qualified_name()}: position control', cfg.joint_name, level,
-            message, {
-                'algorithm': cfg.algorithm,
-                'reference (rad)': s.reference if s else math.nan,
-                'position (rad)': self.position,
-                'error (rad)': s.error if s else math.nan,
-                'duty': s.duty if s else 0.0,
-                'saturated': s.saturated if s else False,
-                'supply voltage (V)': self.supply_voltage,
-                'loop latency (s)': self.controller.latency.value,
-                'commands refused': self.refused,
-                'joint_states refused': self.feedback_refused,
-                'commands held': len(self.schedule),
-                'commands dropped (schedule full)': self.schedule.dropped,
-                'held commands replaced': self.schedule.replaced,
-                'law resets (non-finite state)': self.law_resets,
-                'stalls': self.supervisor.stall.count,
-            })]
+        array.status = [joint.status(node_name, {
+            'following a trajectory': joint.name in following,
+            'trajectories accepted': self.trajectories,
+            'trajectories refused': self.trajectories_refused}) for joint in self.joints]
         self.diagnostics_pub.publish(array)
 
 
 def heater_off(node):
     """The safe state on the way out: one last heater command of duty 0, acknowledged."""
     if rclpy.ok():
-        node.heater_pub.publish(conversions.heater_command_to_ros(
-            node.get_clock().now().nanoseconds, 0.0))
+        stamp_ns = node.get_clock().now().nanoseconds
+        if node.arrays:
+            node.heater_pub.publish(conversions.heater_commands_to_ros(
+                node.joint_names, stamp_ns, [0.0] * len(node.joint_names)))
+        else:
+            node.heater_pub.publish(conversions.heater_command_to_ros(stamp_ns, 0.0))
         # Destroying the publisher at once could drop it; the hardware interface's own command
         # timeout is the backstop if no subscriber acknowledges.
         node.heater_pub.wait_for_all_acked(Duration(seconds=HEATER_OFF_ACK_TIMEOUT))

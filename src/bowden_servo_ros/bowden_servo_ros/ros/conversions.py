@@ -10,7 +10,8 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ControllerState, HeaterCommand, ServoEstimate, ServoState
-from bowden_servo_msgs.msg import PlantTruth, PlantTruthArray, ServoStateArray
+from bowden_servo_msgs.msg import ControllerStateArray, HeaterCommandArray, PlantTruth, \
+    PlantTruthArray, ServoStateArray
 
 from bowden_servo_ros.core.errors import BowdenServoError, CommandError
 
@@ -520,3 +521,164 @@ def channel_config_values(channel):
         'heater command timeout (s)': channel.command_timeout,
         'position limits (rad)': f'{channel.position_min:g} .. {channel.position_max:g}',
     }
+
+# Several joints: controller side
+#
+# A controller serving N joints reads joint_command and joint_states (JointState, any subset of
+# its joints per message), servo/state (ServoStateArray) and joint_trajectory, and publishes a
+# HeaterCommandArray and a ControllerStateArray per joint_states message. The ControllerState
+# entries are nested messages (rclpy converts those at ~20-30 us an entry), so the array is kept
+# as its serialised bytes per set of joints answered, as the simulator's arrays are.
+
+
+def joint_positions_from_ros(msg, names, topic='joint_command'):
+    """The positions (rad) a JointState gives the joints ``names`` (a node's own).
+
+    Returns ``(positions, refused)``: ``positions`` {joint: rad} for each of ``names`` the
+    message names soundly (entries of other joints are ignored), ``refused`` [(joint, reason)]
+    for the others it names: named twice, or a position not finite. A message whose arrays do
+    not match ``name`` in length (position; velocity and effort: equal or empty) is malformed:
+    every joint of ours it names is refused.
+    """
+    own = set(names)
+    named = [n for n in msg.name if n in own]
+    if not named:
+        return {}, []
+    count = len(msg.name)
+    reason = None
+    if len(msg.position) != count:
+        reason = f'{topic} has {count} names but {len(msg.position)} positions'
+    else:
+        for field in ('velocity', 'effort'):
+            n = len(getattr(msg, field))
+            if n not in (0, count):
+                reason = f'{topic} has {count} names but {n} {field} values'
+    if reason is not None:
+        return {}, [(n, reason) for n in dict.fromkeys(named)]
+    positions, refused, twice = {}, [], set()
+    for name, position in zip(msg.name, msg.position):
+        if name not in own or name in twice:
+            continue
+        if name in positions:
+            del positions[name]
+            twice.add(name)
+            refused.append((name, f'{topic} names {name!r} more than once: which is meant?'))
+        elif math.isfinite(position):
+            positions[name] = float(position)
+        else:
+            positions[name] = None
+    for name in [n for n, p in positions.items() if p is None]:
+        del positions[name]
+        refused.append((name, f'{topic} position of {name!r} is not finite'))
+    return positions, refused
+
+
+def heater_commands_to_ros(names, stamp_ns, duties, source_stamp_ns=0):
+    """bowden_servo_msgs/HeaterCommandArray: ``duties[i]`` (in [0, 1]) for joint ``names[i]``."""
+    msg = HeaterCommandArray()
+    msg.header.stamp = time_from_ns(stamp_ns)
+    msg.joint_names = list(names)
+    msg.duty = array('d', duties)
+    msg.source_stamp = time_from_ns(source_stamp_ns)
+    return msg
+
+
+class _Element:
+    """Element ``index`` of a message's numeric array field, as an attribute ``value`` (so that
+    `_PackedMessage` finds its place like a field's)."""
+
+    def __init__(self, sequence, index):
+        self._sequence = sequence
+        self._index = index
+
+    @property
+    def value(self):
+        return self._sequence[self._index]
+
+    @value.setter
+    def value(self, value):
+        self._sequence[self._index] = value
+
+
+_CONTROLLER_FIELDS = (('mode', 'B'), ('reference', 'd'), ('position', 'd'), ('error', 'd'),
+                      ('error_rate', 'd'), ('error_acceleration', 'd'),
+                      ('sliding_variable', 'd'), ('duty', 'd'))
+
+
+class ControllerStatesOut:
+    """bowden_servo_msgs/ControllerStateArray of a fixed list of joints, as serialised bytes.
+
+    ``algorithms[i]``: joint ``names[i]``'s law ('smc', 'pid'). `fill` each entry, then
+    `publishable` (each entry is stamped with the array's stamp).
+    """
+
+    def __init__(self, names, algorithms):
+        msg = ControllerStateArray()
+        msg.joints = [ControllerState(joint_name=name, algorithm=algorithm)
+                      for name, algorithm in zip(names, algorithms)]
+        msg.reference_velocity = array('d', bytes(8 * len(names)))
+        fields = _stamped_fields(msg, ())
+        for entry in msg.joints:
+            fields += _stamped_fields(entry, _CONTROLLER_FIELDS)
+        fields += [(_Element(msg.reference_velocity, i), 'value', 'd')
+                   for i in range(len(names))]
+        self._packed = _PackedMessage(msg, fields)
+        self._width = 2 + len(_CONTROLLER_FIELDS)
+        self._velocity_at = 2 + self._width * len(names)
+        # bool has no two probes of one byte: its place is where False and True differ.
+        self._saturated = []
+        for entry in msg.joints:
+            at = None
+            for _ in range(3):   # padding bytes may differ too, by chance even as 1 and 0
+                entry.saturated = True
+                on = serialize_message(msg)
+                entry.saturated = False
+                off = serialize_message(msg)
+                found = {k for k, (x, y) in enumerate(zip(on, off)) if x == 1 and y == 0}
+                at = found if at is None else at & found
+            at = sorted(at)
+            if len(at) != 1:
+                raise BowdenServoError('ControllerState.saturated: no fixed place in the '
+                                       'serialised message')
+            self._saturated.append(at[0])
+        self._flags = [False] * len(names)
+
+    def fill(self, index, stamp, mode, reference, position, error, error_rate,
+             error_acceleration, sliding_variable, duty, saturated, reference_velocity):
+        """Entry ``index`` in ControllerState's units (rad, rad/s, rad/s^2; duty in [0, 1])
+        and its reference velocity (rad/s)."""
+        at = 2 + self._width * index
+        self._packed.values[at:at + self._width] = (
+            stamp.sec, stamp.nanosec, int(mode), float(reference), float(position),
+            float(error), float(error_rate), float(error_acceleration),
+            float(sliding_variable), float(duty))
+        self._packed.values[self._velocity_at + index] = float(reference_velocity)
+        self._flags[index] = bool(saturated)
+
+    def publishable(self, stamp):
+        """The serialised message with its own stamp ``stamp``, as filled."""
+        self._packed.values[0:2] = (stamp.sec, stamp.nanosec)
+        buffer = self._packed._buffer
+        for at, flag in zip(self._saturated, self._flags):
+            buffer[at] = flag
+        return self._packed.pack()
+
+
+def trajectory_from_ros(msg):
+    """trajectory_msgs/JointTrajectory -> (joint names, [TrajectoryPoint], start ns or None).
+
+    The header stamp is the start; a zero stamp means now (None). Raises CommandError naming
+    joint_trajectory for a stamp or a time_from_start that is not a time.
+    """
+    from bowden_servo_ros.core.control.trajectory import TrajectoryPoint
+    start_ns = stamp_to_ns(msg.header.stamp, 'joint_trajectory')
+    points = []
+    for i, p in enumerate(msg.points):
+        t = p.time_from_start
+        if t.sec < 0 or not 0 <= t.nanosec < 1_000_000_000:
+            raise CommandError('joint_trajectory', f'point {i}: time_from_start {t.sec} s '
+                               f'{t.nanosec} ns is not a duration')
+        points.append(TrajectoryPoint(t.sec + 1e-9 * t.nanosec, tuple(p.positions),
+                                      tuple(p.velocities), tuple(p.accelerations)))
+    return list(msg.joint_names), points, (start_ns or None)
+

@@ -1,0 +1,104 @@
+"""Conversions of a controller serving several joints: round trips through the real messages."""
+
+import math
+
+from builtin_interfaces.msg import Duration, Time
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from bowden_servo_msgs.msg import ControllerState, ControllerStateArray, HeaterCommandArray
+
+from bowden_servo_ros.core.errors import CommandError
+from bowden_servo_ros.ros import conversions
+
+NAMES = ['a', 'b', 'c']
+
+
+def test_joint_positions_takes_its_own_joints_and_refuses_each_bad_entry_alone():
+    msg = JointState(name=['b', 'zz', 'a', 'c', 'c'], position=[0.1, 9.0, 0.2, 0.3, 0.4])
+    positions, refused = conversions.joint_positions_from_ros(msg, NAMES)
+    assert positions == {'b': 0.1, 'a': 0.2}   # zz is another node's; c is named twice
+    assert [name for name, _ in refused] == ['c'] and 'more than once' in refused[0][1]
+    msg = JointState(name=['a', 'b'], position=[math.nan, 0.5])
+    positions, refused = conversions.joint_positions_from_ros(msg, NAMES, 'joint_states')
+    assert positions == {'b': 0.5}
+    assert refused == [('a', "joint_states position of 'a' is not finite")]
+    # Malformed arrays: no joint of it is taken.
+    for bad in (JointState(name=['a', 'b'], position=[0.1]),
+                JointState(name=['a', 'b'], position=[0.1, 0.2], velocity=[0.0])):
+        positions, refused = conversions.joint_positions_from_ros(bad, NAMES)
+        assert positions == {} and [n for n, _ in refused] == ['a', 'b']
+    assert conversions.joint_positions_from_ros(JointState(name=['x'], position=[1.0]),
+                                                NAMES) == ({}, [])
+
+
+def test_heater_commands_round_trip():
+    msg = conversions.heater_commands_to_ros(['c', 'a'], 5_000_000_123, [0.25, 0.0],
+                                             4_000_000_000)
+    back = deserialize_message(serialize_message(msg), HeaterCommandArray)
+    assert list(back.joint_names) == ['c', 'a'] and list(back.duty) == [0.25, 0.0]
+    assert conversions.time_to_ns(back.header.stamp) == 5_000_000_123
+    assert conversions.time_to_ns(back.source_stamp) == 4_000_000_000
+    # and the receiving side's reading of it
+    assert conversions.heater_duties_from_ros(back, ['a', 'c']) == ({'c': 0.25, 'a': 0.0}, [])
+
+
+@pytest.mark.parametrize('count', [1, 3, 12])
+def test_controller_states_packed_in_place_are_the_message_rclpy_builds(count):
+    names = [f'joint_{i}' for i in range(count)]
+    algorithms = ['smc' if i % 2 else 'pid' for i in range(count)]
+    out = conversions.ControllerStatesOut(names, algorithms)
+    expected = ControllerStateArray()
+    for step in range(3):   # refilled: each step's values, none of the last one's
+        stamp = Time(sec=10 + step, nanosec=1000 * step)
+        expected.header.stamp = stamp
+        expected.joints = []
+        velocities = []
+        for i in range(count):
+            values = dict(mode=(i + step) % 6, reference=0.1 * i - step, position=-0.2 * i,
+                          error=math.nan if (i + step) % 3 == 0 else 0.01 * i,
+                          error_rate=1.5 * step, error_acceleration=-3.0,
+                          sliding_variable=7.0 * i, duty=0.5 / (i + 1),
+                          saturated=(i + step) % 2 == 0)
+            s = ControllerState(joint_name=names[i], algorithm=algorithms[i], **values)
+            s.header.stamp = stamp
+            expected.joints.append(s)
+            velocities.append(0.25 * i * step)
+            out.fill(i, stamp, reference_velocity=velocities[-1], **values)
+        expected.reference_velocity = velocities
+        data = out.publishable(stamp)
+        back = deserialize_message(data, ControllerStateArray)
+        assert len(back.joints) == count
+        for got, want in zip(back.joints, expected.joints):
+            for field in ('joint_name', 'algorithm', 'mode', 'reference', 'position',
+                          'error_rate', 'error_acceleration', 'sliding_variable', 'duty',
+                          'saturated'):
+                assert getattr(got, field) == getattr(want, field), field
+            assert got.error == want.error or math.isnan(got.error) and math.isnan(want.error)
+            assert got.header.stamp == stamp
+        assert list(back.reference_velocity) == velocities
+        assert back.header.stamp == stamp
+        assert len(data) == len(serialize_message(expected))   # the same layout
+
+def _point(t, positions, velocities=()):
+    return JointTrajectoryPoint(positions=positions, velocities=list(velocities),
+                                time_from_start=Duration(sec=int(t),
+                                                         nanosec=int(round(t % 1 * 1e9))))
+
+
+def test_trajectory_from_ros_keeps_names_points_and_the_start():
+    msg = JointTrajectory(joint_names=['b', 'a'],
+                          points=[_point(0.5, [0.1, 0.2]), _point(1.25, [0.3, 0.4], [0.0, 1.0])])
+    msg.header.stamp = Time(sec=3, nanosec=5)
+    names, points, start_ns = conversions.trajectory_from_ros(msg)
+    assert names == ['b', 'a'] and start_ns == 3_000_000_005
+    assert [p.time_from_start_s for p in points] == [0.5, 1.25]
+    assert points[0].positions == (0.1, 0.2) and points[0].velocities == ()
+    assert points[1].velocities == (0.0, 1.0) and points[1].accelerations == ()
+    msg.header.stamp = Time()
+    assert conversions.trajectory_from_ros(msg)[2] is None   # 0 = now
+    msg.points[1].time_from_start = Duration(sec=-1)
+    with pytest.raises(CommandError, match='point 1'):
+        conversions.trajectory_from_ros(msg)
