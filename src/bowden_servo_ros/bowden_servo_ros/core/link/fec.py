@@ -83,7 +83,10 @@ def _generator():
 
 
 GENERATOR = _generator()
-_GENERATOR_LOG = tuple(LOG[c] for c in GENERATOR[1:])   # every coefficient is non-zero
+# Multiplication tables (256 entries each) by the generator's coefficients and by alpha^j:
+# one lookup per byte and coefficient keeps the encoder and the syndromes cheap in Python.
+_GENERATOR_MUL = tuple(tuple(gf_mul(c, x) for x in range(256)) for c in GENERATOR[1:])
+_ALPHA_MUL = tuple(tuple(gf_mul(EXP[j], x) for x in range(256)) for j in range(PARITY_BYTES))
 
 
 def rs_parity(message):
@@ -91,17 +94,17 @@ def rs_parity(message):
     if len(message) > MAX_CODEWORD - PARITY_BYTES:
         raise ValueError(f'{len(message)} message bytes: at most '
                          f'{MAX_CODEWORD - PARITY_BYTES}')
-    parity = [0] * PARITY_BYTES
-    glog = _GENERATOR_LOG
-    for byte in message:
-        feedback = byte ^ parity[0]
-        del parity[0]
-        parity.append(0)
-        if feedback:
-            lf = LOG[feedback]
-            for k in range(PARITY_BYTES):
-                parity[k] ^= EXP[lf + glog[k]]
-    return bytes(parity)
+    g0, g1, g2, g3, g4, g5 = _GENERATOR_MUL
+    p0 = p1 = p2 = p3 = p4 = p5 = 0
+    for byte in message:   # the division's shift register, unrolled
+        f = byte ^ p0
+        p0 = p1 ^ g0[f]
+        p1 = p2 ^ g1[f]
+        p2 = p3 ^ g2[f]
+        p3 = p4 ^ g3[f]
+        p4 = p5 ^ g4[f]
+        p5 = g5[f]
+    return bytes((p0, p1, p2, p3, p4, p5))
 
 
 def rs_encode(message):
@@ -111,14 +114,16 @@ def rs_encode(message):
 
 def syndromes(codeword):
     """S_j = c(alpha^j) for j = 0 .. PARITY_BYTES-1; all zero for a codeword."""
-    out = []
-    for j in range(PARITY_BYTES):
-        s = 0
-        for byte in codeword:
-            # Horner: s = s alpha^j + byte
-            s = (EXP[LOG[s] + j] if s else 0) ^ byte
-        out.append(s)
-    return out
+    m1, m2, m3, m4, m5 = _ALPHA_MUL[1:]
+    s0 = s1 = s2 = s3 = s4 = s5 = 0
+    for byte in codeword:   # Horner at each root: s = s alpha^j + byte
+        s0 ^= byte
+        s1 = m1[s1] ^ byte
+        s2 = m2[s2] ^ byte
+        s3 = m3[s3] ^ byte
+        s4 = m4[s4] ^ byte
+        s5 = m5[s5] ^ byte
+    return [s0, s1, s2, s3, s4, s5]
 
 
 def _berlekamp_massey(synd):
@@ -160,6 +165,25 @@ def _poly_eval_low(poly, x):
     return y
 
 
+def _chien(locator, n):
+    """Positions i of the word whose locator X = alpha^(n-1-i) has Lambda(1/X) = 0.
+
+    Term k of Lambda(alpha^-e) is alpha^(log Lambda_k - k e): a lookup per term and
+    position, in the log domain.
+    """
+    terms = [(LOG[c], k) for k, c in enumerate(locator) if k and c]
+    constant = locator[0]
+    positions = []
+    for i in range(n):
+        e = n - 1 - i
+        value = constant
+        for log_c, k in terms:
+            value ^= EXP[(log_c - k * e) % 255]
+        if value == 0:
+            positions.append(i)
+    return positions
+
+
 def rs_correct(codeword):
     """Correct up to `MAX_ERRORS` byte errors in ``codeword`` (message + parity).
 
@@ -177,11 +201,7 @@ def rs_correct(codeword):
     locator, length = _berlekamp_massey(synd)
     if length > MAX_ERRORS or len(locator) - 1 != length:
         raise UncorrectableError(f'more than {MAX_ERRORS} errors')
-    # Chien search: byte i has locator X = alpha^(n-1-i); it is in error if Lambda(1/X) = 0.
-    positions = []
-    for i in range(n):
-        if _poly_eval_low(locator, EXP[(255 - (n - 1 - i)) % 255]) == 0:
-            positions.append(i)
+    positions = _chien(locator, n)
     if len(positions) != length:
         raise UncorrectableError(f'the error locator has {len(positions)} roots in the word, '
                                  f'{length} expected')

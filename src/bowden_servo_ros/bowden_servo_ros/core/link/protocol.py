@@ -638,8 +638,14 @@ class ChannelFeedback:
     thermal_load: int = 0     # the wire's modelled rise, 1/250 of its limit (250 = spent)
 
     def __post_init__(self):
-        for f, bits in zip(fields(self), (16, 16, 8, 8)):
-            _check_uint(f.name, getattr(self, f.name), bits)
+        p, d, f, t = self.pot_counts, self.duty_counts, self.faults, self.thermal_load
+        # The common case (plain ints, as decoded) in one test: 6 of these per FEEDBACK_N.
+        if not (type(p) is int and type(d) is int and type(f) is int and type(t) is int
+                and 0 <= p <= 0xFFFF and 0 <= d <= 0xFFFF and 0 <= f <= 0xFF
+                and 0 <= t <= 0xFF):
+            for name, bits in (('pot_counts', 16), ('duty_counts', 16), ('faults', 8),
+                               ('thermal_load', 8)):
+                _check_uint(name, getattr(self, name), bits)
 
     @property
     def duty(self):
