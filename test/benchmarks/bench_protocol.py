@@ -69,7 +69,8 @@ def cost():
     wire = frame.encode()
     code = wire[:-8]
     print(f'   encode (frame -> wire, parity included) {timed(frame.encode, 2000):8.1f}')
-    print(f'   rs_parity (58 B)                         {timed(lambda: fec.rs_parity(code), 2000):8.1f}')
+    parity = timed(lambda: fec.rs_parity(code), 2000)
+    print(f'   rs_parity (58 B)                         {parity:8.1f}')
     print('   errors  rs_correct  frame decoder (FrameDecoder.feed of one wire frame)')
     whole_by_errors = []
     for errors in range(0, fec.MAX_ERRORS + 1):
