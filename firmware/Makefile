@@ -88,7 +88,7 @@ $(HOST_LIB): src/bsp_protocol.c src/safety.c $(HDR) $(STAMP) | $(BUILD)
 CYCLES_ELF := $(BUILD)/cycles.elf
 cycles: $(CYCLES_ELF)
 	@simavr -m $(MCU) -f 16000000 $(CYCLES_ELF) 2>&1 | sed 's/\x1b\[[0-9;]*m//g' \
-	  | grep -E '^(cycles|channels|raw|wire_len)'
+	  | grep -E '^(cycles|channels|raw|wire_len|set_duty)'
 
 $(CYCLES_ELF): sim/cycles.c src/bsp_protocol.c src/safety.c $(HDR) $(STAMP) | $(BUILD)
 	$(CC) $(CFLAGS) sim/cycles.c src/bsp_protocol.c src/safety.c $(LDFLAGS) -o $@

@@ -75,6 +75,28 @@ int main(void)
     TIME("crc16", sink = bsp_crc16(wire, BSP_FEEDBACK_N_RAW, 0xFFFFu));
     printf("wire_len %u\n", n);
 
+#if BSP_CHANNELS > 1
+    /* Receiving one SET_DUTY_N: every byte through the decoder (COBS, CRC at the delimiter),
+       then each channel's command. */
+    static struct bsp_decoder decoder;
+    static struct bsp_frame frame;
+    uint8_t duties[BSP_SET_DUTY_N_SIZE];
+    for (uint8_t i = 0; i < BSP_CHANNELS; i++) {
+        bsp_put_u16(duties + 2 * i, (uint16_t)(1234u + 1001u * i));
+    }
+    n = bsp_frame_encode(BSP_SET_DUTY_N, 0x2222, duties, sizeof(duties), wire);
+    bsp_decoder_init(&decoder);
+    uint8_t got = 0;
+    TIME("set_duty_n_decode", for (uint8_t i = 0; i < n; i++) {
+        got |= bsp_decoder_push(&decoder, wire[i], &frame);
+    });
+    printf("set_duty_n_bytes %u decoded %u\n", n, got);
+    safety_init(&s, 0);
+    TIME("set_duty_n_commands", for (uint8_t i = 0; i < BSP_CHANNELS; i++) {
+        safety_command(&s, bsp_get_u16(frame.body + 2 * i), 5);
+    });
+#endif
+
     /* One channel's safety tick while it heats at 10 V (1437 counts), a hot wire and tube. */
     safety_init(&s, 0);
     safety_supply_sample(&s, 1437);
