@@ -13,6 +13,9 @@ import termios
 import time
 import tty
 
+from bowden_servo_ros.core.link.protocol import (
+    FeedbackN, FrameDecoder, HOST_TO_MCU, MCU_TO_HOST, SET_DUTY_COPIES, SetDutyN,
+)
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent / 'helpers'))
@@ -243,3 +246,35 @@ def test_the_mcu_port_vanishing_takes_the_hosts_port_with_it_until_it_returns(ri
     rig.reopen_host()
     rig.mcu.send(b'back\x00')
     assert rig.host.wait_for(5) == b'back\x00'
+
+
+def test_protocol_4_frames_through_one_percent_corruption_are_delivered(rig):
+    # FEEDBACK_N of 6 channels (FEC) towards the host and SET_DUTY_N in its two copies towards
+    # the MCU, 1 % of the bytes corrupted each way by the proxy: >= 95 % of each arrive, none
+    # wrong. One direction after the other, so that the proxy's seeded generator draws in the
+    # same order every run; batches keep the ptys from filling (the proxy drops what does not
+    # fit).
+    rig.proxy.corrupt(TO_HOST, 0.01)
+    rig.proxy.corrupt(TO_MCU, 0.01)
+    count = 1500
+    feedback = [FeedbackN(seq, 5000 * seq, 1437, 7, 0, seq,
+                          [((seq + 300 * i) % 4096, (seq * 3 + 1000 * i) % 10001, 0, i)
+                           for i in range(6)]) for seq in range(count)]
+    duty = [SetDutyN(seq, [(seq * 7 + 1000 * i) % 10001 for i in range(6)])
+            for seq in range(count)]
+    got = {}
+    for name, sent, sender, receiver, decoder, copies in (
+            ('up', feedback, rig.mcu, rig.host, FrameDecoder(MCU_TO_HOST, channels=6), 1),
+            ('down', duty, rig.host, rig.mcu, FrameDecoder(HOST_TO_MCU), SET_DUTY_COPIES)):
+        frames_got, total = [], 0
+        for start in range(0, count, 50):
+            data = b''.join(f.encode() * copies for f in sent[start:start + 50])
+            sender.send(data)
+            total += len(data)
+            frames_got += decoder.feed(receiver.wait_for(total)[total - len(data):])
+        assert all(sent[f.seq] == f for f in frames_got), name
+        got[name] = (len({f.seq for f in frames_got}) / count, decoder.stats.fec_corrected)
+    assert rig.proxy.stats(TO_HOST).bytes_lost == rig.proxy.stats(TO_MCU).bytes_lost == 0
+    assert rig.proxy.stats(TO_HOST).bytes_corrupted > 0.008 * 60 * count
+    assert got['up'][0] >= 0.95 and got['down'][0] >= 0.95
+    assert got['up'][1] > 0.3 * count    # the parity did the work
