@@ -19,9 +19,11 @@ from sensor_msgs.msg import JointState
 
 from bowden_servo_msgs.msg import ServoState
 from bowden_servo_ros.core.bags import bag
+from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS
 from conftest import executable, Process, RosHarness, TOP, trigger
 from helpers.ros_params import set_parameters
-from test_bag_core import (_Fields, cdr, decode, metadata_counts, READ_MSG, rosbags_read,
+from test_bag_core import (_Fields, cdr, decode, joint_set_diagnostics, joint_set_messages,
+                           JOINT_SET_TOPICS, metadata_counts, READ_MSG, rosbags_read,
                            sample_messages, T0, type_name, write_bag)
 
 RECORDER_PARAMS = TOP / 'config/bag_recorder.yaml'
@@ -55,14 +57,18 @@ def read_all(path):
                         for m in reader.messages()]
 
 
-def publish_samples(ros, samples, period):
-    """Publish ``samples`` (topic, _, msg) ``period`` s apart once all are subscribed."""
+def publish_samples(ros, samples, period, qos=None):
+    """Publish ``samples`` (topic, _, msg) ``period`` s apart once all are subscribed.
+
+    ``qos``: {topic: profile}, where not the default (joint_states sensor data, others 10).
+    """
     node = ros.node('bag_test_publisher')
     pubs = {}
     for topic, _, msg in samples:
         if topic not in pubs:
-            qos = qos_profile_sensor_data if topic.endswith('joint_states') else 10
-            pubs[topic] = node.create_publisher(type(msg), topic, qos)
+            qos_ = (qos or {}).get(topic) or (
+                qos_profile_sensor_data if topic.endswith('joint_states') else 10)
+            pubs[topic] = node.create_publisher(type(msg), topic, qos_)
     assert ros.spin_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 30)
     time.sleep(MATCH_TIME)
     start = time.monotonic()
@@ -607,3 +613,53 @@ def test_the_player_plays_bags_of_other_writers(process, ros, tmp_path):
         assert play.popen.wait(10) == 0
         # The next player must not be confused with this one's services and publishers.
         assert ros.spin_until(lambda: not node.get_publishers_info_by_topic('/o/t0'), 20)
+
+
+# -- a many-joint set's array messages ---------------------------------------------------------
+
+def test_a_joint_sets_array_topics_are_recorded_as_they_are_and_played_back(process, ros,
+                                                                           tmp_path):
+    # What a simulator and a controller with `joints` publish (bowden_servo_msgs 0.4.0
+    # arrays, 12 entries): the recorder takes the types from the graph, with its default
+    # topics; rosbags decodes them from the bag's schemas; the player plays them back.
+    samples = []
+    for i in range(60):
+        t = T0 + i * 5_000_000
+        samples += [(f'/js/{topic}', t, msg) for topic, msg in joint_set_messages(i, t)]
+    samples.append(('/diagnostics', samples[-1][1], joint_set_diagnostics(60)))
+    types = {topic: type_name(msg) for topic, _, msg in samples}
+    assert types['/js/servo/state'] == 'bowden_servo_msgs/msg/ServoStateArray'
+    rec = recorder(process, tmp_path / 'bag', ns='/js')
+    # The stack's QoS: joint_states reliable, keep-last 10, as the nodes offer it.
+    publish_samples(ros, samples, 0.001, {'/js/joint_states': JOINT_STATES_QOS})
+    assert rec.stop() == 0, rec.output()
+
+    reader, got = read_all(tmp_path / 'bag')
+    assert reader.complete
+    assert {t.name: t.type for t in reader.topics} == types
+    qos = {t.name: t.offered_qos_profiles[0].reliability for t in reader.topics}
+    assert qos['/js/joint_states'] == qos['/js/servo/state'] == 'reliable'
+    assert [(t, m) for t, _, m in got] == [(t, m) for t, _, m in samples], 'none lost'
+    by_rosbags = rosbags_read(tmp_path / 'bag')
+    assert len(by_rosbags) == len(samples)
+    servo = [m for t, _, m in by_rosbags if t == '/js/servo/state']
+    want = [m for t, _, m in samples if t == '/js/servo/state']
+    assert [[s.position for s in m.servos] for m in servo] == \
+        [[s.position for s in m.servos] for m in want]
+    assert len(servo[0].servos) == 12
+
+    node = ros.node('joint_set_listener')
+    listeners = {topic: Listener(node, [f'/js/{topic}'], type(msg), 100)
+                 for topic, msg in joint_set_messages(0, T0)}
+    play = player(process, tmp_path / 'bag', '-p', 'start_paused:=true')
+    assert ros.spin_until(lambda: all(ls.connected() for ls in listeners.values()), 30), \
+        play.output()
+    time.sleep(MATCH_TIME)
+    assert trigger(ros, node, '/bag_player/resume').success
+    assert ros.spin_until(lambda: all(len(ls.got[f'/js/{topic}']) == 60
+                                      for topic, ls in listeners.items()), 20), \
+        f'{[len(next(iter(ls.got.values()))) for ls in listeners.values()]}\n{play.output()}'
+    assert play.popen.wait(10) == 0, play.output()
+    for topic in JOINT_SET_TOPICS:
+        played = [m for _, m in listeners[topic].got[f'/js/{topic}']]
+        assert played == [m for t, _, m in samples if t == f'/js/{topic}'], topic
