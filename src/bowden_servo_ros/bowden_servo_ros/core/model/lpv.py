@@ -242,16 +242,26 @@ class HoldCurve:
                    cooling_time=tuple(float(v) for v in cooling),
                    heating_time=tuple(float(v) for v in heating))
 
+    @functools.cached_property
+    def _arrays(self):
+        # The tables as arrays once: np.interp converted each tuple on every call, a third of
+        # a control law's step (the controller runs one law per joint at 200 Hz).
+        return {name: np.asarray(getattr(self, name), dtype=float) for name in (
+            'angles', 'power_heating', 'power_cooling', 'resistance', 'cooling_time',
+            'heating_time')}
+
     def hold_power(self, angle):
         """Mid-gap hold power (W) at ``angle`` rad."""
-        h = np.interp(angle, self.angles, self.power_heating)
-        c = np.interp(angle, self.angles, self.power_cooling)
+        a = self._arrays
+        h = np.interp(angle, a['angles'], a['power_heating'])
+        c = np.interp(angle, a['angles'], a['power_cooling'])
         return 0.5 * float(h + c)
 
     def gap_margin(self, angle):
         """Half the hysteresis gap in hold power (W) at ``angle`` rad."""
-        h = np.interp(angle, self.angles, self.power_heating)
-        c = np.interp(angle, self.angles, self.power_cooling)
+        a = self._arrays
+        h = np.interp(angle, a['angles'], a['power_heating'])
+        c = np.interp(angle, a['angles'], a['power_cooling'])
         return 0.5 * float(h - c)
 
     def reversal_time(self, angle, branch):
@@ -260,11 +270,16 @@ class HoldCurve:
         HEATING: the wire was heating, the heater goes off; COOLING: it was cooling, full heat.
         """
         times = self.cooling_time if branch == HEATING else self.heating_time
-        return float(np.interp(angle, self.angles, times)) if times else 0.0
+        if not times:
+            return 0.0
+        a = self._arrays
+        return float(np.interp(angle, a['angles'],
+                               a['cooling_time' if branch == HEATING else 'heating_time']))
 
     def resistance_at(self, angle):
         """Wire resistance (ohm) at the static ``xi`` of ``angle`` rad."""
-        return float(np.interp(angle, self.angles, self.resistance))
+        a = self._arrays
+        return float(np.interp(angle, a['angles'], a['resistance']))
 
 
 @functools.lru_cache(maxsize=64)
