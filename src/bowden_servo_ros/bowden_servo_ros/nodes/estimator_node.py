@@ -1,12 +1,22 @@
 """The `estimator` node: the servo's hidden state (wire and tube temperature, xi) online.
 
-Subscribes ``joint_states`` (the measured angle of ``joint_name``) and ``servo/state`` (the
-applied duty and the measured supply); publishes ``servo/estimate`` (ServoEstimate) once per
-joint_states, stamped as it, and ``/diagnostics`` once per ``diagnostics_period``. The filter
-is core.model.estimator's EKF on the design model ``model.*`` (the controller's, the same
-default); it runs on the simulator and on the hardware interface alike, as both publish these
-two topics. The duty of an estimate's interval is the last servo/state's ``duty_applied``
-before the joint_states (the heater ran at it since the previous sample).
+Subscribes ``servo/state`` (the measured angle, the applied duty and the measured supply of
+``joint_name``, one per feedback sample); publishes ``servo/estimate`` (ServoEstimate) once per
+servo/state that has an angle, stamped as it (the stamp of that sample's joint_states), and
+``/diagnostics`` once per ``diagnostics_period``. The filter is core.model.estimator's EKF on
+the design model ``model.*`` (the controller's, the same default); it runs on the simulator and
+on the hardware interface alike, as both publish servo/state. A sample's ``duty_applied`` is
+the duty the heater ran at over the interval that ends at it (the simulator's, exactly; the
+hardware's duty in effect at the frame, set by the command answering the previous one).
+
+CPU (``bench_estimator.py --node``): at 200 Hz rclpy's per-message machinery costs more than
+the filter, so the node takes one topic, not joint_states and servo/state (each subscription
+cost ~2 % of a core in the middleware and the wake-ups); takes it raw and reads only the five
+fields it uses (a ServoState message object took ~0.1 ms to build); publishes the estimate as
+packed bytes (the same for a ServoEstimate object); and takes the samples in batches every
+``BATCH_PERIOD`` rather than waking per message (~2 % more), so an estimate is out at most
+20 ms after its sample: nothing in the stack acts on it faster (the thermal time constants are
+0.2-6 s).
 """
 
 from dataclasses import dataclass
@@ -14,12 +24,11 @@ import math
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import JointState
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from bowden_servo_msgs.msg import ServoEstimate, ServoState
 
-from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
+from bowden_servo_ros.core.errors import BowdenServoError, CommandError, ParameterError
 from bowden_servo_ros.core.model.estimator import EstimatorConfig, StateEstimator
 from bowden_servo_ros.core.model.plant import PlantParameters, PotentiometerParameters
 from bowden_servo_ros.ros import conversions
@@ -33,6 +42,15 @@ from bowden_servo_ros.ros.spinning import spin_ticked
 DEFAULTS = EstimatorConfig(plant=DESIGN_MODEL)
 # servo/state's supply above it is not a reading (as the controller's check).
 MAX_SUPPLY_VOLTAGE = 60.0
+# s: servo/state is taken in batches this often (module docstring), and the executor serves
+# the parameter services and the diagnostics timer this often.
+BATCH_PERIOD = 0.02
+SERVICE_PERIOD = 0.1
+# The subscription's queue holds the samples of a batch with room to spare: 100 is 0.5 s at
+# 200 Hz, 60 ms at a simulator's 8x time scale.
+SERVO_STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
 
 SPECS = [
     joint_name_spec(),
@@ -109,18 +127,17 @@ class EstimatorNode(Node):
         cfg = self.parameters.config
         self.estimator = StateEstimator(cfg.estimator)
         self.supply_voltage = cfg.estimator.plant.supply_voltage   # until servo/state tells
-        self.duty = 0.0            # the last servo/state's duty_applied
+        self.duty = 0.0            # the last good duty_applied
         self.last = None           # the last Estimate
         self.published = 0
         self.refused = 0
+        self.without_angle = 0     # samples with no position (the hardware's link lost)
         self.restarts = 0
+        self.estimate_out = conversions.ServoEstimateOut(cfg.joint_name)
         self.estimate_pub = publisher(self, ServoEstimate, 'servo/estimate', 10)
         self.diagnostics_pub = publisher(self, DiagnosticArray, '/diagnostics', 10)
-        self.fast_subscriptions = [
-            subscription(self, JointState, 'joint_states', self._on_joint_states,
-                         qos_profile_sensor_data),
-            subscription(self, ServoState, 'servo/state', self._on_servo_state, 10),
-        ]
+        self.servo_state_sub = subscription(self, ServoState, 'servo/state',
+                                            self._on_servo_state, SERVO_STATE_QOS, raw=True)
         self.create_timer(cfg.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(f'estimating the state of joint {cfg.joint_name!r} '
                                f'(EKF, two nodes: G_wt {cfg.estimator.wire_tube_conductance} '
@@ -128,42 +145,55 @@ class EstimatorNode(Node):
 
     def _apply_config(self, cfg):
         self.estimator = StateEstimator(cfg.estimator)   # starts again from the next angle
+        self.estimate_out = conversions.ServoEstimateOut(cfg.joint_name)
         self.restarts += 1
         self.get_logger().info('parameters changed: the estimate starts again')
 
-    def _on_servo_state(self, msg):
-        voltage = msg.supply_voltage
-        duty = msg.duty_applied
+    def take_samples(self):
+        """Estimate every servo/state sample queued since the last call (the spin's tick)."""
+        sub = self.servo_state_sub
+        handle = sub.handle
+        while True:
+            with handle:
+                taken = handle.take_message(sub.msg_type, True)
+            if taken is None:
+                return
+            self._on_servo_state(taken[0])
+
+    def _on_servo_state(self, data):
+        """One serialised ServoState: estimate its sample and publish the estimate."""
+        cfg = self.parameters.config
+        try:
+            stamp_ns, joint, angle, duty, voltage = conversions.servo_state_fields_from_cdr(data)
+            if joint != cfg.joint_name:
+                raise CommandError('servo/state', f'is for joint {joint!r}, not '
+                                   f'{cfg.joint_name!r} (joint_name)')
+        except BowdenServoError as error:
+            self.refused += 1
+            self.get_logger().warn(f'{error}; sample ignored', throttle_duration_sec=1.0)
+            return
         if not (math.isfinite(voltage) and 0.0 <= voltage <= MAX_SUPPLY_VOLTAGE
                 and math.isfinite(duty)):
             self.refused += 1
-            self.get_logger().warn(f'servo/state refused: supply_voltage {voltage} V, '
-                                   f'duty_applied {duty}; keeping the previous values',
+            self.get_logger().warn(f'servo/state: supply_voltage {voltage} V, duty_applied '
+                                   f'{duty}; estimating with the previous values',
                                    throttle_duration_sec=1.0)
+        else:
+            self.supply_voltage = voltage
+            self.duty = duty
+        if not math.isfinite(angle):
+            self.without_angle += 1
             return
-        self.supply_voltage = voltage
-        self.duty = duty
-
-    def _on_joint_states(self, msg):
-        cfg = self.parameters.config
-        try:
-            angle = conversions.joint_position_from_ros(msg, cfg.joint_name, 'joint_states')
-            stamp_ns = conversions.stamp_to_ns(msg.header.stamp, 'joint_states')
-            e = self.estimator.update(stamp_ns * 1e-9, angle, self.duty, self.supply_voltage)
-        except BowdenServoError as error:
-            self.refused += 1
-            self.get_logger().warn(f'{error}; measurement ignored', throttle_duration_sec=1.0)
-            return
+        e = self.estimator.update(stamp_ns * 1e-9, angle, self.duty, self.supply_voltage)
         self.last = e
-        self.estimate_pub.publish(conversions.servo_estimate_to_ros(cfg.joint_name,
-                                                                    msg.header.stamp, e))
+        self.estimate_pub.publish(self.estimate_out.serialised(stamp_ns, e))
         self.published += 1
 
     def _publish_diagnostics(self):
         cfg = self.parameters.config
         e = self.last
         level = DiagnosticStatus.OK
-        message = 'estimating' if e is not None else 'waiting for joint_states'
+        message = 'estimating' if e is not None else 'waiting for servo/state'
         if e is not None and not all(math.isfinite(x) for x in (
                 e.temperature, e.temperature_variance, e.martensite_fraction)):
             level, message = DiagnosticStatus.ERROR, 'estimate not finite'
@@ -179,6 +209,7 @@ class EstimatorNode(Node):
                 'branch': e.branch if e else 0,
                 'estimates published': self.published,
                 'messages refused': self.refused,
+                'samples without an angle': self.without_angle,
                 'supply voltage (V)': self.supply_voltage,
             })]
         self.diagnostics_pub.publish(array)
@@ -186,7 +217,8 @@ class EstimatorNode(Node):
 
 def main(args=None):
     run_node('estimator', EstimatorNode,
-             lambda node: spin_ticked(node, 0.1, lambda: None, node.fast_subscriptions),
+             lambda node: spin_ticked(node, BATCH_PERIOD, node.take_samples,
+                                      service_period=SERVICE_PERIOD),
              args=args)
 
 

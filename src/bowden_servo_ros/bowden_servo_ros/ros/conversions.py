@@ -682,3 +682,73 @@ def trajectory_from_ros(msg):
                                       tuple(p.velocities), tuple(p.accelerations)))
     return list(msg.joint_names), points, (start_ns or None)
 
+
+# The estimator: servo/state in, servo/estimate out, as serialised bytes
+#
+# At 200 Hz rclpy's conversions cost more than the filter: taking a ServoState as a message
+# builds every field's Python object (~0.1 ms), and so does building a ServoEstimate to publish.
+# The estimator takes servo/state raw and reads the five fields it uses; it publishes the
+# estimate as the bytes of a ServoEstimate template for its joint, packed in place.
+
+
+_CDR_STRUCTS = {order: (struct.Struct(order + 'iII'), struct.Struct(order + 'I'),
+                        struct.Struct(order + 'dddd')) for order in '<>'}
+
+
+def servo_state_fields_from_cdr(data, topic='servo/state'):
+    """The estimator's fields of a serialised bowden_servo_msgs/ServoState:
+    ``(stamp ns, joint_name, position rad, duty_applied, supply_voltage V)``.
+
+    CommandError naming ``topic`` if the bytes are not a ServoState or the stamp not a time
+    (as `stamp_to_ns`). CDR: each primitive aligned to its size, counted from the end of the
+    4-byte encapsulation header, whose second byte says the byte order.
+    """
+    if len(data) < 4 or data[0] != 0 or data[1] not in (0, 1):
+        raise CommandError(topic, f'is not CDR (encapsulation {bytes(data[:4])!r})')
+    head, count, doubles = _CDR_STRUCTS['<' if data[1] else '>']
+    try:
+        sec, nanosec, n = head.unpack_from(data, 4)       # stamp, frame_id's length
+        at = 16 + n
+        at += -(at - 4) % 4
+        (n,) = count.unpack_from(data, at)                # joint_name's length (with its NUL)
+        end = at + 4 + n
+        if n < 1 or end > len(data):
+            raise struct.error('joint_name')
+        joint_name = bytes(data[at + 4:end - 1]).decode('utf-8', 'replace')
+        at = end + (-(end - 4) % 4) + 8                   # past potentiometer_counts, full scale
+        at += -(at - 4) % 8
+        position, duty_applied, _, supply_voltage = doubles.unpack_from(data, at)
+    except struct.error:
+        raise CommandError(topic, f'is not a ServoState ({len(data)} bytes)') from None
+    if sec < 0:
+        raise CommandError(topic, f'header.stamp.sec {sec} is negative')
+    if not nanosec < 1_000_000_000:
+        raise CommandError(topic, f'header.stamp.nanosec {nanosec} is not below 1e9')
+    return sec * 1_000_000_000 + nanosec, joint_name, position, duty_applied, supply_voltage
+
+
+_ESTIMATE_FIELDS = (('wire_temperature', 'd'), ('wire_temperature_variance', 'd'),
+                    ('tube_temperature', 'd'), ('tube_temperature_variance', 'd'),
+                    ('martensite_fraction', 'd'), ('martensite_fraction_variance', 'd'),
+                    ('branch', 'b'), ('branch_slope', 'd'), ('heating_power', 'd'))
+
+
+class ServoEstimateOut:
+    """bowden_servo_msgs/ServoEstimate of one joint as serialised bytes (the fields of
+    `servo_estimate_to_ros`)."""
+
+    def __init__(self, joint_name):
+        msg = ServoEstimate(joint_name=joint_name)
+        self._packed = _PackedMessage(msg, _stamped_fields(msg, _ESTIMATE_FIELDS))
+
+    def serialised(self, stamp_ns, estimate):
+        """The message of `core.model.estimator.Estimate` ``estimate``, stamped ``stamp_ns``
+        (int ns, >= 0: the sample it estimates)."""
+        e = estimate
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+        self._packed.values[:] = (
+            sec, nanosec, float(e.temperature), float(e.temperature_variance),
+            float(e.tube_temperature), float(e.tube_temperature_variance),
+            float(e.martensite_fraction), float(e.martensite_fraction_variance),
+            int(e.branch), float(e.branch_slope), float(e.heating_power))
+        return self._packed.pack()
