@@ -1,11 +1,18 @@
 """The control loop in the ROS graph: simulator and controller in separate processes.
 
     .ci/ros python test/benchmarks/bench_control_graph.py [--seconds 30]
+    .ci/ros python test/benchmarks/bench_control_graph.py --step [--joints 1 4 12 16]
 
 Prints the controller's period jitter (from the stamps of its heater commands: goal p99 under
 1 ms at 200 Hz) and the latency from a joint_states message to the heater command it causes
 (command stamp minus the source stamp it carries: goal p99 under 2 ms), while the servo tracks
 a 0.1 Hz sine of +/-20 deg.
+
+``--step``: the controller's step for N joints in this process (no graph), what one
+joint_states message costs and where: the laws, the supervisors and schedules, the messages
+(HeaterCommandArray built, ControllerStateArray packed, both published to no subscriber); and
+whether numpy across the joints would pay, on the observers' update (the laws' commonest
+arithmetic): a loop of scalar updates against one vectorised update of N joints.
 """
 
 import argparse
@@ -20,10 +27,89 @@ from bowden_servo_msgs.msg import HeaterCommand
 from bowden_servo_ros.ros.conversions import time_to_ns
 
 
+def _timed(fn, repeat):
+    t0 = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    return (time.perf_counter() - t0) / repeat
+
+
+def step_breakdown(counts, repeat=400):
+    """The in-process cost of one joint_states message for each joint count."""
+    import numpy as np
+    from bowden_servo_msgs.msg import ServoState, ServoStateArray
+    from bowden_servo_ros.core.control.laws import RateObserver
+    from bowden_servo_ros.nodes.controller_node import ControllerNode
+    print('controller step per joint_states message, in process (us; % of one core at 200 Hz)')
+    print(f'{"joints":>6} {"total":>14} {"laws":>8} {"supervisor":>10} {"messages":>9} '
+          f'{"observer x N":>13} {"numpy N":>8}')
+    for n in counts:
+        names = [f'joint_{i}' for i in range(n)]
+        rclpy.init(args=['--ros-args', '-p', f'joints:=[{", ".join(names)}]',
+                         '-p', 'command_timeout:=0.0'])
+        node = ControllerNode()
+        node._on_joint_command(JointState(name=names, position=[0.1] * n))
+        node._on_servo_state(ServoStateArray(servos=[ServoState(
+            joint_name=name, supply_voltage=10.0, command_latency=0.001) for name in names]))
+        k = [0]
+
+        def feedback():
+            k[0] += 1
+            t = 1_000_000_000 + 5_000_000 * k[0]
+            msg = JointState(name=names, position=[-0.3 + 1e-4 * k[0]] * n)
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t, 10 ** 9)
+            node._on_joint_states(msg)
+
+        for _ in range(100):
+            feedback()
+        total = _timed(feedback, repeat)
+        joints = node.joints
+        t = [5.0]
+
+        def laws():
+            t[0] += 0.005
+            for j in joints:
+                j.controller.update(t[0], -0.3, 0.1, 10.0)
+
+        def supervisors():
+            for j in joints:
+                j.schedule.due(k[0])
+                j.supervisor.feedback(t[0])
+                d = j.supervisor.step(t[0])
+                j.supervisor.observe(t[0], 0.01, 0.5, 1.0)
+            return d
+
+        law = _timed(laws, repeat)
+        supervisor = _timed(supervisors, repeat)
+        answered = list(joints)
+        messages = _timed(lambda: node._publish(answered, 1), repeat)
+        observers = [RateObserver(100.0) for _ in range(n)]
+        scalar = _timed(lambda: [o.update(0.1, 0.005) for o in observers], repeat * 5)
+        angle, rate, bw = np.zeros(n), np.zeros(n), np.full(n, 100.0)
+
+        def vectorised():
+            p = np.exp(-bw * 0.005)
+            innovation = 0.1 - (angle + 0.005 * rate)
+            angle[:] += 0.005 * rate + (1.0 - p * p) * innovation
+            rate[:] += (1.0 - p) ** 2 / 0.005 * innovation
+
+        vector = _timed(vectorised, repeat * 5)
+        print(f'{n:>6} {total * 1e6:>7.0f} ({total * 200 * 100:>4.1f} %) {law * 1e6:>8.0f} '
+              f'{supervisor * 1e6:>10.0f} {messages * 1e6:>9.0f} {scalar * 1e6:>13.1f} '
+              f'{vector * 1e6:>8.1f}', flush=True)
+        node.destroy_node()
+        rclpy.shutdown()
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--seconds', type=float, default=30.0)
+    parser.add_argument('--step', action='store_true', help='the controller step in process')
+    parser.add_argument('--joints', type=int, nargs='+', default=[1, 4, 12, 16])
     args = parser.parse_args()
+    if args.step:
+        step_breakdown(args.joints)
+        return
     sim, ctl = start_servo()
     rclpy.init()
     node = rclpy.create_node('bench_graph')
