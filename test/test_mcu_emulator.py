@@ -884,3 +884,25 @@ def test_executable_emulates_six_channels(tmp_path):
     for bad in (('--channels', '7'), ('--channels', '2', '--pot-fault-channel', '2')):
         proc = run_tool(*bad)
         assert proc.wait(timeout=WAIT) == 2, bad
+
+
+def test_board_safety_clearing_the_watchdog_restarts_the_link_watchdog():
+    board = BoardSafety(2, after_reset=False)
+    assert board.set_enabled(True, 0) == AckResult.OK
+    for now in range(1, 102):
+        board.tick(now)
+    assert all(s.faults & FaultFlags.WATCHDOG_TRIPPED for s in board.channels)
+    assert board.clear(ALL_CHANNELS, int(FaultFlags.WATCHDOG_TRIPPED), 500) == AckResult.OK
+    board.supply_sample(1437)   # 10 V: below the power ceiling
+    board.tick(501)   # a clear is a fresh start, as in main.c: no trip before a timeout
+    assert not any(s.faults for s in board.channels)
+    assert board.command((3000, 4000), 502) and board.outputs() == [3000, 4000]
+
+
+def test_a_one_channel_board_refuses_the_n_channel_frames(link, emulator):
+    link.handshake(timeout=WAIT)
+    before = wait_feedback(link, lambda f: True).rx_errors
+    link.stream.write(SetDutyN(100, (1000, 1000)).encode() + SetConfigN(101, 0).encode()
+                      + ClearFaultN(102, 0, 0x3D).encode())
+    frame = wait_feedback(link, lambda f: f.rx_errors == before + 3)
+    assert frame.duty_counts == 0

@@ -311,6 +311,8 @@ class BoardSafety:
         if addressed is None:
             return AckResult.INVALID_VALUE
         results = [safety.clear(mask, now_ms) for safety in addressed]
+        if int(mask) & _WATCHDOG:
+            self.last_frame_ms = now_ms   # as a channel's watchdog restarts at its clear
         if any(r != AckResult.OK for r in results):
             return AckResult.FAULT_PERSISTS
         return AckResult.OK
@@ -782,10 +784,14 @@ class McuEmulator:
         wire = frame.encode()
         data = bytearray(wire)
         if f.corrupt_rate and rng.random() < f.corrupt_rate:
-            i = rng.randrange(len(data) - 1)     # not the delimiter
             if frame_type is FeedbackN:
-                i = rng.randrange(len(data) - 8)   # in C: the parity can put it right
-            data[i] = (data[i] + rng.randrange(1, 256)) & 0xFF
+                # One byte error in C, not a 0x00 (that would cut the run): the parity can
+                # put it right.
+                i = rng.randrange(len(data) - 8)
+                data[i] = (data[i] - 1 + rng.randrange(1, 255)) % 255 + 1   # C has no 0x00
+            else:
+                i = rng.randrange(len(data) - 1)     # not the delimiter
+                data[i] = (data[i] + rng.randrange(1, 256)) & 0xFF
             self.stats.corrupted += 1
         if f.garbage_rate and rng.random() < f.garbage_rate:
             data[:0] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
@@ -844,6 +850,9 @@ class McuEmulator:
                        firmware_version=FIRMWARE_VERSION, firmware_name=FIRMWARE_NAME,
                        reset_cause=int(self.reset_cause), pwm_frequency_hz=PWM_FREQUENCY_HZ,
                        supply_full_scale_mv=SUPPLY_FULL_SCALE_MV, channels=self.channels)
+            return
+        if single and isinstance(frame, (SetDutyN, SetConfigN, ClearFaultN)):
+            self.invalid_commands += 1   # a one-channel board knows no N-channel frames
             return
         if not self.connected:
             if not isinstance(frame, (SetDuty, SetDutyN)):
