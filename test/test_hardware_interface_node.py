@@ -19,14 +19,15 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 import pytest
 
-from bowden_servo_msgs.msg import HeaterCommand, ServoState
+from bowden_servo_msgs.msg import HeaterCommand, HeaterCommandArray, ServoState, \
+    ServoStateArray
 from bowden_servo_ros.core.link.mcu_link import McuLink
 from bowden_servo_ros.core.link.protocol import (
     FaultFlags, PROTOCOL_VERSION, StatusFlags,
 )
 
 from conftest import executable, TOP
-from test_hardware_link import ObservedEmulator
+from test_hardware_link import no_gc_pauses, ObservedEmulator   # noqa: F401 (a fixture)
 
 NS = '/hw_test'
 PARAMS = TOP / 'config/hardware_interface.yaml'
@@ -409,3 +410,216 @@ def test_heater_off_on_each_fault_and_back_without_a_restart(ros, process, tmp_p
         assert g.lifecycle() == State.PRIMARY_STATE_ACTIVE
     finally:
         emulator.stop()
+
+
+# ---- one node per microcontroller: joints on its channels (protocol version 4)
+
+JOINTS = ['j0', 'j1', 'j2', 'j3', 'j4', 'j5']
+JOINT_DUTIES = [0.10, 0.15, 0.20, 0.25, 0.30, 0.35]
+SHIFT = -100.0     # counts: j2's potentiometer is mounted off by this (its own calibration)
+
+
+def joints_params(tmp_path, joints=JOINTS):
+    """A parameter file with ``joints`` and per-joint values: j1 capped at 0.12, j2 calibrated
+    SHIFT counts off."""
+    path = tmp_path / 'joints.yaml'
+    zero = 2048.0 + SHIFT
+    path.write_text(f'/**/hardware_interface:\n  ros__parameters:\n'
+                    f'    joints: [{", ".join(joints)}]\n'
+                    f'    j1: {{mcu: {{duty_max: 0.12}}}}\n'
+                    f'    j2: {{calibration: {{zero_counts: {zero}}}}}\n')
+    return path
+
+
+def start_joints_node(process, port, params, *args):
+    return process([executable('hardware_interface'), '--ros-args', '--params-file', PARAMS,
+                    '--params-file', params, '-r', f'__ns:={NS}', '-p', f'port:={port}', *args])
+
+
+class JointsGraph(Graph):
+    """Graph for a node with joints: ServoStateArray in, HeaterCommandArray out."""
+
+    def __init__(self, ros):
+        self.ros = ros
+        self.node = ros.node('hardware_joints_test')
+        self.states, self.joints, self.diagnostics = [], [], []
+        self.node.create_subscription(ServoStateArray, f'{NS}/servo/state',
+                                      lambda m: self.states.append((time.monotonic(), m)), 50)
+        self.node.create_subscription(JointState, f'{NS}/joint_states', self.joints.append,
+                                      qos_profile_sensor_data)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append,
+                                      10)
+        self.change = self.node.create_client(ChangeState,
+                                              f'{NS}/hardware_interface/change_state')
+        self.get = self.node.create_client(GetState, f'{NS}/hardware_interface/get_state')
+        self.heater = self.node.create_publisher(HeaterCommandArray,
+                                                 f'{NS}/servo/heater_command', 10)
+        self.duties = None        # {joint: duty} published every 10 ms while not None
+        self.node.create_timer(0.01, self._drive_all)
+
+    def _drive_all(self):
+        if self.duties is not None:
+            # Another board's joint in the same message, at full duty: not ours, ignored.
+            names = list(self.duties) + ['other_board_joint']
+            command = HeaterCommandArray(joint_names=names,
+                                         duty=list(self.duties.values()) + [1.0])
+            if self.joints:
+                command.source_stamp = self.joints[-1].header.stamp
+            self.heater.publish(command)
+            self.last_sent = time.monotonic()
+
+    def statuses(self, predicate, timeout=5.0):
+        """The next /diagnostics array of the node whose {status name: status} satisfies it."""
+        since = len(self.diagnostics)
+        found = []
+
+        def check():
+            for array in self.diagnostics[since:]:
+                named = {s.name.rsplit(': ', 1)[-1]: s for s in array.status
+                         if 'hardware interface' in s.name}
+                if named and predicate(named):
+                    found.append(named)
+                    return True
+            return False
+
+        assert self.ros.spin_until(check, timeout), [
+            (s.name, s.message) for a in self.diagnostics[-1:] for s in a.status]
+        return found[0]
+
+
+def heating_all(g, emulator, want):
+    """Command JOINT_DUTIES until every channel applies ``want`` (counts) at the MCU."""
+    g.duties = dict(zip(JOINTS, JOINT_DUTIES))
+    assert g.ros.spin_until(lambda: [emulator.channel_output(i) for i in range(6)] == want,
+                            5.0), [emulator.channel_output(i) for i in range(6)]
+
+
+def test_joints_track_their_commands_and_an_open_pot_cuts_only_its_channel(ros, process,
+                                                                            tmp_path, no_gc_pauses):
+    port = str(tmp_path / 'ttyBSV')
+    emulator = ObservedEmulator(link_path=port, seed=3, channels=6)
+    emulator.start()
+    try:
+        node_proc = start_joints_node(process, port, joints_params(tmp_path))
+        g = JointsGraph(ros)
+        g.ready(node_proc)
+        assert g.transition(Transition.TRANSITION_CONFIGURE), node_proc.output()
+        assert g.transition(Transition.TRANSITION_ACTIVATE), node_proc.output()
+        want = [1200 if i == 1 else round(d * 10000) for i, d in enumerate(JOINT_DUTIES)]
+        heating_all(g, emulator, want)
+        _, msg = g.wait_state(lambda m: [round(s.duty_applied * 1e4) for s in m.servos] == want)
+        assert [s.joint_name for s in msg.servos] == JOINTS
+        assert all(s.heater_enabled for s in msg.servos)
+        assert msg.servos[1].fault_flags & ServoState.FAULT_DUTY_CAPPED   # j1's own cap
+        assert [s.duty_commanded for s in msg.servos] == JOINT_DUTIES     # not 1.0: not ours
+        assert all(0.0036 < s.command_latency < 0.1 for s in msg.servos)
+        # One joint_states with every joint; j2 through its own calibration.
+        states = g.joints[-1]
+        assert states.name == JOINTS
+        counts = {s.joint_name: s.potentiometer_counts for s in msg.servos}
+        gain = 690.0771091355061
+        assert msg.servos[2].position == pytest.approx((counts['j2'] - 2048.0 - SHIFT) / gain)
+        assert msg.servos[0].position == pytest.approx((counts['j0'] - 2048.0) / gain)
+        named = g.statuses(lambda n: len(n) == 7 and all(
+            values_of(s).get('lifecycle state') == 'active' for s in n.values()))
+        levels = {j: named[f'joint {j}'].level for j in JOINTS}
+        assert levels == {**dict.fromkeys(JOINTS, DiagnosticStatus.OK),
+                          'j1': DiagnosticStatus.WARN}, {k: s.message for k, s in named.items()}
+        assert 'duty capped' in named['joint j1'].message
+        assert float(values_of(named['joint j2'])['calibration zero (counts)']) == 2048 + SHIFT
+        assert values_of(named['hardware interface'])['MCU heater channels'] == '6'
+        # j3's potentiometer opens: its channel is cut and reported; the others go on.
+        t = time.monotonic()
+        emulator.set_pot_fault('open', channel=3)
+        _, msg = g.wait_state(lambda m: m.servos[3].fault_flags
+                              & ServoState.FAULT_POTENTIOMETER_OPEN, since=t)
+        assert not msg.servos[3].heater_enabled
+        assert g.ros.spin_until(lambda: emulator.channel_output(3) == 0, 1.0)
+        g.spin(0.3)
+        assert [emulator.channel_output(i) for i in (0, 1, 2, 4, 5)] == \
+            [want[i] for i in (0, 1, 2, 4, 5)]
+        assert all(emulator.first_change_after(t, on=False, channel=i) is None
+                   for i in (0, 1, 2, 4, 5)), 'the other channels never went off'
+        _, msg = g.wait_state(lambda m: True)
+        assert all(msg.servos[i].heater_enabled and msg.servos[i].duty_applied > 0
+                   for i in (0, 1, 2, 4, 5))
+        assert g.joints[-1].name == ['j0', 'j1', 'j2', 'j4', 'j5'], 'j3 has no angle now'
+        named = g.statuses(lambda n: n['joint j3'].level == DiagnosticStatus.ERROR)
+        assert 'POT_OPEN' in named['joint j3'].message
+        assert all(named[f'joint {j}'].level == DiagnosticStatus.OK for j in JOINTS
+                   if j not in ('j1', 'j3')), {k: s.message for k, s in named.items()}
+        assert "joint 'j3' (channel 3): MCU fault: POT_OPEN" in node_proc.output()
+        assert node_proc.popen.poll() is None
+        g.duties = None
+        assert node_proc.stop() == 0, node_proc.output()
+        assert [emulator.channel_output(i) for i in range(6)] == [0] * 6
+    finally:
+        emulator.stop()
+
+
+def test_link_loss_turns_every_joint_off_and_a_small_board_fails_configure(ros, process,
+                                                                          tmp_path, no_gc_pauses):
+    port = str(tmp_path / 'ttyBSV')
+    emulator = ObservedEmulator(link_path=port, seed=4, channels=6)
+    emulator.start()
+    try:
+        node_proc = start_joints_node(process, port, joints_params(tmp_path))
+        g = JointsGraph(ros)
+        g.ready(node_proc)
+        assert g.transition(Transition.TRANSITION_CONFIGURE), node_proc.output()
+        assert g.transition(Transition.TRANSITION_ACTIVATE), node_proc.output()
+        want = [1200 if i == 1 else round(d * 10000) for i, d in enumerate(JOINT_DUTIES)]
+        heating_all(g, emulator, want)
+        t = time.monotonic()
+        emulator.set_faults(drop_rate=1.0)    # the MCU's frames are lost; it still listens
+        assert g.ros.spin_until(lambda: all(emulator.channel_output(i) == 0 for i in range(6)),
+                                1.0)
+        offs = [emulator.first_change_after(t, on=False, channel=i) - t for i in range(6)]
+        assert max(offs) < 0.1, offs
+        _, msg = g.wait_state(lambda m: m.servos[0].fault_flags & ServoState.FAULT_LINK_LOST,
+                              since=t)
+        assert all(s.fault_flags & ServoState.FAULT_LINK_LOST and not s.heater_enabled
+                   for s in msg.servos)
+        emulator.set_faults(drop_rate=0.0)
+        heating_all(g, emulator, want)
+        g.duties = None
+        assert node_proc.stop() == 0, node_proc.output()
+    finally:
+        emulator.stop()
+    # Six joints on a board of two channels: configure fails and says why.
+    small = ObservedEmulator(link_path=port, seed=4, channels=2)
+    small.start()
+    try:
+        node_proc = start_joints_node(process, port, joints_params(tmp_path))
+        g = JointsGraph(ros)
+        g.ready(node_proc)
+        assert not g.transition(Transition.TRANSITION_CONFIGURE)
+        line = node_proc.wait_for_line(lambda line: 'configure failed' in line)
+        assert 'drives 2 heater channel(s), but 6 joints' in line, line
+    finally:
+        small.stop()
+
+
+def test_several_joints_conversions_round_trip():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from bowden_servo_ros.core.link.hardware_link import ServoSample
+    from bowden_servo_ros.ros import conversions
+    samples = [ServoSample(time=1.0, pot_counts=100 + i, position=0.1 * i, velocity=-0.2 * i,
+                           duty_applied=0.05 * i, duty_commanded=0.06 * i,
+                           supply_voltage=10.0 + i, heater_enabled=bool(i % 2),
+                           fault_flags=i, thermal_load=0.1, channel=i) for i in range(3)]
+    names = ['a', 'b', 'c']
+    msg = conversions.servo_samples_to_ros(names, 1_500_000_123, samples, [0.01, math.nan, 0.03])
+    back = deserialize_message(serialize_message(msg), ServoStateArray)
+    assert [s.joint_name for s in back.servos] == names
+    for s, m in zip(samples, back.servos):
+        assert (m.potentiometer_counts, m.position, m.duty_applied, m.duty_commanded,
+                m.supply_voltage, m.heater_enabled, m.fault_flags) == (
+            s.pot_counts, s.position, s.duty_applied, s.duty_commanded, s.supply_voltage,
+            s.heater_enabled, s.fault_flags)
+        assert conversions.time_to_ns(m.header.stamp) == 1_500_000_123
+    assert back.servos[0].command_latency == 0.01 and math.isnan(back.servos[1].command_latency)
+    states = conversions.joint_states_to_ros(names, 7, [0.1, 0.2, 0.3], [1.0, 2.0, 3.0])
+    back = deserialize_message(serialize_message(states), JointState)
+    assert list(back.name) == names and list(back.position) == [0.1, 0.2, 0.3]
+    assert list(back.velocity) == [1.0, 2.0, 3.0] and conversions.time_to_ns(back.header.stamp) == 7

@@ -6,6 +6,7 @@ announce another protocol version.
 """
 
 import dataclasses
+import gc
 import math
 import random
 import threading
@@ -16,13 +17,14 @@ import pytest
 
 from bowden_servo_ros.core.errors import CommandError, ParameterError
 from bowden_servo_ros.core.link.calibration import Calibration, NotCalibratedError
-from bowden_servo_ros.core.link.hardware_link import (HardwareLink, HardwareLinkConfig,
-                                                      LinkNotReadyError)
+from bowden_servo_ros.core.link.hardware_link import (
+    ChannelConfig, ChannelCountError, HardwareLink, HardwareLinkConfig, LinkNotReadyError,
+    ServoSample)
 from bowden_servo_ros.core.link.link_health import LinkState
 from bowden_servo_ros.core.link.mcu_emulator import McuEmulator
 from bowden_servo_ros.core.model.plant import PotentiometerParameters
 from bowden_servo_ros.core.link.protocol import (
-    FaultFlags, Feedback, Hello, HelloAck, LATCHED_FAULTS, PROTOCOL_VERSION, SetEnable,
+    FaultFlags, Feedback, FeedbackN, Hello, HelloAck, LATCHED_FAULTS, PROTOCOL_VERSION, SetEnable,
     StatusFlags, VersionMismatchError,
 )
 
@@ -33,9 +35,10 @@ WAIT = 3.0   # s, the longest any event below may take
 class ObservedEmulator(McuEmulator):
     """The emulator with a log of its heater output and optional faults of its own.
 
-    ``heater_log``: (host time, duty counts) at each change of the applied duty.
+    ``heater_log``: (host time, duty counts) at each change of the applied duty (channel 0's;
+    ``heater_logs[i]`` channel i's, `channel_output` its duty now).
     ``ready_log``: host times of each FEEDBACK that first showed the heater ready (ENABLED and
-    no latched fault) after one that did not: "fresh feedback" for the host.
+    no latched fault on any channel) after one that did not: "fresh feedback" for the host.
     ``byte_error_rate``: each byte either way is replaced with this probability.
     ``protocol_version``: what HELLO_ACK announces (another one: the MCU stays unconnected).
     `stamp_pot` makes the potentiometer read a ramp that names the MCU millisecond of each
@@ -44,7 +47,9 @@ class ObservedEmulator(McuEmulator):
 
     def __init__(self, *args, byte_error_rate=0.0, protocol_version=PROTOCOL_VERSION,
                  record=False, **kwargs):
-        self.heater_log = []
+        self.heater_logs = [[] for _ in range(kwargs.get('channels', 1))]
+        self.heater_log = self.heater_logs[0]
+        self._outputs = [0] * len(self.heater_logs)
         self.ready_log = []
         self.sent = {}                 # seq -> Feedback as sent, with record=True
         self._ready = False
@@ -53,16 +58,19 @@ class ObservedEmulator(McuEmulator):
         self.record = record
         self.bytes_corrupted = 0
         self._stamp_from = None        # MCU ms at which the pot ramp started
-        self._output = 0
         self._corrupter = random.Random(7)
         super().__init__(*args, **kwargs)
 
     def heater_on(self):
-        return self._output > 0
+        return self._outputs[0] > 0
 
-    def first_change_after(self, t, on=None):
+    def channel_output(self, channel):
+        """Duty counts channel ``channel``'s heater applies now."""
+        return self._outputs[channel]
+
+    def first_change_after(self, t, on=None, channel=0):
         """Host time of the first heater change after ``t`` (to on/off if ``on`` is given)."""
-        for when, duty in list(self.heater_log):
+        for when, duty in list(self.heater_logs[channel]):
             if when > t and (on is None or (duty > 0) == on):
                 return when
         return None
@@ -74,11 +82,11 @@ class ObservedEmulator(McuEmulator):
         """Read the pot as a ramp of one count per 5 ms from now (``on``), or as the plant."""
         self._stamp_from = self.mcu_ms if on else None
 
-    def _pot_counts(self):
+    def _pot_counts(self, channel=0):
         if self._stamp_from is not None:
             step = (self.mcu_ms - self._stamp_from) // self.STAMP_MS
             return self.STAMP_BASE + step % self.STAMP_SPAN
-        return super()._pot_counts()
+        return super()._pot_counts(channel)
 
     def pot_stamp_age_ms(self, counts):
         """ms since the MCU sampled a stamped pot reading (`stamp_pot`), within 12 s."""
@@ -96,17 +104,23 @@ class ObservedEmulator(McuEmulator):
 
     def _tick(self):
         super()._tick()
-        output = self.safety.output() if self.powered else 0
-        if output != self._output:
-            self._output = output
-            self.heater_log.append((self.clock(), output))
+        outputs = self.board.outputs() if self.powered else [0] * len(self._outputs)
+        if outputs != self._outputs:
+            now = self.clock()
+            for i, (old, new) in enumerate(zip(self._outputs, outputs)):
+                if old != new:
+                    self.heater_logs[i].append((now, new))
+            self._outputs = outputs
 
     def _send(self, frame_type, **values):
-        if frame_type is Feedback:
+        if frame_type in (Feedback, FeedbackN):
             if self.record:
-                self.sent[self.tx_seq] = Feedback(self.tx_seq, **values)
+                self.sent[self.tx_seq] = frame_type(self.tx_seq, **values)
+            faults = values['faults'] if frame_type is Feedback else 0
+            for record in values.get('channels', ()):
+                faults |= record[2]
             ready = bool(values['status'] & StatusFlags.ENABLED
-                         and not values['faults'] & LATCHED_FAULTS)
+                         and not faults & LATCHED_FAULTS)
             if ready and not self._ready:
                 self.ready_log.append(self.clock())
             self._ready = ready
@@ -159,14 +173,16 @@ class Recorder:
         self.events.append((level, text))
 
     def wait(self, predicate, timeout=WAIT, since=None):
-        """Wait for a sample that satisfies ``predicate``; return it.
+        """Wait for a sample (a tuple of them with joints) that satisfies ``predicate``;
+        return it.
 
         Only samples from now on count, or from host time ``since`` if given.
         """
         deadline = time.monotonic() + timeout
         seen = len(self.samples)
         if since is not None:
-            seen = next((i for i, s in enumerate(self.samples) if s.time >= since), seen)
+            seen = next((i for i, s in enumerate(self.samples)
+                         if (s[0] if isinstance(s, tuple) else s).time >= since), seen)
         with self._cond:
             while True:
                 for s in self.samples[seen:]:
@@ -324,7 +340,7 @@ def test_open_streams_calibrated_samples_at_the_feedback_rate(rig):
     emu = rig.start()
     hardware = rig.link()
     assert hardware.state == LinkState.CONNECTED
-    assert hardware.hello.firmware == 'bsv-emu 3.0'
+    assert hardware.hello.firmware == 'bsv-emu 4.0'
     first = rig.recorder.wait(lambda s: True)
     before = hardware.health()
     time.sleep(1.0)
@@ -598,3 +614,208 @@ def test_diagnostics_assessment(rig):
     assert assess(down, hardware.config)[0] == 'error'
     far = dataclasses.replace(health, position=1.2)
     assert 'check the calibration' in assess(far, hardware.config)[1]
+
+
+# ---- several channels on one board (protocol version 4)
+
+
+@pytest.fixture
+def no_gc_pauses():
+    """No full garbage collection while the test runs, then one.
+
+    The emulated MCU shares this process: a full collection over the samples a test keeps
+    stops it and the host together (128 ms measured here for 60 000 objects on a loaded
+    machine), a stall no real MCU has, which the host rightly takes for a lost link.
+    """
+    gc.disable()
+    yield
+    gc.enable()
+    gc.collect()
+
+JOINTS = ('j0', 'j1', 'j2', 'j3', 'j4', 'j5')
+DUTIES = {i: 0.1 + 0.05 * i for i in range(len(JOINTS))}   # 0.10 .. 0.35, one per channel
+
+
+def channels_config(joints=JOINTS, **own):
+    """`ChannelConfig` per joint, the emulator's calibration; ``own`` {joint: {field: value}}."""
+    return tuple(ChannelConfig(joint=j, **{'calibration': EMULATOR_CALIBRATION,
+                                           **own.get(j, {})}) for j in joints)
+
+
+class Heaters:
+    """Sends each channel's heater command at 200 Hz from a thread, like the controller."""
+
+    def __init__(self, hardware, duties=DUTIES):
+        self.hardware = hardware
+        self.duties = dict(duties)
+        self.running = True
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while self.running:
+            if self.duties:
+                self.hardware.command_channels(dict(self.duties))
+            time.sleep(0.005)
+
+    def stop(self):
+        self.running = False
+        self._thread.join()
+
+
+def heating_channels(rig, hardware, duties=DUTIES):
+    """Enable and command ``duties`` until every channel heats at the MCU; the `Heaters`."""
+    hardware.enable()
+    heaters = Heaters(hardware, duties)
+    assert wait_until(lambda: all(rig.emulator.channel_output(i) > 0 for i in duties)), \
+        rig.recorder.events
+    return heaters
+
+
+def test_channel_config_is_validated_per_joint():
+    with pytest.raises(ParameterError, match='command_timeout.*ceiling'):
+        ChannelConfig(joint='a', command_timeout=1.0)
+    with pytest.raises(ParameterError, match='duty_max'):
+        ChannelConfig(joint='a', duty_max=2.0)
+    with pytest.raises(ParameterError, match='name of its own'):
+        HardwareLinkConfig(joints=channels_config(('a', 'a')))
+    with pytest.raises(ParameterError, match='at most 6'):
+        HardwareLinkConfig(joints=channels_config(tuple('abcdefg')))
+    cfg = HardwareLinkConfig(joints=channels_config(j1={'duty_max': 0.5,
+                                                        'watchdog_timeout': 0.05}))
+    assert [c.joint for c in cfg.channels] == list(JOINTS)
+    assert cfg.channel_mcu[1].duty_cap_counts == 5000 and cfg.mcu.duty_cap_counts == 10000
+    assert cfg.watchdog_shortest == 0.05
+    assert HardwareLinkConfig().channels[0].joint == ''   # the single form: one channel
+
+
+def test_six_channels_track_their_commands_with_their_own_calibration_and_limits(rig, no_gc_pauses):
+    emu = rig.start(channels=6)
+    shifted = dataclasses.replace(EMULATOR_CALIBRATION,
+                                  zero_counts=EMULATOR_CALIBRATION.zero_counts + 100.0)
+    hardware = rig.link(joints=channels_config(j1={'duty_max': 0.12},
+                                               j2={'calibration': shifted}))
+    assert hardware.hello.channels == 6
+    heaters = heating_channels(rig, hardware)
+    want = [1200 if i == 1 else round(DUTIES[i] * 10000) for i in range(6)]
+    assert wait_until(lambda: [emu.channel_output(i) for i in range(6)] == want), \
+        [emu.channel_output(i) for i in range(6)]
+    samples = rig.recorder.wait(lambda s: [round(x.duty_applied * 10000) for x in s] == want)
+    assert [s.channel for s in samples] == list(range(6))
+    assert all(s.heater_enabled for s in samples)
+    assert samples[1].fault_flags & FaultFlags.DUTY_CAPPED, 'j1 capped by its own duty_max'
+    assert not any(s.fault_flags for i, s in enumerate(samples) if i != 1)
+    assert [s.duty_commanded for s in samples] == [DUTIES[i] for i in range(6)]
+    # Each channel reads its own potentiometer through its own calibration.
+    assert samples[2].position == pytest.approx(shifted.angle(samples[2].pot_counts))
+    first = samples[0]
+    assert first.position == pytest.approx(EMULATOR_CALIBRATION.angle(first.pot_counts))
+    health = hardware.health()
+    assert health.mcu_channels == 6 and [c.joint for c in health.channels] == list(JOINTS)
+    assert health.lost_frames == 0 and health.crc_errors == 0
+    heaters.stop()
+
+
+def test_a_stale_command_of_one_joint_turns_its_heater_off_only(rig, no_gc_pauses):
+    emu = rig.start(channels=6)
+    hardware = rig.link(joints=channels_config(j4={'command_timeout': 0.05}))
+    heaters = heating_channels(rig, hardware)
+    t = time.monotonic()
+    heaters.duties.pop(4)          # j4's commands stop; the others' go on
+    assert wait_until(lambda: emu.channel_output(4) == 0, 0.3)
+    off = emu.first_change_after(t, on=False, channel=4)
+    assert 0.04 <= off - t < 0.1, off - t
+    samples = rig.recorder.wait(lambda s: s[4].duty_applied == 0.0)
+    assert samples[4].fault_flags & FaultFlags.WATCHDOG_TRIPPED   # the host's stale mark
+    time.sleep(0.2)
+    assert all(emu.channel_output(i) > 0 for i in (0, 1, 2, 3, 5))
+    assert all(emu.first_change_after(t, on=False, channel=i) is None for i in (0, 1, 2, 3, 5))
+    assert hardware.health().channels[4].command_timeouts == 1
+    heaters.stop()
+
+
+def test_an_open_pot_on_one_channel_cuts_that_channel_and_the_others_keep_heating(rig, no_gc_pauses):
+    emu = rig.start(channels=6)
+    hardware = rig.link(joints=channels_config())
+    heaters = heating_channels(rig, hardware)
+    t = time.monotonic()
+    emu.set_pot_fault('open', channel=3)
+    assert wait_until(lambda: emu.channel_output(3) == 0, 0.1)
+    samples = rig.recorder.wait(lambda s: s[3].fault_flags & FaultFlags.POT_OPEN, since=t)
+    assert not samples[3].heater_enabled and samples[3].duty_applied == 0.0
+    assert all(s.heater_enabled and s.duty_applied > 0 for i, s in enumerate(samples) if i != 3)
+    time.sleep(0.3)
+    assert all(emu.first_change_after(t, on=False, channel=i) is None for i in (0, 1, 2, 4, 5))
+    health = hardware.health()
+    assert health.channels[3].fault_flags & FaultFlags.POT_OPEN
+    assert not any(c.fault_flags & FaultFlags.POT_OPEN for c in health.channels if c.index != 3)
+    assert health.link_losses == 0 and health.sessions == 1
+    assert any("joint 'j3'" in text and 'POT_OPEN' in text for _, text in rig.recorder.events)
+    # Repaired, it stays cut until the heater is enabled again (the node's activate).
+    emu.set_pot_fault(None, channel=3)
+    time.sleep(0.2)
+    assert emu.channel_output(3) == 0
+    hardware.enable()
+    assert wait_until(lambda: emu.channel_output(3) > 0), rig.recorder.events
+    heaters.stop()
+
+
+def test_link_loss_turns_every_channel_off_then_all_heat_again(rig, no_gc_pauses):
+    emu = rig.start(channels=6)
+    hardware = rig.link(joints=channels_config())
+    heaters = heating_channels(rig, hardware)
+    t = time.monotonic()
+    emu.set_faults(drop_rate=1.0)   # the MCU's transmissions are lost; it still listens
+    assert wait_until(lambda: all(emu.channel_output(i) == 0 for i in range(6)), 0.2)
+    assert max(emu.first_change_after(t, on=False, channel=i) for i in range(6)) - t < 0.1
+    lost = rig.recorder.wait(lambda s: s[0].fault_flags & FaultFlags.LINK_LOST, since=t)
+    assert all(s.fault_flags & FaultFlags.LINK_LOST and not s.heater_enabled for s in lost)
+    emu.set_faults(drop_rate=0.0)
+    assert wait_until(lambda: all(emu.channel_output(i) > 0 for i in range(6))), \
+        rig.recorder.events
+    # A frozen MCU: its one watchdog for the link cuts every channel at once.
+    t = time.monotonic()
+    emu.freeze(0.4)
+    assert wait_until(lambda: all(emu.channel_output(i) == 0 for i in range(6)), 0.3)
+    offs = [emu.first_change_after(t, on=False, channel=i) - t for i in range(6)]
+    assert max(offs) <= 0.13 and max(offs) - min(offs) < 0.005, offs
+    assert wait_until(lambda: all(emu.channel_output(i) > 0 for i in range(6))), \
+        rig.recorder.events
+    heaters.stop()
+
+
+def test_a_board_with_fewer_channels_than_joints_fails_open(rig):
+    rig.start(channels=2)
+    hardware = rig.link(joints=channels_config(('a', 'b', 'c')), open_now=False)
+    with pytest.raises(ChannelCountError, match=r"drives 2 heater channel\(s\), but 3 joints"):
+        hardware.open()
+    assert hardware.state == LinkState.CLOSED
+
+
+def test_the_single_form_drives_channel_0_of_a_larger_board(rig):
+    emu = rig.start(channels=3)
+    hardware = rig.link()
+    heater = heating(rig, hardware)
+    s = rig.recorder.wait(lambda s: s.duty_applied > 0)
+    assert isinstance(s, ServoSample) and s.duty_applied == 0.3
+    assert [emu.channel_output(i) for i in (1, 2)] == [0, 0]
+    heater.stop()
+
+
+def test_corrupted_bytes_on_six_channels_never_reach_the_samples(rig, no_gc_pauses):
+    emu = rig.start(channels=6, record=True)
+    hardware = rig.link(joints=channels_config())
+    heaters = heating_channels(rig, hardware)
+    emu.call(lambda: setattr(emu, 'byte_error_rate', 0.01))
+    time.sleep(2.0)
+    heaters.stop()
+    frames = [s[0].feedback for s in rig.recorder.samples if s[0].feedback is not None]
+    first, last = frames[0].seq, frames[-1].seq
+    sent = [seq for seq in list(emu.sent) if first <= seq <= last]
+    assert emu.bytes_corrupted > 50
+    assert all(emu.sent[f.seq] == f for f in frames)
+    health = hardware.health()
+    assert health.fec_corrected > 0, 'the parity corrected some FEEDBACK_N frames'
+    assert health.link_losses == 0 and health.sessions == 1, rig.recorder.events
+    # One 60-byte FEEDBACK_N with 6 parity bytes; the spec's estimate is about 97 %.
+    assert len(frames) / len(sent) >= 0.95, (len(frames), len(sent))
