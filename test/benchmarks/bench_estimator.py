@@ -129,7 +129,7 @@ def recoveries(move, case=None, seed=0):
 
 
 def cost_us(repeats=9, samples=2000):
-    """Best-of-N us per update on a recorded closed-loop input stream."""
+    """Best-of-N CPU us per update on a recorded closed-loop input stream."""
     from bowden_servo_ros.core.control.moves import Move
     move = Move('cost', 0.0, ((5.0, math.radians(30.0)), (5.0, math.radians(-10.0))),
                 lead_in=0.0)
@@ -141,10 +141,10 @@ def cost_us(repeats=9, samples=2000):
         est = StateEstimator(EstimatorConfig(plant=design))
         angles = [est.angle_of(x) for x in out['xi'][:samples]]
         duties = [0.6 if (i // 100) % 2 else 0.0 for i in range(len(angles))]
-        t0 = time.perf_counter()
+        t0 = time.thread_time()   # CPU time: a shared machine's preemptions do not count
         for i, (a, d) in enumerate(zip(angles, duties)):
             est.update(i * 0.005, a, d, 10.0)
-        best = min(best, (time.perf_counter() - t0) / len(angles))
+        best = min(best, (time.thread_time() - t0) / len(angles))
     return best * 1e6
 
 

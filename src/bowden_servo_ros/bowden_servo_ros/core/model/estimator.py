@@ -74,7 +74,8 @@ bias of the heat balance.
 Measured (``bench_estimator.py``, SMC in closed loop on the truth plant, after the lead-in):
 RMS error 0.4-1.8 K and 0.001 in xi on the standard moves, NEES of T 0.01-0.3 (the variances
 are conservative on the nominal plant, sized for the perturbed ones); recovery from a start
-20 K off within 3 K in ~7 s at rest; ~60 us per update (1.2 % of a core at 200 Hz).
+20 K off within 3 K in ~7 s at rest; 29 us of CPU per update (0.6 % of a core at 200 Hz; 53 us
+with the covariance products as loops over lists).
 
 `Estimate` carries the variances; ``test/test_estimator.py`` checks their consistency (NEES)
 against the truth plant and ``test/benchmarks/bench_estimator.py`` prints the errors.
@@ -200,6 +201,17 @@ class StateEstimator:
         counts_sd = math.hypot(pot.noise_counts, 1.0 / math.sqrt(12.0))
         self._r_angle = (counts_sd / pot.nominal_counts_per_radian) ** 2 \
             + cfg.mechanics_std_rad ** 2
+        self._q_bias = cfg.heat_bias_rate_w ** 2   # W^2/s
+        self._q_xi = cfg.xi_rate_std ** 2          # 1/s
+        # The step's constants, looked up once (attribute lookups were a third of its cost).
+        self._t_inf = p.ambient_temperature
+        self._r_m, self._r_a = c.resistance_martensite, c.resistance_austenite
+        self._c_latent = c.latent_heat_capacity
+        if self._two_node:
+            self._a21 = self._g_wt / self._c_t
+            self._a22 = -(self._g_wt + self._g_ta) / self._c_t
+            self._rt = 1.0 / self._g_ta
+            self._rw = 1.0 / self._g_ta + 1.0 / self._g_wt
 
     # -- the static angle map and its inverse -------------------------------------------------
     def angle_of(self, xi):
@@ -267,15 +279,15 @@ class StateEstimator:
         r = self._r_angle / max(self._angle_slope(xi) ** 2, 1e-12)
         # The tube's error is the wire's (the same wrong belief about the past heat), mostly.
         vb = self.config.heat_bias_std_w ** 2
-        self._P = [[v, 0.9 * v, 0.0, 0.0], [0.9 * v, v, 0.0, 0.0], [0.0, 0.0, min(r, 0.25), 0.0],
-                   [0.0, 0.0, 0.0, vb]]
-        if not self._two_node:
-            self._P[1] = [0.0, 0.0, 0.0, 0.0]
-            self._P[0][1] = 0.0
+        if self._two_node:
+            self._P = (v, 0.9 * v, 0.0, 0.0, v, 0.0, 0.0, min(r, 0.25), 0.0, vb)
+        else:
+            self._P = (v, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, min(r, 0.25), 0.0, vb)
         self._bias = 0.0
         self._t = t
         self._power = 0.0
         self._on_branch = True
+        self._slope = 0.0   # dxi/dT at the estimate (set by `_estimate`)
         self._dt = 0.0
 
     def update(self, time_s, angle_rad, duty, supply_voltage_v):
@@ -289,7 +301,7 @@ class StateEstimator:
         if self._t is None or time_s < self._t or time_s - self._t > self.config.max_gap_s:
             if self._t is not None:   # time ran back or a long gap: start again from the
                 self._xi_init = None     # present temperatures, xi from the angle
-                self._init_sd = max(self._init_sd, math.sqrt(self._P[0][0]))
+                self._init_sd = max(self._init_sd, math.sqrt(self._P[0]))
             self._start(time_s, angle_rad)
         else:
             dt = time_s - self._t
@@ -303,20 +315,20 @@ class StateEstimator:
 
     def _predict(self, dt, drive):
         cfg = self.config
-        c = self._c
         kin = self._kin
         tw, tt, xi = self._tw, self._tt, self._xi
-        t_inf = cfg.plant.ambient_temperature
-        r = xi * c.resistance_martensite + (1.0 - xi) * c.resistance_austenite
+        t_inf = self._t_inf
+        r_m, r_a = self._r_m, self._r_a
+        r = xi * r_m + (1.0 - xi) * r_a
         power = drive / r
-        dp_dxi = -power * (c.resistance_martensite - c.resistance_austenite) / r
-        slope0 = kin.slope(tw) if self._on_branch else 0.0   # latent heat only on a branch
-        c_w = self._c_w + c.latent_heat_capacity * abs(slope0)
+        dp_dxi = -power * (r_m - r_a) / r
+        slope0 = self._slope   # at tw, 0 off a branch: latent heat only on a branch
+        c_w = self._c_w + self._c_latent * abs(slope0)
         g_ta = self._g_ta
         if self._two_node:
-            c_t, g_wt = self._c_t, self._g_wt
+            g_wt = self._g_wt
             a11, a12 = -g_wt / c_w, g_wt / c_w
-            a21, a22 = g_wt / c_t, -(g_wt + g_ta) / c_t
+            a21, a22 = self._a21, self._a22
             half = 0.5 * (a11 + a22)
             disc = math.sqrt(0.25 * (a11 - a22) ** 2 + a12 * a21)
             l1, l2 = half + disc, half - disc
@@ -325,7 +337,7 @@ class StateEstimator:
             p_ = (x1 - x2) * inv
             q_ = (l1 * x2 - l2 * x1) * inv
             f11, f12, f21, f22 = p_ * a11 + q_, p_ * a12, p_ * a21, p_ * a22 + q_
-            rt, rw = 1.0 / g_ta, 1.0 / g_ta + 1.0 / g_wt   # K/W: equilibrium per watt
+            rt, rw = self._rt, self._rw   # K/W: equilibrium per watt
             # the heat bias b (W) enters the tube (its loss and ambient are what is unsure)
             tt_eq = t_inf + power * rt + self._bias * rt
             tw_eq = t_inf + power * rw + self._bias * rt
@@ -357,7 +369,7 @@ class StateEstimator:
             on_branch = True
         elif abs(tw1 - ext) > cfg.reversal_band_k:
             kin.reinitialise(ext, xi, COOLING if heating else HEATING)
-            self._anchor(ext, self._P[0][0])
+            self._anchor(ext, self._P[0])
             d_xi = kin.fraction(tw1) - kin.fraction(ext)
             self._extreme = tw1
             on_branch = True
@@ -371,51 +383,59 @@ class StateEstimator:
         # xi's row has no temperature columns: the rate at which xi follows T is the least sure
         # part of the model, so it must not tell T (it would, at 200 Hz, to 0.05 K and
         # wrongly); T is told by the branch pseudo-measurement, with its error stated.
-        F = ((f11, f12, dtw_dp * dp_dxi, dtw_db),
-             (f21, f22, dtt_dp * dp_dxi, dtt_db),
-             (0.0, 0.0, 1.0 + slope1 * dtw_dp * dp_dxi, 0.0),
-             (0.0, 0.0, 0.0, 1.0))
-        P = self._P
-        FP = [[F[i][0] * P[0][j] + F[i][1] * P[1][j] + F[i][2] * P[2][j] + F[i][3] * P[3][j]
-               for j in range(4)] for i in range(4)]
-        Pn = [[FP[i][0] * F[j][0] + FP[i][1] * F[j][1] + FP[i][2] * F[j][2] + FP[i][3] * F[j][3]
-               for j in range(4)] for i in range(4)]
-        Pn[3][3] += cfg.heat_bias_rate_w ** 2 * dt
+        # P' = F P F^T, written out: F's last two rows are (0, 0, f33, 0) and (0, 0, 0, 1), and
+        # P is kept as its upper triangle (p00 p01 p02 p03 p11 p12 p13 p22 p23 p33): a tenth of
+        # the multiplications of the full products, in scalars (a loop over lists cost 3x).
+        g1, g2 = dtw_dp * dp_dxi, dtt_dp * dp_dxi
+        f33 = 1.0 + slope1 * g1
+        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self._P
+        a00 = f11 * p00 + f12 * p01 + g1 * p02 + dtw_db * p03
+        a01 = f11 * p01 + f12 * p11 + g1 * p12 + dtw_db * p13
+        a02 = f11 * p02 + f12 * p12 + g1 * p22 + dtw_db * p23
+        a03 = f11 * p03 + f12 * p13 + g1 * p23 + dtw_db * p33
+        a11 = f21 * p01 + f22 * p11 + g2 * p12 + dtt_db * p13
+        a12 = f21 * p02 + f22 * p12 + g2 * p22 + dtt_db * p23
+        a13 = f21 * p03 + f22 * p13 + g2 * p23 + dtt_db * p33
+        n00 = a00 * f11 + a01 * f12 + a02 * g1 + a03 * dtw_db
+        n01 = a00 * f21 + a01 * f22 + a02 * g2 + a03 * dtt_db
+        n11 = (f21 * p00 + f22 * p01 + g2 * p02 + dtt_db * p03) * f21 + a11 * f22 + a12 * g2 \
+            + a13 * dtt_db
+        n33 = p33 + self._q_bias * dt
         # Process noise: a bias of sigma (W) offsets a node by sigma / G in the steady state;
         # the white noise 2 sigma^2 / (G C) per second has that stationary spread.
         sig_p = cfg.power_error * power
         if self._two_node:
             sig_l = cfg.loss_error * g_ta * abs(tt - t_inf) + g_ta * cfg.ambient_std_k
-            Pn[0][0] += 2.0 * sig_p * sig_p / (self._g_wt * c_w) * dt
-            Pn[1][1] += 2.0 * (sig_p * sig_p + sig_l * sig_l) / (g_ta * self._c_t) * dt
+            n00 += 2.0 * sig_p * sig_p / (self._g_wt * c_w) * dt
+            n11 += 2.0 * (sig_p * sig_p + sig_l * sig_l) / (g_ta * self._c_t) * dt
         else:
             sig_l = cfg.loss_error * g_ta * abs(tw - t_inf) + g_ta * cfg.ambient_std_k
-            Pn[0][0] += 2.0 * (sig_p * sig_p + sig_l * sig_l) / (g_ta * c_w) * dt
-        Pn[2][2] += (cfg.kinetics_error * d_xi) ** 2 + cfg.xi_rate_std ** 2 * dt
-        self._P = Pn
+            n00 += 2.0 * (sig_p * sig_p + sig_l * sig_l) / (g_ta * c_w) * dt
+        n22 = f33 * f33 * p22 + (cfg.kinetics_error * d_xi) ** 2 + self._q_xi * dt
+        self._P = (n00, n01, a02 * f33, a03, n11, a12 * f33, a13, n22, f33 * p23, n33)
         self._tw, self._tt, self._xi = tw1, tt1, xi1
         self._power = power
 
-    def _scalar_update(self, H, innovation, R):
-        """Kalman update with the scalar measurement row ``H``; Joseph-free, symmetrised."""
-        P = self._P
-        PH = [P[i][0] * H[0] + P[i][1] * H[1] + P[i][2] * H[2] for i in range(4)]
-        S = H[0] * PH[0] + H[1] * PH[1] + H[2] * PH[2] + R
+    def _scalar_update(self, h0, h2, innovation, R):
+        """Kalman update with the scalar measurement row ``H = (h0, 0, h2, 0)`` (both of the
+        filter's measurements have that form), symmetric by construction."""
+        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self._P
+        b0 = p00 * h0 + p02 * h2   # P H^T
+        b1 = p01 * h0 + p12 * h2
+        b2 = p02 * h0 + p22 * h2
+        b3 = p03 * h0 + p23 * h2
+        S = h0 * b0 + h2 * b2 + R
         if not S > 0.0:
             return
-        K = [ph / S for ph in PH]
-        self._tw += K[0] * innovation
-        self._tt += K[1] * innovation
-        self._xi = min(1.0, max(0.0, self._xi + K[2] * innovation))
-        self._bias += K[3] * innovation
-        for i in range(4):
-            for j in range(i, 4):
-                v = P[i][j] - K[i] * PH[j]
-                P[i][j] = v
-                P[j][i] = v
-        for i in range(4):   # keep the diagonal positive against round-off
-            if P[i][i] < 1e-12:
-                P[i][i] = 1e-12
+        k0, k1, k2, k3 = b0 / S, b1 / S, b2 / S, b3 / S
+        self._tw += k0 * innovation
+        self._tt += k1 * innovation
+        self._xi = min(1.0, max(0.0, self._xi + k2 * innovation))
+        self._bias += k3 * innovation
+        # P - K H P; the diagonal kept positive against round-off
+        self._P = (max(p00 - k0 * b0, 1e-12), p01 - k0 * b1, p02 - k0 * b2, p03 - k0 * b3,
+                   max(p11 - k1 * b1, 1e-12), p12 - k1 * b2, p13 - k1 * b3,
+                   max(p22 - k2 * b2, 1e-12), p23 - k2 * b3, max(p33 - k3 * b3, 1e-12))
 
     def _anchor(self, temperature, variance):
         """Remember the reversal the branch is anchored at: the logistic there, the variance
@@ -428,7 +448,7 @@ class StateEstimator:
 
     def _correct_angle(self, angle):
         h = self._angle_slope(self._xi)
-        self._scalar_update((0.0, 0.0, h), angle - self.angle_of(self._xi), self._r_angle)
+        self._scalar_update(0.0, h, angle - self.angle_of(self._xi), self._r_angle)
 
     def _correct_branch(self):
         if not self._on_branch:
@@ -451,7 +471,7 @@ class StateEstimator:
         spread = max(1.0, self.config.hysteresis_correlation_s / self._dt) if self._dt else 1.0
         r = (self.config.hysteresis_std_k ** 2 + w * w * self._anchor_var) * spread
         # 0 = T_w - T_b(xi), linearised at the updated xi: H = [1, 0, -dT_b/dxi].
-        self._scalar_update((1.0, 0.0, -1.0 / slope), t_b - self._tw, r)
+        self._scalar_update(1.0, -1.0 / slope, t_b - self._tw, r)
 
     def _branch_temperature(self, xi):
         """T (degC) at which the active branch has ``xi``; None where it has not."""
@@ -470,13 +490,10 @@ class StateEstimator:
     def _estimate(self):
         P = self._P
         two = self._two_node
+        self._slope = slope = self._kin.slope(self._tw) if self._on_branch else 0.0
         return Estimate(
-            time=self._t, temperature=self._tw, temperature_variance=P[0][0],
+            time=self._t, temperature=self._tw, temperature_variance=P[0],
             tube_temperature=self._tt if two else math.nan,
-            tube_temperature_variance=P[1][1] if two else math.nan,
-            martensite_fraction=self._xi, martensite_fraction_variance=P[2][2],
-            branch=self._kin.branch,
-            branch_slope=self._kin.slope(self._tw) if self._on_branch else 0.0,
-            heating_power=self._power)
-
-
+            tube_temperature_variance=P[4] if two else math.nan,
+            martensite_fraction=self._xi, martensite_fraction_variance=P[7],
+            branch=self._kin.branch, branch_slope=slope, heating_power=self._power)
