@@ -244,8 +244,8 @@ def test_a_trajectory_is_followed_replaced_refused_whole_and_ended_by_a_command(
     for m in ramp_states:
         assert math.isclose(m.reference_velocity[0], slope)
         assert m.joints[1].reference == math.radians(-10) and m.reference_velocity[1] == 0.0
-    # The error against the trajectory is reported, and the servo follows it (1.9 deg/s is
-    # well within what heating allows).
+    # The error against the trajectory is reported, and the servo follows it (5 deg/s is well
+    # within what heating and cooling allow).
     late = [m.joints[0] for m in ramp_states[-50:]]
     assert all(math.isclose(s.error, s.reference - s.position, abs_tol=0.02) for s in late)
     assert max(abs(s.error) for s in late) < math.radians(2.0), [s.error for s in late]
@@ -273,5 +273,36 @@ def test_a_trajectory_is_followed_replaced_refused_whole_and_ended_by_a_command(
     g.targets = {'a': math.radians(-5)}
     assert ros.spin_until(lambda: g.last('a')[0].reference == math.radians(-5)
                           and g.last('a')[1] == 0.0, 20)
+    assert ctl.stop() == 0, ctl.output()
+    assert sim.stop() == 0, sim.output()
+
+
+def test_the_single_joint_form_follows_a_trajectory_too(ros, process):
+    """joint_name alone: ControllerState (no velocity field) shows the sampled reference."""
+    from rclpy.parameter import Parameter
+    sim = process([executable('simulator'), '--ros-args', '--params-file',
+                   TOP / 'config/simulator.yaml', '-r', f'__ns:={NS}', '-p', 'publish_clock:=true',
+                   '-p', 'lockstep:=true', '-p', 'time_scale:=8.0'])
+    ctl = process([executable('controller'), '--ros-args', '--params-file',
+                   TOP / 'config/controller.yaml', '-r', f'__ns:={NS}', '-p', 'use_sim_time:=true',
+                   '-p', 'command_timeout:=0.0'])
+    node = ros.node('single_trajectory_test',
+                    parameter_overrides=[Parameter('use_sim_time', value=True)])
+    states = []
+    node.create_subscription(ControllerState, f'{NS}/controller/state', states.append, 1000)
+    pub = node.create_publisher(JointTrajectory, f'{NS}/joint_trajectory', 10)
+    assert ros.spin_until(lambda: states and pub.get_subscription_count(), 30), ctl.output()
+    # Not this controller's joint: refused whole, nothing changes.
+    pub.publish(JointTrajectory(joint_names=['other'], points=[point(1.0, [0.0])]))
+    assert ctl.wait_for_line(lambda line: 'WARN' in line and "'other'" in line
+                             and 'refused' in line, 10), ctl.output()
+    assert states[-1].mode == ControllerState.MODE_IDLE
+    # From the rest position (no reference yet) to -20 deg in 2 s, then held.
+    pub.publish(JointTrajectory(joint_names=['servo_joint'], points=[
+        point(2.0, [math.radians(-20)])]))
+    assert ros.spin_until(lambda: states[-1].reference == math.radians(-20), 30), ctl.output()
+    ramp = [s.reference for s in states if s.mode == ControllerState.MODE_TRACKING]
+    assert len(ramp) > 100 and ramp[0] < math.radians(-40)
+    assert all(b >= a for a, b in zip(ramp, ramp[1:]))
     assert ctl.stop() == 0, ctl.output()
     assert sim.stop() == 0, sim.output()

@@ -508,7 +508,12 @@ class ControllerNode(Node):
             for name in trajectory.joint_names:
                 joint = self.joints[self._index[name]]
                 reference = joint.supervisor.reference
-                references[name] = reference if reference is not None else joint.position
+                if reference is None:
+                    # Never commanded: from where it is, brought within its limits (at rest
+                    # the servo lies below position_min).
+                    low, high = limits[name]
+                    reference = min(high, max(low, joint.position))
+                references[name] = reference
             begin = self.follower.submit(trajectory, now, references)
         except BowdenServoError as error:
             self.trajectories_refused += 1
