@@ -166,6 +166,7 @@ def load_host_lib(path):
     lib.safety_tick.argtypes = [ctypes.POINTER(CSafety), c_uint32]
     lib.safety_output.restype = c_uint16
     lib.safety_thermal_load.restype = c_uint16
+    lib.safety_thermal_load_n.restype = c_uint8
     lib.bsp_pack_feedback_n.restype = c_uint8
     lib.bsp_rs_parity.argtypes = [ctypes.c_char_p, c_uint8, ctypes.c_void_p]
     lib.bsp_frame_encode_fec.restype = c_uint8
@@ -499,6 +500,18 @@ def test_c_safety_matches_firmware_safety(lib, after_reset, start_ms, ops):
             assert lib.safety_configure(ctypes.byref(c), ctypes.byref(config)) == py.configure(
                 _Values(value))
         same((op, value))
+
+
+@settings(derandomize=True, max_examples=300)
+@given(st.integers(0, 110_000), st.integers(10, THERMAL_LIMIT_CEILING_DK))
+def test_c_thermal_load_n_is_the_single_channel_load_in_250ths(lib, rise_mk, limit_dk):
+    """FEEDBACK_N's 0..250 thermal_load: FEEDBACK's 0..10000 divided by 40, truncated."""
+    c = CSafety()
+    lib.safety_init(ctypes.byref(c), 0)
+    c.wire_rise_mk, c.cfg.thermal_limit_dk = rise_mk, limit_dk
+    load = lib.safety_thermal_load(ctypes.byref(c))
+    assert lib.safety_thermal_load_n(ctypes.byref(c)) == load // 40
+    assert (load // 40 == 250) == (rise_mk >= 100 * limit_dk)
 
 
 # ---- simavr

@@ -84,9 +84,14 @@ class Sim:
     """bsv_sim running the test build of a multi-channel firmware."""
 
     def __init__(self, build):
+        elf = build / 'bowden_servo_sim.elf'
+        symbols = subprocess.run(['avr-nm', '-S', str(elf)], capture_output=True, text=True,
+                                 check=True).stdout
+        start, size = (int(v, 16) for v in re.search(
+            r'^(\w+) (\w+) T bsp_test_idle$', symbols, re.MULTILINE).groups())
         self.proc = subprocess.Popen(
-            [str(build / 'bsv_sim'), str(build / 'bowden_servo_sim.elf'),
-             '--pot-mv', str(POT_MV)],
+            [str(build / 'bsv_sim'), str(elf), '--pot-mv', str(POT_MV),
+             '--idle-pc', f'{start}:{start + size}'],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         self.port = self.proc.stdout.readline().strip()
         assert self.port.startswith('/dev/'), self.port
@@ -100,6 +105,12 @@ class Sim:
         reply = self.proc.stdout.readline()
         assert reply.startswith(f'pwm pin={pin} '), reply
         return {k: float(v) for k, v in re.findall(r'(\w+)=(-?[\d.]+)', reply)}
+
+    def load(self):
+        """The CPU share the firmware used since the last call (bsv_sim's "load")."""
+        self.command('load')
+        reply = self.proc.stdout.readline()
+        return {k: float(v) for k, v in re.findall(r'(\w+)=([\d.]+)', reply)}
 
     def close(self):
         if self.proc.poll() is None:
@@ -282,6 +293,19 @@ def test_six_channels_each_duty_reaches_its_pin(six):
     board.feedback(lambda f: f.last_duty_seq == seq)
     assert sim.pwm('PD6')['connected'] == 0 and sim.pwm('PD6')['duty'] == 0.0
     assert sim.pwm('PD5')['duty'] == pytest.approx(0.55, abs=1 / 256)
+    # The CPU the firmware uses with every channel heating and the host at 200 Hz: its safety
+    # ticks, FEEDBACK_N's parity, the commands and the interrupts, with room to spare.
+    board.duty(duties, stream=True)
+    sim.load()
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        board.next_frame()
+    load = sim.load()
+    print(f"6 channels heating, SET_DUTY_N at 200 Hz: CPU {100 * load['busy']:.1f} % "
+          f"({load['idle_passes']:.0f} idle passes of {load['pass_cycles']:.0f} cycles in "
+          f"{load['cycles']:.0f})")
+    assert load['idle_passes'] > 0 and 0.3 < load['busy'] < 0.95
+    board.stop()
     seq = board.duty((0,) * 6)
     frame = board.feedback(lambda f: f.last_duty_seq == seq)
     assert not frame.status & StatusFlags.HEATER_ON

@@ -1,7 +1,7 @@
 /*
  * bsv_sim: run the firmware ELF under simavr in real time, its UART bridged to a pty.
  *
- *   bsv_sim FIRMWARE.elf [--link PATH] [--pot-mv MV] [--supply-mv MV]
+ *   bsv_sim FIRMWARE.elf [--link PATH] [--pot-mv MV] [--supply-mv MV] [--idle-pc LO:HI]
  *
  * Prints the pty's slave path as the first line of stdout (pyserial opens it like the Uno's
  * /dev/ttyACM0); --link also makes PATH a symlink to it. Reads commands on stdin, one a line:
@@ -13,6 +13,11 @@
  *                on PB1 (OC1A) as the Timer1 registers define it (see report_pwm)
  *   pwm PIN      the same for any of the six compare-output pins, PIN one of PB1 PB2 PB3 PD3
  *                PD5 PD6, with "pin=PIN" first and "output=1" if its DDR bit makes it drive
+ *   load         answer "load cycles=T idle_passes=K pass_cycles=G busy=B" for the time since the
+ *                last "load": with --idle-pc (the byte addresses of the test build's
+ *                bsp_test_idle, where a pass with nothing to do ends), K such passes, G the
+ *                cycles of the shortest (a pass that nothing interrupted), and B = 1 - K G / T,
+ *                the share of the CPU the firmware and its interrupts used
  *   quit         exit (so does EOF on stdin, SIGINT or SIGTERM)
  * The simulation is paced to the wall clock so that the firmware's timeouts mean what they
  * say to the host. Exit status 0 on quit, 1 on a setup error, 2 if the AVR crashed.
@@ -46,6 +51,25 @@ static uint8_t in_queue[INPUT_QUEUE];
 static size_t in_head, in_len;
 
 static avr_t *avr;
+
+/* CPU load (the "load" command): cycles since the last report, idle passes, and the shortest
+   gap between two entries to the idle function. */
+static uint32_t idle_lo, idle_hi;
+static avr_cycle_count_t load_start, last_idle_entry;
+static uint64_t idle_passes, min_pass_cycles;
+
+static void report_load(void)
+{
+    avr_cycle_count_t total = avr->cycle - load_start;
+    double busy = total ? 1.0 - (double)idle_passes * (double)min_pass_cycles / (double)total
+                        : 0.0;
+    printf("load cycles=%llu idle_passes=%llu pass_cycles=%llu busy=%.4f\n",
+           (unsigned long long)total, (unsigned long long)idle_passes,
+           (unsigned long long)min_pass_cycles, busy);
+    fflush(stdout);
+    load_start = avr->cycle;
+    idle_passes = 0;
+}
 
 /* ATmega328P data-space addresses of the registers the heater output depends on. */
 #define REG_PORTB 0x25
@@ -221,6 +245,8 @@ static int handle_command(char *line)
         set_adc(ADC_IRQ_ADC1, (uint32_t)value);
     } else if (strncmp(line, "pwm", 3) == 0) {
         report_pwm();
+    } else if (strncmp(line, "load", 4) == 0) {
+        report_load();
     } else if (strncmp(line, "quit", 4) == 0) {
         return 1;
     } else if (line[0] != '\0' && line[0] != '\n') {
@@ -249,11 +275,16 @@ int main(int argc, char **argv)
             pot_mv = strtoul(argv[++i], NULL, 10);
         } else if (!strcmp(argv[i], "--supply-mv") && i + 1 < argc) {
             supply_mv = strtoul(argv[++i], NULL, 10);
+        } else if (!strcmp(argv[i], "--idle-pc") && i + 1 < argc) {
+            if (sscanf(argv[++i], "%i:%i", (int *)&idle_lo, (int *)&idle_hi) != 2) {
+                fprintf(stderr, "bsv_sim: --idle-pc LO:HI\n");
+                return 1;
+            }
         } else if (argv[i][0] != '-' && !firmware) {
             firmware = argv[i];
         } else {
             fprintf(stderr, "usage: %s FIRMWARE.elf [--link PATH] [--pot-mv MV] "
-                    "[--supply-mv MV]\n", argv[0]);
+                    "[--supply-mv MV] [--idle-pc LO:HI]\n", argv[0]);
             return 1;
         }
     }
@@ -329,7 +360,19 @@ int main(int argc, char **argv)
     avr_cycle_count_t cycle_start = avr->cycle;
     while (!stop_requested) {
         for (int i = 0; i < 4000; i++) {
+            uint32_t pc = avr->pc;
             int state = avr_run(avr);
+            if (idle_hi && avr->pc == idle_lo && pc != idle_lo) {
+                /* called the idle function (a return from an interrupt comes back past its
+                   first instruction): one idle pass; a pass that no interrupt lengthened is
+                   the shortest gap between two calls */
+                avr_cycle_count_t gap = avr->cycle - last_idle_entry;
+                if (last_idle_entry && (min_pass_cycles == 0 || gap < min_pass_cycles)) {
+                    min_pass_cycles = gap;
+                }
+                last_idle_entry = avr->cycle;
+                idle_passes++;
+            }
             if (state == cpu_Done || state == cpu_Crashed) {
                 fprintf(stderr, "bsv_sim: AVR %s at cycle %llu\n",
                         state == cpu_Done ? "stopped" : "crashed",

@@ -156,6 +156,7 @@ static uint32_t micros(void)
 /* ---- heater PWM: Timer1 mode 14 (TOP = ICR1), Timers 0 and 2 mode 3 (TOP 0xFF) --------- */
 
 static uint16_t pwm_width[BSP_CHANNELS];  /* timer counts high per period, 0 = off */
+static uint16_t pwm_duty[BSP_CHANNELS];   /* the duty they were computed from */
 
 static void clock_and_pwm_init(void)
 {
@@ -190,6 +191,10 @@ static void clock_and_pwm_init(void)
 
 static void pwm_apply(uint8_t channel, uint16_t duty_counts)
 {
+    if (duty_counts == pwm_duty[channel]) {
+        return;                          /* every pass: spare six 32-bit divisions */
+    }
+    pwm_duty[channel] = duty_counts;
     uint16_t top = channel < 2 ? PWM_TOP1 : PWM_TOP8;
     uint16_t width = (uint16_t)(((uint32_t)duty_counts * (top + 1u)) / BSP_DUTY_FULL_SCALE);
     if (width == pwm_width[channel]) {
@@ -702,6 +707,21 @@ static void send_feedback(uint32_t now_us, const uint16_t *duty)
 }
 #endif
 
+#ifdef BSP_TEST_HOOKS
+/* Test builds: a main-loop pass that found nothing to do ends in here, so that the simulator
+   can tell idle cycles from busy ones by the program counter (bsv_sim --idle-pc, "load"). */
+void bsp_test_idle(void) __attribute__((noinline, used, externally_visible));
+void bsp_test_idle(void)
+{
+    for (uint8_t i = 0; i < 16; i++) {
+        __asm__ volatile ("nop");
+    }
+}
+#endif
+/* Something happened in this pass (a byte, a sample, a tick, a feedback): only then can the
+   outputs change, and only a pass without it is idle. */
+#define PASS_BUSY() (pass_busy = 1)
+
 int main(void)
 {
     /* A reset of any kind is reported: power-on, external, brown-out or watchdog. */
@@ -723,13 +743,15 @@ int main(void)
     wdt_enable(WDTO_60MS);
     sei();
 
-    uint16_t duty[BSP_CHANNELS];
+    uint16_t duty[BSP_CHANNELS] = {0};
     uint32_t tick_ms = millis();
     uint32_t next_feedback_us = micros() + feedback_period_us;
     for (;;) {
+        uint8_t pass_busy = 0;
         wdt_reset();
         int16_t byte;
         while ((byte = uart_getc()) >= 0) {
+            PASS_BUSY();
             if (bsp_decoder_push(&decoder, (uint8_t)byte, &frame)) {
                 handle_frame(tick_ms);
             }
@@ -740,6 +762,7 @@ int main(void)
             uint16_t pot = adc_pot;
             adc_pot_fresh = 0;
             sei();
+            PASS_BUSY();
             safety_pot_sample(&safety[0], pot);
         }
 #else
@@ -751,6 +774,7 @@ int main(void)
                 adc_pot_fresh &= (uint8_t)~(1u << i);
                 sei();
                 if (fresh) {
+                    PASS_BUSY();
                     safety_pot_sample(&safety[i], pot);
                 }
             }
@@ -761,12 +785,15 @@ int main(void)
             uint16_t supply = adc_supply;
             adc_supply_fresh = 0;
             sei();
-            for (uint8_t i = 0; i < BSP_CHANNELS; i++) {
-                safety_supply_sample(&safety[i], supply);
+            PASS_BUSY();
+            safety_supply_sample(&safety[0], supply);
+            for (uint8_t i = 1; i < BSP_CHANNELS; i++) {
+                safety_supply_copy(&safety[i], &safety[0]);   /* same supply: no division */
             }
         }
         uint32_t now_ms = millis();
         while (tick_ms != now_ms) {
+            PASS_BUSY();
             ++tick_ms;
             for (uint8_t i = 0; i < BSP_CHANNELS; i++) {
                 safety_tick(&safety[i], tick_ms);
@@ -780,21 +807,29 @@ int main(void)
             }
 #endif
         }
-        for (uint8_t i = 0; i < BSP_CHANNELS; i++) {
-            duty[i] = safety_output(&safety[i]);
 #if BSP_CHANNELS == 1
-            pwm_apply(duty[i]);
+        (void)pass_busy;                 /* one channel: as before, every pass */
+        duty[0] = safety_output(&safety[0]);
+        pwm_apply(duty[0]);
 #else
+        for (uint8_t i = 0; pass_busy && i < BSP_CHANNELS; i++) {
+            duty[i] = safety_output(&safety[i]);
             pwm_apply(i, duty[i]);
-#endif
         }
+#endif
         uint32_t now_us = micros();
         if ((int32_t)(now_us - next_feedback_us) >= 0) {
             next_feedback_us += feedback_period_us;
             if ((int32_t)(now_us - next_feedback_us) >= 0) {
                 next_feedback_us = now_us + feedback_period_us;   /* fell behind: no burst */
             }
+            PASS_BUSY();
             send_feedback(now_us, duty);
         }
+#ifdef BSP_TEST_HOOKS
+        if (!pass_busy) {
+            bsp_test_idle();
+        }
+#endif
     }
 }

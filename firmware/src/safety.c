@@ -196,6 +196,13 @@ void safety_supply_sample(struct safety *s, uint16_t counts)
     update_capped(s);
 }
 
+void safety_supply_copy(struct safety *dst, const struct safety *src)
+{
+    dst->power_full = src->power_full;
+    dst->duty_ceiling = src->duty_ceiling;
+    update_capped(dst);
+}
+
 uint16_t safety_output(const struct safety *s)
 {
     if (!s->enabled || (s->faults & BSP_FAULTS_LATCHED)) {
@@ -205,14 +212,21 @@ uint16_t safety_output(const struct safety *s)
     return s->duty_cmd < limit ? s->duty_cmd : limit;
 }
 
+/* x >> (8 + k) for k = 4..6, as (x >> 16) << (8 - k) plus the top bits of x's second byte:
+ * the same value, but the AVR compiler makes a 12- to 14-step loop of a plain 32-bit shift
+ * and byte moves of this (the safety tick runs 1000 times a second per channel). */
+#define SHR_8_PLUS(x, k) ((((x) >> 16) << (8 - (k))) | (uint32_t)((uint8_t)((x) >> 8) >> (k)))
+
 static uint32_t wire_rise_mk(uint32_t heat_uj)
 {
-    return ((heat_uj >> 2) * WIRE_MK_SCALE) >> 14;
+    uint32_t scaled = (heat_uj >> 2) * WIRE_MK_SCALE;
+    return SHR_8_PLUS(scaled, 6);        /* >> 14 */
 }
 
 static uint32_t tube_rise_mk(uint32_t heat_uj)
 {
-    return ((heat_uj >> 4) * TUBE_MK_SCALE) >> 12;
+    uint32_t scaled = (heat_uj >> 4) * TUBE_MK_SCALE;
+    return SHR_8_PLUS(scaled, 4);        /* >> 12 */
 }
 
 static uint32_t take(uint32_t *heat_uj, uint32_t flow_uj)
@@ -237,8 +251,9 @@ void safety_tick(struct safety *s, uint32_t now_ms)
         s->heat_wire_uj += take(&s->heat_tube_uj, ((rise_t - rise_w) * WIRE_TUBE_SCALE) >> 16);
     }
     take(&s->heat_tube_uj, (rise_t * AMBIENT_SCALE) >> 16);
-    s->heat_wire_uj += ((uint32_t)safety_output(s) * s->power_full
-                        + ((1UL << POWER_FRACTION_BITS) - 1u)) >> POWER_FRACTION_BITS;
+    uint32_t joule = (uint32_t)safety_output(s) * s->power_full
+                     + ((1UL << POWER_FRACTION_BITS) - 1u);
+    s->heat_wire_uj += SHR_8_PLUS(joule, POWER_FRACTION_BITS - 8);   /* >> 13, rounded up */
     s->wire_rise_mk = wire_rise_mk(s->heat_wire_uj);
     if (s->wire_rise_mk >= s->rise_limit_mk) {
         trip(s, BSP_FAULT_THERMAL_BUDGET_SPENT);
@@ -258,5 +273,8 @@ uint16_t safety_thermal_load(const struct safety *s)
 
 uint8_t safety_thermal_load_n(const struct safety *s)
 {
-    return (uint8_t)(safety_thermal_load(s) / (BSP_THERMAL_FULL_SCALE / BSP_THERMAL_N_FULL_SCALE));
+    /* safety_thermal_load / 40 in one division: floor(floor(100 r / L) / 40) = floor(5 r / 2 L)
+     * for whole numbers, and either saturates at the same rise. */
+    uint32_t load = s->wire_rise_mk * 5u / (2u * (uint32_t)s->cfg.thermal_limit_dk);
+    return load > BSP_THERMAL_N_FULL_SCALE ? (uint8_t)BSP_THERMAL_N_FULL_SCALE : (uint8_t)load;
 }

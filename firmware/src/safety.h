@@ -69,6 +69,10 @@ void safety_pot_sample(struct safety *s, uint16_t counts);
 /* One oversampled heater supply reading, 12-bit counts: the power the budget counts. */
 void safety_supply_sample(struct safety *s, uint16_t counts);
 
+/* The supply sample src took, for another channel on the same supply: the same as
+ * safety_supply_sample(dst, counts) without its division again. */
+void safety_supply_copy(struct safety *dst, const struct safety *src);
+
 /* Advance one millisecond to now_ms: thermal budget, then link watchdog. */
 void safety_tick(struct safety *s, uint32_t now_ms);
 
