@@ -22,7 +22,8 @@
     port: /dev/serial/by-id/usb-Arduino__www.arduino.cc__0043_SERIAL-if00
     baud: 250000                     # bit/s, 8N1: what the firmware runs (protocol version 4)
     feedback_rate: 200.0             # Hz, asked of the MCU (10-200, whole); joint_states and
-                                     # servo/state follow it; 200 Hz uses 44 % of the line
+                                     # servo/state follow it; 200 Hz uses 59 % of the line
+                                     # MCU->host with one channel, 49 % with six (PROTOCOL.md)
     velocity_filter: 0.02            # s, live: low-pass on the differentiated angle; 1 count
                                      # of pot noise is 0.3 rad/s raw at 200 Hz
     diagnostics_period: 1.0          # s

@@ -1,6 +1,7 @@
 """The hardware interface against the MCU emulator, with fault injection: the issue's figures.
 
     .ci/ros python test/benchmarks/bench_hardware_interface.py [--trials 5] [--seconds 10]
+    .ci/ros python test/benchmarks/bench_hardware_interface.py --channels 6 [--trials 5]
 
 The emulator runs in this process (`ObservedEmulator` of test_hardware_link.py, which sees the
 heater at the MCU itself), the installed ``hardware_interface`` node as a process of its own,
@@ -8,9 +9,18 @@ both on a real pty. Printed: round-trip latency of a heater command to the servo
 shows it, the node's CPU share at 200 Hz, the time from each fault to heater off at the MCU
 and back to heating, what a 3 s stop of the node (SIGSTOP) leaves published (stale samples,
 judged by the MCU's clock), and, on the core over the same pty, what byte corruption does.
+
+``--channels N`` (2-6): one node with ``joints`` on one emulator of N channels (protocol
+version 4). Printed: the round trip of a HeaterCommandArray to the ServoStateArray showing it
+on every channel, the node's CPU share, every heater off after a link loss (feedback lost,
+the MCU frozen, the node killed) with the spread between the channels, one channel's open
+potentiometer isolated (its heater off, the others' never), and, on the core through
+test/helpers/serial_proxy.py, delivery of FEEDBACK_N and SET_DUTY_N at 1 % byte corruption
+and the MCU's watchdog when nothing reaches it.
 """
 
 import argparse
+import gc
 import math
 import os
 import random
@@ -20,20 +30,26 @@ import tempfile
 import threading
 import time
 
-from _common import conftest, cpu_seconds, percentile
+from _common import conftest, cpu_seconds, HERE, percentile
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState
-from bowden_servo_msgs.msg import HeaterCommand, ServoState
+from bowden_servo_msgs.msg import HeaterCommand, HeaterCommandArray, ServoState, \
+    ServoStateArray
 from diagnostic_msgs.msg import DiagnosticArray
 
-from bowden_servo_ros.core.link.hardware_link import HardwareLink, HardwareLinkConfig
+from bowden_servo_ros.core.link.hardware_link import (ChannelConfig, HardwareLink,
+                                                      HardwareLinkConfig)
 from bowden_servo_ros.core.link.mcu_emulator import EmulatorFaults
-from bowden_servo_ros.core.link.protocol import FEEDBACK_COPIES
+from bowden_servo_ros.core.link.protocol import (FEEDBACK_COPIES, FeedbackN, SET_DUTY_COPIES,
+                                                 SetDutyN)
 from bowden_servo_ros.ros import conversions
 from test_hardware_link import EMULATOR_CALIBRATION, ObservedEmulator   # noqa: I100
+
+sys.path.insert(0, str(HERE.parent / 'helpers'))
+from serial_proxy import SerialProxy, TO_HOST, TO_MCU   # noqa: E402,I100
 
 
 # A servo/state older than this by the MCU clock when the bench receives it is stale: the MCU
@@ -283,9 +299,14 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--trials', type=int, default=5)
     parser.add_argument('--seconds', type=float, default=10.0)
+    parser.add_argument('--channels', type=int, default=1,
+                        help='2-6: one node with joints on one emulator of that many channels')
     args = parser.parse_args()
     sys.setswitchinterval(0.0005)   # the emulator thread keeps its 1 ms loop beside rclpy
     random.seed(1)
+    if args.channels > 1:
+        channels_main(args)
+        return
 
     port = os.path.join(tempfile.mkdtemp(), 'ttyBSV')
     emulator = ObservedEmulator(link_path=port, seed=1)
@@ -389,6 +410,347 @@ def main():
     print(f'  (24-byte FEEDBACK frames in {FEEDBACK_COPIES} copies: with 1 % of bytes hit, one '
           f'copy arrives intact with 0.99^24 = 78.6 %, one of {FEEDBACK_COPIES} with '
           f'{100 * (1 - (1 - 0.99 ** 24) ** FEEDBACK_COPIES):.1f} %)')
+
+
+
+# ---- several channels on one board: --channels N
+
+
+class ChannelsBench(Bench):
+    """The bench's ROS side for a node with joints: HeaterCommandArray out, ServoStateArray in."""
+
+    def __init__(self, joints):
+        self.joint_names = list(joints)
+        self.node = rclpy.create_node('hardware_channels_bench')
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.states = []          # (receive time, ServoStateArray)
+        self.diagnostics = []
+        self.node.create_subscription(ServoStateArray, 'servo/state',
+                                      lambda m: self.states.append((time.monotonic(), m)), 50)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append,
+                                      10)
+        self.pub = self.node.create_publisher(HeaterCommandArray, 'servo/heater_command', 10)
+        self.change = self.node.create_client(ChangeState, 'hardware_interface/change_state')
+        self.duty = None          # a function of time -> duty of every joint, every 5 ms
+        self.last_sent = None
+        self.node.create_timer(0.005, self._drive)
+
+    def publish(self, duty):
+        duties = duty if isinstance(duty, (list, tuple)) else [duty] * len(self.joint_names)
+        self.pub.publish(HeaterCommandArray(joint_names=self.joint_names, duty=list(duties)))
+        self.last_sent = time.monotonic()
+
+
+def all_on(emulator, n):
+    return all(emulator.channel_output(i) > 0 for i in range(n))
+
+
+def all_off(emulator, n):
+    return all(emulator.channel_output(i) == 0 for i in range(n))
+
+
+def channels_latency(bench, n, seconds):
+    """HeaterCommandArray published -> first ServoStateArray showing its duty on every channel."""
+    bench.duty = None
+    bench.pump(timeout=0.2)
+    results = []
+    end = time.monotonic() + seconds
+    k = 0
+    while time.monotonic() < end:
+        counts = 1000 + 10 * (k % 50)
+        k += 1
+        sent = time.monotonic()
+        bench.publish(counts / 10000.0)
+        found = []
+
+        def shown():
+            for t, m in reversed(bench.states):
+                if t < sent:
+                    return False
+                if all(round(s.duty_applied * 10000) == counts for s in m.servos):
+                    found.append(t)
+                    return True
+            return False
+
+        if bench.pump(shown, 0.2):
+            results.append(found[0] - sent)
+        bench.pump(timeout=max(0.0, sent + 0.02 - time.monotonic()))
+    bench.publish(0.0)
+    return results
+
+
+def heat_all(bench, emulator, n, duty=0.3):
+    bench.duty = lambda t: duty
+    if not bench.pump(lambda: all_on(emulator, n), 3.0):
+        raise SystemExit('the node does not heat every channel: ' + repr(bench.states[-1:]))
+
+
+def link_loss_trial(bench, emulator, n, fault):
+    """Heat every channel, inject ``fault``; return (s to the last channel off, spread in s)."""
+    heat_all(bench, emulator, n)
+    bench.pump(timeout=0.2)
+    t = time.monotonic()
+    if fault == 'feedback lost':
+        emulator.set_faults(drop_rate=1.0)
+    elif fault == 'frozen MCU':
+        emulator.freeze(0.3)
+    bench.pump(lambda: all_off(emulator, n), 2.0)
+    offs = [emulator.first_change_after(t, on=False, channel=i) for i in range(n)]
+    offs = [t if off is None else off for off in offs]
+    if fault == 'feedback lost':
+        bench.pump(timeout=0.2)
+        emulator.set_faults(drop_rate=0.0)
+    heat_all(bench, emulator, n)
+    return max(offs) - t, max(offs) - min(offs)
+
+
+def pot_fault_trial(bench, emulator, n, channel):
+    """Heat, open channel's potentiometer for 0.5 s; return what it did to every channel.
+
+    (s to that channel's heater off, other channels that went off meanwhile, share of the
+    ServoStateArray messages meanwhile with every other channel heating at its command,
+    share of them flagging the open channel). Then the pot is repaired and the node
+    deactivated and activated again (a pot fault stays until then).
+    """
+    heat_all(bench, emulator, n)
+    bench.pump(timeout=0.2)
+    t = time.monotonic()
+    first = len(bench.states)
+    emulator.set_pot_fault('open', channel=channel)
+    bench.pump(lambda: emulator.channel_output(channel) == 0, 1.0)
+    bench.pump(timeout=0.5)
+    off = emulator.first_change_after(t, on=False, channel=channel)
+    others_off = sum(1 for i in range(n) if i != channel
+                     and emulator.first_change_after(t, on=False, channel=i) is not None)
+    during = [m for _, m in bench.states[first:]]
+    flagged = [m for m in during
+               if m.servos[channel].fault_flags & ServoState.FAULT_POTENTIOMETER_OPEN]
+    others_fine = sum(1 for m in flagged if all(
+        s.heater_enabled and abs(s.duty_applied - 0.3) < 1e-9
+        for i, s in enumerate(m.servos) if i != channel))
+    emulator.set_pot_fault(None, channel=channel)
+    bench.pump(timeout=0.1)
+    bench.transition(Transition.TRANSITION_DEACTIVATE)
+    bench.transition(Transition.TRANSITION_ACTIVATE)
+    heat_all(bench, emulator, n)
+    return ((off - t) if off is not None else math.nan, others_off,
+            others_fine / len(flagged) if flagged else math.nan,
+            len(flagged) / len(during) if during else math.nan)
+
+
+class DutyCounter(ObservedEmulator):
+    """The emulator counting the distinct SET_DUTY_N sequence numbers it received whole."""
+
+    def __init__(self, *args, **kwargs):
+        self.duty_seqs = set()
+        super().__init__(*args, **kwargs)
+
+    def _handle(self, frame):
+        if isinstance(frame, SetDutyN):
+            self.duty_seqs.add(frame.seq)
+        super()._handle(frame)
+
+
+def proxy_corruption(n, seconds, rate=0.01):
+    """The core link of n channels through SerialProxy corrupting ``rate`` of bytes each way.
+
+    Returns what was sent and delivered each way, and the MCU's watchdog when the proxy then
+    drops everything to the MCU (s to the last channel off, spread).
+    """
+    base = tempfile.mkdtemp()
+    mcu_port, host_port = os.path.join(base, 'ttyMCU'), os.path.join(base, 'ttyHOST')
+    emulator = DutyCounter(link_path=mcu_port, seed=11, channels=n)
+    emulator.start()
+    proxy = SerialProxy(mcu_port, link_path=host_port, seed=5)
+    proxy.start()
+    samples = []
+    joints = tuple(ChannelConfig(joint=f'j{i}', calibration=EMULATOR_CALIBRATION)
+                   for i in range(n))
+    hardware = HardwareLink(HardwareLinkConfig(port=host_port, joints=joints), samples.append)
+    hardware.open()
+    hardware.enable()
+    stop = threading.Event()
+
+    def drive():
+        while not stop.is_set():
+            d = 0.2 + 0.05 * math.sin(2 * math.pi * time.monotonic())
+            hardware.command_channels({i: d for i in range(n)})
+            time.sleep(0.005)
+
+    driver = threading.Thread(target=drive, daemon=True)
+    driver.start()
+    time.sleep(0.5)
+    proxy.corrupt(TO_HOST, rate)
+    proxy.corrupt(TO_MCU, rate)
+    emulator.record = True
+    first = len(samples)
+    emulator.duty_seqs.clear()
+    duty_sent = []
+    link = hardware._link
+    send = link.send_duties
+
+    def counted(duties):
+        seq = send(duties)
+        duty_sent.append(seq)
+        return seq
+
+    link.send_duties = counted
+    time.sleep(seconds)
+    link.send_duties = send
+    emulator.record = False
+    time.sleep(0.1)
+    proxy.corrupt(TO_HOST, 0.0)
+    proxy.corrupt(TO_MCU, 0.0)
+    health = hardware.health()
+    sent_seqs = set(duty_sent) if hardware._link is link else set()
+    duty_delivered = len(sent_seqs & emulator.duty_seqs)
+    accepted = [s[0].feedback for s in samples[first:] if s[0].feedback is not None
+                and s[0].feedback.seq in emulator.sent]
+    wrong = sum(1 for f in accepted if emulator.sent[f.seq] != f)
+    # Then nothing reaches the MCU: its one link watchdog cuts every channel.
+    time.sleep(0.3)
+    t = time.monotonic()
+    proxy.drop(TO_MCU, 1.0)
+    deadline = time.monotonic() + 1.0
+    while not all_off(emulator, n) and time.monotonic() < deadline:
+        time.sleep(0.001)
+    offs = [emulator.first_change_after(t, on=False, channel=i) for i in range(n)]
+    offs = [math.nan if off is None else off - t for off in offs]
+    stop.set()
+    driver.join()
+    hardware.close()
+    proxy.stop()
+    emulator.stop()
+    return {'sent': len(emulator.sent), 'accepted': len(accepted), 'wrong': wrong,
+            'health': health, 'duty sent': len(sent_seqs), 'duty delivered': duty_delivered,
+            'watchdog offs': offs, 'proxy': (proxy.stats(TO_HOST), proxy.stats(TO_MCU))}
+
+
+def channels_main(args):
+    # The emulated MCU runs in this process: a full collection over the messages kept here
+    # would stall it (100+ ms seen), a pause no real MCU has. Collected between the phases.
+    gc.disable()
+    n = args.channels
+    joints = [f'j{i}' for i in range(n)]
+    base = tempfile.mkdtemp()
+    port = os.path.join(base, 'ttyBSV')
+    params = os.path.join(base, 'joints.yaml')
+    with open(params, 'w') as f:
+        f.write('/**/hardware_interface:\n  ros__parameters:\n'
+                f'    joints: [{", ".join(joints)}]\n')
+    emulator = ObservedEmulator(link_path=port, seed=1, channels=n)
+    emulator.start()
+    node_proc = conftest.Process([conftest.executable('hardware_interface'), '--ros-args',
+                                  '--params-file', conftest.TOP / 'config/hardware_interface.yaml',
+                                  '--params-file', params, '-p', f'port:={port}'])
+    rclpy.init()
+    bench = ChannelsBench(joints)
+    try:
+        if not bench.pump(bench.change.service_is_ready, 30):
+            raise SystemExit('node did not start:\n' + node_proc.output())
+        if not (bench.transition(Transition.TRANSITION_CONFIGURE)
+                and bench.transition(Transition.TRANSITION_ACTIVATE)):
+            raise SystemExit('configure/activate failed:\n' + node_proc.output())
+        pid = node_proc.popen.pid
+        print(f'hardware_interface node (pid {pid}) with joints {", ".join(joints)} <-> MCU '
+              f'emulator of {n} channels on a pty, {args.trials} trials per fault')
+        rtt = channels_latency(bench, n, args.seconds)
+        values = bench.diagnostic_values()
+        print('round-trip latency, HeaterCommandArray published -> ServoStateArray showing its '
+              f'duty on all {n} channels (DDS both ways, node, serial, MCU):')
+        print(f'  median {ms(percentile(rtt, 50))}, p99 {ms(percentile(rtt, 99))}, '
+              f'max {ms(max(rtt))} (n={len(rtt)})')
+        print('  the link alone, SET_DUTY_N sent -> first FEEDBACK_N echoing it (node '
+              f"diagnostics): median {values.get('round-trip latency median (ms)')} ms, p99 "
+              f"{values.get('round-trip latency p99 (ms)')} ms")
+        gc.collect()
+        own0, wall0 = cpu_seconds(os.getpid()), time.monotonic()
+        share, rate = cpu_share(bench, node_proc, args.seconds)
+        own = 100.0 * (cpu_seconds(os.getpid()) - own0) / (time.monotonic() - wall0)
+        print(f'node CPU at 200 Hz FEEDBACK_N, 200 Hz varying commands, {n} channels: '
+              f'{share:.1f} % of one core; ServoStateArray received at {rate:.1f} Hz (this '
+              f'process, the emulator and the ROS side: {own:.0f} % of one core)')
+        print(f'every heater off at the MCU after a link loss (the last of the {n} channels; '
+              'spread = last - first):')
+        for fault, goal in (('feedback lost', '< 100 ms: timeouts.feedback 50 ms, then duty 0'),
+                            ('frozen MCU', "the MCU's watchdog, 100 ms")):
+            lasts, spreads = [], []
+            for _ in range(args.trials):
+                gc.collect()
+                last, spread = link_loss_trial(bench, emulator, n, fault)
+                lasts.append(last)
+                spreads.append(spread)
+            print(f'  {fault:14s} last off {summary(lasts)}, spread max {ms(max(spreads))} '
+                  f'[goal {goal}]')
+        print('one channel\'s potentiometer opened for 0.5 s while every channel heats:')
+        offs, others, fine, flagged = [], 0, [], []
+        for k in range(args.trials):
+            gc.collect()
+            off, others_off, others_fine, flagged_share = pot_fault_trial(bench, emulator, n,
+                                                                          k % n)
+            offs.append(off)
+            others += others_off
+            fine.append(others_fine)
+            flagged.append(flagged_share)
+        print(f'  its heater off at the MCU {summary(offs)}; other channels that went off: '
+              f'{others} in {args.trials} trials; ServoStateArray flagging it with every other '
+              f'channel heating at its command: {100.0 * min(fine):.1f} % (worst trial) of '
+              f'{100.0 * min(flagged):.0f}-{100.0 * max(flagged):.0f} % of the messages '
+              'meanwhile')
+        values = bench.diagnostic_values()
+        print(f"  node: link losses {values.get('link losses (feedback timeouts)')}, "
+              f"reconnects {values.get('reconnects')}, MCU watchdog trips "
+              f"{values.get('watchdog trips')}, stale feedback dropped "
+              f"{values.get('stale feedback dropped (MCU clock)')} over the run")
+        gc.collect()
+        for _ in range(3):     # every channel heating at the kill (a link loss just before: again)
+            heat_all(bench, emulator, n)
+            bench.pump(timeout=0.2)
+            if all_on(emulator, n):
+                break
+        killed = time.monotonic()
+        node_proc.popen.send_signal(signal.SIGKILL)
+        bench.pump(lambda: all_off(emulator, n), 2.0)
+        offs = [emulator.first_change_after(killed, on=False, channel=i) for i in range(n)]
+        if all(off is not None for off in offs):
+            print(f'  node killed (SIGKILL): every channel off after {ms(max(offs) - killed)} '
+                  f'(spread {ms(max(offs) - min(offs))}) [goal: mcu.watchdog_timeout 100 ms]')
+        else:
+            print('  node killed (SIGKILL): a channel was NOT SEEN going off')
+    finally:
+        bench.duty = None
+        node_proc.stop()
+        emulator.stop()
+        bench.node.destroy_node()
+        rclpy.try_shutdown()
+
+    seconds = 2 * args.seconds
+    gc.collect()
+    r = proxy_corruption(n, seconds)
+    h = r['health']
+    up, down = r['proxy']
+    expect_up = FeedbackN.wire_size(n) - 1
+    expect_down = SetDutyN.wire_size(n)
+    p_duty = 1 - (1 - 0.99 ** expect_down) ** SET_DUTY_COPIES
+    print(f'corruption, core link of {n} channels through test/helpers/serial_proxy.py, 1 % of '
+          f'bytes each way, {seconds:.0f} s with heating:')
+    print(f'  FEEDBACK_N: {r["accepted"]} of {r["sent"]} delivered '
+          f'({100.0 * r["accepted"] / r["sent"]:.1f} %), {h.fec_corrected} of them after '
+          f'Reed-Solomon correction, corrupted frames accepted: {r["wrong"]}; CRC errors '
+          f'{h.crc_errors}, framing errors {h.framing_errors}, stale dropped '
+          f'{h.stale_feedback}; bytes corrupted {up.bytes_corrupted}')
+    print(f'  (a run of {expect_up} bytes; the spec expects about 97 %)')
+    print(f'  SET_DUTY_N: {r["duty delivered"]} of {r["duty sent"]} delivered '
+          f'({100.0 * r["duty delivered"] / max(1, r["duty sent"]):.1f} %) in '
+          f'{SET_DUTY_COPIES} copies of {expect_down} bytes (expected '
+          f'{100.0 * p_duty:.1f} %); bytes corrupted {down.bytes_corrupted}')
+    print(f'  link losses {h.link_losses}, reconnects {h.reconnects}, MCU watchdog trips '
+          f'{h.watchdog_trips}')
+    offs = r['watchdog offs']
+    print(f'  then nothing reaches the MCU (the proxy drops every byte to it): every channel '
+          f'off after {ms(max(offs))} (spread {ms(max(offs) - min(offs))}) '
+          "[goal: the MCU's watchdog, 100 ms]")
 
 
 if __name__ == '__main__':

@@ -72,6 +72,7 @@ HANDSHAKE_SLICE = 0.3       # s: one reconnect attempt holds the port this long 
 HELLO_INTERVAL = 0.1        # s between HELLOs (PROTOCOL.md, session step 1)
 RETRY_INTERVAL = 1.0        # s between attempts to clear a fault or to enable again
 ACK_TRIES = 3               # an ACKed command is sent this many times before giving up
+ACK_PATIENCE = 0.25         # s an ACK is waited for at most (less while the heater is enabled)
 LOCK_TIMEOUT = 3.0          # s a lifecycle call waits for the reader thread to let go
 LATENCY_WINDOW = 2000       # round-trip samples kept for the median and p99
 RATE_WINDOW = 1.0           # s over which the feedback rate is counted
@@ -1044,9 +1045,11 @@ class HardwareLink:
         """Send an ACKed request (McuLink.configure, set_enabled, clear_fault); return the ACK.
 
         Each try waits less than half the watchdog timeout and the duties go out again between
-        tries, so that a lost ACK cannot trip the watchdog of an enabled MCU.
+        tries, so that a lost ACK cannot trip the watchdog of an enabled MCU; with the heater
+        disabled no watchdog runs, and a slow answer (a loaded host) gets ACK_PATIENCE.
         """
-        timeout = min(0.25, max(0.005, self.config.watchdog_shortest / 2.0))
+        timeout = (min(ACK_PATIENCE, max(0.005, self.config.watchdog_shortest / 2.0))
+                   if self._enabled else ACK_PATIENCE)
         for attempt in range(ACK_TRIES):
             try:
                 return request(*args, timeout=timeout, retries=0, check=check, **kwargs)
