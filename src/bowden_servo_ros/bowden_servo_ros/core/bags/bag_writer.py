@@ -265,16 +265,21 @@ class BagWriter:
         return index
 
     def write(self, topic, log_time_ns, data, publish_time_ns=None):
-        """Add one message of topic index ``topic``: CDR bytes received at ``log_time_ns``."""
+        """Add one message of topic index ``topic``: CDR bytes received at ``log_time_ns``.
+
+        ``data`` is bytes-like; the times are integer ns (publish time: the log time if None).
+        """
         if not self._low <= log_time_ns < self._split_at:
             self._out_of_range(log_time_ns)
         index = self._index[topic]
         chunk = self._chunk
+        # Packed first: a bad argument raises before the chunk or its index is touched.
+        head = MESSAGE_HEAD.pack(MESSAGE, MESSAGE_FIELDS_SIZE + len(data), topic + 1, 0,
+                                 log_time_ns,
+                                 log_time_ns if publish_time_ns is None else publish_time_ns)
         index.append(log_time_ns)
         index.append(len(chunk))
-        chunk += MESSAGE_HEAD.pack(
-            MESSAGE, MESSAGE_FIELDS_SIZE + len(data), topic + 1, 0, log_time_ns,
-            log_time_ns if publish_time_ns is None else publish_time_ns)
+        chunk += head
         chunk += data
         if self._chunk_started is None:
             self._chunk_started = self._clock()
