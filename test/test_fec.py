@@ -196,3 +196,23 @@ def test_a_known_channel_count_ignores_runs_of_other_lengths():
     assert FrameDecoder(channels=3).feed(bytes(wire)) == []
     assert FrameDecoder(channels=1).feed(bytes(wire)) == []
     assert FrameDecoder(channels=3).feed(frame.encode()) == []   # not this board's N
+
+
+@pytest.mark.parametrize('channels, known', [(2, True), (6, True), (6, False), (4, False)])
+def test_the_frame_after_a_corrupted_delimiter_is_taken_from_the_run_s_end(channels, known):
+    frames = [FeedbackN(seq, 1000 * seq, 1437, 7, 0, seq, [(seq, i, 0, i) for i in range(
+        channels)]) for seq in range(3)]
+    wires = [bytearray(f.encode()) for f in frames]
+    wires[0][-1] = 0x55                    # the first frame's delimiter is hit
+    wires[1][5] ^= 0x0F                    # and the second has a byte error as well
+    decoder = FrameDecoder(MCU_TO_HOST, channels=channels if known else None)
+    assert decoder.feed(b''.join(wires)) == frames[1:]
+    s = decoder.stats
+    assert (s.tail_recovered, s.fec_corrected, s.errors, s.frames) == (1, 1, 1, 2)
+    # A one-channel board's decoder knows no FEC form and tries no tails; garbage before a
+    # frame is no frame.
+    one = FrameDecoder(MCU_TO_HOST, channels=1)
+    assert one.feed(b''.join(wires)) == [] and one.stats.tail_recovered == 0
+    noise = FrameDecoder(MCU_TO_HOST)
+    assert noise.feed(bytes(range(1, 200)) + b'\x00' + bytes(wires[2])) == [frames[2]]
+    assert noise.stats.tail_recovered == 0

@@ -622,8 +622,10 @@ def test_feedback_n_delivery_at_one_percent_byte_corruption():
     assert all(by_seq[f.seq] == f for f in got)   # nothing corrupted gets through
     delivered = len({f.seq for f in got}) / len(sent)
     assert delivered >= 0.95
-    # The parity did the work: without it only 0.99^59 = 55 % would arrive whole.
+    # The parity did the work: without it only 0.99^59 = 55 % would arrive whole. Some came
+    # from the end of a run merged by a corrupted delimiter.
     assert decoder.stats.fec_corrected > 0.3 * len(sent)
+    assert 0 < decoder.stats.tail_recovered < 0.02 * len(sent)
 
 
 def test_set_duty_n_delivery_at_one_percent_byte_corruption():

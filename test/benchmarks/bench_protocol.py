@@ -114,7 +114,7 @@ def delivery_streams(seeds, frames):
          [f.encode() * FEEDBACK_COPIES for f in fb_v3], MCU_TO_HOST, 1),
     ]
     for name, sent, wires, opcodes, channels in cases:
-        fractions, corrected, wrong = [], 0, 0
+        fractions, corrected, tails, wrong = [], 0, 0, 0
         for seed in range(seeds):
             stream, _ = corrupt_bytes(b''.join(wires), RATE, random.Random(1000 + seed))
             decoder = FrameDecoder(opcodes, channels=channels)
@@ -123,13 +123,14 @@ def delivery_streams(seeds, frames):
                 got += decoder.feed(stream[start:start + 64])
             fractions.append(len({f.seq for f in got}) / frames)
             corrected += decoder.stats.fec_corrected
+            tails += decoder.stats.tail_recovered
             wrong += sum(1 for f in got if f != sent[f.seq])   # corrupted yet accepted
-        rows.append((name, statistics.mean(fractions), min(fractions), corrected, wrong))
+        rows.append((name, statistics.mean(fractions), min(fractions), corrected, tails, wrong))
     print(f'   {"frames":42s} {"delivered":>9s} {"worst seed":>10s} {"FEC-corrected":>13s} '
-          f'{"wrong":>5s}')
-    for name, mean, worst, corrected, wrong in rows:
+          f'{"from a tail":>11s} {"wrong":>5s}')
+    for name, mean, worst, corrected, tails, wrong in rows:
         print(f'   {name:42s} {100 * mean:8.2f} % {100 * worst:8.2f} % {corrected:13d} '
-              f'{wrong:5d}')
+              f'{tails:11d} {wrong:5d}')
     return rows
 
 
@@ -196,8 +197,9 @@ def delivery_pty(seconds, tmp):
     fb_sent = (last_tx - first_tx) & 0xFFFF
     fb_got = len([s for s in host.seqs if 0 <= (s - first_tx) & 0xFFFF < fb_sent])
     print(f'   FEEDBACK_N: {fb_got} of {fb_sent} delivered, {100 * fb_got / fb_sent:.2f} % '
-          f'({host.decoder.stats.fec_corrected} after correction; {up.bytes_corrupted} bytes '
-          f'corrupted, lost to a full pty {up.bytes_lost} B)')
+          f'({host.decoder.stats.fec_corrected} after correction, '
+          f'{host.decoder.stats.tail_recovered} from the end of a merged run; '
+          f'{up.bytes_corrupted} bytes corrupted, lost to a full pty {up.bytes_lost} B)')
     print(f'   SET_DUTY_N: {taken[0]} of {host.sent} taken, {100 * taken[0] / host.sent:.2f} % '
           f'({taken[1]} second copies dropped as duplicates, {taken[2]} stale, '
           f'{taken[3] - taken[2]} refused, {taken[4]} bad runs; {down.bytes_corrupted} bytes '

@@ -894,6 +894,7 @@ class DecoderStats:
     format_errors: int = 0     # unknown or unexpected opcode, wrong body length, bad field
     resyncs: int = 0           # valid frames that followed one or more errors
     fec_corrected: int = 0     # FEEDBACK_N frames delivered after Reed-Solomon correction
+    tail_recovered: int = 0    # FEEDBACK_N frames taken from the end of a merged run
 
     @property
     def errors(self):
@@ -901,7 +902,13 @@ class DecoderStats:
 
 
 class FrameDecoder:
-    """Turns arbitrary byte chunks into valid frames, resynchronising on 0x00 after errors."""
+    """Turns arbitrary byte chunks into valid frames, resynchronising on 0x00 after errors.
+
+    A corrupted delimiter merges a frame with the next. When the merged run fails, its last
+    bytes are tried as a FEEDBACK_N in its FEC form (the length of the board's, or of any N
+    before the handshake): the frame after the lost delimiter is whole at the run's end, so
+    only the frame that lost its delimiter is lost (`DecoderStats.tail_recovered`).
+    """
 
     def __init__(self, opcodes=None, channels=None):
         """Accept only ``opcodes`` (e.g. `MCU_TO_HOST`) if given; others count as errors.
@@ -934,31 +941,57 @@ class FrameDecoder:
             start = end + 1
 
     def _append(self, data):
-        if self._overflow:
-            return
-        if len(self._buffer) + len(data) > MAX_ENCODED_FRAME:
+        self._buffer += data
+        if len(self._buffer) > MAX_ENCODED_FRAME:
             self._overflow = True
-            self._buffer.clear()
+            del self._buffer[:-MAX_ENCODED_FRAME]   # the tail: a whole frame may end the run
+
+    def _decode(self, run):
+        frame, corrected = decode_run(run, self.channels)
+        if self.opcodes is not None and frame.OPCODE not in self.opcodes:
+            raise FrameFormatError('opcode', f'{frame.OPCODE.name} not expected here')
+        return frame, corrected
+
+    def _tail_lengths(self, length, overflow):
+        """FEEDBACK_N run lengths to try at the end of a failed run of ``length`` bytes (all
+        of it if the run overflowed: it was longer than what was kept)."""
+        if self.channels is None:
+            counts = range(2, MAX_CHANNELS + 1)
+        elif self.channels >= 2:
+            counts = (self.channels,)
         else:
-            self._buffer += data
+            return ()
+        runs = (FeedbackN.wire_size(n) - 1 for n in counts)
+        return [run for run in runs if run < length or (overflow and run == length)]
+
+    def _recover_tail(self, run, overflow):
+        for length in self._tail_lengths(len(run), overflow):
+            try:
+                frame, corrected = self._decode(run[-length:])
+            except ProtocolError:
+                continue
+            if isinstance(frame, FeedbackN):
+                self.stats.tail_recovered += 1
+                return frame, corrected
+        return None, False
 
     def _finish(self):
+        run, overflow = bytes(self._buffer), self._overflow
+        self._buffer.clear()
+        self._overflow = False
+        if not run:
+            return None   # idle delimiter
         try:
-            if self._overflow:
+            if overflow:
                 raise FramingError(f'more than {MAX_ENCODED_FRAME} bytes without a delimiter')
-            if not self._buffer:
-                return None   # idle delimiter
-            frame, corrected = decode_run(bytes(self._buffer), self.channels)
-            if self.opcodes is not None and frame.OPCODE not in self.opcodes:
-                raise FrameFormatError('opcode', f'{frame.OPCODE.name} not expected here')
+            frame, corrected = self._decode(run)
         except ProtocolError as exc:
             self._count(exc)
             self.last_error = exc
             self._in_error = True
-            return None
-        finally:
-            self._buffer.clear()
-            self._overflow = False
+            frame, corrected = self._recover_tail(run, overflow)
+            if frame is None:
+                return None
         self.stats.frames += 1
         if corrected:
             self.stats.fec_corrected += 1
