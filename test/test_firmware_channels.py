@@ -450,6 +450,19 @@ def test_the_firmwares_frames_are_corrected_after_three_byte_errors(six):
         assert decoder.feed(bytes(bad) + b'\x00') == frame, (run.hex(), bytes(bad).hex())
         # Errors in the parity alone leave COBS(raw) whole: no correction needed.
         assert decoder.stats.fec_corrected == int(min(hit) < len(run) - 7)
+    # Delivery at 1 % random byte corruption (any value, delimiters included: a 0x00 splits a
+    # run, a lost delimiter merges two), the issue's goal being 95 %.
+    stream = bytearray(b''.join(run + b'\x00' for run in clean) * 40)
+    for i in range(len(stream)):
+        if rng.random() < 0.01:
+            stream[i] = rng.choice([v for v in range(256) if v != stream[i]])
+    decoder = FrameDecoder(MCU_TO_HOST, 6)
+    truth = {f for run in clean for f in FrameDecoder(MCU_TO_HOST, 6).feed(run + b'\x00')}
+    got = decoder.feed(bytes(stream))
+    delivered = len(got) / (40 * len(clean))
+    print(f'FEEDBACK_N of the simulated MCU at 1 % byte corruption: {100 * delivered:.1f} % of '
+          f'{40 * len(clean)} delivered, {decoder.stats.fec_corrected} after correction')
+    assert delivered >= 0.95 and all(f in truth for f in got)
 
 
 # ---- three channels
