@@ -394,6 +394,12 @@ def test_duplicate_copies_are_not_errors_but_older_and_out_of_range_frames_are(s
     board.write(SetDuty(board.next_seq(), 5000).encode())
     frame = board.feedback(lambda f: f.rx_errors == (start + 3) & 0xFF)
     assert duties_seen(frame) == [1900] * 6
+    # Input at the full line rate: 150 pairs back to back (5700 B, 0.23 s on the wire), every
+    # byte taken (the simulated UART delivers them at 250000 baud whatever the host's pace).
+    burst = b''.join(2 * SetDutyN(board.next_seq(), (20 * k,) * 6).encode() for k in range(150))
+    board.write(burst)
+    frame = board.feedback(lambda f: f.last_duty_seq == board.seq, timeout=2 * WAIT)
+    assert frame.rx_errors == (start + 3) & 0xFF and duties_seen(frame) == [2980] * 6
 
 
 def test_per_channel_config_clear_and_the_board_wide_enable(six):

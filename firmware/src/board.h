@@ -72,7 +72,11 @@
    protocol version 2 each FEEDBACK frame goes out three times, which 115200 baud cannot carry. */
 #define UART_BAUD 250000UL
 #define UART_UBRR ((uint16_t)((F_CPU + 4UL * UART_BAUD) / (8UL * UART_BAUD) - 1UL))
+#if BSP_CHANNELS == 1
 #define UART_RX_SIZE 64                /* powers of two */
+#else
+#define UART_RX_SIZE 128               /* N > 1: 5 ms of continuous input, for a busier CPU */
+#endif
 #define UART_TX_SIZE 128
 
 #endif /* BOARD_H */
