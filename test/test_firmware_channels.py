@@ -421,6 +421,12 @@ def test_per_channel_config_clear_and_the_board_wide_enable(six):
     assert duties_seen(frame) == [5000, 2000, 5000, 5000, 5000, 5000]
     assert [c.faults for c in frame.channels] == [0, FaultFlags.DUTY_CAPPED, 0, 0, 0, 0]
     assert sim.pwm(PWM_PINS[1])['duty'] == pytest.approx(0.2, abs=1 / 2048)
+    # feedback_rate_hz is the board's: the last one set, here through channel 4, wins.
+    assert board.request(SetConfigN, 4, 100, 10000, 1000, 50).ok
+    first = board.feedback()
+    frames = [board.feedback() for _ in range(10)]
+    period_us = (frames[-1].mcu_time_us - frames[0].mcu_time_us) / 9
+    assert period_us == pytest.approx(20000, rel=0.02) and first.seq + 1 == frames[0].seq
 
 
 def correctable_positions(run):
