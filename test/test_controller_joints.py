@@ -200,7 +200,7 @@ def test_a_fault_on_one_joint_turns_its_heater_off_and_leaves_the_others_running
     assert ros.spin_until(future.done, 10)
     assert ros.spin_until(lambda: all(s.mode == ControllerState.MODE_DISABLED
                                       for s in g.state[-1].joints), 10)
-    assert list(g.heater[-1].duty) == [0.0, 0.0, 0.0]
+    assert ros.spin_until(lambda: list(g.heater[-1].duty) == [0.0, 0.0, 0.0], 10)
     assert ctl.stop() == 0, ctl.output()
     # On the way out: one last duty 0 for every joint.
     assert ros.spin_until(lambda: list(g.heater[-1].joint_names) == JOINTS
