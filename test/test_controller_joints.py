@@ -10,6 +10,7 @@ import math
 
 from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -37,7 +38,7 @@ def start_simulator(process, joints=JOINTS):
     return process([executable('simulator'), '--ros-args', '--params-file',
                     TOP / 'config/simulator.yaml', '-r', f'__ns:={NS}',
                     '-p', f'joints:=[{", ".join(joints)}]', '-p', 'publish_clock:=true',
-                    '-p', 'lockstep:=true', '-p', 'time_scale:=8.0'])
+                    '-p', 'lockstep:=true', '-p', 'time_scale:=16.0'])
 
 
 class Graph:
@@ -60,7 +61,8 @@ class Graph:
         self.trajectory_pub = self.node.create_publisher(JointTrajectory,
                                                          f'{NS}/joint_trajectory', 10)
         self.targets = {}
-        self.node.create_timer(0.05, self._send)
+        # On wall time: 20 Hz however fast sim time runs.
+        self.node.create_timer(0.05, self._send, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _send(self):
         if self.targets:
@@ -282,7 +284,7 @@ def test_the_single_joint_form_follows_a_trajectory_too(ros, process):
     from rclpy.parameter import Parameter
     sim = process([executable('simulator'), '--ros-args', '--params-file',
                    TOP / 'config/simulator.yaml', '-r', f'__ns:={NS}', '-p', 'publish_clock:=true',
-                   '-p', 'lockstep:=true', '-p', 'time_scale:=8.0'])
+                   '-p', 'lockstep:=true', '-p', 'time_scale:=16.0'])
     ctl = process([executable('controller'), '--ros-args', '--params-file',
                    TOP / 'config/controller.yaml', '-r', f'__ns:={NS}', '-p', 'use_sim_time:=true',
                    '-p', 'command_timeout:=0.0'])
