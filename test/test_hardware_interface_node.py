@@ -452,6 +452,8 @@ class JointsGraph(Graph):
         self.change = self.node.create_client(ChangeState,
                                               f'{NS}/hardware_interface/change_state')
         self.get = self.node.create_client(GetState, f'{NS}/hardware_interface/get_state')
+        self.params = self.node.create_client(SetParameters,
+                                              f'{NS}/hardware_interface/set_parameters')
         self.heater = self.node.create_publisher(HeaterCommandArray,
                                                  f'{NS}/servo/heater_command', 10)
         self.duties = None        # {joint: duty} published every 10 ms while not None
@@ -528,6 +530,10 @@ def test_joints_track_their_commands_and_an_open_pot_cuts_only_its_channel(ros, 
         assert 'duty capped' in named['joint j1'].message
         assert float(values_of(named['joint j2'])['calibration zero (counts)']) == 2048 + SHIFT
         assert values_of(named['hardware interface'])['MCU heater channels'] == '6'
+        # A joint's own safety value is read-only while active, and the refusal names it.
+        result = g.set_parameter('j1.mcu.duty_max', 0.1)
+        assert not result.successful and 'j1.mcu.duty_max' in result.reason, result.reason
+        assert 'read-only while active' in result.reason
         # j3's potentiometer opens: its channel is cut and reported; the others go on.
         t = time.monotonic()
         emulator.set_pot_fault('open', channel=3)

@@ -529,6 +529,7 @@ def pot_fault_trial(bench, emulator, n, channel):
     others_fine = sum(1 for m in flagged if all(
         s.heater_enabled and abs(s.duty_applied - 0.3) < 1e-9
         for i, s in enumerate(m.servos) if i != channel))
+    stalled = any(when > t for when, _ in emulator.stalls)
     emulator.set_pot_fault(None, channel=channel)
     bench.pump(timeout=0.1)
     bench.transition(Transition.TRANSITION_DEACTIVATE)
@@ -536,10 +537,37 @@ def pot_fault_trial(bench, emulator, n, channel):
     heat_all(bench, emulator, n)
     return ((off - t) if off is not None else math.nan, others_off,
             others_fine / len(flagged) if flagged else math.nan,
-            len(flagged) / len(during) if during else math.nan)
+            len(flagged) / len(during) if during else math.nan, stalled)
 
 
-class DutyCounter(ObservedEmulator):
+class StallWatch(ObservedEmulator):
+    """The emulator noting the gaps between its FEEDBACK_N frames longer than ``STALL`` s.
+
+    It runs in the bench's process: a gap is this process not running it (the machine's load,
+    the ROS side), and the host rightly takes 50 ms of silence for a lost link.
+    """
+
+    STALL = 0.04
+
+    def __init__(self, *args, **kwargs):
+        self.stalls = []           # (host time, gap s)
+        self._last_feedback = None
+        super().__init__(*args, **kwargs)
+
+    def _send(self, frame_type, **values):
+        if frame_type is FeedbackN and not self.frozen:
+            now = self.clock()
+            if self._last_feedback is not None and now - self._last_feedback > self.STALL:
+                self.stalls.append((now, now - self._last_feedback))
+            self._last_feedback = now
+        super()._send(frame_type, **values)
+
+    def _freeze(self, duration):
+        self._last_feedback = None     # a freeze is no stall
+        super()._freeze(duration)
+
+
+class DutyCounter(StallWatch):
     """The emulator counting the distinct SET_DUTY_N sequence numbers it received whole."""
 
     def __init__(self, *args, **kwargs):
@@ -589,15 +617,28 @@ def proxy_corruption(n, seconds, rate=0.01):
     duty_sent = []
     link = hardware._link
     send = link.send_duties
+    feed = link.decoder.feed
+    decoded = {}              # seq -> FEEDBACK_N as the host's decoder delivered it
 
     def counted(duties):
         seq = send(duties)
         duty_sent.append(seq)
         return seq
 
+    def decode(data):
+        frames = feed(data)
+        for frame in frames:
+            if isinstance(frame, FeedbackN):
+                decoded.setdefault(frame.seq, frame)
+        return frames
+
     link.send_duties = counted
+    link.decoder.feed = decode
+    stalls_before = len(emulator.stalls)
     time.sleep(seconds)
     link.send_duties = send
+    link.decoder.feed = feed
+    stalls = len(emulator.stalls) - stalls_before
     emulator.record = False
     time.sleep(0.1)
     proxy.corrupt(TO_HOST, 0.0)
@@ -605,9 +646,12 @@ def proxy_corruption(n, seconds, rate=0.01):
     health = hardware.health()
     sent_seqs = set(duty_sent) if hardware._link is link else set()
     duty_delivered = len(sent_seqs & emulator.duty_seqs)
-    accepted = [s[0].feedback for s in samples[first:] if s[0].feedback is not None
-                and s[0].feedback.seq in emulator.sent]
+    # Decoded whole (what the session then takes or drops is another matter: a reconnect
+    # after an emulator stall gates some).
+    accepted = [f for seq, f in decoded.items() if seq in emulator.sent]
     wrong = sum(1 for f in accepted if emulator.sent[f.seq] != f)
+    published = sum(1 for s in samples[first:] if s[0].feedback is not None
+                    and s[0].feedback.seq in emulator.sent)
     # Then nothing reaches the MCU: its one link watchdog cuts every channel.
     time.sleep(0.3)
     t = time.monotonic()
@@ -623,7 +667,7 @@ def proxy_corruption(n, seconds, rate=0.01):
     proxy.stop()
     emulator.stop()
     return {'sent': len(emulator.sent), 'accepted': len(accepted), 'wrong': wrong,
-            'health': health, 'duty sent': len(sent_seqs), 'duty delivered': duty_delivered,
+            'published': published, 'stalls': stalls, 'health': health, 'duty sent': len(sent_seqs), 'duty delivered': duty_delivered,
             'watchdog offs': offs, 'proxy': (proxy.stats(TO_HOST), proxy.stats(TO_MCU))}
 
 
@@ -639,7 +683,7 @@ def channels_main(args):
     with open(params, 'w') as f:
         f.write('/**/hardware_interface:\n  ros__parameters:\n'
                 f'    joints: [{", ".join(joints)}]\n')
-    emulator = ObservedEmulator(link_path=port, seed=1, channels=n)
+    emulator = StallWatch(link_path=port, seed=1, channels=n)
     emulator.start()
     node_proc = conftest.Process([conftest.executable('hardware_interface'), '--ros-args',
                                   '--params-file', conftest.TOP / 'config/hardware_interface.yaml',
@@ -655,12 +699,15 @@ def channels_main(args):
         pid = node_proc.popen.pid
         print(f'hardware_interface node (pid {pid}) with joints {", ".join(joints)} <-> MCU '
               f'emulator of {n} channels on a pty, {args.trials} trials per fault')
+        before = len(emulator.stalls)
         rtt = channels_latency(bench, n, args.seconds)
+        rtt_stalls = len(emulator.stalls) - before
         values = bench.diagnostic_values()
         print('round-trip latency, HeaterCommandArray published -> ServoStateArray showing its '
               f'duty on all {n} channels (DDS both ways, node, serial, MCU):')
         print(f'  median {ms(percentile(rtt, 50))}, p99 {ms(percentile(rtt, 99))}, '
-              f'max {ms(max(rtt))} (n={len(rtt)})')
+              f'max {ms(max(rtt))} (n={len(rtt)}; the emulator fell silent > 40 ms '
+              f'{rtt_stalls} times meanwhile)')
         print('  the link alone, SET_DUTY_N sent -> first FEEDBACK_N echoing it (node '
               f"diagnostics): median {values.get('round-trip latency median (ms)')} ms, p99 "
               f"{values.get('round-trip latency p99 (ms)')} ms")
@@ -684,11 +731,15 @@ def channels_main(args):
             print(f'  {fault:14s} last off {summary(lasts)}, spread max {ms(max(spreads))} '
                   f'[goal {goal}]')
         print('one channel\'s potentiometer opened for 0.5 s while every channel heats:')
-        offs, others, fine, flagged = [], 0, [], []
+        offs, others, fine, flagged, redone = [], 0, [], [], 0
         for k in range(args.trials):
-            gc.collect()
-            off, others_off, others_fine, flagged_share = pot_fault_trial(bench, emulator, n,
-                                                                          k % n)
+            for _ in range(4):   # a trial in which the emulator fell silent is done again
+                gc.collect()
+                off, others_off, others_fine, flagged_share, stalled = pot_fault_trial(
+                    bench, emulator, n, k % n)
+                if not stalled:
+                    break
+                redone += 1
             offs.append(off)
             others += others_off
             fine.append(others_fine)
@@ -697,12 +748,16 @@ def channels_main(args):
               f'{others} in {args.trials} trials; ServoStateArray flagging it with every other '
               f'channel heating at its command: {100.0 * min(fine):.1f} % (worst trial) of '
               f'{100.0 * min(flagged):.0f}-{100.0 * max(flagged):.0f} % of the messages '
-              'meanwhile')
+              f'meanwhile ({redone} trials done again: the emulator fell silent in them)')
         values = bench.diagnostic_values()
-        print(f"  node: link losses {values.get('link losses (feedback timeouts)')}, "
-              f"reconnects {values.get('reconnects')}, MCU watchdog trips "
-              f"{values.get('watchdog trips')}, stale feedback dropped "
-              f"{values.get('stale feedback dropped (MCU clock)')} over the run")
+        stalls = [gap for _, gap in emulator.stalls]
+        print(f"  node: link losses {values.get('link losses (feedback timeouts)')} "
+              f'({2 * args.trials} injected above), reconnects {values.get("reconnects")}, '
+              f"lost frames {values.get('lost frames')}, stale feedback dropped "
+              f"{values.get('stale feedback dropped (MCU clock)')} over the run; the emulator "
+              f'(in this process) fell silent for > {1e3 * StallWatch.STALL:.0f} ms '
+              f'{len(stalls)} times outside its freezes (longest '
+              f'{ms(max(stalls)) if stalls else "-"})')
         gc.collect()
         for _ in range(3):     # every channel heating at the kill (a link loss just before: again)
             heat_all(bench, emulator, n)
@@ -735,18 +790,20 @@ def channels_main(args):
     p_duty = 1 - (1 - 0.99 ** expect_down) ** SET_DUTY_COPIES
     print(f'corruption, core link of {n} channels through test/helpers/serial_proxy.py, 1 % of '
           f'bytes each way, {seconds:.0f} s with heating:')
-    print(f'  FEEDBACK_N: {r["accepted"]} of {r["sent"]} delivered '
+    print(f'  FEEDBACK_N: {r["accepted"]} of {r["sent"]} decoded whole '
           f'({100.0 * r["accepted"] / r["sent"]:.1f} %), {h.fec_corrected} of them after '
           f'Reed-Solomon correction, corrupted frames accepted: {r["wrong"]}; CRC errors '
-          f'{h.crc_errors}, framing errors {h.framing_errors}, stale dropped '
-          f'{h.stale_feedback}; bytes corrupted {up.bytes_corrupted}')
+          f'{h.crc_errors}, framing errors {h.framing_errors}; bytes corrupted '
+          f'{up.bytes_corrupted}; published as samples {r["published"]} (stale dropped '
+          f'{h.stale_feedback})')
     print(f'  (a run of {expect_up} bytes; the spec expects about 97 %)')
     print(f'  SET_DUTY_N: {r["duty delivered"]} of {r["duty sent"]} delivered '
           f'({100.0 * r["duty delivered"] / max(1, r["duty sent"]):.1f} %) in '
           f'{SET_DUTY_COPIES} copies of {expect_down} bytes (expected '
           f'{100.0 * p_duty:.1f} %); bytes corrupted {down.bytes_corrupted}')
     print(f'  link losses {h.link_losses}, reconnects {h.reconnects}, MCU watchdog trips '
-          f'{h.watchdog_trips}')
+          f'{h.watchdog_trips}; the emulator (in this process) fell silent > 40 ms '
+          f'{r["stalls"]} times')
     offs = r['watchdog offs']
     print(f'  then nothing reaches the MCU (the proxy drops every byte to it): every channel '
           f'off after {ms(max(offs))} (spread {ms(max(offs) - min(offs))}) '
