@@ -308,3 +308,44 @@ def test_the_single_joint_form_follows_a_trajectory_too(ros, process):
     assert all(b >= a for a, b in zip(ramp, ramp[1:]))
     assert ctl.stop() == 0, ctl.output()
     assert sim.stop() == 0, sim.output()
+
+
+def _values(**given):
+    """The controller's parameter values as the node would hold them: defaults and ``given``."""
+    from bowden_servo_ros.nodes.controller_node import node_specs
+    values = {s.name: s.default for s in node_specs(given)}
+    values.update(given)
+    return values
+
+
+def test_a_joint_takes_its_own_fitted_model_file(tmp_path):
+    """identify's file (keyed /**, model.* and plant.*) given as b.model_file is b's model;
+    a and c keep the shared one."""
+    from bowden_servo_ros.core.ident.parameter_file import parameter_text
+    from bowden_servo_ros.core.model.truth import design_parameters, TruthParameters
+    from bowden_servo_ros.nodes.controller_node import ControllerSetConfig
+    truth = TruthParameters(supply_voltage=7.5, ambient_temperature=30.0)
+    fitted = tmp_path / 'b_fit.yaml'
+    fitted.write_text(parameter_text(truth, ['fitted b']))
+    config = ControllerSetConfig.from_values(_values(joints=JOINTS, **{
+        'b.model_file': str(fitted), 'c.gains.rate_loop_gain': 0.5}))
+    a, b, c = config.joints
+    assert b.control.plant == design_parameters(truth)
+    assert a.control.plant == c.control.plant != b.control.plant
+    assert c.control.rate_loop_gain == 0.5 and a.control.rate_loop_gain == 1.0
+    assert [j.joint_name for j in config.joints] == JOINTS
+
+
+def test_bad_joint_values_end_the_start_naming_the_joint_and_the_parameter(process, tmp_path):
+    broken = tmp_path / 'broken.yaml'
+    broken.write_text('/**:\n  ros__parameters:\n    model:\n      wire_lenght: 0.3\n')
+    cases = [(['-p', 'b.limits.position_max:=1.2'], 'b.limits.position_max', 'stroke'),
+             (['-p', 'c.control_rate:=100.0'], 'c.control_rate', 'node-wide'),
+             (['-p', f'a.model_file:={broken}'], 'a.model_file', 'not a parameter'),
+             (['-p', f'b.model_file:={tmp_path / "missing.yaml"}'], 'b.model_file',
+              'cannot be read')]
+    ctls = [(start_controller(process, *args), name, words) for args, name, words in cases]
+    for ctl, name, words in ctls:
+        assert ctl.popen.wait(30) == 1, ctl.output()
+        fatal = ctl.wait_for_line(lambda line: 'FATAL' in line, 5)
+        assert fatal and name in fatal and words in fatal, ctl.output()

@@ -161,15 +161,16 @@ def read_model_file(path):
     groups = [g for g in groups if isinstance(g, dict)]
     if not groups:
         raise ParameterError('model_file', path, 'has no ros__parameters.model group')
-    known = {s.name for s in SPECS if s.name.startswith('model.')}
+    known = {s.name: s for s in SPECS if s.name.startswith('model.')}
     out = {}
     for key, value in groups[0].items():
         name = f'model.{key}'
         if name not in known:
             raise ParameterError('model_file', path, f'{name} is not a parameter of the model')
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ParameterError('model_file', path, f'{name}: {value!r} is not a number')
-        out[name] = float(value)
+        try:   # the declared type and range, as for a value given with -p
+            out[name] = known[name].coerce(value)
+        except ParameterError as error:
+            raise ParameterError('model_file', path, f'{name}: {error.reason}') from None
     return out
 
 
