@@ -27,20 +27,25 @@ from bowden_servo_msgs.msg import HeaterCommand
 from bowden_servo_ros.ros.conversions import time_to_ns
 
 
-def _timed(fn, repeat):
-    t0 = time.perf_counter()
-    for _ in range(repeat):
-        fn()
-    return (time.perf_counter() - t0) / repeat
+def _timed(fn, repeat, batches=5):
+    """Seconds per call: the least mean of ``batches`` batches (the others shared the cores)."""
+    best = float('inf')
+    for _ in range(batches):
+        t0 = time.perf_counter()
+        for _ in range(repeat // batches):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / (repeat // batches))
+    return best
 
 
-def step_breakdown(counts, repeat=400):
+def step_breakdown(counts, repeat=1000):
     """The in-process cost of one joint_states message for each joint count."""
     import numpy as np
     from bowden_servo_msgs.msg import ServoState, ServoStateArray
     from bowden_servo_ros.core.control.laws import RateObserver
     from bowden_servo_ros.nodes.controller_node import ControllerNode
-    print('controller step per joint_states message, in process (us; % of one core at 200 Hz)')
+    print('controller step per joint_states message, in process (us, the least of 5 batches; '
+          '% of one core at 200 Hz)')
     print(f'{"joints":>6} {"total":>14} {"laws":>8} {"supervisor":>10} {"messages":>9} '
           f'{"observer x N":>13} {"numpy N":>8}')
     for n in counts:
@@ -52,13 +57,16 @@ def step_breakdown(counts, repeat=400):
         node._on_servo_state(ServoStateArray(servos=[ServoState(
             joint_name=name, supply_voltage=10.0, command_latency=0.001) for name in names]))
         k = [0]
+        messages = []   # built beforehand: the cost measured is the node's
+        for i in range(repeat + 101):
+            msg = JointState(name=names, position=[-0.3 + 1e-4 * i] * n)
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(
+                1_000_000_000 + 5_000_000 * i, 10 ** 9)
+            messages.append(msg)
 
         def feedback():
             k[0] += 1
-            t = 1_000_000_000 + 5_000_000 * k[0]
-            msg = JointState(name=names, position=[-0.3 + 1e-4 * k[0]] * n)
-            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t, 10 ** 9)
-            node._on_joint_states(msg)
+            node._on_joint_states(messages[k[0]])
 
         for _ in range(100):
             feedback()
@@ -82,7 +90,7 @@ def step_breakdown(counts, repeat=400):
         law = _timed(laws, repeat)
         supervisor = _timed(supervisors, repeat)
         answered = list(joints)
-        messages = _timed(lambda: node._publish(answered, 1), repeat)
+        publishing = _timed(lambda: node._publish(answered, 1), repeat)
         observers = [RateObserver(100.0) for _ in range(n)]
         scalar = _timed(lambda: [o.update(0.1, 0.005) for o in observers], repeat * 5)
         angle, rate, bw = np.zeros(n), np.zeros(n), np.full(n, 100.0)
@@ -95,7 +103,7 @@ def step_breakdown(counts, repeat=400):
 
         vector = _timed(vectorised, repeat * 5)
         print(f'{n:>6} {total * 1e6:>7.0f} ({total * 200 * 100:>4.1f} %) {law * 1e6:>8.0f} '
-              f'{supervisor * 1e6:>10.0f} {messages * 1e6:>9.0f} {scalar * 1e6:>13.1f} '
+              f'{supervisor * 1e6:>10.0f} {publishing * 1e6:>9.0f} {scalar * 1e6:>13.1f} '
               f'{vector * 1e6:>8.1f}', flush=True)
         node.destroy_node()
         rclpy.shutdown()
