@@ -512,7 +512,7 @@ def main():
     if args.listen:
         return run_listener(args.listen[2:], args.listen[0], float(args.listen[1]))
     only = args.only.split(',')
-    print(f'{os.cpu_count()} cores; one run each')
+    print(f'{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f} at the start')
     if 'writer' in only:
         bench_writers()
     if 'recorder' in only:
