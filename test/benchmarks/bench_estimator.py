@@ -11,7 +11,8 @@ recovery time from a start 20 K too hot (first time after which |T error| stays 
 the cost of one update (us, best of N, % of a core at 200 Hz).
 
 Usage: ``bench_estimator.py [--quick] [--cases SUBSTRING] [--seed S] [--node]`` (``--node``:
-the estimator node's CPU share at 200 Hz, beside the simulator and the controller).
+the estimator node's CPU share at 200 Hz, beside the controller, on the simulator and on the
+hardware path (hardware_interface on the MCU emulator), and the core step's CPU per update).
 """
 
 import argparse
@@ -148,25 +149,63 @@ def cost_us(repeats=9, samples=2000):
     return best * 1e6
 
 
-def node_cost(seconds=20.0):
-    """% of a core of the estimator node at 1x real time (200 Hz joint_states), its process'
-    CPU time over ``seconds`` of wall time, with the simulator and the controller running."""
+def start_hardware_path(tmp):
+    """mcu_emulator on a pty and hardware_interface (autostart) on it, and the controller: the
+    hardware path as `servo_demo --emulator` runs it."""
+    import conftest
+    link = pathlib.Path(tmp) / 'tty'
+    emu = conftest.Process([conftest.executable('mcu_emulator'), '--link', link])
+    if emu.wait_for_line(lambda line: line.startswith('/'), 10) is None:
+        raise RuntimeError(emu.output())
+    hw = conftest.Process([conftest.executable('hardware_interface'), '--ros-args',
+                           '--params-file', conftest.TOP / 'config/hardware_interface.yaml',
+                           '-p', f'port:={link}', '-p', 'autostart:=true'])
+    ctl = conftest.Process([conftest.executable('controller'), '--ros-args', '--params-file',
+                            conftest.TOP / 'config/controller.yaml', '-p', 'command_timeout:=0.0'])
+    return [emu, hw, ctl]
+
+
+def node_cost(path='simulator', seconds=20.0):
+    """(% of a core, estimates per s) of the estimator node at 1x real time, its process' CPU
+    time over ``seconds`` of wall time, beside the controller and the simulator (``path``
+    'simulator') or hardware_interface on the MCU emulator ('hardware'); the estimates are
+    counted by a subscriber in this process (so the node publishes to a reader, as to a
+    recorder)."""
+    import tempfile
+    import threading
     from _common import cpu_seconds, start_servo
     import conftest
-    sim, ctl = start_servo()
-    est = conftest.Process([conftest.executable('estimator'), '--ros-args', '--params-file',
-                            conftest.TOP / 'config/estimator.yaml'])
-    try:
-        if est.wait_for_line(lambda line: 'estimating' in line, 30) is None:
-            raise RuntimeError(est.output())
-        time.sleep(3.0)   # past the start-up
-        c0, w0 = cpu_seconds(est.popen.pid), time.monotonic()
-        time.sleep(seconds)
-        c1, w1 = cpu_seconds(est.popen.pid), time.monotonic()
-        return 100.0 * (c1 - c0) / (w1 - w0)
-    finally:
-        for p in (est, ctl, sim):
-            p.stop()
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from bowden_servo_msgs.msg import ServoEstimate
+    with tempfile.TemporaryDirectory() as tmp:
+        servo = list(start_servo()) if path == 'simulator' else start_hardware_path(tmp)
+        est = conftest.Process([conftest.executable('estimator'), '--ros-args', '--params-file',
+                                conftest.TOP / 'config/estimator.yaml'])
+        context = rclpy.Context()
+        rclpy.init(context=context)
+        node = rclpy.create_node('estimate_counter', context=context)
+        count = [0]
+        node.create_subscription(ServoEstimate, 'servo/estimate',
+                                 lambda data: count.__setitem__(0, count[0] + 1), 100, raw=True)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+        try:
+            if est.wait_for_line(lambda line: 'estimating' in line, 30) is None:
+                raise RuntimeError(est.output())
+            time.sleep(3.0)   # past the start-up
+            c0, w0, n0 = cpu_seconds(est.popen.pid), time.monotonic(), count[0]
+            time.sleep(seconds)
+            c1, w1, n1 = cpu_seconds(est.popen.pid), time.monotonic(), count[0]
+            return 100.0 * (c1 - c0) / (w1 - w0), (n1 - n0) / (w1 - w0)
+        finally:
+            executor.shutdown(timeout_sec=1.0)
+            node.destroy_node()
+            rclpy.shutdown(context=context)
+            for p in [est] + servo[::-1]:
+                p.stop()
 
 
 def main():
@@ -174,13 +213,20 @@ def main():
     ap.add_argument('--quick', action='store_true', help='two moves, four cases')
     ap.add_argument('--cases', default='', help='only cases whose name contains this')
     ap.add_argument('--seed', type=int, default=0)
-    ap.add_argument('--node', action='store_true', help='only the node\'s CPU share')
+    ap.add_argument('--node', action='store_true',
+                    help='only the node\'s CPU share (both paths) and the step\'s cost')
     args = ap.parse_args()
     if args.node:
-        shares = [node_cost() for _ in range(3)]
-        print(f'estimator node: {min(shares):.1f} % of a core (best of 3 x 20 s; '
-              f'{", ".join(f"{x:.1f}" for x in shares)}) at 200 Hz beside the simulator and '
-              f'the controller; load average {os.getloadavg()[0]:.2f}')
+        for path in ('simulator', 'hardware'):
+            runs = [node_cost(path) for _ in range(3)]
+            shares = [x for x, _ in runs]
+            print(f'estimator node on the {path} path: {min(shares):.1f} % of a core (best of '
+                  f'3 x 20 s; {", ".join(f"{x:.1f}" for x in shares)}), '
+                  f'{min(r for _, r in runs):.0f}-{max(r for _, r in runs):.0f} estimates/s, '
+                  f'beside the controller; load average {os.getloadavg()[0]:.2f}', flush=True)
+        us = cost_us()
+        print(f'core step: {us:.1f} us of CPU per update (best of 9 x 2000), '
+              f'{us * 200 / 1e4:.2f} % of a core at 200 Hz')
         return
     print(f'load average {os.getloadavg()[0]:.2f}; SMC in closed loop on the truth plant, '
           'estimator on the design model (two nodes, G_wt 0.3 W/K)')

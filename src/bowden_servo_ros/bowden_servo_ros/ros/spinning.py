@@ -154,6 +154,11 @@ def spin_ticked(node, period, tick, fast_subscriptions=(), service_period=0.05,
             # stamp the node takes lags the simulation.
             clock_sub = getattr(node._time_source, '_clock_sub', None)
             fast = list(fast_subscriptions) + ([clock_sub] if clock_sub is not None else [])
+            if not fast:
+                # Nothing to wait on: a sleep took a quarter of the CPU of an empty wait set's
+                # wait (35 vs 140 us here; the estimator node ticks at 50 Hz).
+                time.sleep(min(deadline, next_service) - now)
+                continue
             taken = lane.take(fast, min(deadline, next_service) - now)
             if taken is None:
                 break
