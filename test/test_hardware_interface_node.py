@@ -629,3 +629,24 @@ def test_several_joints_conversions_round_trip():
     back = deserialize_message(serialize_message(states), JointState)
     assert list(back.name) == names and list(back.position) == [0.1, 0.2, 0.3]
     assert list(back.velocity) == [1.0, 2.0, 3.0] and conversions.time_to_ns(back.header.stamp) == 7
+
+
+def test_a_refused_per_joint_value_is_named_by_the_joint_parameter():
+    from bowden_servo_ros.core.errors import ParameterError
+    from bowden_servo_ros.nodes.hardware_interface_node import HardwareInterfaceConfig, SPECS
+    values = {s.name: s.default for s in SPECS}
+    values.update({'joints': ['a', 'b'], 'b.mcu.thermal_limit': 90.0,
+                   'b.timeouts.heater_command': 0.05})
+    cfg = HardwareInterfaceConfig.from_values(values)
+    assert [c.joint for c in cfg.link.channels] == ['a', 'b']
+    a, b = cfg.link.channels
+    assert (a.thermal_limit, b.thermal_limit) == (100.0, 90.0)
+    assert b.command_timeout == 0.05
+    assert cfg.link.channel_mcu[1].thermal_limit_dk == 900
+    values['b.timeouts.heater_command'] = 0.5      # above the firmware's watchdog ceiling
+    with pytest.raises(ParameterError) as refused:
+        HardwareInterfaceConfig.from_values(values)
+    assert refused.value.name == 'b.timeouts.heater_command', str(refused.value)
+    assert "(joint 'b')" in str(refused.value) and 'ceiling' in str(refused.value)
+    with pytest.raises(ParameterError, match='at most 6'):
+        HardwareInterfaceConfig.from_values({**values, 'joints': list('abcdefg')})

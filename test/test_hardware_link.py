@@ -734,7 +734,8 @@ def test_a_stale_command_of_one_joint_turns_its_heater_off_only(rig, no_gc_pause
     heaters.stop()
 
 
-def test_an_open_pot_on_one_channel_cuts_that_channel_and_the_others_keep_heating(rig, no_gc_pauses):
+def test_an_open_pot_on_one_channel_cuts_that_channel_and_the_others_keep_heating(rig,
+                                                                                  no_gc_pauses):
     emu = rig.start(channels=6)
     hardware = rig.link(joints=channels_config())
     heaters = heating_channels(rig, hardware)

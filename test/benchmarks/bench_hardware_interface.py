@@ -667,7 +667,8 @@ def proxy_corruption(n, seconds, rate=0.01):
     proxy.stop()
     emulator.stop()
     return {'sent': len(emulator.sent), 'accepted': len(accepted), 'wrong': wrong,
-            'published': published, 'stalls': stalls, 'health': health, 'duty sent': len(sent_seqs), 'duty delivered': duty_delivered,
+            'published': published, 'stalls': stalls, 'health': health,
+            'duty sent': len(sent_seqs), 'duty delivered': duty_delivered,
             'watchdog offs': offs, 'proxy': (proxy.stats(TO_HOST), proxy.stats(TO_MCU))}
 
 
