@@ -20,6 +20,7 @@ from sensor_msgs.msg import JointState
 from bowden_servo_msgs.msg import ServoState
 from bowden_servo_ros.core.bags import bag
 from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS
+from bowden_servo_ros.tools import analyse_bag
 from conftest import executable, Process, RosHarness, TOP, trigger
 from helpers.ros_params import set_parameters
 from test_bag_core import (_Fields, cdr, decode, joint_set_diagnostics, joint_set_messages,
@@ -663,3 +664,13 @@ def test_a_joint_sets_array_topics_are_recorded_as_they_are_and_played_back(proc
     for topic in JOINT_SET_TOPICS:
         played = [m for _, m in listeners[topic].got[f'/js/{topic}']]
         assert played == [m for t, _, m in samples if t == f'/js/{topic}'], topic
+
+    # analyse_bag takes one joint's entries of the array types (the first joint by default).
+    control, truth, servo = analyse_bag.read_run(tmp_path / 'bag', '/js', joint='joint_3')
+    want = [m for t, _, m in samples if t == '/js/controller/state']
+    assert [c.reference for c in control] == [m.joints[3].reference for m in want]
+    assert {c.joint_name for c in control} == {t.joint_name for t in truth} == \
+        {s.joint_name for s in servo} == {'joint_3'}
+    assert len(truth) == len(servo) == 60
+    first, _, _ = analyse_bag.read_run(tmp_path / 'bag', '/js')
+    assert {c.joint_name for c in first} == {'joint_0'}

@@ -16,7 +16,8 @@ import sys
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 
-from bowden_servo_msgs.msg import ControllerState, PlantTruth, ServoState
+from bowden_servo_msgs.msg import (ControllerState, ControllerStateArray, PlantTruth,
+                                   PlantTruthArray, ServoState, ServoStateArray)
 
 from bowden_servo_ros.core.control import metrics
 from bowden_servo_ros.core.bags.bag import BagReader
@@ -25,8 +26,16 @@ from bowden_servo_ros.ros.conversions import time_to_ns, time_to_seconds
 from bowden_servo_ros.tools.analysis import format_figures, run_figures, step_figures, Trace
 
 
-def read_run(bag, namespace='', progress=False):
+# The array type of a node serving several joints, and the field holding its entries.
+_ARRAYS = {ControllerState: (ControllerStateArray, 'joints'),
+           PlantTruth: (PlantTruthArray, 'joints'), ServoState: (ServoStateArray, 'servos')}
+
+
+def read_run(bag, namespace='', progress=False, joint=None):
     """ControllerState, PlantTruth and ServoState messages of ``namespace``, in time order.
+
+    From a node serving several joints (the array types) the entries of ``joint`` are taken,
+    of the first joint if None.
 
     When the bag holds ``<ns>/joint_command``, only the commanded stretch counts
     (`metrics.commanded`), judged by the commands' stamps, or their times in the bag when
@@ -44,12 +53,23 @@ def read_run(bag, namespace='', progress=False):
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=total, unit='msg', desc=pathlib.Path(bag).name, file=sys.stderr)
+        types = {t.name: t.type for t in reader.topics}
+        arrays = {name: _ARRAYS[cls] for name, cls in wanted.items()
+                  if types.get(name, '').endswith('Array')}
         for m in reader.messages(topics=[*wanted, command_topic]):
             if m.topic == command_topic:
                 command_stamps.append(time_to_ns(
                     deserialize_message(m.data, JointState).header.stamp) or m.log_time)
                 continue
-            msg = deserialize_message(m.data, wanted[m.topic])
+            if m.topic in arrays:
+                array_type, field = arrays[m.topic]
+                entries = getattr(deserialize_message(m.data, array_type), field)
+                joint = joint or (entries[0].joint_name if entries else None)
+                msg = next((e for e in entries if e.joint_name == joint), None)
+                if msg is None:
+                    continue
+            else:
+                msg = deserialize_message(m.data, wanted[m.topic])
             taken[wanted[m.topic]].append(msg)
             if bar is not None:
                 bar.update(1)
@@ -67,11 +87,14 @@ def main(argv=None):
     parser.add_argument('bag', help='a bag directory or an .mcap file')
     parser.add_argument('--namespace', default='', help="the servo's namespace in the bag")
     parser.add_argument('--output', default='.', help='directory for the PNG')
+    parser.add_argument('--joint', help='of a many-joint bag, the joint to analyse '
+                        '(default: the first)')
     parser.add_argument('--no-progress', action='store_true')
     args = parser.parse_args(argv)
     try:
         control, truth, servo = read_run(args.bag, args.namespace,
-                                  progress=not args.no_progress and sys.stderr.isatty())
+                                         progress=not args.no_progress and sys.stderr.isatty(),
+                                         joint=args.joint)
     except BowdenServoError as error:
         print(f'analyse_bag: {error}', file=sys.stderr)
         return 1
