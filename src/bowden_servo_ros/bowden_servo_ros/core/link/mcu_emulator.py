@@ -48,6 +48,9 @@ from bowden_servo_ros.core.link.protocol import (
 FIRMWARE_NAME = 'bsv-emu'
 FIRMWARE_VERSION = 0x0400
 PWM_FREQUENCY_HZ = 8000
+# As the firmware for N > 1 channels: six outputs on three 8-bit timers need TOP = 0xFF,
+# 16 MHz / 8 / 256 (firmware/README.md, "Carrier").
+PWM_FREQUENCY_N_HZ = 7812
 # As firmware/src/board.h: 5 V AVCC, 47k / 10k divider, mV at 4095 counts (integer arithmetic).
 SUPPLY_FULL_SCALE_MV = 5000 * 4095 // 4096 * 57 // 10
 ADC_PERIOD_MS = 4          # a new oversampled pot reading every ~3.5 ms on the AVR
@@ -848,7 +851,8 @@ class McuEmulator:
             self.last_duty_seq = frame.seq   # only SET_DUTY sent after this HELLO counts
             self._send(HelloAck, protocol_version=PROTOCOL_VERSION,
                        firmware_version=FIRMWARE_VERSION, firmware_name=FIRMWARE_NAME,
-                       reset_cause=int(self.reset_cause), pwm_frequency_hz=PWM_FREQUENCY_HZ,
+                       reset_cause=int(self.reset_cause), pwm_frequency_hz=(PWM_FREQUENCY_HZ if self.channels == 1
+                                                         else PWM_FREQUENCY_N_HZ),
                        supply_full_scale_mv=SUPPLY_FULL_SCALE_MV, channels=self.channels)
             return
         if single and isinstance(frame, (SetDutyN, SetConfigN, ClearFaultN)):
