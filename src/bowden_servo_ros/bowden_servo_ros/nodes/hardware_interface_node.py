@@ -52,7 +52,7 @@ from bowden_servo_ros.core.link.link_health import assess, assess_channel, fault
 from bowden_servo_ros.core.model.plant import PotentiometerParameters
 from bowden_servo_ros.core.link.protocol import (
     ADC_FULL_SCALE, BAUD_RATE, FaultFlags, FEEDBACK_RATE_MAX_HZ, FEEDBACK_RATE_MIN_HZ,
-    LATCHED_FAULTS, POT_RAIL_MARGIN)
+    POT_RAIL_MARGIN)
 from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.joints import build_joint, joint_list, joints_spec, per_joint_specs
 from bowden_servo_ros.ros.node_main import run_node
@@ -152,7 +152,6 @@ FIELD_NAMES = {'command_timeout': 'timeouts.heater_command',
                'handshake_timeout': 'timeouts.handshake'}
 # A channel reading these has no angle to publish: its joint leaves joint_states.
 POT_FAULTS = int(FaultFlags.POT_OPEN | FaultFlags.POT_SHORTED)
-LATCHED = int(LATCHED_FAULTS)
 
 
 def node_specs(overrides):
@@ -358,11 +357,12 @@ class HardwareInterfaceNode(LifecycleNode):
                                     + (f' (MCU faults: {", ".join(faults)})' if faults else ''))
             return TransitionCallbackReturn.FAILURE
         if self.several:
-            cut = [f'{c.joint} ({", ".join(fault_names(c.fault_flags & LATCHED))})'
-                   for c in self.hardware.health().channels if c.fault_flags & LATCHED]
+            # A potentiometer fault outlives the enable's clear; the others heal by themselves.
+            cut = [f'{c.joint} ({", ".join(fault_names(c.fault_flags & POT_FAULTS))})'
+                   for c in self.hardware.health().channels if c.fault_flags & POT_FAULTS]
             if cut:
-                self.get_logger().warning('active, but these channels stay cut by latched '
-                                          'faults until their cause is gone and the node is '
+                self.get_logger().warning('active, but these channels stay cut until their '
+                                          'potentiometer reads again and the node is '
                                           'activated again: ' + '; '.join(cut))
         self.get_logger().info('active: heater enabled, waiting for fresh feedback')
         self.lifecycle_state = 'active'
