@@ -761,6 +761,29 @@ def test_an_open_pot_on_one_channel_cuts_that_channel_and_the_others_keep_heatin
     heaters.stop()
 
 
+def test_a_spent_thermal_budget_cuts_its_channel_and_heals_by_itself(rig, no_gc_pauses):
+    emu = rig.start(channels=6)
+    # j2's budget is 2 K of modelled rise: its heater trips in milliseconds, then cools.
+    hardware = rig.link(joints=channels_config(j2={'thermal_limit': 2.0}))
+    t = time.monotonic()
+    hardware.enable()
+    heaters = Heaters(hardware)
+    samples = rig.recorder.wait(lambda s: s[2].fault_flags & FaultFlags.THERMAL_BUDGET_SPENT)
+    assert not samples[2].heater_enabled
+    assert emu.call(lambda: emu.board.channels[2].config.thermal_limit_dk) == 20
+    assert emu.call(lambda: emu.board.channels[0].config.thermal_limit_dk) == 1000
+    # Cleared by CLEAR_FAULT_N once the wire has cooled: it heats again, the others never
+    # stopped and none of them was cleared or tripped.
+    cut = emu.first_change_after(t, on=False, channel=2)
+    assert wait_until(lambda: (emu.first_change_after(cut, on=True, channel=2) or 0) > cut, 4.0)
+    assert all(emu.first_change_after(cut, on=False, channel=i) is None for i in (0, 1, 3, 4, 5))
+    health = hardware.health()
+    assert health.link_losses == 0 and health.sessions == 1
+    assert not any(c.fault_flags & FaultFlags.THERMAL_BUDGET_SPENT for c in health.channels
+                   if c.index != 2)
+    heaters.stop()
+
+
 def test_link_loss_turns_every_channel_off_then_all_heat_again(rig, no_gc_pauses):
     emu = rig.start(channels=6)
     hardware = rig.link(joints=channels_config())
