@@ -102,3 +102,23 @@ def test_trajectory_from_ros_keeps_names_points_and_the_start():
     msg.points[1].time_from_start = Duration(sec=-1)
     with pytest.raises(CommandError, match='point 1'):
         conversions.trajectory_from_ros(msg)
+
+
+def test_the_supply_and_latency_read_from_a_serialised_servo_state_array():
+    from bowden_servo_msgs.msg import ServoState, ServoStateArray
+    from bowden_servo_ros.core.errors import BowdenServoError
+    msg = ServoStateArray()
+    msg.header.frame_id = 'board'
+    msg.servos = [ServoState(joint_name=name, potentiometer_counts=2048 + i,
+                             potentiometer_full_scale=4095, position=0.1 * i,
+                             duty_applied=0.5, duty_commanded=0.6, supply_voltage=9.5 + i,
+                             heater_enabled=i % 2 == 0, fault_flags=i,
+                             command_latency=math.nan if i == 1 else 0.001 * i)
+                  for i, name in enumerate(['thumb', 'b', 'a_long_joint_name'])]
+    got = conversions.servo_states_supply_from_cdr(serialize_message(msg))
+    assert [g[0] for g in got] == ['thumb', 'b', 'a_long_joint_name']
+    assert [g[1] for g in got] == [9.5, 10.5, 11.5]
+    assert got[0][2] == 0.0 and math.isnan(got[1][2]) and got[2][2] == 0.002
+    assert conversions.servo_states_supply_from_cdr(serialize_message(ServoStateArray())) == []
+    with pytest.raises(BowdenServoError):
+        conversions.servo_states_supply_from_cdr(serialize_message(msg)[:60])

@@ -41,6 +41,7 @@ def _timed(fn, repeat, batches=5):
 def step_breakdown(counts, repeat=1000):
     """The in-process cost of one joint_states message for each joint count."""
     import numpy as np
+    from rclpy.serialization import serialize_message
     from bowden_servo_msgs.msg import ServoState, ServoStateArray
     from bowden_servo_ros.core.control.laws import RateObserver
     from bowden_servo_ros.nodes.controller_node import ControllerNode
@@ -54,8 +55,8 @@ def step_breakdown(counts, repeat=1000):
                          '-p', 'command_timeout:=0.0'])
         node = ControllerNode()
         node._on_joint_command(JointState(name=names, position=[0.1] * n))
-        node._on_servo_state(ServoStateArray(servos=[ServoState(
-            joint_name=name, supply_voltage=10.0, command_latency=0.001) for name in names]))
+        node._on_servo_state(serialize_message(ServoStateArray(servos=[ServoState(
+            joint_name=name, supply_voltage=10.0, command_latency=0.001) for name in names])))
         k = [0]
         messages = []   # built beforehand: the cost measured is the node's
         for i in range(repeat + 101):

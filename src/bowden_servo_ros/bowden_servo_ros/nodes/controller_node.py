@@ -425,8 +425,10 @@ class ControllerNode(Node):
             subscription(self, JointState, 'joint_states', self._on_joint_states,
                          qos_profile_sensor_data),
             subscription(self, JointState, 'joint_command', self._on_joint_command, 10),
+            # The array form takes its two fields from the bytes (ServoStateArray converted
+            # at ~25 us an entry, ahead of the joint_states taken with it).
             subscription(self, ServoStateArray if self.arrays else ServoState, 'servo/state',
-                         self._on_servo_state, 10),
+                         self._on_servo_state, 10, raw=self.arrays),
         ]
         # Rare and large: served by the executor, not the fast lane.
         subscription(self, JointTrajectory, 'joint_trajectory', self._on_joint_trajectory, 10)
@@ -553,11 +555,17 @@ class ControllerNode(Node):
     def _on_servo_state(self, msg):
         now = None
         if self.arrays:
-            for entry in msg.servos:
-                i = self._index.get(entry.joint_name)
+            try:
+                entries = conversions.servo_states_supply_from_cdr(msg)
+            except BowdenServoError as error:
+                self.get_logger().warn(f'servo/state refused: {error}',
+                                       throttle_duration_sec=1.0)
+                return
+            for name, voltage, latency in entries:
+                i = self._index.get(name)
                 if i is not None:
                     now = self._now() if now is None else now
-                    self.joints[i].voltage(entry.supply_voltage, entry.command_latency, now)
+                    self.joints[i].voltage(voltage, latency, now)
         else:
             self.joints[0].voltage(msg.supply_voltage, msg.command_latency, self._now())
 
@@ -594,7 +602,7 @@ class ControllerNode(Node):
             return
         self.feedback_ns = stamp_ns
         now = self._now()
-        if self.follower._plan:
+        if self.follower.joints():
             self._follow(stamp_ns * 1e-9, now, answered)
         if self.arrays:
             answered.sort(key=lambda j: self._index[j.name])

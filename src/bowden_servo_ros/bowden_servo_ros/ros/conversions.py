@@ -664,6 +664,29 @@ class ControllerStatesOut:
         return self._packed.pack()
 
 
+def servo_states_supply_from_cdr(data):
+    """[(joint_name, supply_voltage V, command_latency s)] of a serialised ServoStateArray.
+
+    The controller needs only these two fields of each entry; rclpy's conversion of the array
+    builds every field of every nested entry (~25 us an entry). Raises BagError (a
+    BowdenServoError) for bytes that are not such a message.
+    """
+    from bowden_servo_ros.core.bags.cdr import CdrReader
+    r = CdrReader(data)
+    r.header()
+    out = []
+    for _ in range(r.uint32()):
+        r.header()
+        name = r.string()
+        r.uint32(), r.uint32()                          # potentiometer counts, full scale
+        r.float64(), r.float64(), r.float64()           # position, duty applied, commanded
+        supply = r.float64()
+        r.offset += 1                                   # heater_enabled (bool)
+        r.uint32()                                      # fault_flags
+        out.append((name, supply, r.float64()))
+    return out
+
+
 def trajectory_from_ros(msg):
     """trajectory_msgs/JointTrajectory -> (joint names, [TrajectoryPoint], start ns or None).
 
