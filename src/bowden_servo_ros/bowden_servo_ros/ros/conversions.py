@@ -522,6 +522,7 @@ def channel_config_values(channel):
         'position limits (rad)': f'{channel.position_min:g} .. {channel.position_max:g}',
     }
 
+
 # Several joints: controller side
 #
 # A controller serving N joints reads joint_command and joint_states (JointState, any subset of
