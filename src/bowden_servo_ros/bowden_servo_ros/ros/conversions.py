@@ -759,20 +759,39 @@ _ESTIMATE_FIELDS = (('wire_temperature', 'd'), ('wire_temperature_variance', 'd'
 
 class ServoEstimateOut:
     """bowden_servo_msgs/ServoEstimate of one joint as serialised bytes (the fields of
-    `servo_estimate_to_ros`)."""
+    `servo_estimate_to_ros`).
+
+    The layout is `_PackedMessage`'s (found by probing rmw's own serialisation), turned into one
+    struct for the whole message, the bytes between the fields' three runs (the encapsulation,
+    the strings, the padding) as constants: one pack call per estimate (a third of the time of
+    packing the runs into a template and copying it).
+    """
 
     def __init__(self, joint_name):
         msg = ServoEstimate(joint_name=joint_name)
-        self._packed = _PackedMessage(msg, _stamped_fields(msg, _ESTIMATE_FIELDS))
+        packed = _PackedMessage(msg, _stamped_fields(msg, _ESTIMATE_FIELDS))
+        runs = [(start, packer) for packer, start, indices in packed._runs]
+        if [i for _, _, indices in packed._runs for i in indices] != list(range(11)) \
+                or len(runs) != 3:
+            raise BowdenServoError('ServoEstimate: the fields are not in three runs in their '
+                                   'order in the serialised message')
+        template = bytes(packed._buffer)
+        layout, self._constants, at = runs[0][1].format[0], [], 0
+        for start, packer in runs:
+            layout += f'{start - at}s' + packer.format[1:]
+            self._constants.append(template[at:start])
+            at = start + packer.size
+        layout += f'{len(template) - at}s'
+        self._constants.append(template[at:])
+        self._struct = struct.Struct(layout)
 
     def serialised(self, stamp_ns, estimate):
         """The message of `core.model.estimator.Estimate` ``estimate``, stamped ``stamp_ns``
         (int ns, >= 0: the sample it estimates)."""
         e = estimate
+        c0, c1, c2, c3 = self._constants
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
-        self._packed.values[:] = (
-            sec, nanosec, float(e.temperature), float(e.temperature_variance),
-            float(e.tube_temperature), float(e.tube_temperature_variance),
-            float(e.martensite_fraction), float(e.martensite_fraction_variance),
-            int(e.branch), float(e.branch_slope), float(e.heating_power))
-        return self._packed.pack()
+        return self._struct.pack(
+            c0, sec, nanosec, c1, e.temperature, e.temperature_variance, e.tube_temperature,
+            e.tube_temperature_variance, e.martensite_fraction, e.martensite_fraction_variance,
+            e.branch, c2, e.branch_slope, e.heating_power, c3)

@@ -447,8 +447,17 @@ class StateEstimator:
         self._anchor_var = variance
 
     def _correct_angle(self, angle):
-        h = self._angle_slope(self._xi)
-        self._scalar_update(0.0, h, angle - self.angle_of(self._xi), self._r_angle)
+        # angle_of and _angle_slope in one (the update's hot path)
+        xi = self._xi
+        p, c = self.config.plant, self._c
+        dk = c.stiffness_martensite - c.stiffness_austenite
+        k = c.stiffness_austenite + xi * dk
+        num = k * c.stroke * (1.0 - xi) - p.antagonist_preload - p.load_torque / c.rocker_arm_radius
+        den = k + p.antagonist_stiffness
+        h = (dk * c.stroke * (1.0 - xi) - k * c.stroke) * den - num * dk
+        h = h / (den * den) / c.rocker_arm_radius
+        predicted = p.angle_at_rest + num / den / c.rocker_arm_radius
+        self._scalar_update(0.0, h, angle - predicted, self._r_angle)
 
     def _correct_branch(self):
         if not self._on_branch:
