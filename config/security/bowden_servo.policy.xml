@@ -47,6 +47,7 @@
             <topic>/clock</topic>
             <topic>joint_command</topic>
             <topic>joint_states</topic>
+            <topic>joint_trajectory</topic>
             <topic>servo/state</topic>
           </topics>
           <services reply="ALLOW">

@@ -64,7 +64,7 @@ NODES = {
            Interface(SUBSCRIBE, 'servo/heater_command'))),
     'controller': (
         _all(PUBLISH, ('servo/heater_command', 'controller/state', '/diagnostics'))
-        + _all(SUBSCRIBE, ('joint_states', 'joint_command', 'servo/state'))
+        + _all(SUBSCRIBE, ('joint_states', 'joint_command', 'servo/state', 'joint_trajectory'))
         + (SIM_TIME, Interface(REPLY, '~/enable'))),
     'hardware_interface': (
         _all(PUBLISH, ('joint_states', 'servo/state'), 'configured')
