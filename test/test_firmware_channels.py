@@ -1,6 +1,6 @@
 """The multi-channel firmware (CHANNELS=3 and 6) under simavr, through its real frames.
 
-Protocol version 4 (firmware/PROTOCOL.md): SET_DUTY_N (sent twice under one seq), FEEDBACK_N
+Protocol version 4 (firmware/PROTOCOL.md): SET_DUTY_N (sent in SET_DUTY_COPIES copies under one seq), FEEDBACK_N
 with Reed-Solomon parity, SET_CONFIG_N, CLEAR_FAULT_N. The host side is the codec of
 core/link/protocol.py on a pty, as the hardware interface will use it. The channel -> pin map
 is firmware/README.md's; the harness reads each pin's compare unit by the datasheet.
@@ -20,7 +20,7 @@ import time
 from bowden_servo_ros.core.link.protocol import (
     Ack, AckResult, BAUD_RATE, ClearFault, ClearFaultN, DUTY_KEEP, FaultFlags, FeedbackN,
     FrameDecoder, Hello, HelloAck, LATCHED_FAULTS, MCU_TO_HOST, ResetCause, SetConfig,
-    SetConfigN, SetDuty, SetDutyN, SetEnable, StatusFlags,
+    SET_DUTY_COPIES, SetConfigN, SetDuty, SetDutyN, SetEnable, StatusFlags,
 )
 from bowden_servo_ros.core.link.framing import cobs_encode, crc16
 import pytest
@@ -123,7 +123,7 @@ class Sim:
 
 
 class Board:
-    """The host's end: version 4 frames on the pty (SET_DUTY_N twice under one seq)."""
+    """The host's end: version 4 frames on the pty (SET_DUTY_N in its copies under one seq)."""
 
     def __init__(self, port, channels):
         self.channels = channels
@@ -183,9 +183,10 @@ class Board:
         return self.wait(lambda f: isinstance(f, Ack) and f.acked_seq == seq, what='ACK')
 
     def duty(self, counts, stream=False):
-        """Send SET_DUTY_N (two copies); with stream, again every KEEPALIVE until stopped."""
+        """Send SET_DUTY_N (SET_DUTY_COPIES copies); with stream, again every KEEPALIVE until
+        stopped."""
         frame = SetDutyN(self.next_seq(), tuple(counts)).encode()
-        self.write(frame + frame)
+        self.write(frame * SET_DUTY_COPIES)
         self.next_keepalive = time.monotonic() + KEEPALIVE
         if stream:
             self.last_duty = tuple(counts)
@@ -378,7 +379,7 @@ def test_duplicate_copies_are_not_errors_but_older_and_out_of_range_frames_are(s
     sim, board = six
     board.session()
     start = board.feedback().rx_errors
-    for k in range(20):                                  # every one sent twice, at 200 Hz
+    for k in range(20):                                  # every one in its copies, at 200 Hz
         seq = board.duty((100 * k,) * 6)
         board.feedback()
     frame = board.feedback(lambda f: f.last_duty_seq == seq)

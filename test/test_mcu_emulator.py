@@ -725,9 +725,9 @@ def test_each_channel_takes_its_own_entry_and_keep_leaves_it(board4):
     seq = board.duty((DUTY_KEEP, 2000, DUTY_KEEP, 0))
     frame = board.wait(lambda f: f.last_duty_seq == seq)
     assert [c.duty_counts for c in frame.channels] == [3000, 2000, 8000, 0]
-    # The second copy of each SET_DUTY_N is a duplicate, not an error.
+    # The other copies of each SET_DUTY_N are duplicates, not errors.
     stats = emu.call(lambda: (emu.stats.duty_taken, emu.stats.duty_duplicates))
-    assert stats == (2, 2) and frame.rx_errors == 0
+    assert stats == (2, 2 * (SET_DUTY_COPIES - 1)) and frame.rx_errors == 0
     # An older seq is refused and counted; so is an entry out of range (the whole frame).
     board.serial.write(SetDutyN(seq - 1, (5000,) * 4).encode())
     bad = SetDutyN(board.seq, (1000,) * 4).to_payload()

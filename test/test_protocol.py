@@ -358,9 +358,9 @@ def test_the_six_channel_budget_at_250000_baud():
     budget = link_budget(channels=6)
     assert (FeedbackN.wire_size(6), SetDutyN.wire_size(6)) == (60, 19)
     assert budget.mcu_to_host_bps == 200 * 60 * 10 + 10 * 24 * 10 == 122400
-    assert budget.host_to_mcu_bps == 200 * SET_DUTY_COPIES * 19 * 10 + 10 * 20 * 10 == 78000
+    assert budget.host_to_mcu_bps == 200 * SET_DUTY_COPIES * 19 * 10 + 10 * 20 * 10 == 116000
     assert round(100 * budget.mcu_to_host_utilisation, 1) == 49.0
-    assert round(100 * budget.host_to_mcu_utilisation, 1) == 31.2
+    assert round(100 * budget.host_to_mcu_utilisation, 1) == 46.4
     for channels in range(2, MAX_CHANNELS + 1):
         assert link_budget(FEEDBACK_RATE_MAX_HZ, channels=channels).worst_utilisation \
             < MAX_LINK_UTILISATION
@@ -637,5 +637,7 @@ def test_set_duty_n_delivery_at_one_percent_byte_corruption():
     assert all(by_seq[f.seq] == f for f in got)
     delivered = len({f.seq for f in got}) / len(sent)
     assert delivered >= 0.95
-    # One copy alone would fall short: 0.99^19 = 83 %.
-    assert len(got) < 1.9 * len(sent)
+    assert len(got) < (SET_DUTY_COPIES - 0.1) * len(sent)   # some copies were hit
+    # One copy alone would fall short (0.99^19 = 83 %): the copies are what delivers.
+    alone, _ = _delivered([f.encode() for f in sent], 0.01, 14, FrameDecoder(HOST_TO_MCU))
+    assert len(alone) < 0.9 * len(sent)

@@ -524,7 +524,7 @@ static uint8_t clear_faults(uint8_t channel, uint8_t mask, uint32_t now_ms)
 
 #if BSP_CHANNELS > 1
 /* SET_DUTY_N: whole or not at all. A copy of the one taken is a duplicate (the host sends
-   each twice); an older one, or one with a duty above full scale, is refused. */
+   each in SET_DUTY_COPIES copies); an older one, or one with a duty above full scale, is refused. */
 static void set_duty_n(uint32_t now_ms)
 {
     if (frame.seq == last_duty_seq) {

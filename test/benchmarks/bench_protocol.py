@@ -5,7 +5,7 @@
 1. **Cost** of the Reed-Solomon decoder and of the frame decoder per FEEDBACK_N of 6 channels
    (CPython, this machine): clean, and with 1, 2 and 3 byte errors; and of the encoder.
 2. **Delivery, seeded streams:** the frame decoder fed streams of FEEDBACK_N (once, with FEC)
-   and SET_DUTY_N (2 copies) whose bytes, delimiters included, were each replaced with
+   and SET_DUTY_N (SET_DUTY_COPIES = 3 copies) whose bytes, delimiters included, were each replaced with
    probability 1 % (`serial_proxy.corrupt_bytes`); version 3's FEEDBACK in 3 copies and one
    copy without parity beside them. test_protocol.py holds >= 95 % on one such stream.
 3. **Delivery, real link:** the emulator with 6 channels on a pty, the fault-injecting proxy
@@ -106,7 +106,7 @@ def delivery_streams(seeds, frames):
          MCU_TO_HOST, 6),
         ('FEEDBACK_N, 6 ch, once, no FEC (52 B)', fb_n,
          [f.encode()[:-8] + b'\x00' for f in fb_n], MCU_TO_HOST, 6),
-        ('SET_DUTY_N, 6 ch, 2 copies (2 x 19 B)', duty_n,
+        (f'SET_DUTY_N, 6 ch, {SET_DUTY_COPIES} copies ({SET_DUTY_COPIES} x 19 B)', duty_n,
          [f.encode() * SET_DUTY_COPIES for f in duty_n], HOST_TO_MCU, None),
         ('SET_DUTY_N, 6 ch, 1 copy (19 B)', duty_n, [f.encode() for f in duty_n],
          HOST_TO_MCU, None),
