@@ -11,6 +11,7 @@ import subprocess
 
 import numpy as np
 import pytest
+from scipy.signal import lfilter
 import yaml
 
 from conftest import executable, Process, TOP
@@ -234,8 +235,10 @@ DEVICE = TruthParameters().with_values(wire_tube_conductance=0.24,
 
 def test_the_fit_recovers_a_device_it_was_not_told_and_predicts_a_held_out_run():
     fixed = [p.name for p in ident.FIT_PARAMETERS if p.name not in FREE]
+    # The defect and the exact steps at 10 ms, not the default 5 ms: half their cost in CI; the
+    # identify test below runs the defaults.
     result = ident.fit([experiment(DEVICE, seed=1)], TruthParameters(), fixed=fixed,
-                       workers=1)
+                       workers=1, exact_dt=0.01, polish_evaluations=3)
     assert [e.name for e in result.estimates] == list(FREE)
     for e in result.estimates:
         true = getattr(DEVICE, e.name)
@@ -359,3 +362,43 @@ def test_every_trial_point_inside_the_fit_bounds_is_a_valid_device():
                         for _ in range(200)]:
         params = ident._params_of(base, specs, z)   # raises ParameterError if not
         assert params.austenite_centre_temperature > params.martensite_centre_temperature
+
+
+def test_the_intervals_count_residuals_correlated_in_time():
+    # A linear model with slow regressors and AR(1) errors (rho 0.95, as a slow model error):
+    # the sandwich's standard errors match the spread of the estimates over seeded replicas;
+    # s^2 (J^T J)^-1, which takes the residuals as white, is several times too narrow.
+    rng = np.random.default_rng(12)
+    n, rho = 3000, 0.95
+    t = np.arange(n) * 0.05
+    jac = np.column_stack([np.ones(n), np.sin(2 * math.pi * t / 40.0),
+                           np.sign(np.sin(2 * math.pi * t / 25.0))])
+    estimates, hac, white = [], [], []
+    for _ in range(150):
+        shocks = rng.normal(scale=math.sqrt(1 - rho ** 2), size=n)
+        shocks[0] = rng.normal()   # the stationary start
+        e = lfilter([1.0], [1.0, -rho], shocks)
+        beta, *_ = np.linalg.lstsq(jac, e, rcond=None)
+        r = e - jac @ beta
+        estimates.append(beta)
+        hac.append(np.diag(ident.hac_covariance(jac, r, [n], bandwidth=200)))
+        white.append(np.diag(np.linalg.inv(jac.T @ jac)) * (r @ r) / (n - 3))
+    spread = np.var(estimates, axis=0)
+    # (Bartlett weights err low by ~ sum l rho^l / (L + 1) / tau, here 10-20 %.)
+    assert np.all(np.abs(np.mean(hac, axis=0) / spread - 1.0) < 0.4), (np.mean(hac, 0), spread)
+    assert np.all(np.mean(white, axis=0) < spread / 5.0)
+
+
+def test_a_group_the_data_cannot_separate_is_named_and_an_independent_one_is_not():
+    rng = np.random.default_rng(5)
+    a, b, c = rng.normal(size=(3, 1000))
+    # The third column is nearly the sum of the first two: a, b and a + b are inseparable
+    # (pairwise the columns correlate at 0.71 only).
+    jac = np.column_stack([a, b, a + b + 1e-3 * rng.normal(size=1000), c])
+    groups = ident.inseparable_groups(jac.T @ jac, ['a', 'b', 'sum', 'c'], 1000.0)
+    assert [sorted(members) for members, _ in groups] == [['a', 'b', 'sum']]
+    assert groups[0][1] > 1e5
+    inflation, _, _ = ident.collinearity(jac.T @ jac)
+    assert np.all(inflation[:3] > 1e5) and inflation[3] < 1.1
+    three = jac[:, [0, 1, 3]]
+    assert ident.inseparable_groups(three.T @ three, ['a', 'b', 'c'], 1000.0) == ()

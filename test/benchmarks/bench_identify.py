@@ -7,10 +7,13 @@ from the truth plant's defaults (the transformation centres up to +/-8 K, the re
 for a training record and again with another seed for a held-out one, fits from the defaults,
 and prints:
 
-* each parameter's error against the truth, and whether the fit calls it identifiable (its
-  95 % half-interval under 10 % and in no correlated pair);
+* each parameter's error against the truth, whether its 95 % interval holds the truth, and
+  whether the fit calls it well determined (`Estimate.determined`: its half-interval under
+  10 % and in no group the data cannot separate); the coverage (the fraction of intervals
+  that hold the truth) over all and over the well-determined ones;
 * the held-out RMS angle error of the fitted model against that of the defaults;
-* the fit's wall time;
+* the fit's wall and CPU time (its worker processes included: the wall time on 2 cores
+  shared with other work is mostly the load);
 * the controller configured from the fitted file (`model.*` = design_parameters of the fit,
   the node's default lag budget) on the TRUE device, on steps across the stroke the fit says
   the device has (15-85 % of it, as a user would set the limits): worst overshoot and
@@ -109,34 +112,48 @@ def main(argv=None):
         train = record(device, seed, args.duration, 'train')
         held = record(device, seed + 1000, args.duration, 'held out')
         result = ident.fit([train], base)
-        correlated = {name for a, b, _ in result.correlated for name in (a, b)}
         rows = []
+        specs = {s.name: s for s in ident.fitted_parameters(base)}
         for e in result.estimates:
             true = getattr(device, e.name)
             error = (e.value - true) / abs(true)
-            identifiable = e.relative_width < 0.10 and e.name not in correlated
+            spec = specs[e.name]
+            sd = (ident._to_z(spec, e.high) - ident._to_z(spec, e.low)) / 3.92
+            z_score = ((ident._to_z(spec, e.value) - ident._to_z(spec, true)) / sd if sd > 0
+                       else math.inf)
             rows.append({'name': e.name, 'true': true, 'fit': e.value, 'low': e.low,
-                         'high': e.high, 'error': error, 'identifiable': identifiable})
+                         'high': e.high, 'error': error, 'identifiable': e.determined,
+                         'covered': e.low <= true <= e.high, 'inflation': e.inflation,
+                         'z_score': z_score,
+                         'half_width': e.relative_width})
         held_fit = ident.errors(result.params, [held])['held out'][0]
         held_default = ident.errors(base, [held])['held out'][0]
         fitted = design_parameters(result.params)
         move = device_steps(fitted)
         over, steady = step_goals(fitted, device, move, seed)
         over_d, steady_d = step_goals(design_parameters(base), device, move, seed)
-        trial = {'seed': seed, 'fit_seconds': result.seconds, 'evaluations': result.evaluations,
+        trial = {'seed': seed, 'fit_seconds': result.seconds,
+                 'fit_cpu_seconds': result.cpu_seconds,
+                 'evaluations': result.evaluations, 'fine_evaluations': result.fine_evaluations,
+                 'message': result.message, 'inseparable': result.inseparable,
                  'held_out_rms_deg': DEG(held_fit), 'held_out_rms_default_deg': DEG(held_default),
                  'overshoot_deg': over, 'steady_error_deg': steady,
                  'overshoot_default_deg': over_d, 'steady_error_default_deg': steady_d,
                  'parameters': rows, 'correlated': result.correlated}
         trials.append(trial)
         ident_rows = [r for r in rows if r['identifiable']]
-        print(f'\ntrial {k + 1} (seed {seed}): fit {result.seconds:.1f} s, '
-              f'{result.evaluations} simulations; held-out RMS {DEG(held_fit):.3f} deg '
-              f'(defaults {DEG(held_default):.2f} deg)')
+        print(f'\ntrial {k + 1} (seed {seed}): fit {result.seconds:.1f} s, CPU '
+              f'{result.cpu_seconds:.1f} s, {result.evaluations} simulations '
+              f'({result.fine_evaluations} at {result.fine_dt * 1e3:g} ms); held-out RMS '
+              f'{DEG(held_fit):.3f} deg (defaults {DEG(held_default):.2f} deg)')
         for r in rows:
             print(f'  {r["name"]:36} true {r["true"]:10.4g} fit {r["fit"]:10.4g} '
-                  f'({100 * r["error"]:+6.1f} %){"  identifiable" if r["identifiable"] else ""}')
-        print(f'  identifiable: {len(ident_rows)} of {len(rows)}, worst error '
+                  f'({100 * r["error"]:+6.1f} %, +/-{100 * r["half_width"]:5.1f} %) '
+                  f'{"in " if r["covered"] else "OUT"}'
+                  f'{"  well determined" if r["identifiable"] else ""}')
+        for members, inflation in result.inseparable:
+            print(f'  inseparable (inflation {inflation:.3g}): {", ".join(members)}')
+        print(f'  well determined: {len(ident_rows)} of {len(rows)}, worst error '
               f'{100 * max((abs(r["error"]) for r in ident_rows), default=0):.1f} %; '
               f'all: worst {100 * max(abs(r["error"]) for r in rows):.1f} %')
         print(f'  SMC from the fit on the device: overshoot {over:.2f} deg, steady error '
@@ -152,7 +169,7 @@ def main(argv=None):
     all_errors = [abs(r['error']) for t in trials for r in t['parameters']]
     verdict = ('NONE called identifiable' if not ident_errors else
                'met' if max(ident_errors) <= 0.10 else 'NOT met')
-    print(f'identifiable parameters: {len(ident_errors)} of {len(all_errors)}, worst error '
+    print(f'well-determined parameters: {len(ident_errors)} of {len(all_errors)}, worst error '
           f'{100 * max(ident_errors, default=math.nan):.1f} %; goal within 10 %: {verdict}; '
           f'every parameter: worst {100 * max(all_errors):.1f} %, '
           f'{sum(e <= 0.10 for e in all_errors)} of {len(all_errors)} within 10 %')
@@ -161,9 +178,18 @@ def main(argv=None):
                   if r['name'] == spec.name]
         print(f'  {spec.name:36} worst {100 * max(errors):6.1f} %, median '
               f'{100 * sorted(errors)[len(errors) // 2]:6.1f} %')
+    covered = [r['covered'] for t in trials for r in t['parameters']]
+    covered_ident = [r['covered'] for t in trials for r in t['parameters'] if r['identifiable']]
+    print(f'interval coverage (95 % intervals holding the truth): all {sum(covered)} of '
+          f'{len(covered)} ({100 * sum(covered) / len(covered):.0f} %); well determined '
+          f'{sum(covered_ident)} of {len(covered_ident)}'
+          + (f' ({100 * sum(covered_ident) / len(covered_ident):.0f} %)' if covered_ident
+             else ''))
     print(f'fit time: worst {max(t["fit_seconds"] for t in trials):.1f} s, mean '
           f'{sum(t["fit_seconds"] for t in trials) / len(trials):.1f} s for '
-          f'{args.duration:.0f} s bags; goal < 60 s')
+          f'{args.duration:.0f} s bags; goal < 60 s; CPU worst '
+          f'{max(t["fit_cpu_seconds"] for t in trials):.1f} s, mean '
+          f'{sum(t["fit_cpu_seconds"] for t in trials) / len(trials):.1f} s')
     over = max(t['overshoot_deg'] for t in trials)
     steady = max(t['steady_error_deg'] for t in trials)
     print(f'SMC from the fitted file on the true devices: worst overshoot {over:.2f} deg, '

@@ -103,11 +103,25 @@ def read_record(bag, namespace=None, joint=None):
 
 
 def format_estimates(result):
+    """Each estimate with its 95 % interval, its start, and whether it is well determined."""
     lines = [f'  {"parameter":36} {"estimate":>11} {"95 % interval":>25} {"start":>11}']
     for e in result.estimates:
+        wide = e.relative_width >= ident.DETERMINED_WIDTH
+        verdict = ('well determined' if e.determined else
+                   f'+/-{100 * e.relative_width:.0f} %' if wide else
+                   f'inseparable (inflation {e.inflation:.2g})')
         lines.append(f'  {e.name:36} {e.value:11.5g} [{e.low:11.5g}, {e.high:11.5g}] '
-                     f'{e.initial:11.5g}')
+                     f'{e.initial:11.5g}  {verdict}')
     return '\n'.join(lines)
+
+
+def format_inseparable(result):
+    """A warning per group of parameters the data cannot separate."""
+    return '\n'.join(
+        f'  WARNING: the data cannot separate {", ".join(members)} (variance inflation '
+        f'{inflation:.2g}): only a combination of them is measured, so their values and '
+        'intervals rest on the model; fix one you know (--fix) to determine the others'
+        for members, inflation in result.inseparable)
 
 
 def format_errors(title, errors):
@@ -133,8 +147,9 @@ def build_parser():
     parser.add_argument('--fix', action='append', default=[], metavar='NAME',
                         help='hold this parameter at its start value (repeatable), e.g. one '
                         'you measured')
-    parser.add_argument('--step', type=float, default=0.05, help='simulation step of the fit, '
-                        's (default 0.05)')
+    parser.add_argument('--step', type=float, default=0.05, help='simulation step of the '
+                        "fit's search, s (default 0.05; the refinement's is "
+                        f'{ident.FINE_DT:g} s)')
     parser.add_argument('--workers', type=int, default=0, help='processes for the Jacobian '
                         '(default: one per core)')
     parser.add_argument('--plot', metavar='FILE.png', help='plot the fit against the first '
@@ -153,25 +168,29 @@ def main(argv=None):
         count = len(ident.fitted_parameters(initial, args.fix))
         print(f'identify: {len(records)} bag(s), {sum(r.duration for r in records):.0f} s of '
               f'data ({read:.1f} s to read); fitting {count} parameters at a '
-              f'{args.step * 1e3:g} ms step')
+              f'{args.step * 1e3:g} ms step, refined at {ident.FINE_DT * 1e3:g} ms with the '
+              f'{ident.EXACT_DT * 1e3:g} ms step\'s correction')
         result = ident.fit(records, initial, dt=args.step, workers=args.workers or None,
                            fixed=args.fix)
     except BowdenServoError as error:
         print(f'identify: {error}', file=sys.stderr)
         return 1
     print(format_estimates(result))
-    for a, b, rho in result.correlated:
-        print(f'  WARNING: {a} and {b} are correlated ({rho:+.3f}): the data cannot separate '
-              'them; their intervals hold only with the other one fixed')
+    print(f'  well determined: the 95 % half-interval under '
+          f'{100 * ident.DETERMINED_WIDTH:.0f} %, a variance inflation under '
+          f'{ident.INFLATION_LIMIT:g} and in no group below (the intervals count the '
+          f'residuals\' correlation over {ident.HAC_WINDOW:g} s)')
+    if result.inseparable:
+        print(format_inseparable(result))
     print(format_errors('training', {k: (result.rms[k], result.max_error[k])
                                      for k in result.rms}))
     print(format_errors('training, start', {k: (v, math.nan)
                                             for k, v in result.initial_rms.items()}))
     if holdouts:
-        print(format_errors('holdout', ident.errors(result.params, holdouts, args.step)))
-        print(format_errors('holdout, start', ident.errors(initial, holdouts, args.step)))
-    print(f'  fit time {result.seconds:.1f} s ({result.evaluations} simulations; '
-          f'{result.message})')
+        print(format_errors('holdout', ident.errors(result.params, holdouts)))
+        print(format_errors('holdout, start', ident.errors(initial, holdouts)))
+    print(f'  fit time {result.seconds:.1f} s, CPU {result.cpu_seconds:.1f} s '
+          f'({result.evaluations} simulations; {result.message})')
     text = parameter_text(result.params, [
         f'Fitted by identify from {", ".join(args.bag)}',
         f'training RMS ' + ', '.join(f'{math.degrees(v):.3f} deg' for v in result.rms.values()),
@@ -181,7 +200,7 @@ def main(argv=None):
     if args.plot:
         from bowden_servo_ros.tools.plots import plot_fit
         png = plot_fit(args.plot, result.params, records[0], holdouts[0] if holdouts else None,
-                       args.step)
+                       result.fine_dt)
         print(f'plot: {png}')
     return 0
 

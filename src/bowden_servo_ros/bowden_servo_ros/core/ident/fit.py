@@ -9,33 +9,54 @@ method; a global method would cost hundreds of simulations for the 13 parameters
 
 * **The simulation** is the truth plant (`TruthPlant`) at ``dt`` (50 ms by default, against
   the feedback's 5 ms: the thermal nodes are solved exactly over a step and the mechanics are
-  L-stable, so the step costs accuracy only, and little: on a 5-minute excitation the true
-  parameters give an RMS error of 0.048 deg at 5 ms, 0.048 deg at 20 ms and 0.055 deg at 50 ms
-  against the measured angle, whose noise is 0.04 deg). The duty of a step is the mean of the
-  applied duty times (V / V_max)^2 over it, the plant's supply set to the record's highest
-  V_max: the same heat as the measured supply gave. The Jacobian's columns (one forward
-  difference per parameter) are simulated in parallel on ``workers`` processes. They are
-  not simulated as one numpy batch (`TruthBatch`): at 14 parameter sets a batch step costs
-  ~200 numpy calls of ~1-2 us each, 0.3-0.4 ms, against 14 x 10 us for the scalar plant.
+  L-stable). The duty of a step is the mean of the applied duty times (V / V_max)^2 over it,
+  the plant's supply set to the record's highest V_max: the same heat as the measured supply
+  gave. The Jacobian's columns (one forward difference per parameter) are simulated in
+  parallel on ``workers`` processes. They are not simulated as one numpy batch (`TruthBatch`):
+  at 14 parameter sets a batch step costs ~200 numpy calls of ~1-2 us each, 0.3-0.4 ms,
+  against 14 x 10 us for the scalar plant.
+* **The step's error is corrected, not ignored.** On a noise-free record the true parameters
+  leave 0.049 deg RMS at 50 ms against 0.024 deg (the quantisation) at 10 ms, an error as
+  large as the potentiometer's noise and slow, so a fit at 50 ms alone lands several of its
+  own standard errors from the truth (the friction 9 % off from a start at the truth). The
+  fit therefore refines on the 50 ms step plus a defect, the difference between a 5 ms
+  (`EXACT_DT`) and a 50 ms simulation at the current point, renewed each round
+  (``refine_rounds``): one 5 ms simulation a round instead of 5 ms Jacobians.
+* **Local minima.** From the defaults with every parameter free, the wire's specific heat
+  (its heat capacity sets the 0.18 s time constant, and the conductances, the centres and the
+  band can trade against it) runs into a wrong valley (a hidden device of seed 1: +93 %,
+  the tube-air conductance 63 standard errors off, at a cost 1.6 times the minimum near the
+  truth). So the search holds it (`HELD_FIRST`) at its start, and the refinement frees it
+  from there and restarts from the refined point with it scaled by `RESTART_FACTORS`; the
+  lowest cost wins (its message says which).
 * **The parameters** (`FIT_PARAMETERS`) are the ones the issue names: the heat capacities (as
   the wire's and the tube's specific heats), the wire-tube and tube-air conductances (bare
   wire: its h), the transformation centres and steepness, the latent heat, the stroke mapping
   (the rest angle, which the potentiometer's offset cannot be told from, and the stroke angle),
   the band's preload and rate, and the Coulomb friction. Positive ones are fitted in log (a
   relative step, a factor as the interval), temperatures and angles as they are.
-* **The uncertainty**: the covariance s^2 (J^T J)^-1 at the solution, with s^2 the residual
-  variance and the count of residuals cut to the independent ones (the residuals of a slow
-  model error are correlated: N (1 - rho) / (1 + rho) with rho their lag-one autocorrelation),
-  95 % intervals at 1.96 sigma. Pairs whose correlation passes `CORRELATION_WARNING` are
-  reported: the data cannot separate them.
+* **The uncertainty**: the sandwich covariance (`hac_covariance`) of the scores J_t r_t with
+  Bartlett weights over `HAC_WINDOW` (10 s, about twice the tube's time constant, over which
+  a model error stays correlated), 95 % intervals at 1.96 sigma. The residuals are far from
+  white (lag-one autocorrelation ~0.4, still ~0.1 at 5 s), so s^2 (J^T J)^-1 with a count cut
+  by the lag-one autocorrelation gave intervals that held the truth in 50 of 130 cases on
+  bench_identify's hidden devices. Pairwise correlations miss groups of three or more
+  parameters, so collinearity is judged on the scaled information matrix J^T J
+  (`collinearity`, `inseparable_groups`): a group whose direction's variance inflation passes
+  `INFLATION_LIMIT` is reported as one the data cannot separate. A parameter is **well
+  determined** (`Estimate.determined`) when its half-interval is under `DETERMINED_WIDTH`
+  and it is in no such group. Pairs whose correlation passes `CORRELATION_WARNING` are still
+  listed (`FitResult.correlated`).
 
 Times in s, angles in rad, temperatures in degC.
 """
 
+import dataclasses
 from dataclasses import dataclass, field
 import math
 import multiprocessing
 import os
+import resource
 import time
 
 import numpy as np
@@ -44,6 +65,13 @@ from bowden_servo_ros.core.errors import ExperimentError, ParameterError
 from bowden_servo_ros.core.model.truth import TruthParameters, TruthPlant
 
 CORRELATION_WARNING = 0.95
+FINE_DT = 0.05         # s, the refinement's step (at most the search's ``dt``)
+EXACT_DT = 0.005       # s, the step of the refinement's defect correction (the feedback's)
+HELD_FIRST = ('wire_specific_heat',)   # held at the start in the search (docstring: why)
+RESTART_FACTORS = (0.8, 1.25)          # the held ones' restarts, times the refined value
+HAC_WINDOW = 10.0      # s, the Bartlett window of the residuals' long-run covariance
+INFLATION_LIMIT = 1000.0   # variance inflation past which parameters are called inseparable
+DETERMINED_WIDTH = 0.10    # a 95 % half-interval below this fraction: well determined
 MIN_SAMPLES = 200            # a record shorter than this (1 s at 200 Hz) cannot be fitted
 MIN_SWING = math.radians(2.0)   # a record whose angle never moves more is no experiment
 
@@ -151,6 +179,8 @@ class Estimate:
     low: float      # 95 % interval
     high: float
     initial: float
+    inflation: float = math.nan   # variance inflation factor, [R^-1]_ii of the correlation
+    determined: bool = False      # half-interval < DETERMINED_WIDTH, inflation < INFLATION_LIMIT
 
     @property
     def relative_width(self):
@@ -170,6 +200,16 @@ class FitResult:
     dt: float
     message: str = ''
     initial_rms: dict = field(default_factory=dict)
+    status: int = 0               # least_squares' status (0: stopped at max_evaluations)
+    cost: float = math.nan        # 0.5 r.r at the solution, rad^2
+    jacobian: np.ndarray = None   # d residual / d z at the solution (z: fitted coordinates)
+    residuals: np.ndarray = None  # rad, at the refinement's step
+    fine_dt: float = FINE_DT
+    fine_evaluations: int = 0     # of the evaluations, those at the refinement's step
+    exact_evaluations: int = 0    # simulations at EXACT_DT (the defect correction)
+    inseparable: tuple = ()       # ((names...), inflation): what the data cannot separate
+    covariance: np.ndarray = None
+    cpu_seconds: float = math.nan  # CPU time of the fit, its worker processes included
 
 
 def fitted_parameters(initial, fixed=()):
@@ -224,18 +264,7 @@ def simulate_one(params, grid):
     return angles
 
 
-def _independent_count(residuals):
-    """Residual count cut by their lag-one autocorrelation (at least the parameter count)."""
-    r = residuals - residuals.mean()
-    denominator = float(r @ r)
-    if denominator == 0.0:
-        return len(r)
-    rho = float(r[1:] @ r[:-1]) / denominator
-    rho = min(max(rho, 0.0), 0.999)
-    return len(r) * (1.0 - rho) / (1.0 + rho)
-
-
-def errors(params, records, dt=0.05):
+def errors(params, records, dt=EXACT_DT):
     """{record name: (RMS, max |error|)} of ``params`` simulated on ``records`` (rad)."""
     out = {}
     for record in records:
@@ -245,25 +274,168 @@ def errors(params, records, dt=0.05):
     return out
 
 
+def _cpu_seconds():
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 _worker = {}
 
 
-def _worker_init(initial, specs, grids, measured):
-    _worker.update(initial=initial, specs=specs, grids=grids, measured=measured)
+def _worker_init(initial, specs, levels):
+    """``levels``: {name: (grids, measured)}, the records on each simulation step."""
+    _worker.update(initial=initial, specs=specs, levels=levels)
 
 
-def _residuals_of(z):
+def _residuals_of(job):
+    level, z = job
     w = _worker
+    grids, measured = w['levels'][level]
     params = _params_of(w['initial'], w['specs'], z)
-    return np.concatenate([simulate_one(params, g) for g in w['grids']]) - w['measured']
+    return np.concatenate([simulate_one(params, g) for g in grids]) - measured
+
+
+def hac_covariance(jac, residuals, lengths, bandwidth):
+    """Covariance of a least-squares estimate whose residuals are correlated in time: the
+    sandwich A^-1 S A^-1 with A = J^T J and S the long-run covariance of the scores
+    g_t = J_t r_t by Bartlett weights over ``bandwidth`` samples (Newey-West), computed as
+    overlapping batch means (the same estimator: the sum over every window of L + 1
+    consecutive scores, their outer products over L + 1). ``lengths``: samples of each record
+    (no window spans two records). Unlike s^2 (J^T J)^-1 it does not assume the residuals white,
+    so a slow model error (the step's, an unmodelled effect) widens the intervals it biases."""
+    g = jac * residuals[:, None]
+    p = jac.shape[1]
+    s = np.zeros((p, p))
+    count = 0
+    begin = 0
+    for n in lengths:
+        block = g[begin:begin + n]
+        begin += n
+        width = int(min(bandwidth, max(n // 4, 1))) + 1
+        c = np.vstack([np.zeros((1, p)), np.cumsum(block, axis=0)])
+        sums = c[width:] - c[:-width]
+        s += sums.T @ sums / width * (n / len(sums))
+        count += n
+    a_inv = np.linalg.pinv(jac.T @ jac)
+    dof = count / max(count - p, 1)
+    return a_inv @ s @ a_inv * dof
+
+
+def collinearity(information):
+    """(variance inflation factors, eigenvalues, eigenvectors) of the information matrix
+    J^T J scaled to unit diagonal (R): a parameter's inflation [R^-1]_ii is how much the
+    other parameters' freedom widens its interval, 1 / (1 - R^2) of its column regressed
+    on the others'; an eigenvalue lambda of R is a direction whose combination of
+    parameters the data determine 1 / sqrt(lambda) times worse than one alone."""
+    d = 1.0 / np.sqrt(np.maximum(np.diag(information), 1e-300))
+    r = information * np.outer(d, d)
+    values, vectors = np.linalg.eigh(r)
+    return np.diag(np.linalg.pinv(r)), values, vectors
+
+
+def inseparable_groups(information, names, limit):
+    """Groups of parameters the data cannot separate, from the information matrix J^T J:
+    for each direction of its scaled form (`collinearity`) whose eigenvalue is below
+    1 / ``limit``, the parameters that carry most of it (squared share >= 0.1) and whose own
+    inflation passes ``limit``. Returns ((names...), 1 / eigenvalue) tuples, the worst first.
+    Pairwise correlations miss a group of three or more (a + b against their sum)."""
+    inflation, values, vectors = collinearity(information)
+    groups, seen = [], set()
+    for value, vector in zip(values, vectors.T):
+        if value * limit >= 1.0:
+            break
+        members = tuple(names[i] for i in np.argsort(-np.abs(vector))
+                        if vector[i] ** 2 >= 0.1 and inflation[i] >= limit)
+        if len(members) >= 2 and frozenset(members) not in seen:
+            seen.add(frozenset(members))
+            groups.append((members, float(1.0 / max(value, 1e-300))))
+    return tuple(groups)
+
+
+def _cpu_seconds():
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+_worker = {}
+
+
+def _worker_init(initial, specs, levels):
+    """``levels``: {name: (grids, measured)}, the records on each simulation step."""
+    _worker.update(initial=initial, specs=specs, levels=levels)
+
+
+def _residuals_of(job):
+    level, z = job
+    w = _worker
+    grids, measured = w['levels'][level]
+    params = _params_of(w['initial'], w['specs'], z)
+    return np.concatenate([simulate_one(params, g) for g in grids]) - measured
+
+
+def hac_covariance(jac, residuals, lengths, bandwidth):
+    """Covariance of a least-squares estimate whose residuals are correlated in time: the
+    sandwich A^-1 S A^-1 with A = J^T J and S the long-run covariance of the scores
+    g_t = J_t r_t by Bartlett weights over ``bandwidth`` samples (Newey-West), computed as
+    overlapping batch means (the same estimator: the sum over every window of L + 1
+    consecutive scores, their outer products over L + 1). ``lengths``: samples of each record
+    (no window spans two records). Unlike s^2 (J^T J)^-1 it does not assume the residuals white,
+    so a slow model error (the step's, an unmodelled effect) widens the intervals it biases."""
+    g = jac * residuals[:, None]
+    p = jac.shape[1]
+    s = np.zeros((p, p))
+    count = 0
+    begin = 0
+    for n in lengths:
+        block = g[begin:begin + n]
+        begin += n
+        width = int(min(bandwidth, max(n // 4, 1))) + 1
+        c = np.vstack([np.zeros((1, p)), np.cumsum(block, axis=0)])
+        sums = c[width:] - c[:-width]
+        s += sums.T @ sums / width * (n / len(sums))
+        count += n
+    a_inv = np.linalg.pinv(jac.T @ jac)
+    dof = count / max(count - p, 1)
+    return a_inv @ s @ a_inv * dof
+
+
+def inseparable_groups(covariance, names, limit):
+    """Groups of parameters the data cannot separate: for each direction of the correlation
+    matrix whose variance inflation passes ``limit`` (eigenvalue below 1 / limit), the
+    parameters that carry most of it (squared share >= 0.1) and whose own inflation
+    [R^-1]_ii passes ``limit``. Returns ((names...), inflation) tuples, the worst first."""
+    sd = np.sqrt(np.maximum(np.diag(covariance), 1e-300))
+    corr = covariance / np.outer(sd, sd)
+    values, vectors = np.linalg.eigh(corr)
+    inflation = np.diag(np.linalg.pinv(corr))
+    groups, seen = [], set()
+    for value, vector in zip(values, vectors.T):
+        if value * limit >= 1.0:
+            break
+        members = tuple(names[i] for i in np.argsort(-np.abs(vector))
+                        if vector[i] ** 2 >= 0.1 and inflation[i] >= limit)
+        if len(members) >= 2 and members not in seen:
+            seen.add(members)
+            groups.append((members, float(1.0 / max(value, 1e-300))))
+    return tuple(groups)
 
 
 def fit(records, initial=None, dt=0.05, workers=None, fixed=(), max_evaluations=40,
-        tolerance=1e-6):
+        tolerance=1e-6, fine_dt=FINE_DT, exact_dt=EXACT_DT, refine_rounds=3,
+        refine_evaluations=15, refine_tolerance=1e-4, restart_evaluations=10,
+        polish_evaluations=6):
     """Fit `FIT_PARAMETERS` to ``records``, starting from ``initial`` (`TruthParameters`).
 
-    ``workers``: processes for the Jacobian's columns (default: one per core); ``fixed``:
-    names held at ``initial``'s values."""
+    Stages (the module docstring says why): the search at the step ``dt`` with `HELD_FIRST`
+    at ``initial``'s values (``max_evaluations``); every parameter on the step ``fine_dt``
+    (at most ``dt``) plus the defect of ``exact_dt``, ``refine_rounds`` rounds of at most
+    ``refine_evaluations`` evaluations, after the first a restart per `RESTART_FACTORS`
+    (``restart_evaluations``); trust-region steps on the central-difference Jacobian at
+    ``exact_dt`` (``polish_evaluations``), which gives the covariance. ``workers``: processes
+    for the Jacobian's columns (default: one per core); ``fixed``: names held at
+    ``initial``'s values."""
     from scipy.optimize import least_squares   # the fit's one extra dependency
 
     initial = initial if initial is not None else TruthParameters()
@@ -273,72 +445,197 @@ def fit(records, initial=None, dt=0.05, workers=None, fixed=(), max_evaluations=
         raise ExperimentError('no record to fit: give at least one bag')
     if not 1e-4 <= dt <= 0.1:
         raise ParameterError('dt', dt, 'must be in [0.0001, 0.1] s')
+    fine_dt = min(fine_dt, dt)
+    if fine_dt < 1e-4:
+        raise ParameterError('fine_dt', fine_dt, 'must be at least 0.0001 s')
+    if not (1e-4 <= exact_dt <= fine_dt
+            and abs(fine_dt / exact_dt - round(fine_dt / exact_dt)) < 1e-9):
+        raise ParameterError('exact_dt', exact_dt, f'must divide fine_dt = {fine_dt:g} s')
     workers = workers or os.cpu_count() or 1
     specs = fitted_parameters(initial, fixed)
     if not specs:
         raise ParameterError('fixed', list(fixed), 'leaves nothing to fit')
-    grids = [Grid.of(r, dt) for r in records]
-    measured = np.concatenate([g.angle for g in grids])
+    levels = {}
+    for level, step in (('coarse', dt), ('fine', fine_dt), ('exact', exact_dt)):
+        grids = [Grid.of(r, step) for r in records]
+        levels[level] = (grids, np.concatenate([g.angle for g in grids]))
+    exact_lengths = [len(g.angle) for g in levels['exact'][0]]
     z0 = np.array([_to_z(s, getattr(initial, s.name)) for s in specs])
     low = np.array([_to_z(s, s.low) if not (s.log and s.low <= 0) else -np.inf for s in specs])
     high = np.array([_to_z(s, s.high) for s in specs])
     z0 = np.clip(z0, low + 1e-9, high - 1e-9)
     steps = np.array([s.step for s in specs])
-    evaluations = [0]
-    cache = {}
-    _worker_init(initial, specs, grids, measured)
+    first = np.array([s.name not in HELD_FIRST for s in specs])
+    if not first.any():
+        first[:] = True
+    evaluations = {'coarse': 0, 'fine': 0, 'exact': 0}
+    exact_grids = levels['exact'][0]
+    _worker_init(initial, specs, levels)
     pool = (multiprocessing.get_context('fork').Pool(
-        workers, _worker_init, (initial, specs, grids, measured)) if workers > 1 else None)
+        workers, _worker_init, (initial, specs, levels)) if workers > 1 else None)
 
-    def run(zs):
-        evaluations[0] += len(zs)
+    def _defect_of(z):
+        # Per record: the angles at `exact_dt` at the fine step's sample times, less the fine
+        # step's own (whole multiples: the fine step is a multiple of the exact one).
+        params = _params_of(initial, specs, z)
+        jobs = [(params, g) for g in exact_grids] + [(params, g) for g in levels['fine'][0]]
+        angles = (pool.starmap(simulate_one, jobs) if pool is not None
+                  else [simulate_one(*j) for j in jobs])
+        ratio = int(round(fine_dt / exact_dt))
+        out = []
+        for exact, coarse_angles in zip(angles[:len(records)], angles[len(records):]):
+            sampled = exact[ratio - 1::ratio][:len(coarse_angles)]
+            d = np.zeros(len(coarse_angles))
+            d[:len(sampled)] = sampled - coarse_angles[:len(sampled)]
+            out.append(d)
+        return np.concatenate(out)
+
+    def run(level, zs):
+        evaluations[level] += len(zs)
+        jobs = [(level, z) for z in zs]
         if pool is None or len(zs) == 1:
-            return np.array([_residuals_of(z) for z in zs])
-        return np.array(pool.map(_residuals_of, zs, chunksize=1))
+            return np.array([_residuals_of(j) for j in jobs])
+        return np.array(pool.map(_residuals_of, jobs, chunksize=1))
 
-    def residuals(z):
-        key = z.tobytes()
-        if key not in cache:
-            cache.clear()
-            cache[key] = run([z])[0]
-        return cache[key]
+    def cached(level, defect=0.0):
+        cache = {}
 
-    def jacobian(z):
-        # One forward difference per parameter (backward at an upper bound).
+        def residuals(z):
+            key = z.tobytes()
+            if key not in cache:
+                cache.clear()
+                cache[key] = run(level, [z])[0] + defect
+            return cache[key]
+        return residuals
+
+    def jacobian_of(level, residuals, z, columns, defect=0.0):
+        # One forward difference per column (backward at an upper bound); a defect cancels.
         h = np.where(z + steps <= high, steps, -steps)
-        r0 = residuals(z)
-        r = run([z + np.eye(len(z))[i] * h[i] for i in range(len(z))])
-        return ((r - r0) / h[:, None]).T
+        r0 = residuals(z) - defect
+        r = run(level, [z + np.eye(len(z))[i] * h[i] for i in columns])
+        return ((r - r0) / h[columns, None]).T
+
+    def central_jacobian(level, z):
+        # Central differences: a forward difference errs by O(h) (3 % of the h column at
+        # 0.01), and those errors do not cancel in a direction the columns nearly cancel in,
+        # so they would invent information along it. One-sided only at a bound.
+        up = np.minimum(z + steps, high)
+        down = np.maximum(z - steps, low)
+        n = len(z)
+        r = run(level, [np.where(np.arange(n) == i, up[i], z) for i in range(n)]
+                + [np.where(np.arange(n) == i, down[i], z) for i in range(n)])
+        return ((r[:n] - r[n:]) / (up - down)[:, None]).T
+
+    coarse = cached('coarse')
+    columns = np.flatnonzero(first)
+
+    def whole(sub):
+        z = z0.copy()
+        z[columns] = sub
+        return z
 
     start = time.perf_counter()
+    cpu = _cpu_seconds()
     try:
-        initial_errors = errors(initial, records, dt)
-        solution = least_squares(residuals, z0, jac=jacobian, bounds=(low, high),
-                                 method='trf', x_scale=steps * 10.0, max_nfev=max_evaluations,
-                                 xtol=tolerance, ftol=tolerance, gtol=tolerance)
+        initial_errors = errors(initial, records, exact_dt)
+        search = least_squares(lambda sub: coarse(whole(sub)), z0[columns],
+                               jac=lambda sub: jacobian_of('coarse', coarse, whole(sub),
+                                                           columns),
+                               bounds=(low[columns], high[columns]), method='trf',
+                               x_scale=steps[columns] * 10.0, max_nfev=max_evaluations,
+                               xtol=tolerance, ftol=tolerance, gtol=tolerance)
+        z = whole(search.x)
+        messages = [f'search: {search.message}']
+        status = int(search.status)
+        everything = np.arange(len(z))
+        held = [i for i, s in enumerate(specs) if s.name in HELD_FIRST and s.log]
+        restarts = [] if first.all() else list(RESTART_FACTORS)
+        for _ in range(max(refine_rounds, 1)):
+            # The step's own error, simulated at `EXACT_DT` once per round: a function of the
+            # parameters so slow that it may be held over a round (defect correction).
+            defect = _defect_of(z) if exact_dt < fine_dt else 0.0
+            evaluations['exact'] += 1
+            corrected = cached('fine', defect)
+
+            def refine(z0, evaluations, corrected=corrected, defect=defect):
+                return least_squares(
+                    corrected, z0,
+                    jac=lambda z: jacobian_of('fine', corrected, z, everything, defect),
+                    bounds=(low, high), method='trf', x_scale=steps * 10.0,
+                    max_nfev=evaluations, xtol=refine_tolerance, ftol=refine_tolerance,
+                    gtol=refine_tolerance)
+            refined = refine(z, refine_evaluations)
+            messages.append(f'refinement: {refined.message}')
+            # Restarts: the held parameters' valley has more than one minimum (the wire's heat
+            # capacity against its conductances and the centres); from the first refinement,
+            # each held value scaled, the others kept. The lowest cost wins.
+            while restarts:
+                factor = restarts.pop(0)
+                z1 = refined.x.copy()
+                z1[held] = np.clip(z1[held] + math.log(factor), low[held] + 1e-9,
+                                   high[held] - 1e-9)
+                other = refine(z1, restart_evaluations)
+                better = other.cost < refined.cost
+                messages.append(f'restart x{factor:g}: cost {other.cost / refined.cost:.3f} '
+                                f'of the refinement\'s{", taken" if better else ""}')
+                refined = other if better else refined
+            moved = np.max(np.abs(refined.x - z) / steps)
+            z = refined.x
+            if moved < 1.0:   # less than a difference step: the defect is as good as fresh
+                break
+        # The refinement's fixed point zeroes the coarse Jacobian's gradient of the exact
+        # residuals, not the exact one's: along a weak direction that difference shifts the
+        # estimate by standard errors. Gauss-Newton steps with the Jacobian at `exact_dt`
+        # removes it (trust-region steps on that Jacobian, held: ``polish_evaluations``
+        # simulations), and that Jacobian is the one the covariance needs.
+        exact = cached('exact')
+        jac = central_jacobian('exact', z)
+        cost = float(exact(z) @ exact(z))
+        polished = least_squares(exact, z, jac=lambda _z: jac, bounds=(low, high), method='trf',
+                                 x_scale=steps * 10.0, max_nfev=polish_evaluations,
+                                 xtol=refine_tolerance, ftol=refine_tolerance,
+                                 gtol=refine_tolerance)
+        if 2.0 * polished.cost < cost:
+            messages.append(f'exact steps: cost {2.0 * polished.cost / cost:.4f} of the '
+                            f'refinement\'s, moved {np.max(np.abs(polished.x - z) / steps):.2g} '
+                            'difference steps')
+            z = polished.x
+        else:
+            messages.append('exact steps: no lower cost')
+        r = exact(z)
     finally:
         if pool is not None:
             pool.terminate()
+            pool.join()   # reaped, so their CPU time counts in RUSAGE_CHILDREN
     seconds = time.perf_counter() - start
-    z = solution.x
-    r = residuals(z)
-    jac = solution.jac
-    n_eff = max(_independent_count(r), len(z) + 1.0)
-    sigma2 = float(r @ r) / max(n_eff - len(z), 1.0)
-    covariance = np.linalg.pinv(jac.T @ jac) * sigma2 * len(r) / n_eff
+    cpu = _cpu_seconds() - cpu
+    names = [s.name for s in specs]
+    covariance = hac_covariance(jac, r, exact_lengths, HAC_WINDOW / exact_dt)
     sd = np.sqrt(np.maximum(np.diag(covariance), 0.0))
-    estimates = tuple(Estimate(s.name, _from_z(s, zi), _from_z(s, zi - 1.96 * si),
-                               _from_z(s, zi + 1.96 * si), _from_z(s, z_init))
-                      for s, zi, si, z_init in zip(specs, z, sd, z0))
+    groups = inseparable_groups(jac.T @ jac, names, INFLATION_LIMIT)
+    inflation = collinearity(jac.T @ jac)[0]
     with np.errstate(invalid='ignore', divide='ignore'):
         correlation = covariance / np.outer(sd, sd)
-    correlated = tuple((specs[i].name, specs[j].name, float(correlation[i, j]))
+    grouped = {n for members, _ in groups for n in members}
+    estimates = []
+    for s, zi, si, z_init, vif in zip(specs, z, sd, z0, inflation):
+        e = Estimate(s.name, _from_z(s, zi), _from_z(s, zi - 1.96 * si),
+                     _from_z(s, zi + 1.96 * si), _from_z(s, z_init), float(vif))
+        estimates.append(dataclasses.replace(e, determined=(
+            e.relative_width < DETERMINED_WIDTH and vif < INFLATION_LIMIT
+            and s.name not in grouped)))
+    correlated = tuple((names[i], names[j], float(correlation[i, j]))
                        for i in range(len(z)) for j in range(i + 1, len(z))
                        if abs(correlation[i, j]) >= CORRELATION_WARNING)
     params = _params_of(initial, specs, z)
-    per_record = errors(params, records, dt)
-    return FitResult(params=params, estimates=estimates, correlated=correlated,
+    per_record = errors(params, records, exact_dt)
+    return FitResult(params=params, estimates=tuple(estimates), correlated=correlated,
                      rms={k: v[0] for k, v in per_record.items()},
                      max_error={k: v[1] for k, v in per_record.items()}, seconds=seconds,
-                     evaluations=evaluations[0], dt=dt, message=solution.message,
-                     initial_rms={k: v[0] for k, v in initial_errors.items()})
+                     evaluations=evaluations['coarse'] + evaluations['fine'], dt=dt,
+                     message='; '.join(messages),
+                     initial_rms={k: v[0] for k, v in initial_errors.items()},
+                     status=status, cost=float(0.5 * r @ r), jacobian=jac, residuals=r,
+                     fine_dt=fine_dt, fine_evaluations=evaluations['fine'],
+                     exact_evaluations=evaluations['exact'],
+                     inseparable=groups, covariance=covariance, cpu_seconds=cpu)
