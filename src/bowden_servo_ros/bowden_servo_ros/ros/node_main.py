@@ -1,5 +1,6 @@
 """The one ``main()`` of the stack's nodes: init, spin, log typed errors, exit safe."""
 
+import gc
 import os
 import signal
 import threading
@@ -74,6 +75,11 @@ def run_node(name, make_node, spin, on_exit=None, args=None):
     failed = False
     try:
         node = make_node()
+        # What start-up made (modules, the node, its tables) lives as long as the process;
+        # frozen, a full collection no longer walks it: 10-20 ms each time for a controller's
+        # 38 000 objects (at load 6), a late control step whenever one came.
+        gc.collect()
+        gc.freeze()
         spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
