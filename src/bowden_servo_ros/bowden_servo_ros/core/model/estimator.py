@@ -74,7 +74,7 @@ bias of the heat balance.
 Measured (``bench_estimator.py``, SMC in closed loop on the truth plant, after the lead-in):
 RMS error 0.4-1.8 K and 0.001 in xi on the standard moves, NEES of T 0.01-0.3 (the variances
 are conservative on the nominal plant, sized for the perturbed ones); recovery from a start
-20 K off within 3 K in ~7 s at rest; 29 us of CPU per update (0.6 % of a core at 200 Hz; 53 us
+20 K off within 3 K in ~7 s at rest; 26 us of CPU per update (0.5 % of a core at 200 Hz; 53 us
 with the covariance products as loops over lists).
 
 `Estimate` carries the variances; ``test/test_estimator.py`` checks their consistency (NEES)
