@@ -139,7 +139,6 @@
           </topics>
           <topics subscribe="ALLOW">
             <topic>/clock</topic>
-            <topic>joint_states</topic>
             <topic>servo/state</topic>
           </topics>
           <services reply="ALLOW">

@@ -83,7 +83,7 @@ NODES = {
         + _all(SUBSCRIBE, ('joint_states', 'servo/state', 'simulator/truth')) + (SIM_TIME,)),
     'estimator': (
         _all(PUBLISH, ('servo/estimate', '/diagnostics'))
-        + _all(SUBSCRIBE, ('joint_states', 'servo/state')) + (SIM_TIME,)),
+        + (Interface(SUBSCRIBE, 'servo/state'), SIM_TIME)),
 }
 MANAGED_NODES = frozenset({'hardware_interface'})
 # The nodes of a servo in use. The player (it may publish every topic it plays,
