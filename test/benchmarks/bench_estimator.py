@@ -20,6 +20,7 @@ import collections
 import math
 import os
 import pathlib
+import struct
 import sys
 import time
 
@@ -166,11 +167,12 @@ def start_hardware_path(tmp):
 
 
 def node_cost(path='simulator', seconds=20.0):
-    """(% of a core, estimates per s) of the estimator node at 1x real time, its process' CPU
-    time over ``seconds`` of wall time, beside the controller and the simulator (``path``
-    'simulator') or hardware_interface on the MCU emulator ('hardware'); the estimates are
-    counted by a subscriber in this process (so the node publishes to a reader, as to a
-    recorder)."""
+    """(% of a core, estimates per s, latencies s) of the estimator node at 1x real time: its
+    process' CPU time over ``seconds`` of wall time, beside the controller and the simulator
+    (``path`` 'simulator') or hardware_interface on the MCU emulator ('hardware'). A subscriber
+    in this process counts the estimates (so the node publishes to a reader, as to a
+    recorder) and takes each one's latency: its arrival less its stamp (the sample's, on the
+    wall clock at 1x)."""
     import tempfile
     import threading
     from _common import cpu_seconds, start_servo
@@ -185,9 +187,13 @@ def node_cost(path='simulator', seconds=20.0):
         context = rclpy.Context()
         rclpy.init(context=context)
         node = rclpy.create_node('estimate_counter', context=context)
-        count = [0]
-        node.create_subscription(ServoEstimate, 'servo/estimate',
-                                 lambda data: count.__setitem__(0, count[0] + 1), 100, raw=True)
+        count, latencies = [0], []
+
+        def arrived(data):   # the stamp: the first two fields after the encapsulation
+            sec, nanosec = struct.unpack_from('<iI', data, 4)
+            latencies.append(time.time() - (sec + 1e-9 * nanosec))
+            count[0] += 1
+        node.create_subscription(ServoEstimate, 'servo/estimate', arrived, 100, raw=True)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         spinner = threading.Thread(target=executor.spin, daemon=True)
@@ -199,7 +205,7 @@ def node_cost(path='simulator', seconds=20.0):
             c0, w0, n0 = cpu_seconds(est.popen.pid), time.monotonic(), count[0]
             time.sleep(seconds)
             c1, w1, n1 = cpu_seconds(est.popen.pid), time.monotonic(), count[0]
-            return 100.0 * (c1 - c0) / (w1 - w0), (n1 - n0) / (w1 - w0)
+            return 100.0 * (c1 - c0) / (w1 - w0), (n1 - n0) / (w1 - w0), latencies[n0:n1]
         finally:
             executor.shutdown(timeout_sec=1.0)
             node.destroy_node()
@@ -217,13 +223,18 @@ def main():
                     help='only the node\'s CPU share (both paths) and the step\'s cost')
     args = ap.parse_args()
     if args.node:
+        from _common import percentile
         for path in ('simulator', 'hardware'):
             runs = [node_cost(path) for _ in range(3)]
-            shares = [x for x, _ in runs]
+            shares = [x for x, _, _ in runs]
+            late = [x for _, _, lat in runs for x in lat]
             print(f'estimator node on the {path} path: {min(shares):.1f} % of a core (best of '
                   f'3 x 20 s; {", ".join(f"{x:.1f}" for x in shares)}), '
-                  f'{min(r for _, r in runs):.0f}-{max(r for _, r in runs):.0f} estimates/s, '
-                  f'beside the controller; load average {os.getloadavg()[0]:.2f}', flush=True)
+                  f'{min(r for _, r, _ in runs):.0f}-{max(r for _, r, _ in runs):.0f} '
+                  f'estimates/s, beside the controller; an estimate '
+                  f'{1e3 * percentile(late, 50):.1f} ms after its sample (median; p99 '
+                  f'{1e3 * percentile(late, 99):.1f} ms); load average '
+                  f'{os.getloadavg()[0]:.2f}', flush=True)
         us = cost_us()
         print(f'core step: {us:.1f} us of CPU per update (best of 9 x 2000), '
               f'{us * 200 / 1e4:.2f} % of a core at 200 Hz')
