@@ -24,6 +24,15 @@
     wrist_deviation:
       plant:
         load_torque: 0.01            # N m
+# With hardware:=true, one hardware interface per microcontroller instead: joint i on heater
+# channel i of its board (the firmware built with CHANNELS=6), the ports from the launch file.
+/**/hardware_interface_hand:
+  ros__parameters:
+    joints: [thumb, thumb_opposition, index, middle, ring, little]
+/**/hardware_interface_wrist:
+  ros__parameters:
+    joints: [wrist_flexion, wrist_deviation, index_spread, middle_spread, ring_spread,
+             little_spread]
 /**/controller:
   ros__parameters:
     joints: [thumb, thumb_opposition, index, middle, ring, little, wrist_flexion,

@@ -14,6 +14,7 @@ import xml.etree.ElementTree as ET
 
 import pytest
 from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
 
 from bowden_servo_ros.core import contract
 from bowden_servo_ros.core.errors import ParameterError
@@ -23,6 +24,14 @@ from test_hardware_interface_node import start_emulator
 
 POLICY = TOP / 'config/security/bowden_servo.policy.xml'
 REPLAY_POLICY = TOP / 'config/security/bowden_servo_replay.policy.xml'
+SET_POLICY = TOP / 'config/security/bowden_servo_set.policy.xml'
+SET_LAUNCH = TOP / 'src/bowden_servo_ros/launch/servo_set.launch.xml'
+
+
+def set_instances():
+    """(name, node) of servo_set.launch.xml's nodes that run under a name of their own."""
+    return [(n.get('name'), n.get('exec')) for n in ET.parse(SET_LAUNCH).getroot().iter('node')
+            if n.get('name') != n.get('exec')]
 NS = '/sec_test'
 QUALIFIERS = {'topics': ('topic', ('publish', 'subscribe')),
               'services': ('service', ('reply', 'request')),
@@ -87,6 +96,9 @@ def by_node(enclaves):
 def test_the_shipped_policies_are_what_the_generator_writes():
     assert POLICY.read_text() == security_policy.policy_text(['/'])
     assert REPLAY_POLICY.read_text() == security_policy.policy_text(['/'], replay=True)
+    instances = set_instances()
+    assert {kind for _, kind in instances} == {'simulator', 'hardware_interface'}
+    assert SET_POLICY.read_text() == security_policy.policy_text(['/'], instances=instances)
     servo = parse_policy(POLICY.read_text())
     replay = parse_policy(REPLAY_POLICY.read_text())
     assert {node for _, node, _ in servo.values()} == set(contract.SERVO_NODES)
@@ -163,7 +175,8 @@ def test_the_launch_files_start_each_node_in_its_enclave(path):
     assert arguments.get('enclave') == contract.ENCLAVE_ROOT, \
         f'{path.name}: no enclave argument defaulting to {contract.ENCLAVE_ROOT}'
     enclaves = {**by_node(parse_policy(POLICY.read_text())),
-                **by_node(parse_policy(REPLAY_POLICY.read_text()))}
+                **by_node(parse_policy(REPLAY_POLICY.read_text())),
+                **by_node(parse_policy(SET_POLICY.read_text()))}
     for node in root.iter('node'):
         name = node.get('name')
         ros_args = node.get('ros_args') or ''
@@ -238,10 +251,13 @@ def test_the_running_nodes_use_exactly_what_the_policy_grants(ros, process, tmp_
         'estimator': start('estimator', '-p', 'use_sim_time:=true'),
     }
     probe = ros.node('security_probe')
-    # The recorder subscribes to the stack topics that are published: joint_command too.
+    # The recorder subscribes to the stack topics that are published: joint_command and
+    # joint_trajectory too (an empty trajectory: refused, nothing moves).
     command = probe.create_publisher(JointState, f'{NS}/joint_command', 10)
+    trajectory = probe.create_publisher(JointTrajectory, f'{NS}/joint_trajectory', 10)
     probe.create_timer(0.1, lambda: command.publish(JointState(name=['servo_joint'],
                                                                position=[0.1])))
+    probe.create_timer(0.5, lambda: trajectory.publish(JointTrajectory()))
     expected = {key: names for key, (_, names) in servo.items()}
     seen = wait_graph(ros, probe, expected)
     for key, allowed in expected.items():
@@ -254,7 +270,7 @@ def test_the_running_nodes_use_exactly_what_the_policy_grants(ros, process, tmp_
     for name in ('bag_recorder', 'hardware_interface', 'controller', 'simulator'):
         assert procs[name].stop(signal.SIGINT) == 0, procs[name].output()[-3000:]
 
-    # The player, on the bag of that run (all eight stack topics): once publishing /clock,
+    # The player, on the bag of that run (all nine stack topics): once publishing /clock,
     # once following it; the two together use every grant of its enclave.
     key = (NS, 'bag_player')
     path, allowed = replay[key]
@@ -263,7 +279,7 @@ def test_the_running_nodes_use_exactly_what_the_policy_grants(ros, process, tmp_
     for option, expected in runs.items():
         proc = start('bag_player', '-p', f'bag:={tmp_path / "bag"}', '-p', option,
                      '-p', 'start_paused:=true')
-        assert proc.wait_for_line(lambda line: '8 topic(s)' in line, 30), proc.output()
+        assert proc.wait_for_line(lambda line: '9 topic(s)' in line, 30), proc.output()
         seen = wait_graph(ros, probe, {key: expected})
         assert seen[key] is not None and not differences(seen[key], expected), (
             option, seen[key] and differences(seen[key], expected))

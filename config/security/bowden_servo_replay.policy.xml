@@ -19,6 +19,7 @@
             <topic>controller/state</topic>
             <topic>joint_command</topic>
             <topic>joint_states</topic>
+            <topic>joint_trajectory</topic>
             <topic>servo/estimate</topic>
             <topic>servo/heater_command</topic>
             <topic>servo/state</topic>
