@@ -402,3 +402,23 @@ def test_a_group_the_data_cannot_separate_is_named_and_an_independent_one_is_not
     assert np.all(inflation[:3] > 1e5) and inflation[3] < 1.1
     three = jac[:, [0, 1, 3]]
     assert ident.inseparable_groups(three.T @ three, ['a', 'b', 'c'], 1000.0) == ()
+
+
+def test_the_temperature_scale_is_what_the_angle_cannot_see():
+    # Every temperature above the ambient 10 % higher, with the capacities, conductances and
+    # steepness divided by 1.1: the angle hardly changes (only the stress shift tells), while
+    # the tube-air conductance alone 10 % off moves it by degrees.
+    base = TruthParameters()
+    specs = ident.fitted_parameters(base)
+    z = np.array([ident._to_z(s, getattr(base, s.name)) for s in specs])
+    grid = ident.Grid.of(experiment(base, seed=3, duration=60.0, noise=0.0), 0.05)
+    angles = ident.simulate_one(base, grid)
+
+    def rms_change(params):
+        return math.degrees(float(np.sqrt(np.mean((ident.simulate_one(params, grid)
+                                                   - angles) ** 2))))
+    scaled = ident._params_of(base, specs, ident.temperature_scaled(
+        specs, z, 1.1, base.ambient_temperature))
+    assert scaled.heat_transfer_coefficient == pytest.approx(base.heat_transfer_coefficient / 1.1)
+    one = base.with_values(heat_transfer_coefficient=base.heat_transfer_coefficient / 1.1)
+    assert rms_change(scaled) < rms_change(one) / 5.0, (rms_change(scaled), rms_change(one))

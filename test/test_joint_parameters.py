@@ -57,7 +57,8 @@ def test_a_refusal_names_the_parameter_the_user_set_and_the_joint():
     assert build_joint(_build, values, 'thumb', PER_JOINT, SPECS) == 0.5
     with pytest.raises(ParameterError) as shared:
         build_joint(_build, values, 'index', PER_JOINT, SPECS)
-    assert str(shared.value) == "parameter limits.position_max=0.6 refused: (joint 'index') too high"
+    assert str(shared.value) == \
+        "parameter limits.position_max=0.6 refused: (joint 'index') too high"
     values['thumb.limits.position_max'] = 0.9
     with pytest.raises(ParameterError) as own:
         build_joint(_build, values, 'thumb', PER_JOINT, SPECS)

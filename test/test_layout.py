@@ -2,8 +2,8 @@
 
 core/model (the device model and its analysis) needs only the shared modules at core/'s root;
 control/ and link/ build on the model; bags/ stands alone; ident/ (identification of a user's
-device: the experiment, the fit from bags) builds on the model and reads bags. Nodes, ROS adapters and tools sit
-outside and may import the core, never the other way round.
+device: the experiment, the fit from bags) builds on the model and reads bags. Nodes, ROS
+adapters and tools sit outside and may import the core, never the other way round.
 """
 
 import ast

@@ -21,8 +21,9 @@ SERVICE_KINDS = (REPLY, REQUEST)
 
 # The stack's topics (README, "The topic contract"): what bag_recorder records by default and
 # what bag_player therefore plays from a bag of the stack.
-STACK_TOPICS = ('joint_command', 'joint_trajectory', 'joint_states', 'servo/heater_command', 'servo/state',
-                'servo/estimate', 'controller/state', 'simulator/truth', '/diagnostics')
+STACK_TOPICS = ('joint_command', 'joint_trajectory', 'joint_states', 'servo/heater_command',
+                'servo/state', 'servo/estimate', 'controller/state', 'simulator/truth',
+                '/diagnostics')
 
 # The enclave every node's keys live under: <root><namespace>/<node>.
 ENCLAVE_ROOT = '/bowden_servo'

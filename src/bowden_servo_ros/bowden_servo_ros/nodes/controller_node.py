@@ -59,7 +59,7 @@ from bowden_servo_ros.ros.joints import build_joint, describe_overrides, joint_l
     joints_spec, per_joint_specs
 from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import publisher, subscription
-from bowden_servo_ros.ros.parameters import _overrides, ParameterSpec, ParameterTable, \
+from bowden_servo_ros.ros.parameters import parameter_overrides, ParameterSpec, ParameterTable, \
     grouped, joint_name_spec
 from bowden_servo_ros.ros.plant_parameters import DESIGN_MODEL, plant_specs, potentiometer_specs
 from bowden_servo_ros.ros.spinning import spin_ticked
@@ -398,7 +398,7 @@ class ControllerNode(Node):
 
     def __init__(self):
         super().__init__('controller')
-        given = _overrides(self)
+        given = parameter_overrides(self)
         self.parameters = ParameterTable(self, node_specs(given), ControllerSetConfig.from_values,
                                          self._apply_config)
         config = self.parameters.config
@@ -527,8 +527,9 @@ class ControllerNode(Node):
             self.joints[self._index[name]].schedule.clear()
         self.trajectories += 1
         self.get_logger().info(
-            f'trajectory of {len(trajectory.times_s)} points for {", ".join(trajectory.joint_names)}'
-            f' from {begin:.3f} s, {trajectory.duration_s:.3f} s long')
+            f'trajectory of {len(trajectory.times_s)} points for '
+            f'{", ".join(trajectory.joint_names)} from {begin:.3f} s, '
+            f'{trajectory.duration_s:.3f} s long')
 
     def _follow(self, t_s, now, joints):
         """The trajectories' references at ``t_s`` (s) for ``joints``, as fresh commands."""

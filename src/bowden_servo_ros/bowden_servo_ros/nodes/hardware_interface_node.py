@@ -57,7 +57,7 @@ from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.joints import build_joint, joint_list, joints_spec, per_joint_specs
 from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS, publisher, subscription
-from bowden_servo_ros.ros.parameters import _overrides, grouped, joint_name_spec, \
+from bowden_servo_ros.ros.parameters import parameter_overrides, grouped, joint_name_spec, \
     ParameterSpec, ParameterTable
 from bowden_servo_ros.ros.spinning import spin_ticked
 
@@ -242,8 +242,9 @@ class HardwareInterfaceNode(LifecycleNode):
         self.lifecycle_state = 'unconfigured'
         self.transitions_refused = 0
         self._guard_change_state()
-        self.parameters = ParameterTable(self, node_specs(_overrides(self)), self._build_config,
-                                         self._apply_config, names=FIELD_NAMES)
+        self.parameters = ParameterTable(self, node_specs(parameter_overrides(self)),
+                                         self._build_config, self._apply_config,
+                                         names=FIELD_NAMES)
         cfg = self.parameters.config
         self.joint_names = cfg.names
         self.several = bool(cfg.joints)

@@ -40,7 +40,7 @@ from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS, publisher, subscrip
 from bowden_servo_ros.ros.spinning import spin_ticked, TickStatistics
 from bowden_servo_ros.ros.joints import build_joint, describe_overrides, joint_list, \
     joints_spec, per_joint_specs
-from bowden_servo_ros.ros.parameters import _overrides, ParameterSpec, ParameterTable, \
+from bowden_servo_ros.ros.parameters import parameter_overrides, ParameterSpec, ParameterTable, \
     grouped, joint_name_spec
 from bowden_servo_ros.ros.plant_parameters import potentiometer_specs, truth_specs
 
@@ -235,7 +235,7 @@ class SimulatorNode(Node):
 
     def __init__(self):
         super().__init__('simulator')
-        given = _overrides(self)
+        given = parameter_overrides(self)
         specs = node_specs(given)
         self.parameters = ParameterTable(self, specs, SimulatorSetConfig.from_values,
                                          self._apply_config)

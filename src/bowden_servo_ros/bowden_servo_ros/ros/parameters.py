@@ -134,7 +134,7 @@ class ParameterTable:
         self._build = build
         self._apply = apply
         self.names = RefusalNames(specs, names)
-        overrides = _overrides(node)
+        overrides = parameter_overrides(node)
         for spec in specs:
             value = spec.default
             if spec.name in overrides:
@@ -203,7 +203,7 @@ def _same(a, b):
     return a == b or (isinstance(a, float) and isinstance(b, float) and a != a and b != b)
 
 
-def _overrides(node):
+def parameter_overrides(node):
     """The node's parameter overrides (files, -p), {name: value}, before declaration.
 
     rclpy keeps them in Node._parameter_overrides and has no public getter; they are read here

@@ -849,10 +849,10 @@ class McuEmulator:
             else:
                 board.set_enabled(False, now)
             self.last_duty_seq = frame.seq   # only SET_DUTY sent after this HELLO counts
+            pwm_hz = PWM_FREQUENCY_HZ if self.channels == 1 else PWM_FREQUENCY_N_HZ
             self._send(HelloAck, protocol_version=PROTOCOL_VERSION,
                        firmware_version=FIRMWARE_VERSION, firmware_name=FIRMWARE_NAME,
-                       reset_cause=int(self.reset_cause), pwm_frequency_hz=(PWM_FREQUENCY_HZ if self.channels == 1
-                                                         else PWM_FREQUENCY_N_HZ),
+                       reset_cause=int(self.reset_cause), pwm_frequency_hz=pwm_hz,
                        supply_full_scale_mv=SUPPLY_FULL_SCALE_MV, channels=self.channels)
             return
         if single and isinstance(frame, (SetDutyN, SetConfigN, ClearFaultN)):
