@@ -7,7 +7,8 @@
 2. **Delivery, seeded streams:** the frame decoder fed streams of FEEDBACK_N (once, with FEC)
    and SET_DUTY_N (SET_DUTY_COPIES = 3 copies) whose bytes, delimiters included, were each
    replaced with probability 1 % (`serial_proxy.corrupt_bytes`); version 3's FEEDBACK in 3
-   copies and one copy without parity beside them. test_protocol.py holds >= 95 % on one such stream.
+   copies and one copy without parity beside them. test_protocol.py holds >= 95 % on one such
+   stream.
 3. **Delivery, real link:** the emulator with 6 channels on a pty, the fault-injecting proxy
    (test/helpers/serial_proxy.py) corrupting 1 % of the bytes both ways, and a host sending
    SET_DUTY_N at 200 Hz and reading FEEDBACK_N for ``--seconds``: FEEDBACK_N delivered of
