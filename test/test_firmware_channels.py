@@ -3,7 +3,8 @@
 Protocol version 4 (firmware/PROTOCOL.md): SET_DUTY_N (sent in SET_DUTY_COPIES copies under
 one seq), FEEDBACK_N with Reed-Solomon parity, SET_CONFIG_N, CLEAR_FAULT_N. The host side is
 the codec of core/link/protocol.py on a pty, as the hardware interface will use it. The
-channel -> pin map is firmware/README.md's; the harness reads each pin's compare unit by the datasheet.
+channel -> pin map is firmware/README.md's; the harness reads each pin's compare unit by the
+datasheet.
 
 Skipped with the reason when avr-gcc or libsimavr-dev is missing (a failure with
 BOWDEN_REQUIRE_FIRMWARE_TESTS=1, as in CI).
