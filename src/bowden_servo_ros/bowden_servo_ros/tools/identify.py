@@ -178,10 +178,18 @@ def main(argv=None):
     print(format_estimates(result))
     print(f'  well determined: the 95 % half-interval under '
           f'{100 * ident.DETERMINED_WIDTH:.0f} %, a variance inflation under '
-          f'{ident.INFLATION_LIMIT:g} and in no group below (the intervals count the '
-          f'residuals\' correlation over {ident.HAC_WINDOW:g} s)')
+          f'{ident.INFLATION_LIMIT:g}, in no group below and not on an unset temperature '
+          f'scale (the intervals count the residuals\' correlation over '
+          f'{ident.HAC_WINDOW:g} s)')
     if result.inseparable:
         print(format_inseparable(result))
+    if result.temperature_scale:
+        print(f'  WARNING: the data cannot set the temperature scale: '
+              f'{", ".join(result.temperature_scale)} move together with it (every '
+              'temperature above the ambient a times as high, the capacities, conductances '
+              'and steepness over a fit about as well: the angle sees the temperature only '
+              'through the phase), so none of them is called well determined; fix one you '
+              'know (e.g. --fix heat_transfer_coefficient) to set it')
     print(format_errors('training', {k: (result.rms[k], result.max_error[k])
                                      for k in result.rms}))
     print(format_errors('training, start', {k: (v, math.nan)

@@ -70,6 +70,18 @@ EXACT_DT = 0.005       # s, the step of the refinement's defect correction (the 
 HELD_FIRST = ('wire_specific_heat',)   # held at the start in the search (docstring: why)
 RESTART_FACTORS = (0.8, 1.25)          # the held ones' restarts, times the refined value
 HAC_WINDOW = 10.0      # s, the Bartlett window of the residuals' long-run covariance
+# The temperature scale: the angle sees the wire's temperature only through xi(T), so a device
+# whose temperatures above the ambient are all a times as high (heat capacities and conductances
+# over a, the steepness over a, the centres a times as far above the ambient; the latent heat's
+# capacity follows through dxi/dT) moves the same, but for the stress's shift of the centres.
+TEMPERATURE_SCALED = ('wire_specific_heat', 'tube_specific_heat', 'wire_tube_conductance',
+                      'heat_transfer_coefficient', 'bare_wire_heat_transfer_coefficient',
+                      'transformation_steepness')
+TEMPERATURE_CENTRES = ('austenite_centre_temperature', 'martensite_centre_temperature')
+# The fits move along it with the band's rate (the stress shift that breaks the symmetry
+# grows along the stroke at that rate): none of these is well determined unless one of them
+# is fixed (a user's known value sets the scale).
+TEMPERATURE_SCALE_GROUP = TEMPERATURE_SCALED + TEMPERATURE_CENTRES + ('antagonist_stiffness',)
 INFLATION_LIMIT = 1000.0   # variance inflation past which parameters are called inseparable
 DETERMINED_WIDTH = 0.10    # a 95 % half-interval below this fraction: well determined
 MIN_SAMPLES = 200            # a record shorter than this (1 s at 200 Hz) cannot be fitted
@@ -210,6 +222,7 @@ class FitResult:
     inseparable: tuple = ()       # ((names...), inflation): what the data cannot separate
     covariance: np.ndarray = None
     cpu_seconds: float = math.nan  # CPU time of the fit, its worker processes included
+    temperature_scale: tuple = ()   # names that move with the unset temperature scale
 
 
 def fitted_parameters(initial, fixed=()):
@@ -271,6 +284,18 @@ def errors(params, records, dt=EXACT_DT):
         grid = Grid.of(record, dt)
         e = simulate_one(params, grid) - grid.angle
         out[record.name] = (float(np.sqrt(np.mean(e * e))), float(np.max(np.abs(e))))
+    return out
+
+
+def temperature_scaled(specs, z, a, ambient):
+    """The fitted coordinates ``z`` of the device whose temperatures above ``ambient`` (degC)
+    are ``a`` times as high (`TEMPERATURE_SCALED`, `TEMPERATURE_CENTRES`)."""
+    out = np.array(z, dtype=float)
+    for i, s in enumerate(specs):
+        if s.name in TEMPERATURE_SCALED:
+            out[i] = z[i] - math.log(a)
+        elif s.name in TEMPERATURE_CENTRES:
+            out[i] = ambient + a * (z[i] - ambient)
     return out
 
 
@@ -353,73 +378,25 @@ def inseparable_groups(information, names, limit):
     return tuple(groups)
 
 
-def _cpu_seconds():
-    own = resource.getrusage(resource.RUSAGE_SELF)
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
-
-
-_worker = {}
-
-
-def _worker_init(initial, specs, levels):
-    """``levels``: {name: (grids, measured)}, the records on each simulation step."""
-    _worker.update(initial=initial, specs=specs, levels=levels)
-
-
-def _residuals_of(job):
-    level, z = job
-    w = _worker
-    grids, measured = w['levels'][level]
-    params = _params_of(w['initial'], w['specs'], z)
-    return np.concatenate([simulate_one(params, g) for g in grids]) - measured
-
-
-def hac_covariance(jac, residuals, lengths, bandwidth):
-    """Covariance of a least-squares estimate whose residuals are correlated in time: the
-    sandwich A^-1 S A^-1 with A = J^T J and S the long-run covariance of the scores
-    g_t = J_t r_t by Bartlett weights over ``bandwidth`` samples (Newey-West), computed as
-    overlapping batch means (the same estimator: the sum over every window of L + 1
-    consecutive scores, their outer products over L + 1). ``lengths``: samples of each record
-    (no window spans two records). Unlike s^2 (J^T J)^-1 it does not assume the residuals white,
-    so a slow model error (the step's, an unmodelled effect) widens the intervals it biases."""
-    g = jac * residuals[:, None]
-    p = jac.shape[1]
-    s = np.zeros((p, p))
-    count = 0
-    begin = 0
-    for n in lengths:
-        block = g[begin:begin + n]
-        begin += n
-        width = int(min(bandwidth, max(n // 4, 1))) + 1
-        c = np.vstack([np.zeros((1, p)), np.cumsum(block, axis=0)])
-        sums = c[width:] - c[:-width]
-        s += sums.T @ sums / width * (n / len(sums))
-        count += n
-    a_inv = np.linalg.pinv(jac.T @ jac)
-    dof = count / max(count - p, 1)
-    return a_inv @ s @ a_inv * dof
-
-
-def inseparable_groups(covariance, names, limit):
-    """Groups of parameters the data cannot separate: for each direction of the correlation
-    matrix whose variance inflation passes ``limit`` (eigenvalue below 1 / limit), the
-    parameters that carry most of it (squared share >= 0.1) and whose own inflation
-    [R^-1]_ii passes ``limit``. Returns ((names...), inflation) tuples, the worst first."""
-    sd = np.sqrt(np.maximum(np.diag(covariance), 1e-300))
-    corr = covariance / np.outer(sd, sd)
-    values, vectors = np.linalg.eigh(corr)
-    inflation = np.diag(np.linalg.pinv(corr))
-    groups, seen = [], set()
-    for value, vector in zip(values, vectors.T):
-        if value * limit >= 1.0:
-            break
-        members = tuple(names[i] for i in np.argsort(-np.abs(vector))
-                        if vector[i] ** 2 >= 0.1 and inflation[i] >= limit)
-        if len(members) >= 2 and members not in seen:
-            seen.add(members)
-            groups.append((members, float(1.0 / max(value, 1e-300))))
-    return tuple(groups)
+def uncertainty(specs, z, z0, jac, residuals, lengths, dt, scale_pinned):
+    """(covariance, inseparable groups, `Estimate`s) at the solution ``z`` (start ``z0``)
+    from the Jacobian and residuals at the step ``dt`` (``lengths``: samples per record);
+    ``scale_pinned``: a member of `TEMPERATURE_SCALE_GROUP` is fixed."""
+    names = [s.name for s in specs]
+    covariance = hac_covariance(jac, residuals, lengths, HAC_WINDOW / dt)
+    sd = np.sqrt(np.maximum(np.diag(covariance), 0.0))
+    groups = inseparable_groups(jac.T @ jac, names, INFLATION_LIMIT)
+    inflation = collinearity(jac.T @ jac)[0]
+    grouped = {n for members, _ in groups for n in members}
+    estimates = []
+    for s, zi, si, z_init, vif in zip(specs, z, sd, z0, inflation):
+        e = Estimate(s.name, _from_z(s, zi), _from_z(s, zi - 1.96 * si),
+                     _from_z(s, zi + 1.96 * si), _from_z(s, z_init), float(vif))
+        estimates.append(dataclasses.replace(e, determined=(
+            e.relative_width < DETERMINED_WIDTH and vif < INFLATION_LIMIT
+            and s.name not in grouped
+            and (scale_pinned or s.name not in TEMPERATURE_SCALE_GROUP))))
+    return covariance, groups, tuple(estimates)
 
 
 def fit(records, initial=None, dt=0.05, workers=None, fixed=(), max_evaluations=40,
@@ -610,26 +587,20 @@ def fit(records, initial=None, dt=0.05, workers=None, fixed=(), max_evaluations=
     seconds = time.perf_counter() - start
     cpu = _cpu_seconds() - cpu
     names = [s.name for s in specs]
-    covariance = hac_covariance(jac, r, exact_lengths, HAC_WINDOW / exact_dt)
+    applicable = {s.name for s in fitted_parameters(initial)} & set(TEMPERATURE_SCALE_GROUP)
+    scale_free = tuple(s.name for s in specs if s.name in applicable)
+    covariance, groups, estimates = uncertainty(
+        specs, z, z0, jac, r, exact_lengths, exact_dt,
+        scale_pinned=len(scale_free) < len(applicable))
     sd = np.sqrt(np.maximum(np.diag(covariance), 0.0))
-    groups = inseparable_groups(jac.T @ jac, names, INFLATION_LIMIT)
-    inflation = collinearity(jac.T @ jac)[0]
     with np.errstate(invalid='ignore', divide='ignore'):
         correlation = covariance / np.outer(sd, sd)
-    grouped = {n for members, _ in groups for n in members}
-    estimates = []
-    for s, zi, si, z_init, vif in zip(specs, z, sd, z0, inflation):
-        e = Estimate(s.name, _from_z(s, zi), _from_z(s, zi - 1.96 * si),
-                     _from_z(s, zi + 1.96 * si), _from_z(s, z_init), float(vif))
-        estimates.append(dataclasses.replace(e, determined=(
-            e.relative_width < DETERMINED_WIDTH and vif < INFLATION_LIMIT
-            and s.name not in grouped)))
     correlated = tuple((names[i], names[j], float(correlation[i, j]))
                        for i in range(len(z)) for j in range(i + 1, len(z))
                        if abs(correlation[i, j]) >= CORRELATION_WARNING)
     params = _params_of(initial, specs, z)
     per_record = errors(params, records, exact_dt)
-    return FitResult(params=params, estimates=tuple(estimates), correlated=correlated,
+    return FitResult(params=params, estimates=estimates, correlated=correlated,
                      rms={k: v[0] for k, v in per_record.items()},
                      max_error={k: v[1] for k, v in per_record.items()}, seconds=seconds,
                      evaluations=evaluations['coarse'] + evaluations['fine'], dt=dt,
@@ -638,4 +609,5 @@ def fit(records, initial=None, dt=0.05, workers=None, fixed=(), max_evaluations=
                      status=status, cost=float(0.5 * r @ r), jacobian=jac, residuals=r,
                      fine_dt=fine_dt, fine_evaluations=evaluations['fine'],
                      exact_evaluations=evaluations['exact'],
-                     inseparable=groups, covariance=covariance, cpu_seconds=cpu)
+                     inseparable=groups, covariance=covariance, cpu_seconds=cpu,
+                     temperature_scale=scale_free if len(scale_free) == len(applicable) else ())
