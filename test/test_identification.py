@@ -408,7 +408,7 @@ def test_the_temperature_scale_is_what_the_angle_cannot_see():
     # Every temperature above the ambient 10 % higher, with the capacities, conductances and
     # steepness divided by 1.1: the angle changes a fraction of what the tube-air conductance
     # alone 10 % off does (the rest is the stress shift, which a fit takes up with the band's
-    # rate: bench_identify's fits lie 3-18 % along this scale at the truth's cost).
+    # rate: bench_identify's fits lie up to 18 % along this scale).
     base = TruthParameters()
     specs = ident.fitted_parameters(base)
     z = np.array([ident._to_z(s, getattr(base, s.name)) for s in specs])

@@ -43,10 +43,19 @@ method; a global method would cost hundreds of simulations for the 13 parameters
   bench_identify's hidden devices. Pairwise correlations miss groups of three or more
   parameters, so collinearity is judged on the scaled information matrix J^T J
   (`collinearity`, `inseparable_groups`): a group whose direction's variance inflation passes
-  `INFLATION_LIMIT` is reported as one the data cannot separate. A parameter is **well
-  determined** (`Estimate.determined`) when its half-interval is under `DETERMINED_WIDTH`
-  and it is in no such group. Pairs whose correlation passes `CORRELATION_WARNING` are still
-  listed (`FitResult.correlated`).
+  `INFLATION_LIMIT` is reported as one the data cannot separate.
+* **The temperature scale** (`temperature_scaled`, `TEMPERATURE_SCALE_GROUP`): the angle sees
+  the wire's temperature only through the phase, so a device whose temperatures above the
+  ambient are all a times as high, with the heat capacities, conductances and steepness over
+  a, moves nearly the same (the stress shift of the centres breaks it; the band's rate takes
+  that up). On bench_identify's hidden devices the fits lay up to 18 % along it (seed 1:
+  3 %, the truth's cost within chi^2 1.1 of the fit's, yet 11-12 standard errors out by the
+  linearisation, which sees the break, not the curved valley that compensates it). No member of that group is called well determined
+  unless one is fixed (a known value sets the scale).
+* A parameter is **well determined** (`Estimate.determined`) when its half-interval is under
+  `DETERMINED_WIDTH`, its inflation under `INFLATION_LIMIT`, it is in no inseparable group
+  and not on an unset temperature scale. Pairs whose correlation passes
+  `CORRELATION_WARNING` are still listed (`FitResult.correlated`).
 
 Times in s, angles in rad, temperatures in degC.
 """
