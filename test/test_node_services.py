@@ -17,7 +17,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 
 from conftest import executable, TOP
-from helpers.ros_params import RETRY_PERIOD
+from helpers.ros_params import call_service, RETRY_PERIOD
 
 NS = '/svc_test'
 
@@ -42,14 +42,10 @@ class Client:
         self.ros, self.node, self.name = ros, node, name
 
     def call(self, srv_type, service, request):
-        client = self.node.create_client(srv_type, f'{NS}/{self.name}/{service}')
-        try:
-            assert self.ros.spin_until(client.service_is_ready, 30), service
-            future = client.call_async(request)
-            assert self.ros.spin_until(future.done, 20), f'{service}: no answer'
-            return future.result()
-        finally:
-            self.node.destroy_client(client)
+        # Sent again until answered (a response can be lost to discovery; every request of
+        # these tests is idempotent: refused values are refused again).
+        return call_service(self.ros, self.node, srv_type, f'{NS}/{self.name}/{service}',
+                            request, timeout=30)
 
 
 def hammer_parameters(client, process_handle):

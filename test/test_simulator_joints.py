@@ -16,6 +16,7 @@ from bowden_servo_msgs.msg import HeaterCommandArray, PlantTruthArray, ServoStat
     ServoStateArray
 
 from conftest import executable, TOP
+from helpers.ros_params import call_service
 
 PARAMS = TOP / 'config/simulator.yaml'
 NS = '/sim_joints'
@@ -153,22 +154,28 @@ def test_a_command_heats_only_its_joint_and_a_refusal_or_silence_turns_only_it_o
 
 
 def set_parameter(ros, client, name, value):
-    future = client.call_async(SetParameters.Request(
-        parameters=[Parameter(name, value=value).to_parameter_msg()]))
-    assert ros.spin_until(future.done, 10), name
-    return future.result().results[0]
+    # Sent again until answered (helpers.ros_params: a response can be lost to discovery).
+    return call_service(ros, client.node, SetParameters, client.service, SetParameters.Request(
+        parameters=[Parameter(name, value=value).to_parameter_msg()])).results[0]
+
+
+class ParameterClient:
+    def __init__(self, node, service):
+        self.node, self.service = node, service
 
 
 def test_per_joint_live_values_are_set_at_run_time_and_refusals_name_the_joint(ros, process):
-    sim = start_simulator(process, '-p', 'a.safety.duty_max:=0.5')
+    # Duties whose steady wire temperature stays below safety.temperature_limit (130 degC) at
+    # 10 V, b's ambient 40 degC included (b: 4.9 W, 97 degC): the over-temperature cut would
+    # otherwise come after a wall-time-dependent while and zero the duty.
+    sim = start_simulator(process, '-p', 'a.safety.duty_max:=0.1')
     node = ros.node('joints_params')
-    drive = Driver(node, lambda k: {'a': 0.8, 'b': 0.8, 'c': 0.0})
-    client = node.create_client(SetParameters, f'{NS}/simulator/set_parameters')
-    assert ros.spin_until(lambda: drive.ready() and client.service_is_ready(), 30), \
-        sim.output()
+    drive = Driver(node, lambda k: {'a': 0.2, 'b': 0.2, 'c': 0.0})
+    client = ParameterClient(node, f'{NS}/simulator/set_parameters')
+    assert ros.spin_until(drive.ready, 30), sim.output()
     assert ros.spin_until(lambda: len(drive.state) > 20, 30)
     # a's own cap, b the shared one
-    assert drive.states('a')[-1].duty_applied == 0.5 and drive.states('b')[-1].duty_applied == 0.8
+    assert drive.states('a')[-1].duty_applied == 0.1 and drive.states('b')[-1].duty_applied == 0.2
     refused = set_parameter(ros, client, 'b.plant.load_torque', 0.05)
     assert not refused.successful and 'b.plant.load_torque' in refused.reason \
         and 'safe stress' in refused.reason, refused.reason
@@ -178,11 +185,11 @@ def test_per_joint_live_values_are_set_at_run_time_and_refusals_name_the_joint(r
     assert not shared.successful and 'read-only' in shared.reason.lower()
     assert set_parameter(ros, client, 'c.plant.load_torque', -0.04).successful
     assert set_parameter(ros, client, 'b.plant.ambient_temperature', 40.0).successful
-    assert set_parameter(ros, client, 'a.safety.duty_max', 0.3).successful
+    assert set_parameter(ros, client, 'a.safety.duty_max', 0.05).successful
     assert ros.spin_until(lambda: drive.truths('c')[-1].load_torque == -0.04
-                          and drive.states('a')[-1].duty_applied == 0.3, 20)
+                          and drive.states('a')[-1].duty_applied == 0.05, 20)
     assert [t.load_torque for t in drive.truth[-1].joints] == [0.0, 0.0, -0.04]
-    assert drive.states('b')[-1].duty_applied == 0.8
+    assert drive.states('b')[-1].duty_applied == 0.2
     assert sim.stop() == 0, sim.output()
 
 

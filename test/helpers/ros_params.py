@@ -12,7 +12,9 @@ from rclpy.parameter import Parameter
 RETRY_PERIOD = 2.0
 
 
-def _call(ros, node, srv_type, service, request, timeout=20):
+def call_service(ros, node, srv_type, service, request, timeout=20):
+    """The response of ``service`` to ``request``, sent again every RETRY_PERIOD until one
+    comes (AssertionError after ``timeout`` s); for idempotent requests only."""
     client = node.create_client(srv_type, service)
     try:
         assert ros.spin_until(client.service_is_ready, timeout), f'{service} not served'
@@ -28,7 +30,7 @@ def _call(ros, node, srv_type, service, request, timeout=20):
 
 def get_parameters(ros, node, node_name, names):
     """{name: (ParameterType, value)} of ``node_name``'s parameters ``names``."""
-    response = _call(ros, node, GetParameters, f'{node_name}/get_parameters',
+    response = call_service(ros, node, GetParameters, f'{node_name}/get_parameters',
                      GetParameters.Request(names=list(names)))
     values = {}
     for name, value in zip(names, response.values):
@@ -47,5 +49,5 @@ def set_parameters(ros, node, node_name, **values):
     """Set ``node_name``'s parameters ('a__b' stands for 'a.b'); one SetParametersResult each."""
     parameters = [Parameter(k.replace('__', '.'), value=v).to_parameter_msg()
                   for k, v in values.items()]
-    return _call(ros, node, SetParameters, f'{node_name}/set_parameters',
+    return call_service(ros, node, SetParameters, f'{node_name}/set_parameters',
                  SetParameters.Request(parameters=parameters)).results
