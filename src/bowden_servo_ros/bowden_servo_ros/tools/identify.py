@@ -207,8 +207,9 @@ def main(argv=None):
     print(f'parameters: {args.output}')
     if args.plot:
         from bowden_servo_ros.tools.plots import plot_fit
+        # At the step of the RMS printed above (`errors`), so that the figure shows those.
         png = plot_fit(args.plot, result.params, records[0], holdouts[0] if holdouts else None,
-                       result.fine_dt)
+                       ident.EXACT_DT)
         print(f'plot: {png}')
     return 0
 

@@ -47,7 +47,7 @@ def plot_run(path, control_states, truths, t0=0.0):
     return _save(fig, axes, path)
 
 
-def plot_fit(path, params, record, holdout=None, dt=0.05):
+def plot_fit(path, params, record, holdout=None, dt=0.005):
     """The fitted model's angle against a bag's (and a held-out one's), with the duty -> PNG.
 
     ``record``/``holdout`` are `core.ident.fit.Record`s; ``params`` the fitted TruthParameters.
