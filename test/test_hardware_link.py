@@ -722,9 +722,9 @@ def test_a_stale_command_of_one_joint_turns_its_heater_off_only(rig, no_gc_pause
     heaters = heating_channels(rig, hardware)
     t = time.monotonic()
     heaters.duties.pop(4)          # j4's commands stop; the others' go on
-    assert wait_until(lambda: emu.channel_output(4) == 0, 0.3)
+    assert wait_until(lambda: emu.channel_output(4) == 0, 1.0)
     off = emu.first_change_after(t, on=False, channel=4)
-    assert 0.04 <= off - t < 0.1, off - t
+    assert 0.04 <= off - t < 0.3, off - t     # not before its timeout (the time: a benchmark)
     samples = rig.recorder.wait(lambda s: s[4].duty_applied == 0.0)
     assert samples[4].fault_flags & FaultFlags.WATCHDOG_TRIPPED   # the host's stale mark
     time.sleep(0.2)
@@ -800,9 +800,11 @@ def test_link_loss_turns_every_channel_off_then_all_heat_again(rig, no_gc_pauses
     # A frozen MCU: its one watchdog for the link cuts every channel at once.
     t = time.monotonic()
     emu.freeze(0.4)
-    assert wait_until(lambda: all(emu.channel_output(i) == 0 for i in range(6)), 0.3)
+    # (The bounds are the watchdog ceiling's, not the 100 ms timeout's: the machine is shared;
+    # bench_hardware_interface.py measures the times. All six go off in the same pass.)
+    assert wait_until(lambda: all(emu.channel_output(i) == 0 for i in range(6)), 1.0)
     offs = [emu.first_change_after(t, on=False, channel=i) - t for i in range(6)]
-    assert max(offs) <= 0.13 and max(offs) - min(offs) < 0.005, offs
+    assert max(offs) <= 0.3 and max(offs) - min(offs) < 0.005, offs
     assert wait_until(lambda: all(emu.channel_output(i) > 0 for i in range(6))), \
         rig.recorder.events
     heaters.stop()

@@ -109,7 +109,7 @@ def test_the_shipped_policies_are_what_the_generator_writes():
 
 def test_sros2_loads_and_validates_the_policies():
     sros2_policy = pytest.importorskip('sros2.policy', reason='sros2 (a ROS 2 install) only')
-    for path in (POLICY, REPLAY_POLICY):
+    for path in (POLICY, REPLAY_POLICY, SET_POLICY):
         sros2_policy.load_policy(path)
 
 

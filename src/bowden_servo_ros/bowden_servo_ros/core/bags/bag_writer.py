@@ -120,18 +120,24 @@ class _CommittedFile:
                 os.ftruncate(self._fd, self.committed + len(self._buffer))
                 os.fsync(self._fd)
         except OSError as error:
-            self._restore()
-            raise bag_os_error('write', self.path, error) from None
+            torn = self._restore()
+            failure = bag_os_error('write', self.path, error)
+            if torn:
+                failure.args = (f'{failure}; restoring the last good end failed too '
+                                f'({torn}): run bag_reindex on the bag',)
+            raise failure from None
         self.committed += len(self._buffer)
         self._buffer = bytearray()
 
     def _restore(self):
-        # A failed (or partial) write may have torn the end: put back the last good one.
+        """Put back the last good end a failed (or partial) write may have torn; the error
+        if that failed too (the caller's report says so), else None."""
         try:
             os.ftruncate(self._fd, self.committed)
             os.pwrite(self._fd, PROVISIONAL_END, self.committed)
-        except OSError:
-            pass
+        except OSError as error:
+            return error
+        return None
 
     def close(self):
         try:
