@@ -55,7 +55,7 @@ from bowden_servo_ros.core.model.plant import PlantParameters, PotentiometerPara
 from bowden_servo_ros.core.control.supervisor import Mode, Supervisor, SupervisorConfig, \
     TIMEOUT_ACTIONS
 from bowden_servo_ros.ros import conversions
-from bowden_servo_ros.ros.joints import build_joint, describe_overrides, joint_list, \
+from bowden_servo_ros.ros.joints import describe_overrides, joint_list, JointSet, \
     joints_spec, per_joint_specs
 from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import publisher, subscription
@@ -232,26 +232,12 @@ class ControllerNodeConfig:
 
 
 
-@dataclass(frozen=True)
-class ControllerSetConfig:
-    """The configs of the joints one node controls, in order; ``arrays``: the joints form
-    (array messages) rather than the single joint_name."""
-
-    joints: tuple
-    arrays: bool
-
-    @property
-    def node(self):
-        """The node-wide values (diagnostics_period, start_enabled...): any joint's."""
-        return self.joints[0]
+class ControllerSetConfig(JointSet):
+    """The configs of the joints one node controls (`JointSet`)."""
 
     @classmethod
     def from_values(cls, values):
-        joints = joint_list(values.get('joints'), SPECS)
-        if not joints:
-            return cls((ControllerNodeConfig.from_values(values),), False)
-        return cls(tuple(build_joint(ControllerNodeConfig.from_values, values, joint,
-                                     PER_JOINT, SPECS) for joint in joints), True)
+        return cls.of(values, ControllerNodeConfig.from_values, SPECS, PER_JOINT)
 
 
 def node_specs(overrides):

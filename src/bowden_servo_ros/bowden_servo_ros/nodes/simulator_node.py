@@ -38,7 +38,7 @@ from bowden_servo_ros.ros import conversions
 from bowden_servo_ros.ros.node_main import run_node
 from bowden_servo_ros.ros.endpoints import JOINT_STATES_QOS, publisher, subscription
 from bowden_servo_ros.ros.spinning import spin_ticked, TickStatistics
-from bowden_servo_ros.ros.joints import build_joint, describe_overrides, joint_list, \
+from bowden_servo_ros.ros.joints import describe_overrides, joint_list, JointSet, \
     joints_spec, per_joint_specs
 from bowden_servo_ros.ros.parameters import parameter_overrides, ParameterSpec, ParameterTable, \
     grouped, joint_name_spec
@@ -143,32 +143,16 @@ class SimulatorConfig:
                    **plain)
 
 
-@dataclass(frozen=True)
-class SimulatorSetConfig:
-    """The configs of the joints one node simulates, in order; ``arrays``: the joints form
-    (array messages) rather than the single joint_name."""
-
-    joints: tuple
-    arrays: bool
-
-    @property
-    def node(self):
-        """The node-wide values (the rates, time_scale, lockstep...): any joint's."""
-        return self.joints[0]
+class SimulatorSetConfig(JointSet):
+    """The configs of the joints one node simulates (`JointSet`)."""
 
     @classmethod
     def from_values(cls, values):
-        joints = joint_list(values.get('joints'), SPECS)
-        if not joints:
-            return cls((SimulatorConfig.from_values(values),), False)
-        configs = []
-        for index, joint in enumerate(joints):
-            def build(own, index=index, joint=joint):
-                if f'{joint}.seed' not in values:   # its own noise: seed + its index
-                    own = {**own, 'seed': (own['seed'] + index) % (SEED_MAX + 1)}
-                return SimulatorConfig.from_values(own)
-            configs.append(build_joint(build, values, joint, PER_JOINT, SPECS))
-        return cls(tuple(configs), True)
+        def seeded(own, joint, index):
+            if f'{joint}.seed' in values:
+                return own
+            return {**own, 'seed': (own['seed'] + index) % (SEED_MAX + 1)}   # its own noise
+        return cls.of(values, SimulatorConfig.from_values, SPECS, PER_JOINT, seeded)
 
 
 def node_specs(overrides):

@@ -9,6 +9,7 @@ they can then be changed at run time like any other. An override of a node-wide 
 of one the node does not have, is refused, so a typo does not pass silently.
 """
 
+from dataclasses import dataclass
 import re
 
 from bowden_servo_ros.core.errors import BowdenServoError, ParameterError
@@ -119,3 +120,32 @@ def describe_overrides(values, joints):
                if k.startswith(joint + '.')]
         parts.append(f'{joint}: {", ".join(own) or "shared values"}')
     return '; '.join(parts)
+
+
+@dataclass(frozen=True)
+class JointSet:
+    """The configs of the joints one node serves, in order; ``arrays``: the joints form (the
+    array messages) rather than the single joint_name."""
+
+    joints: tuple
+    arrays: bool
+
+    @property
+    def node(self):
+        """The node-wide values (rates, diagnostics_period, ...): any joint's, all the same."""
+        return self.joints[0]
+
+    @classmethod
+    def of(cls, values, build, specs, per_joint, adjust=None):
+        """The set of ``values``: ``build`` (one joint's values -> its config) once for the
+        single joint, or per joint of ``joints`` through `build_joint`; ``adjust(own, joint,
+        index)`` may change a joint's values first (the simulator's per-joint seed)."""
+        joints = joint_list(values.get('joints'), specs)
+        if not joints:
+            return cls((build(values),), False)
+        configs = []
+        for index, joint in enumerate(joints):
+            def one(own, joint=joint, index=index):
+                return build(adjust(own, joint, index) if adjust else own)
+            configs.append(build_joint(one, values, joint, per_joint, specs))
+        return cls(tuple(configs), True)
