@@ -37,11 +37,13 @@ DUTY = 0.3
 class Graph:
     """The test's side: lifecycle clients, servo/state and joint_states in, commands out."""
 
+    NAME, STATE, HEATER = 'hardware_test', ServoState, HeaterCommand
+
     def __init__(self, ros):
         self.ros = ros
-        self.node = ros.node('hardware_test')
+        self.node = ros.node(self.NAME)
         self.states, self.joints, self.diagnostics = [], [], []
-        self.node.create_subscription(ServoState, f'{NS}/servo/state',
+        self.node.create_subscription(self.STATE, f'{NS}/servo/state',
                                       lambda m: self.states.append((time.monotonic(), m)), 50)
         self.node.create_subscription(JointState, f'{NS}/joint_states', self.joints.append,
                                       qos_profile_sensor_data)
@@ -52,15 +54,18 @@ class Graph:
         self.get = self.node.create_client(GetState, f'{NS}/hardware_interface/get_state')
         self.params = self.node.create_client(SetParameters,
                                               f'{NS}/hardware_interface/set_parameters')
-        self.heater = self.node.create_publisher(HeaterCommand, f'{NS}/servo/heater_command', 10)
+        self.heater = self.node.create_publisher(self.HEATER, f'{NS}/servo/heater_command', 10)
         self.duty = None          # published every 10 ms while not None
         self.last_sent = None
         self.node.create_timer(0.01, self._drive)
 
+    def _command(self):
+        return None if self.duty is None else HeaterCommand(duty=self.duty)
+
     def _drive(self):
-        if self.duty is not None:
+        command = self._command()
+        if command is not None:
             # Answering the latest joint_states, as a controller does (source_stamp).
-            command = HeaterCommand(duty=self.duty)
             if self.joints:
                 command.source_stamp = self.joints[-1].header.stamp
             self.heater.publish(command)
@@ -439,36 +444,18 @@ def start_joints_node(process, port, params, *args):
 class JointsGraph(Graph):
     """Graph for a node with joints: ServoStateArray in, HeaterCommandArray out."""
 
-    def __init__(self, ros):
-        self.ros = ros
-        self.node = ros.node('hardware_joints_test')
-        self.states, self.joints, self.diagnostics = [], [], []
-        self.node.create_subscription(ServoStateArray, f'{NS}/servo/state',
-                                      lambda m: self.states.append((time.monotonic(), m)), 50)
-        self.node.create_subscription(JointState, f'{NS}/joint_states', self.joints.append,
-                                      qos_profile_sensor_data)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append,
-                                      10)
-        self.change = self.node.create_client(ChangeState,
-                                              f'{NS}/hardware_interface/change_state')
-        self.get = self.node.create_client(GetState, f'{NS}/hardware_interface/get_state')
-        self.params = self.node.create_client(SetParameters,
-                                              f'{NS}/hardware_interface/set_parameters')
-        self.heater = self.node.create_publisher(HeaterCommandArray,
-                                                 f'{NS}/servo/heater_command', 10)
-        self.duties = None        # {joint: duty} published every 10 ms while not None
-        self.node.create_timer(0.01, self._drive_all)
+    NAME, STATE, HEATER = 'hardware_joints_test', ServoStateArray, HeaterCommandArray
 
-    def _drive_all(self):
-        if self.duties is not None:
-            # Another board's joint in the same message, at full duty: not ours, ignored.
-            names = list(self.duties) + ['other_board_joint']
-            command = HeaterCommandArray(joint_names=names,
-                                         duty=list(self.duties.values()) + [1.0])
-            if self.joints:
-                command.source_stamp = self.joints[-1].header.stamp
-            self.heater.publish(command)
-            self.last_sent = time.monotonic()
+    def __init__(self, ros):
+        super().__init__(ros)
+        self.duties = None        # {joint: duty} published every 10 ms while not None
+
+    def _command(self):
+        if self.duties is None:
+            return None
+        # Another board's joint in the same message, at full duty: not ours, ignored.
+        return HeaterCommandArray(joint_names=list(self.duties) + ['other_board_joint'],
+                                  duty=list(self.duties.values()) + [1.0])
 
     def statuses(self, predicate, timeout=5.0):
         """The next /diagnostics array of the node whose {status name: status} satisfies it."""

@@ -493,8 +493,29 @@ class ClearFault(Frame):
     mask: int = int(LATCHED_FAULTS)
 
 
+class _ChannelReadings:
+    """What a channel's feedback record tells, from its duty_counts, faults and thermal_load
+    (FEEDBACK's one, FEEDBACK_N's each): the same fractions at each record's own scale."""
+
+    THERMAL_SCALE: ClassVar[int] = THERMAL_FULL_SCALE
+
+    @property
+    def duty(self):
+        """Applied duty as a fraction of full on."""
+        return self.duty_counts / DUTY_FULL_SCALE
+
+    @property
+    def fault_flags(self):
+        return FaultFlags(self.faults)
+
+    @property
+    def thermal_fraction(self):
+        """Thermal budget used (the wire's modelled rise over its limit), 1 = spent."""
+        return self.thermal_load / self.THERMAL_SCALE
+
+
 @dataclass(frozen=True)
-class Feedback(Frame):
+class Feedback(_ChannelReadings, Frame):
     """MCU -> host at the feedback rate: measurements, applied duty, status and faults."""
 
     OPCODE: ClassVar[Opcode] = Opcode.FEEDBACK
@@ -511,22 +532,8 @@ class Feedback(Frame):
     rx_errors: int = 0        # bad frames the MCU received, wraps at 256
 
     @property
-    def duty(self):
-        """Applied duty as a fraction of full on."""
-        return self.duty_counts / DUTY_FULL_SCALE
-
-    @property
-    def fault_flags(self):
-        return FaultFlags(self.faults)
-
-    @property
     def status_flags(self):
         return StatusFlags(self.status)
-
-    @property
-    def thermal_fraction(self):
-        """Thermal budget used (the wire's modelled rise over its limit), 1 = spent."""
-        return self.thermal_load / THERMAL_FULL_SCALE
 
 
 @dataclass(frozen=True)
@@ -627,10 +634,11 @@ class SetDutyN(Frame):
 
 
 @dataclass(frozen=True)
-class ChannelFeedback:
+class ChannelFeedback(_ChannelReadings):
     """One channel's record in `FeedbackN`."""
 
     RECORD: ClassVar[struct.Struct] = struct.Struct('<HHBB')
+    THERMAL_SCALE: ClassVar[int] = THERMAL_LOAD_N_FULL_SCALE
 
     pot_counts: int = 0       # potentiometer, 12-bit oversampled counts
     duty_counts: int = 0      # duty applied now, 1/10000
@@ -646,20 +654,6 @@ class ChannelFeedback:
             for name, bits in (('pot_counts', 16), ('duty_counts', 16), ('faults', 8),
                                ('thermal_load', 8)):
                 _check_uint(name, getattr(self, name), bits)
-
-    @property
-    def duty(self):
-        """Applied duty as a fraction of full on."""
-        return self.duty_counts / DUTY_FULL_SCALE
-
-    @property
-    def fault_flags(self):
-        return FaultFlags(self.faults)
-
-    @property
-    def thermal_fraction(self):
-        """Thermal budget used (the wire's modelled rise over its limit), 1 = spent."""
-        return self.thermal_load / THERMAL_LOAD_N_FULL_SCALE
 
 
 def _channel_record(value):
