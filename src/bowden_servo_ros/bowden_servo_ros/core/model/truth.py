@@ -29,10 +29,12 @@
 The integration, per fixed step ``dt``:
 
 * thermal: the linear two-node network solved exactly over the step with ``P(xi)`` and
-  ``C_w(dxi/dT)`` frozen, first at the start (predictor), then at the predicted midpoint
-  (corrector). The exact solution of a passive RC network with frozen inputs keeps every node
-  between its old temperature range and the equilibrium ones, so no step size overshoots the
-  physical bounds;
+  ``C_w(dxi/dT)`` frozen at the step's midpoint (corrector). The midpoint is placed by a
+  predictor that only has to be close: one backward-Euler step of the wire node towards its
+  equilibrium with the tube (bare: the air) held, within ``(dt G_wt / C_w)^2`` (3e-5 at 1 ms)
+  of the exact node, and never past that equilibrium at any ``dt``. The exact solution of a
+  passive RC network with frozen inputs keeps every node between its old temperature range
+  and the equilibrium ones, so no step size overshoots the physical bounds;
 * phase: algebraic, the hysteresis operator evaluated at the end of the step (xi stays in
   [0, 1] and between the bounding reversal points by construction);
 * mechanics: TR-BDF2 as in the lumped plant, the friction implicit in each stage (a set-valued
@@ -44,11 +46,11 @@ Against a 10x finer step (``characterisation.integrator_error`` on
 by < 0.004 deg and < 2e-4 K on the tube's step and sine runs, 0.036 deg and 9e-4 K on its full
 pulse; on the bare wire by 0.011 deg / 4e-3 K (sine) and 0.10 deg / 0.01 K on the full pulse
 at 10 V (heating at ~500 K/s). Larger than the lumped plant's (the stress is taken from the
-start of the step, the friction is first order). Speed (``bench_plant.py``, best of 15 at load
-2.5): 250-265x real time at the 1 ms step with the tube, 365-385x on the bare wire (the lumped
-plant 325-410x). Issue 11's 300x is not met by the tube in pure Python: a step is ~160 float
-operations at ~12.5 ns each (2.0 us), 6 exp and 2 sqrt (0.25 us), ~50 attribute and 4 dict
-accesses (0.3 us) and the call, the branches and the clamps.
+start of the step, the friction is first order); the predictor's backward-Euler step left them
+unchanged at the printed digits. Speed (``bench_plant.py``, best of 5, idle machine at load
+0.1-1.4): 325-345x real time at the 1 ms step with the tube (2.9-3.1 us a step), 400-420x on
+the bare wire, the lumped plant 455-470x: issue 11's 300x is met. The exact two-node solve of
+the predictor (an sqrt and two exp) cost 0.45 us of the 3.4 us step it had.
 
 `design_parameters` is THE rule that derives the lumped (design) model from the truth:
 same wire, mechanics and loads; heat capacity ``C_w + C_t``; conductance the series of
@@ -535,13 +537,13 @@ class TruthPlant:
             c.resistance_austenite, p.ambient_temperature, load, p.antagonist_stiffness,
             1.0 / c.wire_area, p.reference_stress, 1.0 / p.stress_coefficient,
             c.wire_heat_capacity, c.latent_heat_capacity, p.has_tube,
-            # thermal: G_wt, 1 / G_wt, 1 / G_ta (G_wa bare), 1 / G_wt + 1 / G_ta; the two nodes'
+            # thermal: G_wt, 1 / G_wt, 1 / G_ta (G_wa bare); the two nodes'
             # matrix [[2 w, -2 w], [a21, a22]] with w = -G_wt / (2 C_w) by its pieces: -G_wt / 2,
             # a21, a22, a22 / 2, 2 a21 (`_two_nodes`). Not pre-multiplied by dt: those rounded
             # products bias the poles by the same ulp every step, and the slow pole (half +
             # disc, a cancellation) carries it into a drift (1e-11 relative over the 0.1 ms
             # full pulse's 3e5 steps, against 1e-12 without).
-            g_wt, inv_g_wt, 1.0 / g_ta, inv_g_wt + 1.0 / g_ta, -0.5 * g_wt, a21,
+            g_wt, inv_g_wt, 1.0 / g_ta, -0.5 * g_wt, a21,
             a22, 0.5 * a22, 2.0 * a21,
             # bare wire: exp(decay / C_w) over the step
             -g_ta * dt,
@@ -568,7 +570,7 @@ class TruthPlant:
         if dt != self._fast_dt or self.params is not self._fast_params:
             self._prepare(dt)
         (volt2, r_mx, r_a, t_inf, load, k_ant, inv_area, ref_stress, inv_stress_coefficient,
-         c_ws, latent, has_tube, g_wt, inv_g_wt, inv_g_ta, inv_g_sum, w_factor, a21, a22, h22,
+         c_ws, latent, has_tube, g_wt, inv_g_wt, inv_g_ta, w_factor, a21, a22, h22,
          a21x, decay, df_0, df_1, df_2, dk_0, dk_1, db, d, c1d, den_b, slip_g,
          slip_2) = self._fast
         s, kin = self.state, self.kinetics
@@ -621,22 +623,15 @@ class TruthPlant:
                     g = 1.0 / (1.0 + exp(z if z > -_LOGISTIC_ARGUMENT_LIMIT
                                          else -_LOGISTIC_ARGUMENT_LIMIT))
             c_w = c_ws - latent_slope * g * (1.0 - g)
+        # The prediction only places the midpoint: one backward-Euler step of the wire node
+        # towards its equilibrium with the tube (bare: the air) held, which never passes that
+        # equilibrium at any dt, and is within (dt G / C_w)^2 of the exact node (3e-5 at 1 ms).
         if has_tube:
-            # `_two_nodes`, the wire's temperature only; the poles w + a22 / 2 +- disc
-            w = w_factor / c_w
-            disc = w - h22
-            disc = math.sqrt(disc * disc - w * a21x)
-            half = w + h22
-            l1 = half + disc
-            l2 = half - disc
-            x1 = exp(l1 * dt)
-            x2 = exp(l2 * dt)
-            inv = 1.0 / disc
-            e_w = t_w0 - t_inf - power * inv_g_sum   # from the equilibrium
-            t_w1 = (t_w0 + (0.5 * (l1 * x2 - l2 * x1) * inv - 1.0) * e_w
-                    + (x1 - x2) * w * inv * (t_w0 - t_t0 - power * inv_g_wt))
+            a = dt * g_wt / c_w
+            t_w1 = t_w0 + (t_t0 + power * inv_g_wt - t_w0) * a / (1.0 + a)
         else:
-            t_w1 = target + (t_w0 - target) * exp(decay / c_w)
+            a = -decay / c_w
+            t_w1 = t_w0 + (target - t_w0) * a / (1.0 + a)
         # Corrector: xi, P and C_w at the predicted midpoint.
         u_mid = 0.5 * (t_w0 + t_w1) - shift
         if (u_mid > u0) != current:

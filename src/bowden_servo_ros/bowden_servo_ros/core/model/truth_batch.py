@@ -8,9 +8,10 @@ in the same sequence (a few expressions regrouped, see below):
 
 * the wire stress from the start of the step (band and load torque), its shift of the
   transformation temperatures;
-* the thermal nodes solved exactly over the step with P and C_w frozen, at the start
-  (predictor), then at the predicted midpoint (corrector); the two-node network for a plant
-  with a tube, the wire alone in air for a bare one (each plant may be either);
+* the midpoint placed by one backward-Euler step of the wire node (predictor), then the
+  thermal nodes solved exactly over the step with P and C_w frozen there (corrector); the
+  two-node network for a plant with a tube, the wire alone in air for a bare one (each plant
+  may be either);
 * the hysteresis moved to the input at the end of the step;
 * the mechanics by TR-BDF2, the Coulomb friction implicit in each stage.
 
@@ -478,13 +479,14 @@ class TruthBatch:
                 heating = target > t_w0
         # Predictor: dxi/du at the start, on the branch u takes in direction `heating`.
         c_w = self._c_ws - self._latent * kin.input_slope(heating)
+        # The midpoint's place only: one backward-Euler step of the wire node towards its
+        # equilibrium with the tube (bare: the air) held, as TruthPlant.step.
         if tube:
-            # t_w = tw_eq + (p a11 + q) e_w + p a12 e_t, a11 = -a12 = -a
-            a, p, q = self._exponential(c_w)
-            tw_eq = self._t_inf + power * self._r_wa
-            t_w1 = tw_eq + q * (t_w0 - tw_eq) + p * a * (power / self._g_wt - rise)
+            a = self._g_wt * dt / c_w
+            t_w1 = t_w0 + (power / self._g_wt - rise) * a / (one + a)
         if bare:
-            t_w1_bare = target + (t_w0 - target) * np.exp(self._decay / c_w)
+            a = -self._decay / c_w
+            t_w1_bare = t_w0 + (target - t_w0) * a / (one + a)
             if tube:
                 np.copyto(t_w1, t_w1_bare, where=self._bare_mask)
             else:
