@@ -143,3 +143,16 @@ def test_a_weak_supply_gives_no_cycle_on_the_lumped_plant():
     cycle = ch.step_cycle(PlantParameters(), 5.0, heat_timeout=20.0)
     assert not cycle.completed and math.isinf(cycle.cycle_time)
     assert cycle.peak_temperature < PlantParameters().austenite_centre_temperature
+
+
+def test_a_step_at_part_duty_is_the_full_duty_step_at_a_lower_supply():
+    # Fig. 10's sensitivity to its drive amplitude (README): only duty V^2 heats
+    for config, params in ch.configurations().items():
+        for duty in (0.5, 0.8):
+            part = ch.step_cycle(params, 9.0, duty=duty)
+            full = ch.step_cycle(params, 9.0 * math.sqrt(duty))
+            assert part.heating_time == pytest.approx(full.heating_time, abs=2e-3), config
+            assert part.cooling_time == pytest.approx(full.cooling_time, abs=2e-3), config
+    assert ch.crossover_at_duty(5.57, 0.25) == pytest.approx(11.14)
+    with pytest.raises(ParameterError):
+        ch.step_cycle(ch.configurations()['tube'], 9.0, duty=0.0)

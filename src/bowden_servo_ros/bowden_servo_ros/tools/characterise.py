@@ -106,6 +106,13 @@ def report(result):
     five = ch.step_cycle(ch.configurations(result.params)['tube'], 5.0)
     lines.append(f'  tube at the paper\'s 5 V: cycle {_seconds(five.cycle_time).strip()} s '
                  f'(heating {five.heating_time:.2f} s, cooling {five.cooling_time:.2f} s)')
+    if math.isfinite(cycles.crossover_voltage):
+        at = ', '.join(f'{ch.crossover_at_duty(cycles.crossover_voltage, d):.2f} V at {d:g}'
+                       for d in (0.8, 0.6, 0.4))
+        needed = (cycles.crossover_voltage / ch.PAPER_CROSSOVER_VOLTAGE) ** 2
+        lines.append(f'  drive: full duty; at duty d, {ch.STEP_DUTY_SENSITIVITY}:')
+        lines.append(f'    {at}; the paper\'s {ch.PAPER_CROSSOVER_VOLTAGE:.0f} V at '
+                     f'd = {needed:.2f}')
     lines.append('')
     error = ch.hysteresis_return_point_error(result.params)
     lines.append(f'Return-point memory: xi drift over ten C_A..C_A+0.5 K cycles {error:+.2e}')

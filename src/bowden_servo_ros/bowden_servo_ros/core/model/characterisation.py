@@ -253,15 +253,19 @@ class StepCycle:
 
 
 def step_cycle(params, voltage, rise=0.9, fall=0.1, cycles=2, dt=1e-3, heat_timeout=60.0,
-               cool_timeout=120.0):
+               cool_timeout=120.0, duty=1.0):
     """Time the last of ``cycles`` step cycles at supply ``voltage`` (V).
 
-    Heat at full duty until the angle passes ``rise`` of the quasi-static stroke, then cool
-    with the heater off until it is back below ``fall``.
+    Heat at ``duty`` (the step's amplitude; Fig. 10's is full duty) until the angle passes
+    ``rise`` of the quasi-static stroke, then cool with the heater off until it is back below
+    ``fall``. The heating power is ``duty V^2 / R(xi)``, so a cycle at ``duty`` and ``V`` is
+    the full-duty cycle at ``V sqrt(duty)`` (`STEP_DUTY_SENSITIVITY`).
     """
     _check_step(dt)
     if not 0.0 <= fall < rise <= 1.0:
         raise ParameterError('rise', rise, 'need 0 <= fall < rise <= 1')
+    if not 0.0 < duty <= 1.0:
+        raise ParameterError('duty', duty, 'must be in (0, 1]')
     if cycles < 1:
         raise ParameterError('cycles', cycles, 'must be >= 1')
     params = params.with_values(supply_voltage=voltage)
@@ -276,7 +280,7 @@ def step_cycle(params, voltage, rise=0.9, fall=0.1, cycles=2, dt=1e-3, heat_time
     peak = params.ambient_temperature
     for _ in range(cycles):
         for n in range(1, heat_steps + 1):
-            step(1.0, dt)
+            step(duty, dt)
             if plant.angle >= up:
                 break
         else:
@@ -291,6 +295,20 @@ def step_cycle(params, voltage, rise=0.9, fall=0.1, cycles=2, dt=1e-3, heat_time
             return StepCycle(voltage, heating, math.inf, peak)
         cooling = n * dt
     return StepCycle(voltage, heating, cooling, peak)
+
+
+# Fig. 10's drive amplitude and the sensitivity of its result to it. The paper does not state
+# the step's duty; here it is full duty. Since only duty V^2 heats, a step at duty d puts every
+# cycle, the crossover included, at 1 / sqrt(d) times its full-duty voltage (a 5.57 V crossover
+# would be the paper's 9 V at d = 0.38, but then the tube completes no Fig. 10 cycle at 5 V).
+STEP_DUTY_SENSITIVITY = 'crossover(d) = crossover(1) / sqrt(d)'
+
+
+def crossover_at_duty(full_duty_crossover, duty):
+    """The crossover voltage (V) of a step at ``duty`` from the full-duty one (`step_cycle`)."""
+    if not 0.0 < duty <= 1.0:
+        raise ParameterError('duty', duty, 'must be in (0, 1]')
+    return full_duty_crossover / math.sqrt(duty)
 
 
 @dataclass(frozen=True)
