@@ -363,20 +363,23 @@ class SimulatorNode(Node):
             self.truth_pub.publish(truth)
 
     def _publish_joints(self, stamp_ns):
+        # joint_states first, right after the measurement it carries: the controller answers
+        # it, so servo/state and simulator/truth (which nothing waits on) are built after.
         stamp = conversions.time_from_ns(stamp_ns)
-        positions, velocities = [], []
-        states = self._servo_states
-        for i, joint in enumerate(self.joints):
-            cfg, plant, guard = joint.cfg, joint.plant, joint.guard
-            counts = joint.potentiometer.read(plant.angle)
-            measured = cfg.potentiometer.angle_of(counts)
-            velocity = plant.angular_velocity
-            positions.append(measured)
-            velocities.append(velocity)
-            states.fill(i, stamp, counts, measured, joint.applied_duty, guard.commanded_duty,
-                        cfg.plant.supply_voltage, guard.fault_flags, joint.command_latency)
+        counts, positions, velocities = [], [], []
+        for joint in self.joints:
+            count = joint.potentiometer.read(joint.plant.angle)
+            counts.append(count)
+            positions.append(joint.cfg.potentiometer.angle_of(count))
+            velocities.append(joint.plant.angular_velocity)
         self.joint_pub.publish(self._joint_states.fill(stamp, positions, velocities))
         self._published(stamp_ns)
+        states = self._servo_states
+        for i, joint in enumerate(self.joints):
+            cfg, guard = joint.cfg, joint.guard
+            states.fill(i, stamp, counts[i], positions[i], joint.applied_duty,
+                        guard.commanded_duty, cfg.plant.supply_voltage, guard.fault_flags,
+                        joint.command_latency)
         self.state_pub.publish(states.publishable(stamp))
         if self.truth_pub is not None:
             truths = self._truths
