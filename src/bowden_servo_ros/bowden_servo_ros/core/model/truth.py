@@ -201,6 +201,17 @@ def truth_parameters(design, **truth_values):
     return TruthParameters(**values)
 
 
+def _dropping_caches(slot, doc):
+    """A property over ``slot`` whose setter drops the operator's caches (`_forget`)."""
+    def get(self):
+        return getattr(self, slot)
+
+    def put(self, value):
+        setattr(self, slot, value)
+        self._forget()
+    return property(get, put, doc=doc)
+
+
 class ReturnPointHysteresis:
     """xi(u) with return-point memory; u is the effective (stress-corrected) temperature, degC.
 
@@ -240,35 +251,9 @@ class ReturnPointHysteresis:
         self._g_at = math.nan   # equal to no u
         self._g_heating = None
 
-    @property
-    def k(self):
-        """Steepness of the logistic, 1/K."""
-        return self._k
-
-    @k.setter
-    def k(self, value):
-        self._k = value
-        self._forget()
-
-    @property
-    def c_a(self):
-        """Centre of the heating (austenite) curve, degC."""
-        return self._c_a
-
-    @c_a.setter
-    def c_a(self, value):
-        self._c_a = value
-        self._forget()
-
-    @property
-    def c_m(self):
-        """Centre of the cooling (martensite) curve, degC."""
-        return self._c_m
-
-    @c_m.setter
-    def c_m(self, value):
-        self._c_m = value
-        self._forget()
+    k = _dropping_caches('_k', 'Steepness of the logistic, 1/K.')
+    c_a = _dropping_caches('_c_a', 'Centre of the heating (austenite) curve, degC.')
+    c_m = _dropping_caches('_c_m', 'Centre of the cooling (martensite) curve, degC.')
 
     def _shape(self, u, heating):
         return _logistic(self._k * (u - (self._c_a if heating else self._c_m)))
