@@ -72,17 +72,18 @@ def summary(values):
 class Bench:
     """The bench's ROS side: lifecycle client, heater commands out, servo/state in."""
 
-    def __init__(self):
-        self.node = rclpy.create_node('hardware_bench')
+    def __init__(self, name='hardware_bench', state_type=ServoState,
+                 command_type=HeaterCommand):
+        self.node = rclpy.create_node(name)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self.states = []          # (receive time, msg)
         self.diagnostics = []
-        self.node.create_subscription(ServoState, 'servo/state',
+        self.node.create_subscription(state_type, 'servo/state',
                                       lambda m: self.states.append((time.monotonic(), m)), 50)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append,
                                       10)
-        self.pub = self.node.create_publisher(HeaterCommand, 'servo/heater_command', 10)
+        self.pub = self.node.create_publisher(command_type, 'servo/heater_command', 10)
         self.change = self.node.create_client(ChangeState, 'hardware_interface/change_state')
         self.duty = None          # a function of time, published every 5 ms while set
         self.last_sent = None
@@ -421,20 +422,8 @@ class ChannelsBench(Bench):
 
     def __init__(self, joints):
         self.joint_names = list(joints)
-        self.node = rclpy.create_node('hardware_channels_bench')
-        self.executor = SingleThreadedExecutor()
-        self.executor.add_node(self.node)
-        self.states = []          # (receive time, ServoStateArray)
-        self.diagnostics = []
-        self.node.create_subscription(ServoStateArray, 'servo/state',
-                                      lambda m: self.states.append((time.monotonic(), m)), 50)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append,
-                                      10)
-        self.pub = self.node.create_publisher(HeaterCommandArray, 'servo/heater_command', 10)
-        self.change = self.node.create_client(ChangeState, 'hardware_interface/change_state')
-        self.duty = None          # a function of time -> duty of every joint, every 5 ms
-        self.last_sent = None
-        self.node.create_timer(0.005, self._drive)
+        # duty: a function of time -> the duty of every joint (or one for all), every 5 ms
+        super().__init__('hardware_channels_bench', ServoStateArray, HeaterCommandArray)
 
     def publish(self, duty):
         duties = duty if isinstance(duty, (list, tuple)) else [duty] * len(self.joint_names)
