@@ -264,6 +264,14 @@ class ControlOutput:
     sliding_variable: float    # rad/s: e' + alpha e + (v - hold) / k (SMC); PID: e' + e / Ti
     saturated: bool            # duty at 0 or duty_max while the law wanted more (or no supply)
 
+    def __init__(self, duty, reference, position, error, error_rate, error_acceleration,
+                 sliding_variable, saturated):
+        # Frozen, set at once: the generated __init__'s eight object.__setattr__ calls took
+        # 2 us, one a step and joint.
+        self.__dict__.update(duty=duty, reference=reference, position=position, error=error,
+                             error_rate=error_rate, error_acceleration=error_acceleration,
+                             sliding_variable=sliding_variable, saturated=saturated)
+
 
 class RateObserver:
     """Alpha-beta observer of angle and angle rate; both poles at ``bandwidth`` rad/s.
@@ -398,6 +406,82 @@ class GainSchedule:
         return self.rate_loop_gain / max(self.input_gain(xi, branch), self.floor)
 
 
+class HoldTables:
+    """`HoldCurve`'s four look-ups by angle, as scalar Python: np.interp on one angle cost
+    1.4 us a call here, three to five calls a step, per joint (a third of a law's step).
+
+    The same arithmetic as np.interp (the segment's slope, then ``slope (x - x_j) + y_j``; a
+    table's end value beyond it and at a knot its value; NaN for NaN), so the results are bit
+    for bit HoldCurve's; ``curve`` is the HoldCurve itself.
+    """
+
+    __slots__ = ('curve', '_angles', '_first', '_last', '_heating', '_cooling', '_resistance',
+                 '_cooling_time', '_heating_time')
+
+    def __init__(self, curve):
+        self.curve = curve
+        self._angles = xs = [float(a) for a in curve.angles]
+        if any(b <= a for a, b in zip(xs, xs[1:])):
+            raise ParameterError('hold curve', 'angles', 'must rise strictly')
+        self._first, self._last = xs[0], xs[-1]
+
+        def table(values):
+            values = [float(v) for v in values]
+            if not values:
+                return None
+            return values, [(values[j + 1] - values[j]) / (xs[j + 1] - xs[j])
+                            for j in range(len(xs) - 1)]
+        self._heating = table(curve.power_heating)
+        self._cooling = table(curve.power_cooling)
+        self._resistance = table(curve.resistance)
+        self._cooling_time = table(curve.cooling_time)
+        self._heating_time = table(curve.heating_time)
+
+    def _segment(self, angle):
+        """The table index at ``angle``: ``j >= 0`` interpolates in segment j, ``~k`` is knot
+        (or end) k's value exactly, None for NaN."""
+        if angle > self._first:
+            if angle >= self._last:
+                return -len(self._angles)     # ~(n - 1): the last value
+            j = bisect.bisect_right(self._angles, angle) - 1
+            return ~j if self._angles[j] == angle else j
+        return ~0 if angle <= self._first else None
+
+    def _value(self, table, j, angle):
+        values, slopes = table
+        if j < 0:
+            return values[~j]
+        return slopes[j] * (angle - self._angles[j]) + values[j]
+
+    def hold_power(self, angle):
+        """Mid-gap hold power (W) at ``angle`` rad (`HoldCurve.hold_power`)."""
+        j = self._segment(angle)
+        if j is None:
+            return math.nan
+        return 0.5 * (self._value(self._heating, j, angle) + self._value(self._cooling, j, angle))
+
+    def gap_margin(self, angle):
+        """Half the hysteresis gap in hold power (W) at ``angle`` rad."""
+        j = self._segment(angle)
+        if j is None:
+            return math.nan
+        return 0.5 * (self._value(self._heating, j, angle) - self._value(self._cooling, j, angle))
+
+    def reversal_time(self, angle, branch):
+        """Seconds to turn the angle back at ``angle`` rad, stopped on ``branch``
+        (`HoldCurve.reversal_time`)."""
+        table = self._cooling_time if branch == HEATING else self._heating_time
+        if table is None:
+            return 0.0
+        j = self._segment(angle)
+        return math.nan if j is None else self._value(table, j, angle)
+
+    def resistance_at(self, angle):
+        """Wire resistance (ohm) at the static ``xi`` of ``angle`` rad."""
+        j = self._segment(angle)
+        return math.nan if j is None else self._value(self._resistance, j, angle)
+
+
 class _Controller:
     """Time handling, estimates and the power-to-duty map shared by both laws."""
 
@@ -418,7 +502,7 @@ class _Controller:
         self.motion_bandwidth = c.sliding_bandwidth_rad_s or d.sliding_bandwidth
         self.moving_rate = 3.0 * noise_rate * math.sqrt(self.motion_bandwidth
                                                         / self.observer_bandwidth)
-        self.hold = HoldCurve.of(c.plant)
+        self.hold = HoldTables(HoldCurve.of(c.plant))
         # A reference moving faster than the plant can is a jump: no derivative from it.
         peak = max(d.peak_rate_gain_duty, 1e-9)
         self.jump_rate = 2.0 * peak
@@ -488,11 +572,10 @@ class _Controller:
         restarts from the last measurement that ended a step sound: a NaN never outlives the
         step that made it.
         """
-        position, reference = float(position_rad), float(reference_rad)
-        if not (math.isfinite(position) and math.isfinite(reference)
-                and math.isfinite(float(time_s))):
+        position, reference, t = float(position_rad), float(reference_rad), float(time_s)
+        if not (math.isfinite(position) and math.isfinite(reference) and math.isfinite(t)):
             return self._off(reference, position)
-        out = self._step(time_s, position, reference, supply_voltage_v)
+        out = self._step(t, position, reference, supply_voltage_v)
         if self._sound(out):
             self._good_position = position
             return out
@@ -500,9 +583,9 @@ class _Controller:
         if self._good_position is None:
             self._time = None     # nothing sound yet: the next step starts from its measurement
         else:
-            self.reset(self._good_position, float(time_s))
+            self.reset(self._good_position, t)
         self._last = None
-        return self._off(float(reference_rad), self._good_position
+        return self._off(reference, self._good_position
                          if self._good_position is not None else math.nan)
 
     def _sound(self, out):
@@ -518,36 +601,37 @@ class _Controller:
     def _law_state(self):
         raise NotImplementedError
 
-    def _step(self, time_s, position_rad, reference_rad, supply_voltage_v):
-        t = float(time_s)
-        position = float(position_rad)
-        reference = float(reference_rad)
-        if not (math.isfinite(position) and math.isfinite(reference) and math.isfinite(t)):
-            return self._off(reference, position)
-        if self._time is None or t < self._time or t - self._time > self.config.max_update_gap_s:
+    def _step(self, t, position, reference, supply_voltage_v):
+        """One step of finite floats ``t`` (s), ``position`` and ``reference`` (rad) (`update`
+        checked them)."""
+        config = self.config
+        if self._time is None or t < self._time or t - self._time > config.max_update_gap_s:
             self.reset(position, t)
         dt = t - self._time
+        observer, fast = self.observer, self.fast_observer
         if dt <= 0.0:
             if self._last is not None:
                 return self._last
             dt = 0.0
         else:
-            self.observer.update(position, dt)
-            self.fast_observer.update(position, dt)
+            observer.update(position, dt)
+            fast.update(position, dt)
         self._time = t
         reference_rate = self._track_reference(reference, dt)
-        angle, rate = self.observer.angle, self.observer.rate
-        if abs(self.fast_observer.rate) > self.fast_rate:
-            angle, rate = self.fast_observer.angle, self.fast_observer.rate
+        if abs(fast.rate) > self.fast_rate:
+            angle, rate = fast.angle, fast.rate
+        else:
+            angle, rate = observer.angle, observer.rate
+        slow_rate = self._slow_rate
         if dt > 0.0:
-            self._slow_rate += (1.0 - math.exp(-self.motion_bandwidth * dt)) * (
-                rate - self._slow_rate)
-        if self._slow_rate > self.moving_rate:
+            slow_rate += (1.0 - math.exp(-self.motion_bandwidth * dt)) * (rate - slow_rate)
+            self._slow_rate = slow_rate
+        if slow_rate > self.moving_rate:
             self._direction = 1
-        elif self._slow_rate < -self.moving_rate:
+        elif slow_rate < -self.moving_rate:
             self._direction = -1
         error = reference - angle
-        error_rate = (reference_rate if self.config.reference_feedforward else 0.0) - rate
+        error_rate = (reference_rate if config.reference_feedforward else 0.0) - rate
         if dt > 0.0:
             k = 1.0 - math.exp(-0.5 * self.observer_bandwidth * dt)
             self._error_acceleration += k * ((error_rate - self._error_rate) / dt
@@ -555,8 +639,8 @@ class _Controller:
         self._error_rate = error_rate
         voltage = float(supply_voltage_v)
         resistance = self.hold.resistance_at(angle)
-        powered = math.isfinite(voltage) and voltage >= self.config.min_supply_voltage_v
-        p_max = self.config.duty_max * voltage * voltage / resistance if powered else 0.0
+        powered = math.isfinite(voltage) and voltage >= config.min_supply_voltage_v
+        p_max = config.duty_max * voltage * voltage / resistance if powered else 0.0
         held = self._hold(error, reference, dt, powered, p_max) if self.hold_enter > 0.0 \
             else None
         if held is None:
@@ -566,18 +650,18 @@ class _Controller:
             power, sliding, saturated = held, self._held_sliding(
                 error, error_rate, rate, reference, held), False
         if powered:
-            if self._lagged_power is None or dt <= 0.0:
-                self._lagged_power = power if self._lagged_power is None else self._lagged_power
-            else:
-                self._lagged_power += (1.0 - math.exp(-dt / self.hold_power_lag)) * (
-                    power - self._lagged_power)
+            lagged = self._lagged_power
+            if lagged is None:
+                self._lagged_power = power
+            elif dt > 0.0:
+                self._lagged_power = lagged + (1.0 - math.exp(-dt / self.hold_power_lag)) * (
+                    power - lagged)
         duty = power * resistance / (voltage * voltage) if powered else 0.0
-        duty = min(self.config.duty_max, max(0.0, duty))
-        self._last = ControlOutput(
-            duty=duty, reference=reference, position=angle, error=error, error_rate=error_rate,
-            error_acceleration=self._error_acceleration, sliding_variable=sliding,
-            saturated=bool(saturated or not powered))
-        return self._last
+        duty = min(config.duty_max, max(0.0, duty))
+        self._last = out = ControlOutput(
+            duty, reference, angle, error, error_rate, self._error_acceleration, sliding,
+            bool(saturated or not powered))
+        return out
 
     # -- shared pieces -----------------------------------------------------------------------
 
