@@ -78,6 +78,8 @@ class CommandSchedule:
 
     def due(self, feedback_ns):
         """The held positions due at feedback of ``feedback_ns``, oldest first (removed)."""
+        if not self._stamps:
+            return []   # the common case, each step of each joint
         n = bisect.bisect_right(self._stamps, feedback_ns)
         due = self._positions[:n]
         del self._stamps[:n], self._positions[:n]

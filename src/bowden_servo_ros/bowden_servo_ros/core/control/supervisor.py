@@ -56,6 +56,7 @@ class Mode(enum.Enum):
 
 
 _RUNNING = (Mode.TRACKING, Mode.HOLDING)
+_NAMES = {mode: mode.name.lower() for mode in Mode}   # an enum's name is a property: slow
 
 
 @dataclass(frozen=True)
@@ -202,6 +203,7 @@ class Supervisor:
         self._reason = self._mode.name.lower()
         self._was_running = False
         self._waits_for_command = False   # back from a fault that needs a new command
+        self._decision = None             # the last step's, returned again while it holds
 
     @property
     def config(self):
@@ -310,9 +312,10 @@ class Supervisor:
         self._latched_fault = None
 
     def step(self, time_s):
-        """Decide the mode at ``time_s``; returns a `Decision`."""
+        """Decide the mode at ``time_s``; returns a `Decision` (the same object as the last
+        step's while nothing in it changes: it is frozen)."""
         t = self._clock(time_s)
-        c = self.config
+        c = self._config
         reason = ''
         if not self._enabled:
             mode, reason = Mode.DISABLED, 'disabled'
@@ -337,13 +340,18 @@ class Supervisor:
         running = mode in _RUNNING
         reset = running and not self._was_running
         self._mode = mode
-        self._reason = reason or mode.name.lower()
+        self._reason = reason = reason or _NAMES[mode]
         self._was_running = running
-        return Decision(mode=mode, reference=self._reference if running else math.nan,
-                        run_controller=running, reset_controller=reset, reason=self._reason)
+        last = self._decision
+        if last is None or last.mode is not mode or last.reset_controller != reset \
+                or last.reason != reason or (running and last.reference != self._reference):
+            last = self._decision = Decision(
+                mode=mode, reference=self._reference if running else math.nan,
+                run_controller=running, reset_controller=reset, reason=reason)
+        return last
 
     def _command_mode(self, t):
-        c = self.config
+        c = self._config
         fresh_since = self._enable_time
         if self._command_time is None or (fresh_since is not None
                                           and self._command_time < fresh_since):
