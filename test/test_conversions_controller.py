@@ -3,6 +3,7 @@
 import math
 
 from builtin_interfaces.msg import Duration, Time
+from hypothesis import given, settings, strategies as st
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
@@ -122,3 +123,51 @@ def test_the_supply_and_latency_read_from_a_serialised_servo_state_array():
     assert conversions.servo_states_supply_from_cdr(serialize_message(ServoStateArray())) == []
     with pytest.raises(BowdenServoError):
         conversions.servo_states_supply_from_cdr(serialize_message(msg)[:60])
+
+
+_names = st.lists(st.text(min_size=0, max_size=12), max_size=6)
+_values = st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=6)
+
+
+@settings(max_examples=300, deadline=None)
+@given(frame_id=st.text(max_size=9), names=_names, position=_values, velocity=_values,
+       effort=_values, sec=st.integers(-2 ** 31, 2 ** 31 - 1),
+       nanosec=st.integers(0, 2 ** 32 - 1), again=_names)
+def test_joint_states_read_from_bytes_are_what_rclpy_reads(frame_id, names, position, velocity,
+                                                           effort, sec, nanosec, again):
+    def message(names, frame_id):
+        msg = JointState(name=names, position=position, velocity=velocity, effort=effort)
+        msg.header.frame_id = frame_id
+        msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+        return serialize_message(msg)
+
+    reader = conversions.JointStatesIn()
+    # The same reader for a second message: the names it keeps, and others after them.
+    for data in (message(names, frame_id), message(names, frame_id + 'x'),
+                 message(again, frame_id), message(names, '')):
+        view, back = reader.parse(data), deserialize_message(data, JointState)
+        assert (view.header.stamp.sec, view.header.stamp.nanosec) == (back.header.stamp.sec,
+                                                                      back.header.stamp.nanosec)
+        assert view.header.frame_id == back.header.frame_id
+        assert list(view.name) == list(back.name)
+        for field in ('position', 'velocity', 'effort'):
+            assert [repr(v) for v in getattr(view, field)] == \
+                [repr(v) for v in getattr(back, field)]
+        own = list(dict.fromkeys(back.name))[:3] + ['not_there']
+        assert conversions.joint_positions_from_ros(view, own, 'joint_states') == \
+            conversions.joint_positions_from_ros(back, own, 'joint_states')
+
+
+def test_bytes_that_are_no_joint_state_are_refused_not_misread():
+    msg = JointState(name=['thumb', 'index'], position=[0.1, 0.2], velocity=[1.0, 2.0])
+    data = serialize_message(msg)
+    reader = conversions.JointStatesIn()
+    assert list(reader.parse(data).position) == [0.1, 0.2]
+    # By the CDR rules the message ends at byte 96 (effort's count); rmw may send more (its
+    # buffer's padding). A cut anywhere before that end is refused.
+    assert len(data) >= 96
+    for end in range(96):
+        with pytest.raises(CommandError, match='joint_states'):
+            reader.parse(data[:end])
+    with pytest.raises(CommandError, match='not CDR'):
+        reader.parse(b'\x07\x01\x00\x00' + data[4:])

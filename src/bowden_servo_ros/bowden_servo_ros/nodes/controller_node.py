@@ -407,9 +407,12 @@ class ControllerNode(Node):
             self.heater_pub = publisher(self, HeaterCommand, 'servo/heater_command', 10)
             self.state_pub = publisher(self, ControllerState, 'controller/state', 10)
         self.diagnostics_pub = publisher(self, DiagnosticArray, '/diagnostics', 10)
+        self._joint_states_in = conversions.JointStatesIn()
         self.fast_subscriptions = [
-            subscription(self, JointState, 'joint_states', self._on_joint_states,
-                         qos_profile_sensor_data),
+            # Taken raw and read by conversions.JointStatesIn: 6 us for 12 joints against
+            # rclpy's 17-25 us, on the way to the heater command.
+            subscription(self, JointState, 'joint_states', self._on_joint_states_raw,
+                         qos_profile_sensor_data, raw=True),
             subscription(self, JointState, 'joint_command', self._on_joint_command, 10),
             # The array form takes its two fields from the bytes (ServoStateArray converted
             # at ~25 us an entry, ahead of the joint_states taken with it).
@@ -556,7 +559,16 @@ class ControllerNode(Node):
         else:
             self.joints[0].voltage(msg.supply_voltage, msg.command_latency, self._now())
 
+    def _on_joint_states_raw(self, data):
+        try:
+            msg = self._joint_states_in.parse(data)
+        except BowdenServoError as error:
+            self.get_logger().warn(f'{error}; ignored', throttle_duration_sec=1.0)
+            return
+        self._on_joint_states(msg)
+
     def _on_joint_states(self, msg):
+        """A joint_states message (a JointState, or the `conversions.JointStateView` of one)."""
         try:
             stamp_ns = conversions.stamp_to_ns(msg.header.stamp, 'joint_states')
             if self.arrays:

@@ -1,6 +1,7 @@
 """Every conversion between ROS messages and the core's plain values lives here."""
 
 from array import array
+import collections
 import math
 import struct
 
@@ -530,6 +531,78 @@ def channel_config_values(channel):
 # HeaterCommandArray and a ControllerStateArray per joint_states message. The ControllerState
 # entries are nested messages (rclpy converts those at ~20-30 us an entry), so the array is kept
 # as its serialised bytes per set of joints answered, as the simulator's arrays are.
+
+
+# joint_states taken raw: rclpy's conversion of a JointState of 12 joints cost 17 us here (a
+# Python object for every name and value), ahead of the step that answers it.
+_Stamp = collections.namedtuple('_Stamp', 'sec nanosec')
+_Header = collections.namedtuple('_Header', 'stamp frame_id')
+JointStateView = collections.namedtuple('JointStateView', 'header name position velocity effort')
+JointStateView.__doc__ = """A sensor_msgs/JointState's fields read from its bytes (`JointStatesIn`):
+``header.stamp.sec`` / ``.nanosec``, ``header.frame_id``, and ``name``, ``position``,
+``velocity``, ``effort`` as tuples; what `stamp_to_ns` and `joint_positions_from_ros` read."""
+
+
+class JointStatesIn:
+    """sensor_msgs/JointState from its serialised (CDR) bytes, as a `JointStateView`.
+
+    A publisher sends the same names message after message: the bytes of the last name
+    sequence are kept, and a message that repeats them takes the decoded names again.
+    CDR: each primitive aligned to its size, counted from the end of the 4-byte encapsulation
+    header, whose second byte says the byte order.
+    """
+
+    def __init__(self):
+        self._block = None   # the name sequence's bytes, count included, last decoded
+        self._names = ()
+
+    def parse(self, data, topic='joint_states'):
+        """The message of ``data``; CommandError naming ``topic`` if the bytes are not a
+        JointState. The stamp is not checked here (`stamp_to_ns`)."""
+        if len(data) < 4 or data[0] != 0 or data[1] not in (0, 1):
+            raise CommandError(topic, f'is not CDR (encapsulation {bytes(data[:4])!r})')
+        order = '<' if data[1] else '>'
+        head, count, _ = _CDR_STRUCTS[order]
+        try:
+            sec, nanosec, n = head.unpack_from(data, 4)       # stamp, frame_id's length
+            end = 16 + n
+            if n < 1 or end > len(data):
+                raise struct.error('frame_id')
+            frame_id = bytes(data[16:end - 1]).decode('utf-8', 'replace')
+            start = at = end + (-(end - 4) % 4)
+            block = self._block
+            if block is not None and data[start:start + len(block)] == block:
+                names, at = self._names, start + len(block)
+            else:
+                (k,) = count.unpack_from(data, at)
+                at += 4
+                names = []
+                for _ in range(k):
+                    at += -(at - 4) % 4
+                    (n,) = count.unpack_from(data, at)
+                    end = at + 4 + n
+                    if n < 1 or end > len(data):
+                        raise struct.error('name')
+                    names.append(bytes(data[at + 4:end - 1]).decode('utf-8', 'replace'))
+                    at = end
+                names = tuple(names)
+                self._block, self._names = bytes(data[start:at]), names
+            arrays = []
+            for _ in range(3):                                # position, velocity, effort
+                at += -(at - 4) % 4
+                (k,) = count.unpack_from(data, at)
+                at += 4
+                if k:
+                    at += -(at - 4) % 8
+                    if at + 8 * k > len(data):
+                        raise struct.error('values')
+                    arrays.append(struct.unpack_from(f'{order}{k}d', data, at))
+                    at += 8 * k
+                else:
+                    arrays.append(())
+        except struct.error:
+            raise CommandError(topic, f'is not a JointState ({len(data)} bytes)') from None
+        return JointStateView(_Header(_Stamp(sec, nanosec), frame_id), names, *arrays)
 
 
 def joint_positions_from_ros(msg, names, topic='joint_command'):
