@@ -224,11 +224,14 @@ def test_the_node_estimates_each_servo_state_sample_as_the_core_does(ros, proces
                    'diagnostics_period:=0.2'])
     node = ros.node('sample_source')
     estimates, diagnostics = [], []
-    node.create_subscription(ServoEstimate, f'{ns}/servo/estimate', estimates.append, 1000)
+    sub = node.create_subscription(ServoEstimate, f'{ns}/servo/estimate', estimates.append,
+                                   1000)
     node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 100)
     pub = node.create_publisher(ServoState, f'{ns}/servo/state', 100)
-    assert ros.spin_until(lambda: pub.get_subscription_count() and node.count_publishers(
-        f'{ns}/servo/estimate'), 30), est.output()
+    # matched at both ends, not only seen in the graph: an estimate sent before its reader is
+    # matched is gone (volatile), and the count below would then be short of the first ones
+    assert ros.spin_until(lambda: pub.get_subscription_count() and sub.get_publisher_count(),
+                          30), est.output()
     core = StateEstimator(DEFAULTS)
     t0 = 100_000_000_000
     samples, expected = [], []

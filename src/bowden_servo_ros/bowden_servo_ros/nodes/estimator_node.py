@@ -134,7 +134,9 @@ class EstimatorNode(Node):
         self.without_angle = 0     # samples with no position (the hardware's link lost)
         self.restarts = 0
         self.estimate_out = conversions.ServoEstimateOut(cfg.joint_name)
-        self.estimate_pub = publisher(self, ServoEstimate, 'servo/estimate', 10)
+        # A batch's estimates go out together: room for a late batch, as the subscription has
+        self.estimate_pub = publisher(self, ServoEstimate, 'servo/estimate',
+                                      SERVO_STATE_QOS.depth)
         self.diagnostics_pub = publisher(self, DiagnosticArray, '/diagnostics', 10)
         self.servo_state_sub = subscription(self, ServoState, 'servo/state',
                                             self._on_servo_state, SERVO_STATE_QOS, raw=True)
