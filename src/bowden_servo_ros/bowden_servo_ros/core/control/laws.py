@@ -416,7 +416,7 @@ class HoldTables:
     """
 
     __slots__ = ('curve', '_angles', '_first', '_last', '_heating', '_cooling', '_resistance',
-                 '_cooling_time', '_heating_time')
+                 '_cooling_time', '_heating_time', '_held')
 
     def __init__(self, curve):
         self.curve = curve
@@ -436,6 +436,7 @@ class HoldTables:
         self._resistance = table(curve.resistance)
         self._cooling_time = table(curve.cooling_time)
         self._heating_time = table(curve.heating_time)
+        self._held = (math.nan, math.nan)   # the last (angle, hold power): a still reference
 
     def _segment(self, angle):
         """The table index at ``angle``: ``j >= 0`` interpolates in segment j, ``~k`` is knot
@@ -455,10 +456,15 @@ class HoldTables:
 
     def hold_power(self, angle):
         """Mid-gap hold power (W) at ``angle`` rad (`HoldCurve.hold_power`)."""
+        held_angle, power = self._held
+        if angle == held_angle:
+            return power   # each step asks at the reference, mostly the last one
         j = self._segment(angle)
         if j is None:
             return math.nan
-        return 0.5 * (self._value(self._heating, j, angle) + self._value(self._cooling, j, angle))
+        power = 0.5 * (self._value(self._heating, j, angle) + self._value(self._cooling, j, angle))
+        self._held = (angle, power)
+        return power
 
     def gap_margin(self, angle):
         """Half the hysteresis gap in hold power (W) at ``angle`` rad."""
