@@ -47,6 +47,25 @@ def test_heater_commands_round_trip():
 
 
 @pytest.mark.parametrize('count', [1, 3, 12])
+def test_heater_commands_packed_in_place_are_heater_commands_to_ros(count):
+    names = [f'joint_{i}' for i in range(count)]
+    out = conversions.HeaterCommandsOut(names)
+    for stamp_ns, duties, source_ns in (
+            (5_000_000_123, [0.25 * (i % 5) for i in range(count)], 4_000_000_000),
+            (6_000_000_000, [1.0 - 0.01 * i for i in range(count)], 0),   # refilled whole
+            (-5, [0.0] * count, -1)):                                       # negative: 0
+        back = deserialize_message(out.serialised(stamp_ns, duties, source_ns),
+                                   HeaterCommandArray)
+        built = conversions.heater_commands_to_ros(names, stamp_ns, duties, source_ns)
+        assert list(back.joint_names) == list(built.joint_names) == names
+        assert list(back.duty) == list(built.duty) == duties
+        assert back.header.stamp == built.header.stamp
+        assert back.source_stamp == built.source_stamp
+        assert conversions.time_to_ns(back.header.stamp) == max(0, stamp_ns)
+        assert conversions.time_to_ns(back.source_stamp) == max(0, source_ns)
+
+
+@pytest.mark.parametrize('count', [1, 3, 12])
 def test_controller_states_packed_in_place_are_the_message_rclpy_builds(count):
     names = [f'joint_{i}' for i in range(count)]
     algorithms = ['smc' if i % 2 else 'pid' for i in range(count)]

@@ -32,6 +32,7 @@ reference_velocity. A trajectory ends held commands of the joints it names.
 
 from dataclasses import dataclass
 import math
+from operator import itemgetter
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import rclpy
@@ -319,25 +320,26 @@ class _Joint:
 
     def control(self, now, position, source_ns):
         """One step: the supervisor decides, the law runs or duty 0 goes out."""
-        decision = self.supervisor.step(now)
+        supervisor, controller = self.supervisor, self.controller
+        decision = supervisor.step(now)
         out = None
         if decision.run_controller:
             if decision.reset_controller:
-                self.controller.reset(position, source_ns * 1e-9)
-            resets = self.controller.law_resets
-            out = self.controller.update(source_ns * 1e-9, position, decision.reference,
-                                         self.supply_voltage)
-            if self.controller.law_resets != resets:
+                controller.reset(position, source_ns * 1e-9)
+            resets = controller.law_resets
+            out = controller.update(source_ns * 1e-9, position, decision.reference,
+                                    self.supply_voltage)
+            if controller.law_resets != resets:
                 self.law_resets += 1
                 self.logger.error(
                     f'the {self.cfg.algorithm} law\'s state of {self.name!r} became non-finite '
                     f'at position {position:.6g} rad: duty 0, law restarted from the last sound '
                     f'measurement ({self.law_resets} so far)', throttle_duration_sec=1.0)
-            stalls = self.supervisor.stall.count
-            if self.supervisor.observe(now, out.error, out.duty, self.cfg.control.duty_max):
+            stalls = supervisor.stall.count
+            if supervisor.observe(now, out.error, out.duty, self.cfg.control.duty_max):
                 out = None
-                if self.supervisor.stall.count != stalls:
-                    self.logger.error(f'{self.name}: {self.supervisor.stall.reason()}')
+                if supervisor.stall.count != stalls:
+                    self.logger.error(f'{self.name}: {supervisor.stall.reason()}')
         self.mode = decision.mode
         self.out = out
         self.reference = decision.reference
@@ -398,7 +400,8 @@ class ControllerNode(Node):
         self.follower = TrajectoryFollower()
         self.trajectories = 0           # accepted
         self.trajectories_refused = 0
-        self._states_out = {}           # joint indices answered -> ControllerStatesOut
+        # joint indices answered -> (HeaterCommandsOut, ControllerStatesOut)
+        self._states_out = {}
 
         if self.arrays:
             self.heater_pub = publisher(self, HeaterCommandArray, 'servo/heater_command', 10)
@@ -583,12 +586,13 @@ class ControllerNode(Node):
             positions, refused = {}, [(n, str(error)) for n in (
                 self.joint_names if not self.arrays else
                 [n for n in msg.name if n in self._index])]
-        answered = []
+        answered = []   # (index, joint, position)
+        index, joints = self._index, self.joints
         for name, position in positions.items():
-            joint = self.joints[self._index[name]]
+            i = index[name]
+            joint = joints[i]
             try:
-                positions[name] = joint.supervisor.check_feedback(position)
-                answered.append(joint)
+                answered.append((i, joint, joint.supervisor.check_feedback(position)))
             except BowdenServoError as error:
                 refused.append((name, str(error)))
         for name, reason in refused:
@@ -601,35 +605,42 @@ class ControllerNode(Node):
             return
         self.feedback_ns = stamp_ns
         now = self._now()
-        if self.follower.joints():
-            self._follow(stamp_ns * 1e-9, now, answered)
         if self.arrays:
-            answered.sort(key=lambda j: self._index[j.name])
-        for joint in answered:
-            joint.feedback(positions[joint.name], stamp_ns, now)
-            joint.control(now, positions[joint.name], stamp_ns)
-        self._publish(answered, stamp_ns)
+            answered.sort(key=itemgetter(0))   # the node's order, whatever the message's
+        if self.follower.joints():
+            self._follow(stamp_ns * 1e-9, now, [joint for _, joint, _ in answered])
+        for _, joint, position in answered:
+            joint.feedback(position, stamp_ns, now)
+            joint.control(now, position, stamp_ns)
+        self._publish([joint for _, joint, _ in answered], stamp_ns)
 
     # -- output ------------------------------------------------------------------------------
 
     def _publish(self, joints, source_ns):
-        """The heater command and the controller state of ``joints`` after their step."""
-        stamp_ns = self._now_ns()
+        """The heater command and the controller state of ``joints`` after their step.
+
+        The stamp is taken as the heater command goes out; the state follows it (nothing
+        waits on that)."""
         if not self.arrays:
             joint = joints[0]
+            stamp_ns = self._now_ns()
             self.heater_pub.publish(conversions.heater_command_to_ros(stamp_ns, joint.duty,
                                                                       source_ns))
             self.state_pub.publish(conversions.controller_state_to_ros(
                 joint.name, joint.cfg.algorithm, stamp_ns, joint.mode.value, joint.position,
                 joint.out, joint.reference))
             return
-        self.heater_pub.publish(conversions.heater_commands_to_ros(
-            [j.name for j in joints], stamp_ns, [j.duty for j in joints], source_ns))
         key = tuple(self._index[j.name] for j in joints)
-        out = self._states_out.get(key)
-        if out is None:
-            out = self._states_out[key] = conversions.ControllerStatesOut(
-                [j.name for j in joints], [j.cfg.algorithm for j in joints])
+        outs = self._states_out.get(key)
+        if outs is None:   # once per set of joints answered (probing the layouts takes ms)
+            names = [j.name for j in joints]
+            outs = self._states_out[key] = (conversions.HeaterCommandsOut(names),
+                                            conversions.ControllerStatesOut(
+                                                names, [j.cfg.algorithm for j in joints]))
+        heaters, out = outs
+        stamp_ns = self._now_ns()
+        self.heater_pub.publish(heaters.serialised(stamp_ns, [j.duty for j in joints],
+                                                   source_ns))
         stamp = conversions.time_from_ns(stamp_ns)
         nan = math.nan
         for i, joint in enumerate(joints):

@@ -674,6 +674,33 @@ class _Element:
         self._sequence[self._index] = value
 
 
+class HeaterCommandsOut:
+    """`heater_commands_to_ros`'s message for a fixed list of joints, as serialised bytes.
+
+    The heater command is what the loop waits on after the laws ran: packed in place it is out
+    in a few us, where building the message for rclpy took 15 (12 joints).
+    """
+
+    def __init__(self, names):
+        msg = HeaterCommandArray()
+        msg.joint_names = list(names)
+        msg.duty = array('d', bytes(8 * len(names)))
+        fields = [(msg.header.stamp, 'sec', 'i'), (msg.header.stamp, 'nanosec', 'I')]
+        fields += [(_Element(msg.duty, i), 'value', 'd') for i in range(len(names))]
+        fields += [(msg.source_stamp, 'sec', 'i'), (msg.source_stamp, 'nanosec', 'I')]
+        self._packed = _PackedMessage(msg, fields)
+        self._count = len(names)
+
+    def serialised(self, stamp_ns, duties, source_stamp_ns=0):
+        """The message stamped ``stamp_ns``: ``duties[i]`` (in [0, 1]) for joint ``names[i]``,
+        answering the measurement of ``source_stamp_ns`` (0: none); int ns, negative as 0."""
+        values, n = self._packed.values, self._count
+        values[0:2] = divmod(max(0, int(stamp_ns)), 1_000_000_000)
+        values[2:2 + n] = [float(d) for d in duties]
+        values[2 + n:4 + n] = divmod(max(0, int(source_stamp_ns)), 1_000_000_000)
+        return self._packed.pack()
+
+
 _CONTROLLER_FIELDS = (('mode', 'B'), ('reference', 'd'), ('position', 'd'), ('error', 'd'),
                       ('error_rate', 'd'), ('error_acceleration', 'd'),
                       ('sliding_variable', 'd'), ('duty', 'd'))
