@@ -33,6 +33,23 @@ def test_joint_states_of_several_joints_refilled_in_place():
     assert list(first.position) == [0.1, -0.2, 0.3]
 
 
+def test_joint_states_as_bytes_are_the_message_fill_makes():
+    out = c.JointStatesOut(NAMES)
+    for stamp_ns, positions, velocities in ((1_500_000_000, [0.1, -0.2, 0.3], [1.0, 2.0, 3.0]),
+                                            (1_505_000_007, [0.4, math.nan, -0.6],
+                                             [-1.0, 0.0, math.inf])):
+        stamp = c.time_from_ns(stamp_ns)
+        back = deserialize_message(out.serialised(stamp, positions, velocities), JointState)
+        made = wire(out.fill(stamp, positions, velocities))
+        assert list(back.name) == list(made.name) == NAMES
+        assert back.header == made.header and c.time_to_ns(back.header.stamp) == stamp_ns
+        for field in ('position', 'velocity'):
+            assert [repr(v) for v in getattr(back, field)] == \
+                [repr(v) for v in getattr(made, field)]
+        assert not list(back.effort)
+        assert [repr(v) for v in back.position] == [repr(v) for v in positions]
+
+
 def test_servo_states_field_for_field():
     out = c.ServoStatesOut(NAMES, [4095, 1023, 65535])
     stamp = c.time_from_ns(2_000_000_007)

@@ -372,7 +372,7 @@ class SimulatorNode(Node):
             counts.append(count)
             positions.append(joint.cfg.potentiometer.angle_of(count))
             velocities.append(joint.plant.angular_velocity)
-        self.joint_pub.publish(self._joint_states.fill(stamp, positions, velocities))
+        self.joint_pub.publish(self._joint_states.serialised(stamp, positions, velocities))
         self._published(stamp_ns)
         states = self._servo_states
         for i, joint in enumerate(self.joints):
