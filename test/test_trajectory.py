@@ -303,7 +303,9 @@ def test_a_feasible_trajectory_is_tracked_in_closed_loop(seed):
     traj = Trajectory(['j'], [P(3.0, (math.radians(15.0),), (0.0,), (0.0,)),
                               P(8.0, (math.radians(-10.0),), (0.0,), (0.0,))], None,
                       {'j': (-0.785, 0.698)})
-    move = TrajectoryMove(traj, 'j', 0.0, lead_in_s=5.0, tail_s=3.0)
+    # the lead-in brings the cold rocker (-45 deg) to the start at the approach-rate cap
+    # (~8.7 deg/s, 5.2 s) and lets it settle there, so the window judges the trajectory only
+    move = TrajectoryMove(traj, 'j', 0.0, lead_in_s=10.0, tail_s=3.0)
     ctl = make_controller('smc', ControllerConfig(plant=design_parameters(truth),
                                                   heating_lag_s=0.1))
     trace = simulate(move, ctl, params=truth, plant_factory=TruthPlant, seed=seed)
