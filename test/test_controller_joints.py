@@ -257,7 +257,15 @@ def test_a_trajectory_is_followed_replaced_refused_whole_and_ended_by_a_command(
     assert ctl.wait_for_line(lambda line: 'WARN' in line and 'refused' in line
                              and "'b'" in line, 10)
     assert ros.spin_until(lambda: g.status('a').get('trajectories refused') == '1', 20)
-    assert g.last('a')[1] > 0.0
+    # a is still on its ramp (or at its end, held, when a loaded machine took more than the
+    # ramp's 4 s to show the refusal); replaced, it would head for the bad trajectory's 0
+    # (the state's stamp is the controller's, the sample's the measurement's: 50 ms allowed)
+    state = next(m for m in reversed(g.state) if m.joints[0].joint_name == 'a')
+    on_ramp = min(math.radians(10), moving[0][1] + slope * (stamp(state) - start))
+    assert math.isclose(state.joints[0].reference, on_ramp, abs_tol=slope * 0.05), (
+        state.joints[0].reference, on_ramp)
+    velocity = state.reference_velocity[0]
+    assert math.isclose(velocity, slope) or (velocity == 0.0 and on_ramp == math.radians(10))
     # Times not increasing: refused too.
     g.trajectory_pub.publish(JointTrajectory(joint_names=['a'], points=[
         point(2.0, [0.0]), point(1.0, [0.1])]))

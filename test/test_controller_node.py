@@ -334,7 +334,13 @@ def test_a_flood_of_future_stamped_commands_is_bounded_and_the_servo_stays_respo
     loop.target = None
     # Depth 10 as a sender would have it: a deeper reliable queue backs up in the sender.
     flood = loop.node.create_publisher(JointState, f'{NS}/joint_command', 10)
-    heater_before = len(loop.heater)
+    # The heater commands of the flood's time, kept whole: the flood's spin_once calls take one
+    # callback each, so what they hand over depends on the machine, not on the controller.
+    during = []
+    heater_sub = loop.node.create_subscription(HeaterCommand, f'{NS}/servo/heater_command',
+                                               during.append, 10000)
+    assert ros.spin_until(lambda: heater_sub.get_publisher_count() and during, 10)
+    flood_start_ns = loop.node.get_clock().now().nanoseconds
     stamp = 0
     # Three times the schedule's capacity (10 k): the bound must hold it back.
     for k in range(3 * CAPACITY):
@@ -346,8 +352,15 @@ def test_a_flood_of_future_stamped_commands_is_bounded_and_the_servo_stays_respo
         if k % 200 == 0:
             loop.ros.executor.spin_once(timeout_sec=0.0)   # sim time and our subscriptions
     assert ctl.popen.poll() is None, ctl.output()
-    # The heater kept being commanded while the flood went on.
-    assert len(loop.heater) > heater_before + 20, len(loop.heater) - heater_before
+    # The heater kept being commanded while the flood went on (sim time, from /clock as the
+    # flood's spin_once calls took it; seen: 409-473 commands over 12-36 s of sim time, the
+    # controller slowed by the flood but answering).
+    flood_end_ns = loop.node.get_clock().now().nanoseconds
+    ros.spin_until(lambda: False, 0.5)   # what was sent meanwhile arrives
+    answered = [m for m in during if flood_start_ns <= m.header.stamp.sec * 10 ** 9
+                + m.header.stamp.nanosec <= flood_end_ns]
+    span_s = (flood_end_ns - flood_start_ns) * 1e-9
+    assert len(answered) > 20, (len(answered), span_s)
     # Bounded: never more held than the capacity.
     ros.spin_until(lambda: False, 2.0)
     held = [int(v['commands held']) for v in
