@@ -49,7 +49,7 @@ from bowden_servo_ros.core.model.characterisation import (
 from bowden_servo_ros.core.model.plant import PlantParameters
 from bowden_servo_ros.core.model.truth import TRUTH_BOUNDS, TruthParameters
 
-# --- Device facts (the brief, sma-device-facts.md) --------------------------------------------
+# --- Device facts: [paper] the seed paper, [datasheet] Dynalloy Flexinol and PTFE tables, [lit] ---
 WIRE_DIAMETER = 0.25e-3        # m [paper]
 WIRE_LENGTH = 0.200            # m [paper]
 TUBE_ID, TUBE_OD = 0.794e-3, 1.5875e-3   # m [paper]

@@ -41,7 +41,7 @@ from bowden_servo_ros.core.model.plant import DerivedConstants, PlantParameters,
 from bowden_servo_ros.core.model.truth import (
     ReturnPointHysteresis, TruthParameters, TruthPlant, design_parameters)
 
-# The paper's figures (Figs. 9 and 10, sma-device-facts.md).
+# The paper's figures (its Figs. 9 and 10 and their text).
 PAPER_TRACKING_FREQUENCY = {'tube': 0.10, 'bare': 0.08}  # Hz, 70 % amplitude
 PAPER_CROSSOVER_VOLTAGE = 9.0  # V: above it the tube's cycle is the shorter
 PAPER_CYCLE_ADVANTAGE = 0.20   # 1 - t_tube / t_bare above the crossover

@@ -121,7 +121,8 @@ SAFE_STRESS = 172e6   # Pa
 
 @dataclass(frozen=True)
 class PlantParameters:
-    """Every physical parameter of the device; defaults from sma-device-facts.md."""
+    """Every physical parameter of the device; defaults from the paper, the datasheets and the
+    literature (README, "Calibration")."""
 
     # NiTi wire [paper], [datasheet]
     wire_diameter: float = 0.25e-3           # m
