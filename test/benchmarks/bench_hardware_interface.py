@@ -123,8 +123,9 @@ class Bench:
         return {}
 
 
-def latency(bench, emulator, seconds):
-    """Heater command published -> first servo/state showing that duty, at 50 Hz."""
+def latency(bench, seconds, duties_of=lambda m: (m.duty_applied,)):
+    """Heater command published -> the first servo/state showing that duty (on every channel:
+    ``duties_of(state)``), at 50 Hz."""
     bench.duty = None
     bench.pump(timeout=0.2)
     results = []
@@ -141,7 +142,7 @@ def latency(bench, emulator, seconds):
             for t, m in reversed(bench.states):
                 if t < sent:
                     return False
-                if round(m.duty_applied * 10000) == counts:
+                if all(round(d * 10000) == counts for d in duties_of(m)):
                     found.append(t)
                     return True
             return False
@@ -327,7 +328,7 @@ def main():
         print(f'hardware_interface node (pid {pid}) <-> MCU emulator on a pty, '
               f'{args.trials} trials per fault')
 
-        rtt = latency(bench, emulator, args.seconds)
+        rtt = latency(bench, args.seconds)
         values = bench.diagnostic_values()
         print('round-trip latency, heater command published -> servo/state showing it '
               '(DDS both ways, node, serial, MCU):')
@@ -429,6 +430,14 @@ class ChannelsBench(Bench):
         duties = duty if isinstance(duty, (list, tuple)) else [duty] * len(self.joint_names)
         self.pub.publish(HeaterCommandArray(joint_names=self.joint_names, duty=list(duties)))
         self.last_sent = time.monotonic()
+
+
+def all_on(emulator, n):
+    return all(emulator.channel_output(i) > 0 for i in range(n))
+
+
+def all_off(emulator, n):
+    return all(emulator.channel_output(i) == 0 for i in range(n))
 
 
 def all_on(emulator, n):
@@ -690,7 +699,7 @@ def channels_main(args):
         print(f'hardware_interface node (pid {pid}) with joints {", ".join(joints)} <-> MCU '
               f'emulator of {n} channels on a pty, {args.trials} trials per fault')
         before = len(emulator.stalls)
-        rtt = channels_latency(bench, n, args.seconds)
+        rtt = latency(bench, args.seconds, lambda m: [s.duty_applied for s in m.servos])
         rtt_stalls = len(emulator.stalls) - before
         values = bench.diagnostic_values()
         print('round-trip latency, HeaterCommandArray published -> ServoStateArray showing its '
