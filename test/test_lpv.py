@@ -152,6 +152,27 @@ def test_hold_curve_brackets_the_two_branches():
         assert h > curve.hold_power(a) > c >= 0.0
 
 
+def test_hold_curve_look_ups_are_np_interp_bit_for_bit():
+    # the scalar look-ups (a control step makes 3-5 per joint) against np.interp on the tables:
+    # between knots, at every knot, beyond both ends, NaN
+    curve = HoldCurve.of(TUBE)
+    rng = np.random.default_rng(7)
+    angles = np.concatenate([rng.uniform(-1.2, 1.2, 4000), curve.angles,
+                             [curve.angles[0] - 1.0, curve.angles[-1] + 1.0]])
+    for a in map(float, angles):
+        def interp(name):
+            return float(np.interp(a, curve.angles, getattr(curve, name)))
+        h, c = interp('power_heating'), interp('power_cooling')
+        assert curve.hold_power(a) == 0.5 * (h + c)
+        assert curve.gap_margin(a) == 0.5 * (h - c)
+        assert curve.resistance_at(a) == interp('resistance')
+        assert curve.reversal_time(a, HEATING) == interp('cooling_time')
+        assert curve.reversal_time(a, COOLING) == interp('heating_time')
+    assert all(math.isnan(v) for v in (curve.hold_power(math.nan), curve.gap_margin(math.nan),
+                                       curve.resistance_at(math.nan),
+                                       curve.reversal_time(math.nan, HEATING)))
+
+
 def test_lpv_table_command_prints_both_plants(capsys):
     assert lpv_tool.main([]) == 0
     out = capsys.readouterr().out

@@ -406,88 +406,6 @@ class GainSchedule:
         return self.rate_loop_gain / max(self.input_gain(xi, branch), self.floor)
 
 
-class HoldTables:
-    """`HoldCurve`'s four look-ups by angle, as scalar Python: np.interp on one angle cost
-    1.4 us a call here, three to five calls a step, per joint (a third of a law's step).
-
-    The same arithmetic as np.interp (the segment's slope, then ``slope (x - x_j) + y_j``; a
-    table's end value beyond it and at a knot its value; NaN for NaN), so the results are bit
-    for bit HoldCurve's; ``curve`` is the HoldCurve itself.
-    """
-
-    __slots__ = ('curve', '_angles', '_first', '_last', '_heating', '_cooling', '_resistance',
-                 '_cooling_time', '_heating_time', '_held')
-
-    def __init__(self, curve):
-        self.curve = curve
-        self._angles = xs = [float(a) for a in curve.angles]
-        if any(b <= a for a, b in zip(xs, xs[1:])):
-            raise ParameterError('hold curve', 'angles', 'must rise strictly')
-        self._first, self._last = xs[0], xs[-1]
-
-        def table(values):
-            values = [float(v) for v in values]
-            if not values:
-                return None
-            return values, [(values[j + 1] - values[j]) / (xs[j + 1] - xs[j])
-                            for j in range(len(xs) - 1)]
-        self._heating = table(curve.power_heating)
-        self._cooling = table(curve.power_cooling)
-        self._resistance = table(curve.resistance)
-        self._cooling_time = table(curve.cooling_time)
-        self._heating_time = table(curve.heating_time)
-        self._held = (math.nan, math.nan)   # the last (angle, hold power): a still reference
-
-    def _segment(self, angle):
-        """The table index at ``angle``: ``j >= 0`` interpolates in segment j, ``~k`` is knot
-        (or end) k's value exactly, None for NaN."""
-        if angle > self._first:
-            if angle >= self._last:
-                return -len(self._angles)     # ~(n - 1): the last value
-            j = bisect.bisect_right(self._angles, angle) - 1
-            return ~j if self._angles[j] == angle else j
-        return ~0 if angle <= self._first else None
-
-    def _value(self, table, j, angle):
-        values, slopes = table
-        if j < 0:
-            return values[~j]
-        return slopes[j] * (angle - self._angles[j]) + values[j]
-
-    def hold_power(self, angle):
-        """Mid-gap hold power (W) at ``angle`` rad (`HoldCurve.hold_power`)."""
-        held_angle, power = self._held
-        if angle == held_angle:
-            return power   # each step asks at the reference, mostly the last one
-        j = self._segment(angle)
-        if j is None:
-            return math.nan
-        power = 0.5 * (self._value(self._heating, j, angle) + self._value(self._cooling, j, angle))
-        self._held = (angle, power)
-        return power
-
-    def gap_margin(self, angle):
-        """Half the hysteresis gap in hold power (W) at ``angle`` rad."""
-        j = self._segment(angle)
-        if j is None:
-            return math.nan
-        return 0.5 * (self._value(self._heating, j, angle) - self._value(self._cooling, j, angle))
-
-    def reversal_time(self, angle, branch):
-        """Seconds to turn the angle back at ``angle`` rad, stopped on ``branch``
-        (`HoldCurve.reversal_time`)."""
-        table = self._cooling_time if branch == HEATING else self._heating_time
-        if table is None:
-            return 0.0
-        j = self._segment(angle)
-        return math.nan if j is None else self._value(table, j, angle)
-
-    def resistance_at(self, angle):
-        """Wire resistance (ohm) at the static ``xi`` of ``angle`` rad."""
-        j = self._segment(angle)
-        return math.nan if j is None else self._value(self._resistance, j, angle)
-
-
 class _Controller:
     """Time handling, estimates and the power-to-duty map shared by both laws."""
 
@@ -508,7 +426,8 @@ class _Controller:
         self.motion_bandwidth = c.sliding_bandwidth_rad_s or d.sliding_bandwidth
         self.moving_rate = 3.0 * noise_rate * math.sqrt(self.motion_bandwidth
                                                         / self.observer_bandwidth)
-        self.hold = HoldTables(HoldCurve.of(c.plant))
+        self.hold = HoldCurve.of(c.plant)
+        self._held = (math.nan, math.nan)   # the last (angle, mid-gap power)
         # A reference moving faster than the plant can is a jump: no derivative from it.
         peak = max(d.peak_rate_gain_duty, 1e-9)
         self.jump_rate = 2.0 * peak
@@ -670,6 +589,15 @@ class _Controller:
         return out
 
     # -- shared pieces -----------------------------------------------------------------------
+
+    def _mid_gap_power(self, angle):
+        """`HoldCurve.hold_power` (W) at ``angle`` rad, the last one kept: each step asks at the
+        reference, mostly the one before (0.5 -> 0.06 us)."""
+        held_angle, power = self._held
+        if angle != held_angle:
+            power = self.hold.hold_power(angle)
+            self._held = (angle, power)
+        return power
 
     def _off(self, reference, position):
         return ControlOutput(duty=0.0, reference=reference, position=position, error=math.nan,
@@ -886,7 +814,7 @@ class SlidingModeController(_Controller):
     def _held_sliding(self, error, error_rate, rate, reference, power):
         # As `_law` reports it, with the frozen power as the equivalent control.
         return (error_rate + self._shaped_error(error)
-                + (power - self.hold.hold_power(reference)) / self.gain)
+                + (power - self._mid_gap_power(reference)) / self.gain)
 
     def _resume_law(self, power):
         self._equivalent = power
@@ -895,7 +823,7 @@ class SlidingModeController(_Controller):
         self._landing = None
 
     def _reset_law(self, position):
-        self._equivalent = self.hold.hold_power(position)
+        self._equivalent = self._mid_gap_power(position)
         self._approach = 0       # sign of the move under way (0: holding, centred)
         self._reached = True     # the move under way has reached the sliding surface
         self._landing = None     # W: the bound on the equivalent control while a stop lands
@@ -945,7 +873,7 @@ class SlidingModeController(_Controller):
         """
         if self._approach and not self._reached and sigma_1 * self._approach < 0.0:
             self._reached = True
-            self._equivalent = self.hold.hold_power(angle) + \
+            self._equivalent = self._mid_gap_power(angle) + \
                 self._approach * self.hold.gap_margin(angle)
             self._landing = self._equivalent
 
@@ -969,14 +897,14 @@ class SlidingModeController(_Controller):
         reversing = self._anticipate(error, angle) if self.config.reference_feedforward else 0
         if reversing:
             power = p_max if reversing > 0 else 0.0
-            sliding = sigma_1 + (self._equivalent - self.hold.hold_power(reference)) / self.gain
+            sliding = sigma_1 + (self._equivalent - self._mid_gap_power(reference)) / self.gain
             return power, sliding, True
         if powered:
             self._centre(error, angle)
             self._reach(sigma_1, angle)
         if self.config.surface_order == 1:
             # First-order surface: the model's hold power is the equivalent control.
-            self._equivalent = self.hold.hold_power(reference)
+            self._equivalent = self._mid_gap_power(reference)
         raw = self._equivalent + switching
         power = max(0.0, min(p_max, raw))
         saturated = raw <= 0.0 or raw >= p_max
@@ -987,7 +915,7 @@ class SlidingModeController(_Controller):
             self._bound_landing()
         self._equivalent = max(0.0, min(p_max, self._equivalent)) if powered else \
             self._equivalent
-        sliding = sigma_1 + (self._equivalent - self.hold.hold_power(reference)) / self.gain
+        sliding = sigma_1 + (self._equivalent - self._mid_gap_power(reference)) / self.gain
         return power, sliding, saturated
 
 
@@ -1017,7 +945,7 @@ class PidController(_Controller):
         self._integral = power
 
     def _reset_law(self, position):
-        self._integral = self.hold.hold_power(position)   # W, includes the bias
+        self._integral = self._mid_gap_power(position)   # W, includes the bias
 
     def _law(self, error, error_rate, rate, reference, p_max, dt, powered):
         sliding = -rate + error / self.ti

@@ -21,12 +21,14 @@ What the table shows, and what the design takes from it:
   hysteresis gap). Its peak sets the gains: the loop must stay stable on the stiffest snapshot.
 """
 
+import bisect
 from dataclasses import dataclass
 import functools
 import math
 
 import numpy as np
 
+from bowden_servo_ros.core.errors import ParameterError
 from bowden_servo_ros.core.model.plant import (
     COOLING, DerivedConstants, HEATING, PhaseKinetics, PlantParameters, PotentiometerParameters,
     SmaServoPlant, plant_derivatives, wire_resistance)
@@ -243,43 +245,70 @@ class HoldCurve:
                    heating_time=tuple(float(v) for v in heating))
 
     @functools.cached_property
-    def _arrays(self):
-        # The tables as arrays once: np.interp converted each tuple on every call, a third of
-        # a control law's step (the controller runs one law per joint at 200 Hz).
-        return {name: np.asarray(getattr(self, name), dtype=float) for name in (
-            'angles', 'power_heating', 'power_cooling', 'resistance', 'cooling_time',
-            'heating_time')}
+    def _tables(self):
+        """The tables as Python floats with each segment's slope, built once: np.interp on one
+        angle cost 1.4 us a call, three to five calls a control step, per joint. The look-ups
+        below do np.interp's arithmetic (the segment's slope, then ``slope (x - x_j) + y_j``;
+        a table's end value beyond it and at a knot its value; NaN for NaN), bit for bit."""
+        xs = [float(a) for a in self.angles]
+        if any(b <= a for a, b in zip(xs, xs[1:])):
+            raise ParameterError('hold curve', 'angles', 'must rise strictly')
+
+        def table(values):
+            values = [float(v) for v in values]
+            return (values, [(values[j + 1] - values[j]) / (xs[j + 1] - xs[j])
+                             for j in range(len(xs) - 1)]) if values else None
+        return xs, {name: table(getattr(self, name)) for name in (
+            'power_heating', 'power_cooling', 'resistance', 'cooling_time', 'heating_time')}
+
+    def _segment(self, angle):
+        """Where ``angle`` (rad) falls: ``j >= 0`` inside segment j, ``~k`` exactly knot (or
+        end) k, None for NaN."""
+        xs = self._tables[0]
+        if angle > xs[0]:
+            if angle >= xs[-1]:
+                return -len(xs)               # ~(n - 1): the last value
+            j = bisect.bisect_right(xs, angle) - 1
+            return ~j if xs[j] == angle else j
+        return ~0 if angle <= xs[0] else None
+
+    def _value(self, name, j, angle):
+        values, slopes = self._tables[1][name]
+        if j < 0:
+            return values[~j]
+        return slopes[j] * (angle - self._tables[0][j]) + values[j]
 
     def hold_power(self, angle):
         """Mid-gap hold power (W) at ``angle`` rad."""
-        a = self._arrays
-        h = np.interp(angle, a['angles'], a['power_heating'])
-        c = np.interp(angle, a['angles'], a['power_cooling'])
-        return 0.5 * float(h + c)
+        j = self._segment(angle)
+        if j is None:
+            return math.nan
+        return 0.5 * (self._value('power_heating', j, angle)
+                      + self._value('power_cooling', j, angle))
 
     def gap_margin(self, angle):
         """Half the hysteresis gap in hold power (W) at ``angle`` rad."""
-        a = self._arrays
-        h = np.interp(angle, a['angles'], a['power_heating'])
-        c = np.interp(angle, a['angles'], a['power_cooling'])
-        return 0.5 * float(h - c)
+        j = self._segment(angle)
+        if j is None:
+            return math.nan
+        return 0.5 * (self._value('power_heating', j, angle)
+                      - self._value('power_cooling', j, angle))
 
     def reversal_time(self, angle, branch):
         """Seconds to turn the angle back at ``angle`` rad, stopped on ``branch``.
 
         HEATING: the wire was heating, the heater goes off; COOLING: it was cooling, full heat.
         """
-        times = self.cooling_time if branch == HEATING else self.heating_time
-        if not times:
+        name = 'cooling_time' if branch == HEATING else 'heating_time'
+        if not getattr(self, name):
             return 0.0
-        a = self._arrays
-        return float(np.interp(angle, a['angles'],
-                               a['cooling_time' if branch == HEATING else 'heating_time']))
+        j = self._segment(angle)
+        return math.nan if j is None else self._value(name, j, angle)
 
     def resistance_at(self, angle):
         """Wire resistance (ohm) at the static ``xi`` of ``angle`` rad."""
-        a = self._arrays
-        return float(np.interp(angle, a['angles'], a['resistance']))
+        j = self._segment(angle)
+        return math.nan if j is None else self._value('resistance', j, angle)
 
 
 @functools.lru_cache(maxsize=64)
